@@ -1,0 +1,6 @@
+//! Benchmarks of the `knn` kernel family, CPU and GPU.
+
+use criterion::Criterion;
+
+/// Registers this family's benchmarks.
+pub fn bench(_c: &mut Criterion) {}

@@ -1,0 +1,20 @@
+//! The GPU context itself: upload / download round trip and adapter presence.
+
+use fpvnet::{Device, Tensor};
+use kernels_tests::*;
+
+#[test]
+fn upload_download_round_trip() {
+    if !gpu_available() {
+        return;
+    }
+    for n in [1usize, 3, 64, 1000, 65537] {
+        let v = rand_vec(n, n as u64, -5.0, 5.0);
+        let t = Tensor::from_vec(v.clone(), &[n], Device::Gpu).unwrap();
+        assert_eq!(t.device(), Device::Gpu);
+        assert_eq!(t.to_vec_f32().unwrap(), v, "round trip of {n} floats");
+    }
+    let idx: Vec<u32> = (0..77).map(|i| i * 3).collect();
+    let t = Tensor::from_u32(idx.clone(), &[7, 11], Device::Gpu).unwrap();
+    assert_eq!(t.to_vec_u32().unwrap(), idx);
+}

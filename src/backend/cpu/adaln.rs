@@ -1,0 +1,1 @@
+//! The `adaln` kernel family (see DESIGN.md §2 for the pairing of files by name).

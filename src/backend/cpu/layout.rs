@@ -1,0 +1,1 @@
+//! The `layout` kernel family (see DESIGN.md §2 for the pairing of files by name).

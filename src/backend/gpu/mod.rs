@@ -1,0 +1,414 @@
+//! The wgpu backend: one process-wide device, a buffer pool, a pipeline cache, and batched
+//! command recording (dispatches go into one encoder; a submit happens only when the host needs
+//! data or the batch is large). Kernel families live in the files beside this one.
+
+use crate::{Error, Result};
+use std::collections::HashMap;
+use std::sync::{Mutex, OnceLock};
+use wgpu::util::DeviceExt;
+
+/// Which adapters the context may pick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AdapterChoice {
+    /// Hardware GPUs only (what `FPV_DEVICE=auto` uses).
+    HardwareOnly,
+    /// Any adapter, software ones (lavapipe) included (`FPV_DEVICE=gpu`, the kernel tests).
+    Any,
+}
+
+/// A WGSL kernel: its family's shader source and an entry point.
+#[derive(Clone, Copy, Debug)]
+pub struct Kernel {
+    /// Family name, which is also the shader file's stem (`matmul` for `shaders/matmul.wgsl`).
+    pub family: &'static str,
+    /// The WGSL source (`include_str!` of the shader file).
+    pub source: &'static str,
+    /// The `@compute` entry point.
+    pub entry: &'static str,
+}
+
+/// Dispatches recorded but not submitted before a submit is forced (bounds encoder memory).
+const MAX_PENDING_DISPATCHES: usize = 512;
+
+struct Pending {
+    encoder: Option<wgpu::CommandEncoder>,
+    dispatches: usize,
+}
+
+/// The process-wide wgpu device and its caches.
+pub struct GpuContext {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    limits: wgpu::Limits,
+    modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
+    pipelines: Mutex<HashMap<(&'static str, &'static str), wgpu::ComputePipeline>>,
+    pool: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
+    pending: Mutex<Pending>,
+}
+
+static CONTEXT: OnceLock<std::result::Result<GpuContext, String>> = OnceLock::new();
+
+/// The context, created on first use with the best adapter (hardware preferred, software allowed).
+pub fn context() -> Result<&'static GpuContext> {
+    context_with(AdapterChoice::Any)
+}
+
+/// The context, failing when `choice` is `HardwareOnly` and only a software adapter exists.
+/// The adapter is picked once per process (hardware first), whatever `choice` is.
+pub fn context_with(choice: AdapterChoice) -> Result<&'static GpuContext> {
+    let ctx = CONTEXT.get_or_init(GpuContext::new).as_ref().map_err(|e| Error::Gpu(e.clone()))?;
+    if choice == AdapterChoice::HardwareOnly && ctx.is_software() {
+        return Err(Error::Gpu(format!(
+            "only a software adapter is available ({}); set FPV_DEVICE=gpu to use it anyway",
+            ctx.describe()
+        )));
+    }
+    Ok(ctx)
+}
+
+/// Whether a GPU context can be created with `choice` (creates it on first call).
+pub fn is_available(choice: AdapterChoice) -> bool {
+    context_with(choice).is_ok()
+}
+
+impl GpuContext {
+    fn new() -> std::result::Result<GpuContext, String> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        if std::env::var("WGPU_BACKEND").is_err() {
+            desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+        }
+        let instance = wgpu::Instance::new(desc);
+        let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        let adapter = adapters
+                .iter()
+                .max_by_key(|a| match a.get_info().device_type {
+                    wgpu::DeviceType::DiscreteGpu => 4,
+                    wgpu::DeviceType::IntegratedGpu => 3,
+                    wgpu::DeviceType::VirtualGpu => 2,
+                    wgpu::DeviceType::Other => 1,
+                    wgpu::DeviceType::Cpu => 0,
+                })
+                .cloned()
+        .ok_or_else(|| {
+            let found: Vec<String> =
+                adapters.iter().map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().device_type)).collect();
+            format!(
+                "no wgpu adapter found (adapters seen: {}); on Linux install a Vulkan driver (mesa-vulkan-drivers for lavapipe)",
+                if found.is_empty() { "none".to_string() } else { found.join(", ") }
+            )
+        })?;
+        let info = adapter.get_info();
+        let alimits = adapter.limits();
+        let mut limits = wgpu::Limits::default();
+        limits.max_storage_buffer_binding_size = alimits.max_storage_buffer_binding_size;
+        limits.max_buffer_size = alimits.max_buffer_size;
+        limits.max_compute_workgroup_storage_size = alimits.max_compute_workgroup_storage_size;
+        limits.max_compute_invocations_per_workgroup = alimits.max_compute_invocations_per_workgroup;
+        limits.max_compute_workgroup_size_x = alimits.max_compute_workgroup_size_x;
+        limits.max_compute_workgroup_size_y = alimits.max_compute_workgroup_size_y;
+        limits.max_storage_buffers_per_shader_stage = alimits.max_storage_buffers_per_shader_stage.min(16);
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("fpvnet"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| format!("request_device on {}: {e}", info.name))?;
+        Ok(GpuContext {
+            device,
+            queue,
+            info,
+            limits,
+            modules: Mutex::new(HashMap::new()),
+            pipelines: Mutex::new(HashMap::new()),
+            pool: Mutex::new(HashMap::new()),
+            pending: Mutex::new(Pending { encoder: None, dispatches: 0 }),
+        })
+    }
+
+    /// Adapter name, type and backend.
+    pub fn describe(&self) -> String {
+        format!("{} ({:?}, {:?})", self.info.name, self.info.device_type, self.info.backend)
+    }
+
+    /// Whether the adapter is a CPU implementation (lavapipe, llvmpipe, WARP).
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// The device limits in force.
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.limits
+    }
+
+    /// A pooled storage buffer of at least `bytes` (contents undefined).
+    pub fn alloc(&'static self, bytes: u64) -> GpuStorage {
+        let class = size_class(bytes);
+        let reused = self.pool.lock().unwrap().get_mut(&class).and_then(|v| v.pop());
+        let buffer = reused.unwrap_or_else(|| {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: None,
+                size: class,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        });
+        GpuStorage { buffer: Some(buffer), bytes, ctx: self }
+    }
+
+    /// A buffer holding `data`.
+    pub fn upload(&'static self, data: &[u8]) -> GpuStorage {
+        // A reused buffer may still be read by recorded-but-unsubmitted work, and queue writes run
+        // before the next submit's commands: submit what is pending first so order is kept.
+        self.flush();
+        let s = self.alloc(data.len() as u64);
+        if !data.is_empty() {
+            let padded = data.len().next_multiple_of(4);
+            if padded == data.len() {
+                self.queue.write_buffer(s.buffer(), 0, data);
+            } else {
+                let mut v = data.to_vec();
+                v.resize(padded, 0);
+                self.queue.write_buffer(s.buffer(), 0, &v);
+            }
+        }
+        s
+    }
+
+    fn pipeline(&self, k: &Kernel) -> wgpu::ComputePipeline {
+        let key = (k.family, k.entry);
+        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
+            return p.clone();
+        }
+        let module = {
+            let mut modules = self.modules.lock().unwrap();
+            modules
+                .entry(k.family)
+                .or_insert_with(|| {
+                    self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                        label: Some(k.family),
+                        source: wgpu::ShaderSource::Wgsl(k.source.into()),
+                    })
+                })
+                .clone()
+        };
+        let p = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(k.entry),
+            layout: None,
+            module: &module,
+            entry_point: Some(k.entry),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        self.pipelines.lock().unwrap().insert(key, p.clone());
+        p
+    }
+
+    /// Records one dispatch of `kernel`. Binding `i` (group 0) is `buffers[i]`; when `params` is
+    /// not empty it is bound after them as a uniform (u32 words; f32 values go in as bits).
+    /// Shaders must read sizes from the params, never from `arrayLength` (pooled buffers are
+    /// larger than the tensor).
+    pub fn dispatch(&self, kernel: &Kernel, buffers: &[&GpuStorage], params: &[u32], groups: [u32; 3]) {
+        if groups.iter().any(|&g| g == 0) {
+            return;
+        }
+        let pipeline = self.pipeline(kernel);
+        let uniform = (!params.is_empty()).then(|| {
+            let mut words = params.to_vec();
+            words.resize(params.len().next_multiple_of(4), 0);
+            self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("params"),
+                contents: bytemuck::cast_slice(&words),
+                usage: wgpu::BufferUsages::UNIFORM,
+            })
+        });
+        let mut entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.buffer().as_entire_binding() })
+            .collect();
+        if let Some(u) = &uniform {
+            entries.push(wgpu::BindGroupEntry { binding: buffers.len() as u32, resource: u.as_entire_binding() });
+        }
+        let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        });
+        let mut pending = self.pending.lock().unwrap();
+        let encoder = pending.encoder.get_or_insert_with(|| {
+            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("fpvnet") })
+        });
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            pass.set_pipeline(&pipeline);
+            pass.set_bind_group(0, &bind_group, &[]);
+            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        }
+        pending.dispatches += 1;
+        if pending.dispatches >= MAX_PENDING_DISPATCHES {
+            let enc = pending.encoder.take();
+            pending.dispatches = 0;
+            drop(pending);
+            if let Some(enc) = enc {
+                self.queue.submit([enc.finish()]);
+            }
+        }
+    }
+
+    /// Records a buffer-to-buffer copy of `bytes` bytes.
+    pub fn copy(&self, src: &GpuStorage, src_offset: u64, dst: &GpuStorage, dst_offset: u64, bytes: u64) {
+        if bytes == 0 {
+            return;
+        }
+        let mut pending = self.pending.lock().unwrap();
+        let encoder = pending.encoder.get_or_insert_with(|| {
+            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("fpvnet") })
+        });
+        encoder.copy_buffer_to_buffer(src.buffer(), src_offset, dst.buffer(), dst_offset, bytes);
+        pending.dispatches += 1;
+    }
+
+    /// Submits recorded work without waiting.
+    pub fn flush(&self) {
+        let enc = {
+            let mut pending = self.pending.lock().unwrap();
+            pending.dispatches = 0;
+            pending.encoder.take()
+        };
+        if let Some(enc) = enc {
+            self.queue.submit([enc.finish()]);
+        }
+    }
+
+    /// Submits recorded work and waits until the device is idle (for timing).
+    pub fn sync(&self) -> Result<()> {
+        self.flush();
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        Ok(())
+    }
+
+    fn download(&self, s: &GpuStorage) -> Result<Vec<u8>> {
+        let size = s.bytes.next_multiple_of(4);
+        if size == 0 {
+            return Ok(Vec::new());
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        {
+            let mut pending = self.pending.lock().unwrap();
+            let encoder = pending.encoder.get_or_insert_with(|| {
+                self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("fpvnet") })
+            });
+            encoder.copy_buffer_to_buffer(s.buffer(), 0, &staging, 0, size);
+        }
+        self.flush();
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("map_async callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("map_async: {e}")))?;
+        let data = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("get_mapped_range: {e:?}")))?;
+        let mut out = data.to_vec();
+        drop(data);
+        staging.unmap();
+        out.truncate(s.bytes as usize);
+        Ok(out)
+    }
+}
+
+/// Pool size classes: powers of two from 256 bytes, so reuse is likely and waste is under 2x.
+fn size_class(bytes: u64) -> u64 {
+    bytes.max(256).next_power_of_two()
+}
+
+/// A pooled wgpu buffer holding a tensor's elements; returns to the pool when dropped.
+pub struct GpuStorage {
+    buffer: Option<wgpu::Buffer>,
+    bytes: u64,
+    ctx: &'static GpuContext,
+}
+
+impl std::fmt::Debug for GpuStorage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "GpuStorage({} bytes)", self.bytes)
+    }
+}
+
+impl GpuStorage {
+    /// The underlying buffer (may be larger than the tensor).
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.buffer.as_ref().expect("buffer is present until drop")
+    }
+    /// Logical size in bytes.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+    /// The context that owns the buffer.
+    pub fn ctx(&self) -> &'static GpuContext {
+        self.ctx
+    }
+    /// Reads the logical bytes back to the host (submits pending work and waits for it).
+    pub fn download(&self) -> Result<Vec<u8>> {
+        self.ctx.download(self)
+    }
+}
+
+impl Drop for GpuStorage {
+    fn drop(&mut self) {
+        if let Some(b) = self.buffer.take() {
+            let class = b.size();
+            if let Ok(mut pool) = self.ctx.pool.lock() {
+                pool.entry(class).or_default().push(b);
+            }
+        }
+    }
+}
+
+/// Workgroup counts for `threads` invocations in workgroups of `wg` along x, spilling into y when
+/// x would pass the 65535 limit. Shaders compute the linear index as
+/// `gid.x + gid.y * num_workgroups.x * WG` and bounds-check it.
+pub fn groups_1d(threads: usize, wg: u32) -> [u32; 3] {
+    let groups = threads.div_ceil(wg as usize).max(1) as u64;
+    if groups <= 65535 {
+        [groups as u32, 1, 1]
+    } else {
+        let y = groups.div_ceil(65535);
+        [groups.div_ceil(y) as u32, y as u32, 1]
+    }
+}
+
+/// f32 as the u32 word a params uniform carries.
+pub fn f32_word(x: f32) -> u32 {
+    x.to_bits()
+}
+
+pub mod elementwise;
+pub mod matmul;
+pub mod attention;
+pub mod reduce;
+pub mod softmax;
+pub mod layer_norm;
+pub mod adaln;
+pub mod conv2d;
+pub mod batch_norm;
+pub mod group_norm;
+pub mod pool;
+pub mod fps;
+pub mod knn;
+pub mod layout;

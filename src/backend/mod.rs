@@ -1,0 +1,5 @@
+//! Kernels: `cpu` (the reference path, also what trains on CPU-only machines) and `gpu` (wgpu +
+//! the WGSL shaders in `shaders/`). One file per kernel family in each, paired by name.
+
+pub mod cpu;
+pub mod gpu;

@@ -1,0 +1,673 @@
+//! HDF5 demonstration files in the robomimic / RoboCasa layout.
+//!
+//! ```text
+//! data.attrs: env_args (JSON string), total (steps over all demos)
+//! data/demo_<i>/actions                 [T, 7]        f32
+//! data/demo_<i>/obs/<camera>_image      [T, H, W, 3]  u8
+//! data/demo_<i>/obs/<camera>_depth      [T, H, W, 1]  f32   metres
+//! data/demo_<i>/obs/point_cloud         [T, N, 6]     f32   xyz (robot base frame) + rgb in [0, 1]
+//! data/demo_<i>/obs/robot0_eef_pos      [T, 3]        f32
+//! data/demo_<i>/obs/robot0_eef_quat     [T, 4]        f32
+//! data/demo_<i>/obs/robot0_gripper_qpos [T, 2]        f32
+//! data/demo_<i>/obs/robot0_joint_pos    [T, J]        f32
+//! data/demo_<i>/states                  [T, S]        f64   MuJoCo state (mj_getState, full physics)
+//! data/demo_<i>/rewards                 [T]           f64
+//! data/demo_<i>/dones                   [T]           i64
+//! data/demo_<i>.attrs: num_samples (i64), model_file (MJCF), lang (instruction)
+//! ```
+//!
+//! Strings are variable-length UTF-8 (`VarLenUnicode`) so that h5py returns `str`. Rewards and
+//! dones use robomimic's dtypes (float64, int64); the reader converts whatever numeric type it
+//! finds. The writer never leaves a half-written file under the final name: it writes
+//! `<out>.partial`, flushes after each demo and renames on [`DemoWriter::finish`].
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use hdf5::types::{IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
+use hdf5::{Dataset, File, Group, H5Type, Location};
+use ndarray::{ArrayViewD, IxDyn};
+
+use super::{DataError, EnvArgs, Episode, Result, ACTION_DIM, POINT_DIM};
+
+/// gzip level of every dataset: level 4 costs a few ms per step at 128x128 and halves the file.
+const GZIP_LEVEL: u8 = 4;
+
+fn h5err(context: impl Into<String>) -> impl FnOnce(hdf5::Error) -> DataError {
+    let context = context.into();
+    move |e| DataError::Hdf5 { context, message: e.to_string() }
+}
+
+/// The temporary name `<out>.partial` a collection writes to before it is renamed to `out`.
+pub fn partial_path(out: &Path) -> PathBuf {
+    let mut s = out.as_os_str().to_owned();
+    s.push(".partial");
+    PathBuf::from(s)
+}
+
+fn write_str_attr(loc: &Location, name: &str, value: &str, ctx: &str) -> Result<()> {
+    // VarLenUnicode rejects interior NULs; an MJCF or instruction never has one, so say so.
+    let v = VarLenUnicode::from_str(value)
+        .map_err(|e| DataError::Invalid(format!("{ctx}: attribute `{name}` is not storable: {e}")))?;
+    let a = loc
+        .new_attr::<VarLenUnicode>()
+        .shape(())
+        .create(name)
+        .map_err(h5err(format!("{ctx}: create attribute `{name}`")))?;
+    a.as_writer()
+        .write_scalar(&v)
+        .map_err(h5err(format!("{ctx}: write attribute `{name}`")))
+}
+
+fn write_i64_attr(loc: &Location, name: &str, value: i64, ctx: &str) -> Result<()> {
+    let a = loc
+        .new_attr::<i64>()
+        .shape(())
+        .create(name)
+        .map_err(h5err(format!("{ctx}: create attribute `{name}`")))?;
+    a.as_writer()
+        .write_scalar(&value)
+        .map_err(h5err(format!("{ctx}: write attribute `{name}`")))
+}
+
+/// Reads a string attribute written by us (VarLenUnicode) or by h5py/older tools (VarLenAscii).
+fn read_str_attr(loc: &Location, name: &str, file: &str, key_prefix: &str) -> Result<String> {
+    if !loc.attr_names().map(|n| n.iter().any(|x| x == name)).unwrap_or(false) {
+        return Err(DataError::Missing {
+            file: file.into(),
+            key: format!("{key_prefix}.attrs[\"{name}\"]"),
+            why: "string attribute of the robomimic layout".into(),
+        });
+    }
+    let a = loc.attr(name).map_err(h5err(format!("{file}: open attribute `{name}`")))?;
+    if let Ok(v) = a.read_scalar::<VarLenUnicode>() {
+        return Ok(v.as_str().to_string());
+    }
+    a.read_scalar::<VarLenAscii>()
+        .map(|v| v.as_str().to_string())
+        .map_err(h5err(format!(
+            "{file}: attribute `{key_prefix}.attrs[\"{name}\"]` is not a variable-length string"
+        )))
+}
+
+fn put<T: H5Type>(
+    g: &Group,
+    name: &str,
+    data: &[T],
+    shape: &[usize],
+    chunk: &[usize],
+    ctx: &str,
+) -> Result<()> {
+    let view = ArrayViewD::from_shape(IxDyn(shape), data).map_err(|e| {
+        DataError::Invalid(format!("{ctx}/{name}: {} values do not fit shape {shape:?}: {e}", data.len()))
+    })?;
+    g.new_dataset_builder()
+        .with_data(view)
+        .chunk(chunk.to_vec())
+        // Byte shuffling before gzip helps floats (depth, points) most, and costs little on u8.
+        .shuffle()
+        .deflate(GZIP_LEVEL)
+        .create(name)
+        .map_err(h5err(format!("{ctx}: write dataset `{name}` {shape:?}")))?;
+    Ok(())
+}
+
+/// Writes demonstrations one at a time into `<out>.partial`, renamed to `out` by [`finish`].
+///
+/// [`finish`]: DemoWriter::finish
+pub struct DemoWriter {
+    file: File,
+    data: Group,
+    out: PathBuf,
+    partial: PathBuf,
+    num_demos: usize,
+    total: usize,
+    env: EnvArgs,
+}
+
+impl DemoWriter {
+    /// Starts a new file; refuses when a `.partial` of an interrupted run is there (resume it or
+    /// delete it), so finished demos are never overwritten by accident.
+    pub fn create(out: &Path, env: &EnvArgs) -> Result<Self> {
+        let partial = partial_path(out);
+        if partial.exists() {
+            return Err(DataError::Invalid(format!(
+                "{} exists (an interrupted collection): pass --resume to continue it, or delete it",
+                partial.display()
+            )));
+        }
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|source| DataError::Io {
+                context: format!("create directory {}", dir.display()),
+                source,
+            })?;
+        }
+        let ctx = partial.display().to_string();
+        let file = File::create(&partial).map_err(h5err(format!("create {ctx}")))?;
+        let data = file.create_group("data").map_err(h5err(format!("{ctx}: create group `data`")))?;
+        write_str_attr(&data, "env_args", &serde_json::to_string(&env_args_json(env))?, &ctx)?;
+        file.flush().map_err(h5err(format!("flush {ctx}")))?;
+        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: 0, total: 0, env: env.clone() })
+    }
+
+    /// Continues `<out>.partial` from an interrupted run: keeps its finished demos, drops a demo
+    /// whose `num_samples` (written last) is missing, and checks the set-up matches `env` (except
+    /// the seed, which the caller advances).
+    pub fn resume(out: &Path, env: &EnvArgs) -> Result<Self> {
+        let partial = partial_path(out);
+        let ctx = partial.display().to_string();
+        if !partial.exists() {
+            return Err(DataError::Invalid(format!("--resume: {ctx} does not exist")));
+        }
+        let file = File::open_rw(&partial).map_err(h5err(format!("open {ctx}")))?;
+        let data = file.group("data").map_err(|_| DataError::Missing {
+            file: ctx.clone(),
+            key: "data".into(),
+            why: "the group that holds the demos".into(),
+        })?;
+        let stored: EnvArgs = serde_json::from_str(&read_str_attr(&data, "env_args", &ctx, "data")?)?;
+        let comparable = |e: &EnvArgs| EnvArgs { seed: 0, ..e.clone() };
+        if comparable(&stored) != comparable(env) {
+            return Err(DataError::Invalid(format!(
+                "--resume: {ctx} was collected with {stored:?}, not {env:?}"
+            )));
+        }
+        let mut names = demo_names(&data, &ctx)?;
+        // Only the last demo can be incomplete (each demo is flushed before the next starts).
+        if let Some(last) = names.last().cloned() {
+            let g = data.group(&last).map_err(h5err(format!("{ctx}: open {last}")))?;
+            let done = g.attr_names().map(|n| n.iter().any(|x| x == "num_samples")).unwrap_or(false);
+            if !done {
+                data.unlink(&last).map_err(h5err(format!("{ctx}: drop incomplete {last}")))?;
+                names.pop();
+            }
+        }
+        let mut total = 0usize;
+        for n in &names {
+            let g = data.group(n).map_err(h5err(format!("{ctx}: open {n}")))?;
+            let a = g.attr("num_samples").map_err(h5err(format!("{ctx}: {n}.attrs[num_samples]")))?;
+            total += a.read_scalar::<i64>().map_err(h5err(format!("{ctx}: {n}.attrs[num_samples]")))? as usize;
+        }
+        for (i, n) in names.iter().enumerate() {
+            if *n != format!("demo_{i}") {
+                return Err(DataError::Invalid(format!(
+                    "--resume: {ctx} has demos that are not numbered 0..{}: found `{n}` at position {i}",
+                    names.len()
+                )));
+            }
+        }
+        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: names.len(), total, env: stored })
+    }
+
+    /// Demos written so far (including those found by [`DemoWriter::resume`]).
+    pub fn num_demos(&self) -> usize {
+        self.num_demos
+    }
+
+    /// The set-up this file is being collected with.
+    pub fn env_args(&self) -> &EnvArgs {
+        &self.env
+    }
+
+    /// Appends `ep` as `data/demo_<i>` and flushes, so it survives a crash; returns `i`.
+    pub fn write_demo(&mut self, ep: &Episode) -> Result<usize> {
+        ep.validate()?;
+        if ep.cameras != self.env.camera_names || ep.height != self.env.image_height || ep.width != self.env.image_width {
+            return Err(DataError::Invalid(format!(
+                "episode cameras {:?} at {}x{} do not match the file's {:?} at {}x{}",
+                ep.cameras, ep.height, ep.width, self.env.camera_names, self.env.image_height, self.env.image_width
+            )));
+        }
+        let i = self.num_demos;
+        let name = format!("demo_{i}");
+        let ctx = format!("{}: data/{name}", self.partial.display());
+        let g = self.data.create_group(&name).map_err(h5err(format!("{ctx}: create group")))?;
+        let obs = g.create_group("obs").map_err(h5err(format!("{ctx}: create group obs")))?;
+        let t = ep.len();
+        let (h, w) = (ep.height, ep.width);
+        // Per-step chunks for the big arrays: readers fetch single steps; whole-T chunks for the rest.
+        put(&g, "actions", &ep.actions, &[t, ACTION_DIM], &[t, ACTION_DIM], &ctx)?;
+        for (c, cam) in ep.cameras.iter().enumerate() {
+            put(&obs, &format!("{cam}_image"), &ep.images[c], &[t, h, w, 3], &[1, h, w, 3], &ctx)?;
+            if !ep.depths[c].is_empty() {
+                put(&obs, &format!("{cam}_depth"), &ep.depths[c], &[t, h, w, 1], &[1, h, w, 1], &ctx)?;
+            }
+        }
+        if ep.num_points > 0 {
+            put(&obs, "point_cloud", &ep.point_cloud, &[t, ep.num_points, POINT_DIM], &[1, ep.num_points, POINT_DIM], &ctx)?;
+        }
+        put(&obs, "robot0_eef_pos", &ep.eef_pos, &[t, 3], &[t, 3], &ctx)?;
+        put(&obs, "robot0_eef_quat", &ep.eef_quat, &[t, 4], &[t, 4], &ctx)?;
+        put(&obs, "robot0_gripper_qpos", &ep.gripper_qpos, &[t, 2], &[t, 2], &ctx)?;
+        put(&obs, "robot0_joint_pos", &ep.joint_pos, &[t, ep.joint_dim], &[t, ep.joint_dim.max(1)], &ctx)?;
+        put(&g, "states", &ep.states, &[t, ep.state_dim], &[t, ep.state_dim.max(1)], &ctx)?;
+        let rewards: Vec<f64> = ep.rewards.iter().map(|&r| r as f64).collect();
+        let dones: Vec<i64> = ep.dones.iter().map(|&d| d as i64).collect();
+        put(&g, "rewards", &rewards, &[t], &[t], &ctx)?;
+        put(&g, "dones", &dones, &[t], &[t], &ctx)?;
+        write_str_attr(&g, "model_file", &ep.model_file, &ctx)?;
+        write_str_attr(&g, "lang", &ep.lang, &ctx)?;
+        // Written last: its presence marks the demo complete for `resume`.
+        write_i64_attr(&g, "num_samples", t as i64, &ctx)?;
+        self.file.flush().map_err(h5err(format!("{ctx}: flush")))?;
+        self.num_demos += 1;
+        self.total += t;
+        Ok(i)
+    }
+
+    /// Writes `data.attrs["total"]`, closes the file and renames `<out>.partial` to `out`.
+    pub fn finish(self) -> Result<PathBuf> {
+        let ctx = self.partial.display().to_string();
+        if self.data.attr_names().map(|n| n.iter().any(|x| x == "total")).unwrap_or(false) {
+            self.data.delete_attr("total").map_err(h5err(format!("{ctx}: replace data.attrs[total]")))?;
+        }
+        write_i64_attr(&self.data, "total", self.total as i64, &ctx)?;
+        let DemoWriter { file, data, out, partial, .. } = self;
+        drop(data);
+        file.close().map_err(h5err(format!("close {ctx}")))?;
+        std::fs::rename(&partial, &out).map_err(|source| DataError::Io {
+            context: format!("rename {} to {}", partial.display(), out.display()),
+            source,
+        })?;
+        Ok(out)
+    }
+}
+
+/// `env_args` as stored: our fields, plus robomimic's `env_name` / `env_kwargs` for its tools.
+fn env_args_json(env: &EnvArgs) -> serde_json::Value {
+    let mut v = serde_json::to_value(env).unwrap_or_default();
+    if let Some(m) = v.as_object_mut() {
+        m.insert("env_name".into(), env.task.clone().into());
+        m.insert(
+            "env_kwargs".into(),
+            serde_json::json!({
+                "camera_names": env.camera_names,
+                "camera_heights": env.image_height,
+                "camera_widths": env.image_width,
+                "control_freq": env.control_freq,
+            }),
+        );
+    }
+    v
+}
+
+/// `demo_<i>` names under `data`, sorted by `i` (not by string, so demo_10 follows demo_9).
+fn demo_names(data: &Group, file: &str) -> Result<Vec<String>> {
+    let mut names: Vec<(u64, String)> = data
+        .member_names()
+        .map_err(h5err(format!("{file}: list data/")))?
+        .into_iter()
+        .filter_map(|n| n.strip_prefix("demo_").and_then(|i| i.parse().ok()).map(|i| (i, n.clone())))
+        .collect();
+    names.sort();
+    Ok(names.into_iter().map(|(_, n)| n).collect())
+}
+
+/// What `fpv replay` needs of a demo, without reading its images.
+#[derive(Debug, Clone)]
+pub struct ReplayData {
+    /// `[T, S]` MuJoCo states.
+    pub states: Vec<f64>,
+    /// `S`.
+    pub state_dim: usize,
+    /// The scene MJCF.
+    pub model_file: String,
+    /// The instruction.
+    pub lang: String,
+}
+
+/// An open demonstration file (ours, or robomimic's / RoboCasa's with the same keys).
+pub struct DemoFile {
+    file: File,
+    path: String,
+    demos: Vec<String>,
+}
+
+impl DemoFile {
+    /// Opens `path` read-only and lists its demos; fails when `data` is missing.
+    pub fn open(path: &Path) -> Result<Self> {
+        let p = path.display().to_string();
+        if !path.exists() {
+            return Err(DataError::Invalid(format!("{p}: no such file")));
+        }
+        let file = File::open(path).map_err(h5err(format!("open {p} as HDF5")))?;
+        let data = file.group("data").map_err(|_| DataError::Missing {
+            file: p.clone(),
+            key: "data".into(),
+            why: "the group that holds the demos".into(),
+        })?;
+        let demos = demo_names(&data, &p)?;
+        Ok(DemoFile { file, path: p, demos })
+    }
+
+    /// Number of demos.
+    pub fn len(&self) -> usize {
+        self.demos.len()
+    }
+
+    /// Whether the file has no demo.
+    pub fn is_empty(&self) -> bool {
+        self.demos.is_empty()
+    }
+
+    /// Demo group names, in index order.
+    pub fn demo_names(&self) -> &[String] {
+        &self.demos
+    }
+
+    fn data(&self) -> Result<Group> {
+        self.file.group("data").map_err(h5err(format!("{}: open data", self.path)))
+    }
+
+    /// The raw `data.attrs["env_args"]` JSON string.
+    pub fn env_args_json(&self) -> Result<String> {
+        read_str_attr(&self.data()?, "env_args", &self.path, "data")
+    }
+
+    /// `env_args` parsed as ours (fails on robomimic files, whose JSON has other fields).
+    pub fn env_args(&self) -> Result<EnvArgs> {
+        Ok(serde_json::from_str(&self.env_args_json()?)?)
+    }
+
+    /// `data.attrs["total"]` when present (robomimic writes it; we write it on finish).
+    pub fn total(&self) -> Option<usize> {
+        let a = self.data().ok()?.attr("total").ok()?;
+        a.read_scalar::<i64>().ok().map(|v| v as usize)
+    }
+
+    fn demo_group(&self, index: usize) -> Result<(Group, String)> {
+        let name = self.demos.get(index).ok_or_else(|| {
+            DataError::Invalid(format!(
+                "{}: demo index {index} out of range: the file has {} demos (0..{})",
+                self.path,
+                self.demos.len(),
+                self.demos.len()
+            ))
+        })?;
+        let g = self.data()?.group(name).map_err(h5err(format!("{}: open data/{name}", self.path)))?;
+        Ok((g, format!("data/{name}")))
+    }
+
+    /// Camera names: from `env_args` (`camera_names`, or robomimic's `env_kwargs.camera_names`)
+    /// when they all have `<camera>_image` in the demo, else every `<name>_image` key, sorted.
+    fn cameras(&self, obs: &Group) -> Result<Vec<String>> {
+        let keys = obs.member_names().map_err(h5err(format!("{}: list obs", self.path)))?;
+        let has = |c: &String| keys.iter().any(|k| *k == format!("{c}_image"));
+        if let Ok(json) = self.env_args_json() {
+            if let Ok(v) = serde_json::from_str::<serde_json::Value>(&json) {
+                let list = v.get("camera_names").or_else(|| v.get("env_kwargs").and_then(|k| k.get("camera_names")));
+                if let Some(list) = list.and_then(|l| l.as_array()) {
+                    let cams: Vec<String> = list.iter().filter_map(|c| c.as_str().map(String::from)).collect();
+                    if !cams.is_empty() && cams.iter().all(has) {
+                        return Ok(cams);
+                    }
+                }
+            }
+        }
+        let mut cams: Vec<String> = keys.iter().filter_map(|k| k.strip_suffix("_image").map(String::from)).collect();
+        cams.sort();
+        Ok(cams)
+    }
+
+    /// Reads demo `index` whole. Depth and point cloud are optional (RoboCasa files lack them):
+    /// absent ones come back empty; everything else of the layout is required.
+    pub fn read_demo(&self, index: usize) -> Result<Episode> {
+        let (g, gk) = self.demo_group(index)?;
+        let obs_key = format!("{gk}/obs");
+        let obs = g.group("obs").map_err(|_| self.missing(&obs_key, "observation group"))?;
+        let cameras = self.cameras(&obs)?;
+        if cameras.is_empty() {
+            return Err(self.missing(&format!("{obs_key}/<camera>_image"), "at least one camera image"));
+        }
+        let (actions, s) = self.read::<f32>(&g, &gk, "actions", &[None, Some(ACTION_DIM)], "[T, 7]")?;
+        let t = s[0];
+        let mut ep = Episode::new(&cameras, 0, 0);
+        for (c, cam) in cameras.iter().enumerate() {
+            let key = format!("{cam}_image");
+            self.expect_u8(&obs, &obs_key, &key)?;
+            let (img, s) = self.read::<u8>(&obs, &obs_key, &key, &[Some(t), None, None, Some(3)], "[T, H, W, 3]")?;
+            if c == 0 {
+                ep.height = s[1];
+                ep.width = s[2];
+            } else if (s[1], s[2]) != (ep.height, ep.width) {
+                return Err(self.shape(&obs_key, &key, &format!("[{t}, {}, {}, 3] like the first camera", ep.height, ep.width), s));
+            }
+            ep.images[c] = img;
+            let dkey = format!("{cam}_depth");
+            if obs.link_exists(&dkey) {
+                let (d, _) = self.read::<f32>(&obs, &obs_key, &dkey, &[Some(t), Some(ep.height), Some(ep.width), Some(1)], &format!("[{t}, {}, {}, 1]", ep.height, ep.width))?;
+                ep.depths[c] = d;
+            }
+        }
+        if obs.link_exists("point_cloud") {
+            let (pc, s) = self.read::<f32>(&obs, &obs_key, "point_cloud", &[Some(t), None, Some(POINT_DIM)], "[T, N, 6]")?;
+            ep.num_points = s[1];
+            ep.point_cloud = pc;
+        }
+        ep.eef_pos = self.read::<f32>(&obs, &obs_key, "robot0_eef_pos", &[Some(t), Some(3)], "[T, 3]")?.0;
+        ep.eef_quat = self.read::<f32>(&obs, &obs_key, "robot0_eef_quat", &[Some(t), Some(4)], "[T, 4]")?.0;
+        ep.gripper_qpos = self.read::<f32>(&obs, &obs_key, "robot0_gripper_qpos", &[Some(t), Some(2)], "[T, 2]")?.0;
+        let (jp, s) = self.read::<f32>(&obs, &obs_key, "robot0_joint_pos", &[Some(t), None], "[T, J]")?;
+        ep.joint_dim = s[1];
+        ep.joint_pos = jp;
+        let (states, s) = self.read::<f64>(&g, &gk, "states", &[Some(t), None], "[T, S]")?;
+        ep.state_dim = s[1];
+        ep.states = states;
+        ep.rewards = self.read::<f32>(&g, &gk, "rewards", &[Some(t)], "[T]")?.0;
+        ep.dones = self.read::<i64>(&g, &gk, "dones", &[Some(t)], "[T]")?.0.into_iter().map(|d| d != 0).collect();
+        ep.actions = actions;
+        ep.model_file = read_str_attr(&g, "model_file", &self.path, &gk)?;
+        // robomimic files have no instruction; RoboCasa's keep it in ep_meta. Empty is allowed.
+        ep.lang = read_str_attr(&g, "lang", &self.path, &gk).unwrap_or_default();
+        self.check_num_samples(&g, &gk, t)?;
+        ep.validate()?;
+        Ok(ep)
+    }
+
+    /// Reads only what a replay needs: states, MJCF and instruction.
+    pub fn read_replay(&self, index: usize) -> Result<ReplayData> {
+        let (g, gk) = self.demo_group(index)?;
+        let (states, s) = self.read::<f64>(&g, &gk, "states", &[None, None], "[T, S]")?;
+        let model_file = read_str_attr(&g, "model_file", &self.path, &gk)?;
+        let lang = read_str_attr(&g, "lang", &self.path, &gk).unwrap_or_default();
+        Ok(ReplayData { states, state_dim: s[1], model_file, lang })
+    }
+
+    fn missing(&self, key: &str, why: &str) -> DataError {
+        DataError::Missing { file: self.path.clone(), key: key.into(), why: why.into() }
+    }
+
+    fn shape(&self, prefix: &str, key: &str, expected: &str, found: Vec<usize>) -> DataError {
+        DataError::Shape { file: self.path.clone(), key: format!("{prefix}/{key}"), expected: expected.into(), found }
+    }
+
+    fn check_num_samples(&self, g: &Group, gk: &str, t: usize) -> Result<()> {
+        let a = g.attr("num_samples").map_err(|_| self.missing(&format!("{gk}.attrs[\"num_samples\"]"), "step count of the demo"))?;
+        let n = a.read_scalar::<i64>().map_err(h5err(format!("{}: {gk}.attrs[num_samples]", self.path)))?;
+        if n as usize != t {
+            return Err(DataError::Invalid(format!("{}: {gk}.attrs[\"num_samples\"] is {n} but actions has {t} rows", self.path)));
+        }
+        Ok(())
+    }
+
+    fn expect_u8(&self, g: &Group, prefix: &str, key: &str) -> Result<()> {
+        let ds = self.dataset(g, prefix, key)?;
+        let d = ds.dtype().and_then(|t| t.to_descriptor()).map_err(h5err(format!("{}: {prefix}/{key} dtype", self.path)))?;
+        if d != TypeDescriptor::Unsigned(IntSize::U1) {
+            return Err(DataError::Invalid(format!("{}: {prefix}/{key} has dtype {d}, expected uint8", self.path)));
+        }
+        Ok(())
+    }
+
+    fn dataset(&self, g: &Group, prefix: &str, key: &str) -> Result<Dataset> {
+        if !g.link_exists(key) {
+            return Err(self.missing(&format!("{prefix}/{key}"), "dataset of the robomimic layout"));
+        }
+        g.dataset(key).map_err(h5err(format!("{}: open {prefix}/{key}", self.path)))
+    }
+
+    /// Reads a dataset, checking its rank and the dims given as `Some`; returns data and shape.
+    fn read<T: H5Type>(
+        &self,
+        g: &Group,
+        prefix: &str,
+        key: &str,
+        dims: &[Option<usize>],
+        expected: &str,
+    ) -> Result<(Vec<T>, Vec<usize>)> {
+        let ds = self.dataset(g, prefix, key)?;
+        let shape = ds.shape();
+        let ok = shape.len() == dims.len() && shape.iter().zip(dims).all(|(s, d)| d.is_none_or(|d| d == *s));
+        if !ok {
+            return Err(self.shape(prefix, key, expected, shape));
+        }
+        let v = ds.read_raw::<T>().map_err(h5err(format!(
+            "{}: read {prefix}/{key} as {}",
+            self.path,
+            std::any::type_name::<T>()
+        )))?;
+        Ok((v, shape))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{Frame, Proprio, Step, CAMERA_NAMES};
+
+    fn env() -> EnvArgs {
+        EnvArgs {
+            task: "OpenDrawer".into(),
+            split: "train".into(),
+            seed: 3,
+            camera_names: CAMERA_NAMES.iter().map(|s| s.to_string()).collect(),
+            image_height: 4,
+            image_width: 5,
+            num_points: 8,
+            control_freq: 20.0,
+        }
+    }
+
+    fn episode(t: usize, tag: u8) -> Episode {
+        let e = env();
+        let mut ep = Episode::new(&e.camera_names, 4, 5);
+        for k in 0..t {
+            let step = Step {
+                frames: (0..3)
+                    .map(|c| Frame { rgb: vec![tag + c as u8 + k as u8; 60], depth: vec![0.5 + k as f32; 20] })
+                    .collect(),
+                point_cloud: (0..48).map(|i| i as f32 * 0.01 + k as f32).collect(),
+                proprio: Proprio { eef_pos: [1.0, 2.0, k as f32], eef_quat: [1.0, 0.0, 0.0, 0.0], gripper_qpos: [0.01, -0.01], joint_pos: vec![k as f32; 7] },
+                action: [k as f32, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
+                state: vec![k as f64 * 0.5; 11],
+                reward: if k + 1 == t { 1.0 } else { 0.0 },
+                done: k + 1 == t,
+            };
+            ep.push(&step).unwrap();
+        }
+        ep.model_file = "<mujoco model=\"kitchen\"/>".into();
+        ep.lang = "open the drawer — gently".into();
+        ep
+    }
+
+    fn tmp(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("fpvnet-hdf5-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir.join("demos.hdf5")
+    }
+
+    #[test]
+    fn round_trip_and_layout() {
+        let out = tmp("rt");
+        let mut w = DemoWriter::create(&out, &env()).unwrap();
+        let a = episode(3, 10);
+        let b = episode(2, 50);
+        assert_eq!(w.write_demo(&a).unwrap(), 0);
+        assert_eq!(w.write_demo(&b).unwrap(), 1);
+        assert!(partial_path(&out).exists() && !out.exists());
+        w.finish().unwrap();
+        assert!(out.exists() && !partial_path(&out).exists());
+
+        let f = DemoFile::open(&out).unwrap();
+        assert_eq!(f.demo_names(), ["demo_0", "demo_1"]);
+        assert_eq!(f.env_args().unwrap(), env());
+        assert_eq!(f.total(), Some(5));
+        let json: serde_json::Value = serde_json::from_str(&f.env_args_json().unwrap()).unwrap();
+        assert_eq!(json["env_kwargs"]["control_freq"], 20.0);
+        assert_eq!(f.read_demo(0).unwrap(), a);
+        assert_eq!(f.read_demo(1).unwrap(), b);
+        let r = f.read_replay(1).unwrap();
+        assert_eq!((r.state_dim, r.states.len()), (11, 22));
+
+        // Raw layout: shapes and dtypes as robomimic tools expect them.
+        let h = File::open(&out).unwrap();
+        let shape = |k: &str| h.dataset(k).unwrap().shape();
+        assert_eq!(shape("data/demo_0/obs/eye_in_hand_image"), [3, 4, 5, 3]);
+        assert_eq!(shape("data/demo_0/obs/left_agentview_depth"), [3, 4, 5, 1]);
+        assert_eq!(shape("data/demo_0/obs/point_cloud"), [3, 8, 6]);
+        assert_eq!(shape("data/demo_0/states"), [3, 11]);
+        let dt = |k: &str| h.dataset(k).unwrap().dtype().unwrap().to_descriptor().unwrap();
+        assert_eq!(dt("data/demo_0/actions"), TypeDescriptor::Float(hdf5::types::FloatSize::U4));
+        assert_eq!(dt("data/demo_0/dones"), TypeDescriptor::Integer(IntSize::U8));
+        let lang = h.group("data/demo_0").unwrap().attr("lang").unwrap();
+        assert_eq!(lang.read_scalar::<VarLenUnicode>().unwrap().as_str(), "open the drawer — gently");
+        assert!(h.dataset("data/demo_0/obs/point_cloud").unwrap().filters().iter().any(|f| matches!(f, hdf5::filters::Filter::Deflate(_))));
+
+        let err = f.read_demo(2).unwrap_err().to_string();
+        assert!(err.contains("out of range") && err.contains("2 demos"), "{err}");
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn partial_survives_and_resumes() {
+        let out = tmp("resume");
+        {
+            let mut w = DemoWriter::create(&out, &env()).unwrap();
+            w.write_demo(&episode(2, 1)).unwrap();
+            // Simulate a crash inside demo_1: its group exists but num_samples was never written.
+            w.data.create_group("demo_1").unwrap();
+            w.file.flush().unwrap();
+            // Dropped without finish, as on a crash.
+        }
+        assert!(!out.exists());
+        let err = DemoWriter::create(&out, &env()).err().unwrap().to_string();
+        assert!(err.contains("--resume"), "{err}");
+        let mut e2 = env();
+        e2.image_height = 8;
+        assert!(DemoWriter::resume(&out, &e2).is_err(), "a different set-up must not be resumed");
+        let mut w = DemoWriter::resume(&out, &env()).unwrap();
+        assert_eq!(w.num_demos(), 1);
+        assert_eq!(w.write_demo(&episode(4, 2)).unwrap(), 1);
+        w.finish().unwrap();
+        let f = DemoFile::open(&out).unwrap();
+        assert_eq!(f.len(), 2);
+        assert_eq!(f.read_demo(1).unwrap().len(), 4);
+        assert_eq!(f.total(), Some(6));
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn reader_names_missing_keys_and_bad_shapes() {
+        let out = tmp("bad");
+        {
+            let h = File::create(&out).unwrap();
+            let g = h.create_group("data/demo_0").unwrap();
+            let obs = g.create_group("obs").unwrap();
+            put(&g, "actions", &[0f32; 14], &[2, 7], &[2, 7], "t").unwrap();
+            put(&obs, "agentview_image", &[0u8; 2 * 4 * 4 * 3], &[2, 4, 4, 3], &[1, 4, 4, 3], "t").unwrap();
+            put(&obs, "robot0_eef_pos", &[0f32; 8], &[2, 4], &[2, 4], "t").unwrap();
+        }
+        let f = DemoFile::open(&out).unwrap();
+        let err = f.read_demo(0).unwrap_err().to_string();
+        assert!(err.contains("robot0_eef_pos") && err.contains("[2, 4]") && err.contains("[T, 3]"), "{err}");
+        {
+            let h = File::open_rw(&out).unwrap();
+            let obs = h.group("data/demo_0/obs").unwrap();
+            obs.unlink("robot0_eef_pos").unwrap();
+        }
+        let err = DemoFile::open(&out).unwrap().read_demo(0).unwrap_err().to_string();
+        assert!(err.contains("missing") && err.contains("robot0_eef_pos"), "{err}");
+        assert!(DemoFile::open(Path::new("/nonexistent/x.hdf5")).is_err());
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+}

@@ -1,0 +1,377 @@
+//! Demonstration datasets: plain in-memory episodes, and (with the `sim` feature) HDF5 files in the
+//! robomimic / RoboCasa layout.
+//!
+//! The types here hold flat `Vec` buffers and know nothing about HDF5, so that the model and the
+//! trainer can use them in builds without the `sim` feature.
+
+#[cfg(feature = "sim")]
+pub mod hdf5;
+
+use serde::{Deserialize, Serialize};
+
+/// Camera names of the kitchen, in the order they are stored and fed to the policy.
+pub const CAMERA_NAMES: [&str; 3] = ["left_agentview", "right_agentview", "eye_in_hand"];
+
+/// Width of one action: delta position (3), delta axis-angle (3), gripper (1).
+pub const ACTION_DIM: usize = 7;
+
+/// Channels per point of a stored point cloud: xyz in the robot base frame, then rgb in [0, 1].
+pub const POINT_DIM: usize = 6;
+
+/// Errors of the dataset code; messages say what was expected and what was found.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// A key (group, dataset or attribute) the layout requires is absent.
+    #[error("{file}: missing `{key}` ({why})")]
+    Missing {
+        /// The file (or "episode" for in-memory data).
+        file: String,
+        /// Path of the key inside the file.
+        key: String,
+        /// What the key is needed for.
+        why: String,
+    },
+    /// An array has a shape other than the layout's.
+    #[error("{file}: `{key}` has shape {found:?}, expected {expected}")]
+    Shape {
+        /// The file (or "episode" for in-memory data).
+        file: String,
+        /// Path of the key inside the file.
+        key: String,
+        /// The shape the layout needs, in words (e.g. "[T, 7]").
+        expected: String,
+        /// The shape found.
+        found: Vec<usize>,
+    },
+    /// A value is out of its allowed range or inconsistent with the rest.
+    #[error("{0}")]
+    Invalid(String),
+    /// The HDF5 library reported an error.
+    #[error("{context}: {message}")]
+    Hdf5 {
+        /// What was being done.
+        context: String,
+        /// HDF5's message.
+        message: String,
+    },
+    /// A file system operation failed.
+    #[error("{context}: {source}")]
+    Io {
+        /// What was being done.
+        context: String,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The `env_args` attribute is not the JSON we expect.
+    #[error("env_args: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// Result type of this module.
+pub type Result<T> = std::result::Result<T, DataError>;
+
+/// What a dataset was collected from; stored as JSON in `data.attrs["env_args"]`.
+///
+/// The robomimic-style `env_name` / `env_kwargs` keys are written as well, so tools that look for
+/// them find the task and camera set-up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvArgs {
+    /// Task name, e.g. "OpenDrawer".
+    pub task: String,
+    /// Scene split, "train" or "eval".
+    pub split: String,
+    /// Seed of the first episode; episode i used `seed + i` (attempts, not kept demos).
+    pub seed: u64,
+    /// Camera names, in storage order.
+    pub camera_names: Vec<String>,
+    /// Image height in pixels.
+    pub image_height: usize,
+    /// Image width in pixels.
+    pub image_width: usize,
+    /// Points per stored point cloud.
+    pub num_points: usize,
+    /// Control rate in Hz.
+    pub control_freq: f64,
+}
+
+/// Proprioception at one step, in the robot base frame.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Proprio {
+    /// End-effector position (metres).
+    pub eef_pos: [f32; 3],
+    /// End-effector orientation quaternion, in the order the simulator gives it.
+    pub eef_quat: [f32; 4],
+    /// Finger joint positions of the parallel gripper.
+    pub gripper_qpos: [f32; 2],
+    /// Arm joint positions (J of them).
+    pub joint_pos: Vec<f32>,
+}
+
+/// One camera's frame: RGB `[H, W, 3]` u8 row-major (row 0 at the top) and depth `[H, W]` metres.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Frame {
+    /// RGB bytes, `H * W * 3`.
+    pub rgb: Vec<u8>,
+    /// Depth in metres along the optical axis, `H * W`.
+    pub depth: Vec<f32>,
+}
+
+/// Everything recorded at one control step.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Step {
+    /// One frame per camera, in the episode's camera order.
+    pub frames: Vec<Frame>,
+    /// Fused point cloud, `N * 6` (xyz, rgb).
+    pub point_cloud: Vec<f32>,
+    /// Proprioception.
+    pub proprio: Proprio,
+    /// The action taken at this step.
+    pub action: [f32; ACTION_DIM],
+    /// Full MuJoCo state before the action (for replay).
+    pub state: Vec<f64>,
+    /// Reward after the action (1 on success, else 0).
+    pub reward: f32,
+    /// Whether the episode ended after this step.
+    pub done: bool,
+}
+
+/// A whole demonstration as flat, time-major buffers (the shapes of the HDF5 datasets).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Episode {
+    /// Camera names, in storage order.
+    pub cameras: Vec<String>,
+    /// Image height.
+    pub height: usize,
+    /// Image width.
+    pub width: usize,
+    /// Points per step in `point_cloud` (0 when the file had none).
+    pub num_points: usize,
+    /// Arm joints per step in `joint_pos`.
+    pub joint_dim: usize,
+    /// State width per step in `states`.
+    pub state_dim: usize,
+    /// `[T, 7]`.
+    pub actions: Vec<f32>,
+    /// Per camera `[T, H, W, 3]`.
+    pub images: Vec<Vec<u8>>,
+    /// Per camera `[T, H, W]` (stored as `[T, H, W, 1]`); empty per camera when the file had none.
+    pub depths: Vec<Vec<f32>>,
+    /// `[T, N, 6]`.
+    pub point_cloud: Vec<f32>,
+    /// `[T, 3]`.
+    pub eef_pos: Vec<f32>,
+    /// `[T, 4]`.
+    pub eef_quat: Vec<f32>,
+    /// `[T, 2]`.
+    pub gripper_qpos: Vec<f32>,
+    /// `[T, J]`.
+    pub joint_pos: Vec<f32>,
+    /// `[T, S]`.
+    pub states: Vec<f64>,
+    /// `[T]`.
+    pub rewards: Vec<f32>,
+    /// `[T]`.
+    pub dones: Vec<bool>,
+    /// The MJCF of the scene, for replay.
+    pub model_file: String,
+    /// The language instruction.
+    pub lang: String,
+}
+
+impl Episode {
+    /// An empty episode for the given camera set-up; the other widths are fixed by the first step.
+    pub fn new(cameras: &[String], height: usize, width: usize) -> Self {
+        Episode {
+            cameras: cameras.to_vec(),
+            height,
+            width,
+            images: vec![Vec::new(); cameras.len()],
+            depths: vec![Vec::new(); cameras.len()],
+            ..Default::default()
+        }
+    }
+
+    /// Number of steps.
+    pub fn len(&self) -> usize {
+        self.actions.len() / ACTION_DIM
+    }
+
+    /// Whether no step was recorded.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// Appends a step, checking its sizes against the episode's (the first step fixes N, J and S).
+    pub fn push(&mut self, step: &Step) -> Result<()> {
+        let bad = |what: &str, expected: usize, found: usize| {
+            DataError::Invalid(format!(
+                "step {}: {what} has {found} values, expected {expected}",
+                self.len()
+            ))
+        };
+        if step.frames.len() != self.cameras.len() {
+            return Err(bad("frames", self.cameras.len(), step.frames.len()));
+        }
+        let px = self.height * self.width;
+        for (c, f) in step.frames.iter().enumerate() {
+            if f.rgb.len() != px * 3 {
+                return Err(bad(&format!("{} rgb", self.cameras[c]), px * 3, f.rgb.len()));
+            }
+            if f.depth.len() != px {
+                return Err(bad(&format!("{} depth", self.cameras[c]), px, f.depth.len()));
+            }
+        }
+        if step.point_cloud.len() % POINT_DIM != 0 {
+            return Err(DataError::Invalid(format!(
+                "step {}: point cloud has {} values, not a multiple of {POINT_DIM}",
+                self.len(),
+                step.point_cloud.len()
+            )));
+        }
+        if self.is_empty() {
+            self.num_points = step.point_cloud.len() / POINT_DIM;
+            self.joint_dim = step.proprio.joint_pos.len();
+            self.state_dim = step.state.len();
+        }
+        if step.point_cloud.len() != self.num_points * POINT_DIM {
+            return Err(bad("point cloud", self.num_points * POINT_DIM, step.point_cloud.len()));
+        }
+        if step.proprio.joint_pos.len() != self.joint_dim {
+            return Err(bad("joint_pos", self.joint_dim, step.proprio.joint_pos.len()));
+        }
+        if step.state.len() != self.state_dim {
+            return Err(bad("state", self.state_dim, step.state.len()));
+        }
+        for (c, f) in step.frames.iter().enumerate() {
+            self.images[c].extend_from_slice(&f.rgb);
+            self.depths[c].extend_from_slice(&f.depth);
+        }
+        self.actions.extend_from_slice(&step.action);
+        self.point_cloud.extend_from_slice(&step.point_cloud);
+        self.eef_pos.extend_from_slice(&step.proprio.eef_pos);
+        self.eef_quat.extend_from_slice(&step.proprio.eef_quat);
+        self.gripper_qpos.extend_from_slice(&step.proprio.gripper_qpos);
+        self.joint_pos.extend_from_slice(&step.proprio.joint_pos);
+        self.states.extend_from_slice(&step.state);
+        self.rewards.push(step.reward);
+        self.dones.push(step.done);
+        Ok(())
+    }
+
+    /// Checks that every buffer has the length its shape implies (used before writing and after
+    /// reading, so a bad episode is reported by name instead of producing a bad file).
+    pub fn validate(&self) -> Result<()> {
+        let t = self.len();
+        if t == 0 {
+            return Err(DataError::Invalid("episode has no steps".into()));
+        }
+        if self.actions.len() != t * ACTION_DIM {
+            return Err(DataError::Invalid(format!(
+                "actions has {} values, not a multiple of {ACTION_DIM}",
+                self.actions.len()
+            )));
+        }
+        let px = self.height * self.width;
+        let checks: Vec<(String, usize, usize)> = self
+            .cameras
+            .iter()
+            .enumerate()
+            .flat_map(|(c, name)| {
+                let mut v = vec![(
+                    format!("{name}_image"),
+                    self.images.get(c).map_or(0, |b| b.len()),
+                    t * px * 3,
+                )];
+                let d = self.depths.get(c).map_or(0, |b| b.len());
+                // Depth is optional (robomimic files often have none), but never partial.
+                if d != 0 {
+                    v.push((format!("{name}_depth"), d, t * px));
+                }
+                v
+            })
+            .chain([
+                ("point_cloud".to_string(), self.point_cloud.len(), t * self.num_points * POINT_DIM),
+                ("robot0_eef_pos".to_string(), self.eef_pos.len(), t * 3),
+                ("robot0_eef_quat".to_string(), self.eef_quat.len(), t * 4),
+                ("robot0_gripper_qpos".to_string(), self.gripper_qpos.len(), t * 2),
+                ("robot0_joint_pos".to_string(), self.joint_pos.len(), t * self.joint_dim),
+                ("states".to_string(), self.states.len(), t * self.state_dim),
+                ("rewards".to_string(), self.rewards.len(), t),
+                ("dones".to_string(), self.dones.len(), t),
+            ])
+            .collect();
+        if self.images.len() != self.cameras.len() {
+            return Err(DataError::Invalid(format!(
+                "{} image buffers for {} cameras",
+                self.images.len(),
+                self.cameras.len()
+            )));
+        }
+        for (key, found, expected) in checks {
+            if found != expected {
+                return Err(DataError::Invalid(format!(
+                    "episode `{key}` has {found} values, expected {expected} for T = {t}"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// The state at step `t` (a slice of width `state_dim`), or `None` past the end.
+    pub fn state(&self, t: usize) -> Option<&[f64]> {
+        let s = self.state_dim;
+        self.states.get(t * s..(t + 1) * s)
+    }
+
+    /// The RGB image of camera `c` at step `t`, `[H, W, 3]`.
+    pub fn image(&self, c: usize, t: usize) -> Option<&[u8]> {
+        let n = self.height * self.width * 3;
+        self.images.get(c)?.get(t * n..(t + 1) * n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(n: usize, j: usize) -> Step {
+        Step {
+            frames: vec![Frame { rgb: vec![7; 2 * 3 * 3], depth: vec![1.0; 2 * 3] }],
+            point_cloud: vec![0.5; n * POINT_DIM],
+            proprio: Proprio { joint_pos: vec![0.1; j], ..Default::default() },
+            action: [0.0; ACTION_DIM],
+            state: vec![0.0; 4],
+            reward: 0.0,
+            done: false,
+        }
+    }
+
+    #[test]
+    fn push_fixes_widths_and_rejects_mismatch() {
+        let mut ep = Episode::new(&["cam".to_string()], 2, 3);
+        ep.push(&step(5, 7)).unwrap();
+        ep.push(&step(5, 7)).unwrap();
+        assert_eq!(ep.len(), 2);
+        assert_eq!(ep.num_points, 5);
+        assert_eq!(ep.joint_dim, 7);
+        ep.validate().unwrap();
+        let err = ep.push(&step(4, 7)).unwrap_err().to_string();
+        assert!(err.contains("point cloud has 24 values, expected 30"), "{err}");
+        assert_eq!(ep.len(), 2, "a rejected step must not be half-appended");
+        let mut bad = step(5, 7);
+        bad.frames[0].rgb.pop();
+        assert!(ep.push(&bad).is_err());
+    }
+
+    #[test]
+    fn validate_rejects_empty_and_truncated() {
+        let ep = Episode::new(&["cam".to_string()], 2, 3);
+        assert!(ep.validate().is_err());
+        let mut ep = Episode::new(&["cam".to_string()], 2, 3);
+        ep.push(&step(1, 2)).unwrap();
+        ep.rewards.clear();
+        let err = ep.validate().unwrap_err().to_string();
+        assert!(err.contains("rewards"), "{err}");
+    }
+}

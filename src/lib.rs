@@ -1,0 +1,12 @@
+//! fpvnet: FPV-Net (fusing point cloud and visual representations for imitation learning) in Rust.
+//!
+//! The compute core (`tensor`, `backend`, `ops`, `autograd`) runs on a CPU backend and on a wgpu
+//! backend with hand-written WGSL kernels; everything else is built on it. See DESIGN.md.
+
+pub mod autograd;
+pub mod backend;
+pub mod data;
+pub mod ops;
+pub mod tensor;
+
+pub use tensor::{DType, Device, Error, Result, Tensor};
