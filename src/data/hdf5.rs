@@ -361,7 +361,8 @@ impl DemoFile {
 
     /// The raw `data.attrs["env_args"]` JSON string.
     pub fn env_args_json(&self) -> Result<String> {
-        read_str_attr(&self.data()?, "env_args", &self.path, "data")
+        let data = self.data()?;
+        read_str_attr(&data, "env_args", &self.path, "data")
     }
 
     /// `env_args` parsed as ours (fails on robomimic files, whose JSON has other fields).
@@ -660,6 +661,7 @@ mod tests {
         let f = DemoFile::open(&out).unwrap();
         let err = f.read_demo(0).unwrap_err().to_string();
         assert!(err.contains("robot0_eef_pos") && err.contains("[2, 4]") && err.contains("[T, 3]"), "{err}");
+        drop(f);
         {
             let h = File::open_rw(&out).unwrap();
             let obs = h.group("data/demo_0/obs").unwrap();

@@ -204,11 +204,9 @@ impl Episode {
 
     /// Appends a step, checking its sizes against the episode's (the first step fixes N, J and S).
     pub fn push(&mut self, step: &Step) -> Result<()> {
+        let t = self.len();
         let bad = |what: &str, expected: usize, found: usize| {
-            DataError::Invalid(format!(
-                "step {}: {what} has {found} values, expected {expected}",
-                self.len()
-            ))
+            DataError::Invalid(format!("step {t}: {what} has {found} values, expected {expected}"))
         };
         if step.frames.len() != self.cameras.len() {
             return Err(bad("frames", self.cameras.len(), step.frames.len()));
