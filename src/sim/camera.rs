@@ -354,7 +354,7 @@ mod tests {
         assert!((d - 1.58).abs() < 5e-3, "depth {d}");
         // The cube (red) is under the image centre.
         let c = (24 * 64 + 32) * 3;
-        assert!(top.rgb[c] > 120 && top.rgb[c + 1] < 60, "centre colour {:?}", &top.rgb[c..c + 3]);
+        assert!(top.rgb[c] as i32 > top.rgb[c + 1] as i32 + 100 && top.rgb[c + 1] == top.rgb[c + 2], "centre colour {:?}", &top.rgb[c..c + 3]);
         assert!((top.extrinsics.pos[2] - 2.0).abs() < 1e-9);
         let bad = CameraConfig { names: vec!["nope".into()], width: 8, height: 8 };
         let err = Cameras::new(&model, &bad).unwrap_err().to_string();

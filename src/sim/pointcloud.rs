@@ -1,0 +1,485 @@
+//! Fused point clouds: back-projects the cameras' depth images into the robot base frame, crops to
+//! a workspace box, and down-samples to a fixed N with farthest point sampling (FPS).
+//!
+//! Semantics of the FPS match DESIGN.md §3 (and `fpvnet::ops::fps`): start at index 0, each next
+//! point is the one farthest (squared Euclidean) from the chosen set, ties go to the lowest index.
+//! Index order of the fused cloud is camera order, then row-major pixel order.
+
+use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::traits::ModelType;
+
+use super::camera::{CameraConfig, CameraError, CameraImage, Cameras, Pose};
+use crate::data::POINT_DIM;
+
+/// An axis-aligned box in the robot base frame (metres).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Aabb {
+    /// Lower corner.
+    pub min: [f32; 3],
+    /// Upper corner.
+    pub max: [f32; 3],
+}
+
+impl Aabb {
+    /// Whether `p` lies inside (bounds included).
+    pub fn contains(&self, p: [f32; 3]) -> bool {
+        (0..3).all(|k| p[k] >= self.min[k] && p[k] <= self.max[k])
+    }
+}
+
+impl std::str::FromStr for Aabb {
+    type Err = String;
+
+    /// Parses `xmin,ymin,zmin,xmax,ymax,zmax`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let v: Vec<f32> = s
+            .split(',')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| format!("crop box `{s}`: expected six numbers xmin,ymin,zmin,xmax,ymax,zmax: {e}"))?;
+        if v.len() != 6 {
+            return Err(format!("crop box `{s}`: expected six numbers xmin,ymin,zmin,xmax,ymax,zmax, found {}", v.len()));
+        }
+        let b = Aabb { min: [v[0], v[1], v[2]], max: [v[3], v[4], v[5]] };
+        if (0..3).any(|k| b.min[k] > b.max[k]) {
+            return Err(format!("crop box `{s}`: a minimum is above its maximum"));
+        }
+        Ok(b)
+    }
+}
+
+/// How to build the stored point cloud.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointCloudConfig {
+    /// Points kept per step (after FPS, padded by repetition when fewer are valid).
+    pub num_points: usize,
+    /// Optional workspace crop in the base frame.
+    pub crop: Option<Aabb>,
+    /// Body whose frame the cloud is expressed in.
+    pub base_body: String,
+}
+
+impl Default for PointCloudConfig {
+    fn default() -> Self {
+        PointCloudConfig { num_points: 4096, crop: None, base_body: "robot0_base".into() }
+    }
+}
+
+/// A point: xyz, then rgb in [0, 1].
+pub type Point = [f32; POINT_DIM];
+
+/// Back-projects one view into the frame `frame_from_world` maps to, appending valid points.
+///
+/// Pixels at or beyond the far plane (nothing hit), non-finite or non-positive depths are dropped,
+/// as are points outside `crop`.
+pub fn back_project(view: &CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>, out: &mut Vec<Point>) {
+    let (w, h) = (view.width, view.height);
+    let k = view.intrinsics;
+    // One transform per view: camera -> world -> frame.
+    let t = frame_from_world.compose(&view.extrinsics);
+    let r: [f32; 9] = t.rot.map(|x| x as f32);
+    let p0: [f32; 3] = t.pos.map(|x| x as f32);
+    // 1e-4 relative margin: the renderer's linearisation returns exactly `far` for an empty pixel,
+    // but float noise can put it a hair below.
+    let far = view.far * (1.0 - 1e-4);
+    let (ifx, ify) = (1.0 / k.fx, 1.0 / k.fy);
+    for v in 0..h {
+        // MuJoCo cameras look along -z with +y up; image rows grow downwards.
+        let yn = -((v as f32 + 0.5) - k.cy) * ify;
+        for u in 0..w {
+            let i = v * w + u;
+            let d = view.depth[i];
+            if !(d > 0.0 && d < far) {
+                continue;
+            }
+            let xn = ((u as f32 + 0.5) - k.cx) * ifx;
+            let c = [xn * d, yn * d, -d];
+            let p = [
+                r[0] * c[0] + r[1] * c[1] + r[2] * c[2] + p0[0],
+                r[3] * c[0] + r[4] * c[1] + r[5] * c[2] + p0[1],
+                r[6] * c[0] + r[7] * c[1] + r[8] * c[2] + p0[2],
+            ];
+            if let Some(b) = crop {
+                if !b.contains(p) {
+                    continue;
+                }
+            }
+            let rgb = &view.rgb[i * 3..i * 3 + 3];
+            out.push([p[0], p[1], p[2], rgb[0] as f32 / 255.0, rgb[1] as f32 / 255.0, rgb[2] as f32 / 255.0]);
+        }
+    }
+}
+
+/// Fuses all views into one cloud in the base frame (`base` is the base body's world pose).
+pub fn fuse(views: &[CameraImage], base: &Pose, crop: Option<&Aabb>) -> Vec<Point> {
+    let inv = base.inverse();
+    let mut out = Vec::with_capacity(views.iter().map(|v| v.width * v.height).sum());
+    for v in views {
+        back_project(v, &inv, crop, &mut out);
+    }
+    out
+}
+
+/// Reference FPS, O(n * M): the definition the fast one is tested against.
+pub fn farthest_point_sampling_naive(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
+    let m = xyz.len();
+    let n = n.min(m);
+    let mut dist = vec![f32::INFINITY; m];
+    let mut out = Vec::with_capacity(n);
+    let mut cur = 0usize;
+    for _ in 0..n {
+        out.push(cur);
+        let p = xyz[cur];
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for (i, q) in xyz.iter().enumerate() {
+            let (dx, dy, dz) = (q[0] - p[0], q[1] - p[1], q[2] - p[2]);
+            let d = dx * dx + dy * dy + dz * dz;
+            if d < dist[i] {
+                dist[i] = d;
+            }
+            if dist[i] > best.0 {
+                best = (dist[i], i);
+            }
+        }
+        cur = best.1;
+    }
+    out
+}
+
+/// Farthest point sampling of `min(n, M)` indices, exact (same output as the naive definition).
+///
+/// Points are bucketed into a grid of cells with tight bounding boxes; after each pick only cells
+/// whose largest current distance exceeds their box's distance to the pick can change, so late
+/// iterations touch few points. Float rounding is monotonic, so the box bound never skips a point
+/// whose distance would have dropped: the result is bit-identical to the naive loop.
+// Replaced by the compute core's `fpvnet::ops::fps` once it exists (GPU path and shared semantics).
+pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
+    let m = xyz.len();
+    let n = n.min(m);
+    if n == 0 {
+        return Vec::new();
+    }
+    // Bounds and grid: about 64 points per cell, at most 4096 cells (the argmax scans them all).
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in xyz {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    if !(0..3).all(|k| lo[k].is_finite() && hi[k].is_finite()) {
+        // Non-finite input: the grid is meaningless, but the definition still is.
+        return farthest_point_sampling_naive(xyz, n);
+    }
+    let ext: [f32; 3] = std::array::from_fn(|k| (hi[k] - lo[k]).max(1e-6));
+    let target_cells = (m / 64).clamp(1, 4096) as f32;
+    let side = (ext[0] * ext[1] * ext[2] / target_cells).cbrt();
+    let g: [usize; 3] = std::array::from_fn(|k| ((ext[k] / side).ceil() as usize).clamp(1, 64));
+    let ncell = g[0] * g[1] * g[2];
+    let cell_of = |p: &[f32; 3]| -> usize {
+        let c: [usize; 3] = std::array::from_fn(|k| (((p[k] - lo[k]) / ext[k] * g[k] as f32) as usize).min(g[k] - 1));
+        (c[2] * g[1] + c[1]) * g[0] + c[0]
+    };
+    // Counting sort into cells; within a cell the original order is kept.
+    let cells: Vec<usize> = xyz.iter().map(cell_of).collect();
+    let mut start = vec![0usize; ncell + 1];
+    for &c in &cells {
+        start[c + 1] += 1;
+    }
+    for c in 0..ncell {
+        start[c + 1] += start[c];
+    }
+    let mut fill = start.clone();
+    let mut order = vec![0usize; m];
+    for (i, &c) in cells.iter().enumerate() {
+        order[fill[c]] = i;
+        fill[c] += 1;
+    }
+    let (mut xs, mut ys, mut zs) = (vec![0f32; m], vec![0f32; m], vec![0f32; m]);
+    for (s, &i) in order.iter().enumerate() {
+        xs[s] = xyz[i][0];
+        ys[s] = xyz[i][1];
+        zs[s] = xyz[i][2];
+    }
+    let live: Vec<usize> = (0..ncell).filter(|&c| start[c + 1] > start[c]).collect();
+    let mut bmin = vec![[f32::INFINITY; 3]; ncell];
+    let mut bmax = vec![[f32::NEG_INFINITY; 3]; ncell];
+    for &c in &live {
+        for s in start[c]..start[c + 1] {
+            let p = [xs[s], ys[s], zs[s]];
+            for k in 0..3 {
+                bmin[c][k] = bmin[c][k].min(p[k]);
+                bmax[c][k] = bmax[c][k].max(p[k]);
+            }
+        }
+    }
+    let mut dist = vec![f32::INFINITY; m];
+    let mut cmax = vec![f32::INFINITY; ncell];
+    // Per cell: original index of its farthest point (ties: lowest index).
+    let mut carg = vec![usize::MAX; ncell];
+    let mut out = Vec::with_capacity(n);
+    let mut cur = 0usize;
+    for it in 0..n {
+        out.push(cur);
+        if it + 1 == n {
+            break;
+        }
+        let p = xyz[cur];
+        for &c in &live {
+            let b = (bmin[c], bmax[c]);
+            let gx = (b.0[0] - p[0]).max(0.0).max(p[0] - b.1[0]);
+            let gy = (b.0[1] - p[1]).max(0.0).max(p[1] - b.1[1]);
+            let gz = (b.0[2] - p[2]).max(0.0).max(p[2] - b.1[2]);
+            let lb = gx * gx + gy * gy + gz * gz;
+            if cmax[c] <= lb {
+                continue;
+            }
+            let (s0, s1) = (start[c], start[c + 1]);
+            let mut best = f32::NEG_INFINITY;
+            let mut arg = usize::MAX;
+            for s in s0..s1 {
+                let (dx, dy, dz) = (xs[s] - p[0], ys[s] - p[1], zs[s] - p[2]);
+                let d = dx * dx + dy * dy + dz * dz;
+                let nd = if d < dist[s] { d } else { dist[s] };
+                dist[s] = nd;
+                // Cell members are in increasing original index, so `>` keeps the lowest on ties.
+                if nd > best {
+                    best = nd;
+                    arg = order[s];
+                }
+            }
+            cmax[c] = best;
+            carg[c] = arg;
+        }
+        let mut best = (f32::NEG_INFINITY, usize::MAX);
+        for &c in &live {
+            let (d, i) = (cmax[c], carg[c]);
+            if d > best.0 || (d == best.0 && i < best.1) {
+                best = (d, i);
+            }
+        }
+        cur = best.1;
+    }
+    out
+}
+
+/// Down-samples to exactly `n` points, flat `[n * 6]`.
+///
+/// FPS picks `min(n, M)` points; when fewer than `n` are valid the picks are repeated cyclically
+/// (pick 0, 1, ..., M-1, 0, 1, ...) so every step stores the same shape and the duplicates carry
+/// no new geometry. With no valid point at all the result is `n` zeros.
+pub fn downsample(points: &[Point], n: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n * POINT_DIM);
+    if points.is_empty() {
+        out.resize(n * POINT_DIM, 0.0);
+        return out;
+    }
+    let xyz: Vec<[f32; 3]> = points.iter().map(|p| [p[0], p[1], p[2]]).collect();
+    let idx = farthest_point_sampling(&xyz, n);
+    for k in 0..n {
+        out.extend_from_slice(&points[idx[k % idx.len()]]);
+    }
+    out
+}
+
+/// The stored observation: fuse, crop, FPS to `config.num_points`; flat `[N * 6]`.
+pub fn point_cloud(views: &[CameraImage], base: &Pose, config: &PointCloudConfig) -> Vec<f32> {
+    let fused = fuse(views, base, config.crop.as_ref());
+    downsample(&fused, config.num_points)
+}
+
+/// Cameras plus point-cloud settings: one call per control step gives every stored observation
+/// that comes from rendering.
+#[derive(Debug)]
+pub struct Observer {
+    /// The renderer and camera set-up.
+    pub cameras: Cameras,
+    /// Point cloud settings.
+    pub config: PointCloudConfig,
+    base_id: usize,
+}
+
+/// What [`Observer::observe`] returns for one step.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// One view per camera, in configuration order.
+    pub views: Vec<CameraImage>,
+    /// `[N * 6]` cloud in the base frame.
+    pub point_cloud: Vec<f32>,
+}
+
+impl Observer {
+    /// Opens the renderer for `model`; fails when a camera or the base body is missing.
+    pub fn new(model: &MjModel, cameras: &CameraConfig, config: &PointCloudConfig) -> Result<Self, CameraError> {
+        let base_id = model.name_to_id(MjtObjBase::mjOBJ_BODY, &config.base_body).ok_or_else(|| {
+            CameraError::Render(format!("the model has no body `{}` to express the point cloud in", config.base_body))
+        })?;
+        if config.num_points == 0 {
+            return Err(CameraError::Render("point cloud size must be > 0".into()));
+        }
+        Ok(Observer { cameras: Cameras::new(model, cameras)?, config: config.clone(), base_id })
+    }
+
+    /// Renders all cameras and builds the point cloud at the current state of `data`.
+    pub fn observe<M: ModelType>(&mut self, data: &mut MjData<M>) -> Result<Observation, CameraError> {
+        let views = self.cameras.render(data)?;
+        let base = Pose { pos: data.xpos()[self.base_id], rot: data.xmat()[self.base_id] };
+        let point_cloud = point_cloud(&views, &base, &self.config);
+        Ok(Observation { views, point_cloud })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::camera::Intrinsics;
+
+    fn rng(seed: &mut u64) -> f32 {
+        // xorshift: deterministic test data without a rand dependency.
+        *seed ^= *seed << 13;
+        *seed ^= *seed >> 7;
+        *seed ^= *seed << 17;
+        (*seed >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    fn view(depth: Vec<f32>, w: usize, h: usize, fovy: f64, pose: Pose) -> CameraImage {
+        CameraImage {
+            name: "cam".into(),
+            width: w,
+            height: h,
+            rgb: vec![255; w * h * 3],
+            depth,
+            intrinsics: Intrinsics::from_fovy(fovy, w, h),
+            extrinsics: pose,
+            near: 0.01,
+            far: 10.0,
+        }
+    }
+
+    #[test]
+    fn plane_back_projects_onto_plane() {
+        // Camera at (0, 0, 2) looking down (-z world) with identity rotation: camera -z = world -z.
+        let (w, h) = (16, 12);
+        let pose = Pose { pos: [0.0, 0.0, 2.0], rot: Pose::IDENTITY.rot };
+        let mut depth = vec![1.5f32; w * h];
+        depth[5] = 10.0; // far plane: must be dropped
+        let v = view(depth, w, h, 90.0, pose);
+        let mut pts = Vec::new();
+        back_project(&v, &Pose::IDENTITY, None, &mut pts);
+        assert_eq!(pts.len(), w * h - 1);
+        for p in &pts {
+            assert!((p[2] - 0.5).abs() < 1e-6, "z {}", p[2]);
+            assert_eq!(&p[3..], &[1.0, 1.0, 1.0]);
+        }
+        // fovy 90 at depth 1.5: the image spans y in [-1.5, 1.5]; pixel row 0 (top) is +y.
+        let f = (h as f32 / 2.0) / 1.0;
+        let first = pts[0]; // pixel (0, 0)
+        assert!((first[0] - (0.5 - w as f32 / 2.0) / f * 1.5).abs() < 1e-5);
+        assert!((first[1] - (h as f32 / 2.0 - 0.5) / f * 1.5).abs() < 1e-5);
+        // Crop keeps only x > 0.
+        let crop = Aabb { min: [0.0, -9.0, -9.0], max: [9.0, 9.0, 9.0] };
+        let mut c = Vec::new();
+        back_project(&v, &Pose::IDENTITY, Some(&crop), &mut c);
+        assert!(!c.is_empty() && c.len() < pts.len() && c.iter().all(|p| p[0] >= 0.0));
+    }
+
+    #[test]
+    fn world_camera_world_round_trip() {
+        // A tilted camera; project known world points into it, then back.
+        let (a, b) = (0.4f64, -0.7f64);
+        let rz = [a.cos(), -a.sin(), 0.0, a.sin(), a.cos(), 0.0, 0.0, 0.0, 1.0];
+        let rx = [1.0, 0.0, 0.0, 0.0, b.cos(), -b.sin(), 0.0, b.sin(), b.cos()];
+        let pose = Pose { pos: [0.3, -0.2, 1.4], rot: [0.0; 9] };
+        let pose = Pose { rot: Pose { pos: [0.0; 3], rot: rz }.compose(&Pose { pos: [0.0; 3], rot: rx }).rot, ..pose };
+        let (w, h) = (40, 30);
+        let k = Intrinsics::from_fovy(60.0, w, h);
+        let inv = pose.inverse();
+        let mut depth = vec![10.0f32; w * h];
+        let mut expect = Vec::new();
+        let mut seed = 7u64;
+        for _ in 0..50 {
+            let (u, v) = ((rng(&mut seed) * w as f32) as usize, (rng(&mut seed) * h as f32) as usize);
+            let d = 0.5 + 2.0 * rng(&mut seed);
+            if depth[v * w + u] < 10.0 {
+                continue;
+            }
+            depth[v * w + u] = d;
+            // The world point that pixel centre sees at depth d, via the camera model directly.
+            let c = [((u as f32 + 0.5 - k.cx) / k.fx * d) as f64, (-(v as f32 + 0.5 - k.cy) / k.fy * d) as f64, -d as f64];
+            let wp = pose.apply(c);
+            // world -> camera must give back (c): a check of the inverse and the convention.
+            let back = inv.apply(wp);
+            assert!((0..3).all(|j| (back[j] - c[j]).abs() < 1e-9));
+            expect.push((v * w + u, wp));
+        }
+        expect.sort_by_key(|e| e.0);
+        let mut pts = Vec::new();
+        back_project(&view(depth, w, h, 60.0, pose), &Pose::IDENTITY, None, &mut pts);
+        assert_eq!(pts.len(), expect.len());
+        for (p, (_, wp)) in pts.iter().zip(&expect) {
+            assert!((0..3).all(|j| (p[j] as f64 - wp[j]).abs() < 1e-5), "{p:?} vs {wp:?}");
+        }
+        // Into a base frame: base pose B, points must equal B^-1 * world.
+        let base = Pose { pos: [1.0, 2.0, 0.0], rot: rz };
+        let fused = fuse(&[view(vec![1.0; 4], 2, 2, 60.0, pose)], &base, None);
+        let mut raw = Vec::new();
+        back_project(&view(vec![1.0; 4], 2, 2, 60.0, pose), &Pose::IDENTITY, None, &mut raw);
+        for (f, r) in fused.iter().zip(&raw) {
+            let e = base.inverse().apply([r[0] as f64, r[1] as f64, r[2] as f64]);
+            assert!((0..3).all(|j| (f[j] as f64 - e[j]).abs() < 1e-5));
+        }
+    }
+
+    #[test]
+    fn fast_fps_equals_naive() {
+        let mut seed = 12345u64;
+        for (m, n) in [(1usize, 1usize), (10, 4), (500, 64), (3000, 700), (2000, 2000)] {
+            let mut pts: Vec<[f32; 3]> = (0..m).map(|_| [rng(&mut seed), rng(&mut seed) * 0.3, rng(&mut seed) * 2.0]).collect();
+            // Duplicates and a flat slab exercise ties and degenerate cells.
+            for i in (0..m).step_by(7) {
+                pts[i] = pts[i / 2];
+            }
+            for p in pts.iter_mut().take(m / 3) {
+                p[2] = 0.25;
+            }
+            assert_eq!(farthest_point_sampling(&pts, n), farthest_point_sampling_naive(&pts, n), "m={m} n={n}");
+        }
+        // Starts at 0; the farthest of a line is its far end.
+        let line: Vec<[f32; 3]> = (0..11).map(|i| [i as f32, 0.0, 0.0]).collect();
+        assert_eq!(farthest_point_sampling(&line, 3), vec![0, 10, 5]);
+    }
+
+    /// End to end on the tiny scene: the cloud is in the base frame and the cube's red shows up.
+    #[test]
+    fn observer_on_test_scene() {
+        let model = MjModel::from_xml_string(crate::sim::camera::TEST_SCENE).unwrap();
+        let mut data = MjData::new(&model);
+        data.forward();
+        let cfg = PointCloudConfig { num_points: 512, ..Default::default() };
+        let mut obs = Observer::new(&model, &CameraConfig::square(64), &cfg).unwrap();
+        let o = obs.observe(&mut data).unwrap();
+        assert_eq!(o.views.len(), 3);
+        assert_eq!(o.point_cloud.len(), 512 * 6);
+        // The base sits at z = 0.4 in the world, so the floor (world z = 0) is at base z = -0.4.
+        let zs: Vec<f32> = o.point_cloud.chunks(6).map(|p| p[2]).collect();
+        let zmin = zs.iter().cloned().fold(f32::INFINITY, f32::min);
+        assert!((zmin + 0.4).abs() < 0.01, "lowest point at base z {zmin}");
+        let red = o.point_cloud.chunks(6).filter(|p| p[3] > 0.5 && p[4] < 0.2 && p[5] < 0.2).count();
+        assert!(red > 0, "no red cube point among {} points", zs.len());
+        let bad = PointCloudConfig { base_body: "nobody".into(), ..Default::default() };
+        assert!(Observer::new(&model, &CameraConfig::square(32), &bad).unwrap_err().to_string().contains("nobody"));
+    }
+
+    #[test]
+    fn downsample_pads_by_repeating() {
+        let pts: Vec<Point> = (0..3).map(|i| [i as f32, 0.0, 0.0, 0.1, 0.2, 0.3]).collect();
+        let d = downsample(&pts, 7);
+        assert_eq!(d.len(), 7 * 6);
+        let xs: Vec<f32> = d.chunks(6).map(|p| p[0]).collect();
+        assert_eq!(xs, vec![0.0, 2.0, 1.0, 0.0, 2.0, 1.0, 0.0]);
+        assert_eq!(downsample(&[], 4), vec![0.0; 24]);
+        assert!("1,2,3,4,5".parse::<Aabb>().is_err());
+        assert!("0,0,0,1,1,1".parse::<Aabb>().unwrap().contains([0.5, 1.0, 0.0]));
+    }
+}
