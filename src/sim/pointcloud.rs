@@ -148,10 +148,13 @@ pub fn farthest_point_sampling_naive(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
 
 /// Farthest point sampling of `min(n, M)` indices, exact (same output as the naive definition).
 ///
-/// Points are bucketed into a grid of cells with tight bounding boxes; after each pick only cells
-/// whose largest current distance exceeds their box's distance to the pick can change, so late
-/// iterations touch few points. Float rounding is monotonic, so the box bound never skips a point
-/// whose distance would have dropped: the result is bit-identical to the naive loop.
+/// Points are bucketed into a uniform grid (about 16 per cell) with tight per-cell boxes, and a
+/// tournament tree over the cells keeps the global argmax. After picking a point whose distance to
+/// the chosen set is R², only cells within R of it can change (every other point already has a
+/// distance ≤ R² to the set), and of those only cells whose largest distance exceeds their box's
+/// distance to the pick. Float rounding is monotonic, so the box bound never skips a point whose
+/// distance would drop: the result is bit-identical to the naive loop, at a small fraction of its
+/// cost once the samples get dense.
 // Replaced by the compute core's `fpvnet::ops::fps` once it exists (GPU path and shared semantics).
 pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
     let m = xyz.len();
@@ -159,7 +162,10 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
     if n == 0 {
         return Vec::new();
     }
-    // Bounds and grid: about 64 points per cell, at most 4096 cells (the argmax scans them all).
+    if xyz.iter().any(|p| !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite())) {
+        // The grid needs finite coordinates; the definition does not.
+        return farthest_point_sampling_naive(xyz, n);
+    }
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
     for p in xyz {
@@ -168,20 +174,15 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
             hi[k] = hi[k].max(p[k]);
         }
     }
-    if !(0..3).all(|k| lo[k].is_finite() && hi[k].is_finite()) {
-        // Non-finite input: the grid is meaningless, but the definition still is.
-        return farthest_point_sampling_naive(xyz, n);
-    }
     let ext: [f32; 3] = std::array::from_fn(|k| (hi[k] - lo[k]).max(1e-6));
-    let target_cells = (m / 64).clamp(1, 4096) as f32;
+    let target_cells = (m / 16).clamp(1, 1 << 15) as f32;
     let side = (ext[0] * ext[1] * ext[2] / target_cells).cbrt();
-    let g: [usize; 3] = std::array::from_fn(|k| ((ext[k] / side).ceil() as usize).clamp(1, 64));
+    let g: [usize; 3] = std::array::from_fn(|k| ((ext[k] / side).ceil() as usize).clamp(1, 128));
     let ncell = g[0] * g[1] * g[2];
-    let cell_of = |p: &[f32; 3]| -> usize {
-        let c: [usize; 3] = std::array::from_fn(|k| (((p[k] - lo[k]) / ext[k] * g[k] as f32) as usize).min(g[k] - 1));
-        (c[2] * g[1] + c[1]) * g[0] + c[0]
-    };
-    // Counting sort into cells; within a cell the original order is kept.
+    let scale: [f32; 3] = std::array::from_fn(|k| g[k] as f32 / ext[k]);
+    let axis = |k: usize, x: f32| -> usize { (((x - lo[k]) * scale[k]).max(0.0) as usize).min(g[k] - 1) };
+    let cell_of = |p: &[f32; 3]| (axis(2, p[2]) * g[1] + axis(1, p[1])) * g[0] + axis(0, p[0]);
+    // Counting sort into cells, structure of arrays; within a cell the original order is kept.
     let cells: Vec<usize> = xyz.iter().map(cell_of).collect();
     let mut start = vec![0usize; ncell + 1];
     for &c in &cells {
@@ -191,21 +192,19 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
         start[c + 1] += start[c];
     }
     let mut fill = start.clone();
-    let mut order = vec![0usize; m];
+    let mut order = vec![0u32; m];
     for (i, &c) in cells.iter().enumerate() {
-        order[fill[c]] = i;
+        order[fill[c]] = i as u32;
         fill[c] += 1;
     }
     let (mut xs, mut ys, mut zs) = (vec![0f32; m], vec![0f32; m], vec![0f32; m]);
     for (s, &i) in order.iter().enumerate() {
-        xs[s] = xyz[i][0];
-        ys[s] = xyz[i][1];
-        zs[s] = xyz[i][2];
+        let p = xyz[i as usize];
+        (xs[s], ys[s], zs[s]) = (p[0], p[1], p[2]);
     }
-    let live: Vec<usize> = (0..ncell).filter(|&c| start[c + 1] > start[c]).collect();
     let mut bmin = vec![[f32::INFINITY; 3]; ncell];
     let mut bmax = vec![[f32::NEG_INFINITY; 3]; ncell];
-    for &c in &live {
+    for c in 0..ncell {
         for s in start[c]..start[c + 1] {
             let p = [xs[s], ys[s], zs[s]];
             for k in 0..3 {
@@ -214,10 +213,20 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
             }
         }
     }
+    // Tournament tree over cells: leaf = (largest distance in the cell, its lowest original index).
+    let leaves = ncell.next_power_of_two();
+    const EMPTY: (f32, u32) = (f32::NEG_INFINITY, u32::MAX);
+    let mut tree = vec![EMPTY; 2 * leaves];
+    let better = |a: (f32, u32), b: (f32, u32)| if a.0 > b.0 || (a.0 == b.0 && a.1 < b.1) { a } else { b };
+    for c in 0..ncell {
+        if start[c + 1] > start[c] {
+            tree[leaves + c] = (f32::INFINITY, order[start[c]]);
+        }
+    }
+    for i in (1..leaves).rev() {
+        tree[i] = better(tree[2 * i], tree[2 * i + 1]);
+    }
     let mut dist = vec![f32::INFINITY; m];
-    let mut cmax = vec![f32::INFINITY; ncell];
-    // Per cell: original index of its farthest point (ties: lowest index).
-    let mut carg = vec![usize::MAX; ncell];
     let mut out = Vec::with_capacity(n);
     let mut cur = 0usize;
     for it in 0..n {
@@ -226,40 +235,52 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
             break;
         }
         let p = xyz[cur];
-        for &c in &live {
-            let b = (bmin[c], bmax[c]);
-            let gx = (b.0[0] - p[0]).max(0.0).max(p[0] - b.1[0]);
-            let gy = (b.0[1] - p[1]).max(0.0).max(p[1] - b.1[1]);
-            let gz = (b.0[2] - p[2]).max(0.0).max(p[2] - b.1[2]);
-            let lb = gx * gx + gy * gy + gz * gz;
-            if cmax[c] <= lb {
-                continue;
-            }
-            let (s0, s1) = (start[c], start[c + 1]);
-            let mut best = f32::NEG_INFINITY;
-            let mut arg = usize::MAX;
-            for s in s0..s1 {
-                let (dx, dy, dz) = (xs[s] - p[0], ys[s] - p[1], zs[s] - p[2]);
-                let d = dx * dx + dy * dy + dz * dz;
-                let nd = if d < dist[s] { d } else { dist[s] };
-                dist[s] = nd;
-                // Cell members are in increasing original index, so `>` keeps the lowest on ties.
-                if nd > best {
-                    best = nd;
-                    arg = order[s];
+        // The pick's own distance is the current maximum: no point farther than it can change.
+        let r2 = tree[1].0;
+        let (c0, c1): ([usize; 3], [usize; 3]) = if r2.is_finite() {
+            let r = r2.sqrt() * (1.0 + 1e-5) + 1e-7;
+            (std::array::from_fn(|k| axis(k, p[k] - r)), std::array::from_fn(|k| axis(k, p[k] + r)))
+        } else {
+            ([0; 3], [g[0] - 1, g[1] - 1, g[2] - 1])
+        };
+        for cz in c0[2]..=c1[2] {
+            for cy in c0[1]..=c1[1] {
+                for cx in c0[0]..=c1[0] {
+                    let c = (cz * g[1] + cy) * g[0] + cx;
+                    let (s0, s1) = (start[c], start[c + 1]);
+                    if s0 == s1 {
+                        continue;
+                    }
+                    let (b0, b1) = (bmin[c], bmax[c]);
+                    let gx = (b0[0] - p[0]).max(0.0).max(p[0] - b1[0]);
+                    let gy = (b0[1] - p[1]).max(0.0).max(p[1] - b1[1]);
+                    let gz = (b0[2] - p[2]).max(0.0).max(p[2] - b1[2]);
+                    if tree[leaves + c].0 <= gx * gx + gy * gy + gz * gz {
+                        continue;
+                    }
+                    // Three branch-free passes (update, max, first index of the max) vectorise;
+                    // one fused loop with a running argmax does not.
+                    let (cx_, cy_, cz_) = (&xs[s0..s1], &ys[s0..s1], &zs[s0..s1]);
+                    let dc = &mut dist[s0..s1];
+                    for j in 0..dc.len() {
+                        let (dx, dy, dz) = (cx_[j] - p[0], cy_[j] - p[1], cz_[j] - p[2]);
+                        let d = dx * dx + dy * dy + dz * dz;
+                        dc[j] = if d < dc[j] { d } else { dc[j] };
+                    }
+                    let mx = dc.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
+                    // Cell members are in increasing original index: the first max is the lowest.
+                    let j = dc.iter().position(|&x| x == mx).unwrap_or(0);
+                    let best = (mx, order[s0 + j]);
+                    let mut i = leaves + c;
+                    tree[i] = best;
+                    while i > 1 {
+                        i /= 2;
+                        tree[i] = better(tree[2 * i], tree[2 * i + 1]);
+                    }
                 }
             }
-            cmax[c] = best;
-            carg[c] = arg;
         }
-        let mut best = (f32::NEG_INFINITY, usize::MAX);
-        for &c in &live {
-            let (d, i) = (cmax[c], carg[c]);
-            if d > best.0 || (d == best.0 && i < best.1) {
-                best = (d, i);
-            }
-        }
-        cur = best.1;
+        cur = tree[1].1 as usize;
     }
     out
 }
