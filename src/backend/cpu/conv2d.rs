@@ -1,1 +1,302 @@
-//! The `conv2d` kernel family (see DESIGN.md §2 for the pairing of files by name).
+//! 2-D convolution on the CPU (NCHW, groups = 1, zero padding): im2col over column tiles that
+//! fit in cache, then `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input
+//! directly as the GEMM's right operand. GPU twin: `shaders/conv2d.wgsl` (implicit GEMM).
+
+use rayon::prelude::*;
+
+/// GEMM columns (output pixels) per tile: big enough for an efficient GEMM, small enough that
+/// the im2col tile (`C*kh*kw` x this) stays in the last-level cache instead of going to memory.
+const TILE_COLS: usize = 2048;
+
+/// The sizes of one convolution, checked by `ops::conv2d` before any kernel runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dGeom {
+    /// Batch.
+    pub b: usize,
+    /// Input channels.
+    pub c: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Output channels.
+    pub o: usize,
+    /// Kernel height.
+    pub kh: usize,
+    /// Kernel width.
+    pub kw: usize,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Zero padding (both sides of both axes).
+    pub padding: usize,
+    /// Output height, `(h + 2 padding - kh) / stride + 1`.
+    pub ho: usize,
+    /// Output width, `(w + 2 padding - kw) / stride + 1`.
+    pub wo: usize,
+}
+
+impl Conv2dGeom {
+    /// The geometry, or `None` when the kernel is larger than the padded input or stride is 0.
+    pub fn new(x: [usize; 4], weight: [usize; 4], stride: usize, padding: usize) -> Option<Conv2dGeom> {
+        let [b, c, h, w] = x;
+        let [o, _, kh, kw] = weight;
+        if stride == 0 || kh == 0 || kw == 0 || h + 2 * padding < kh || w + 2 * padding < kw {
+            return None;
+        }
+        let ho = (h + 2 * padding - kh) / stride + 1;
+        let wo = (w + 2 * padding - kw) / stride + 1;
+        Some(Conv2dGeom { b, c, h, w, o, kh, kw, stride, padding, ho, wo })
+    }
+    /// Output pixels per image.
+    pub fn pixels(&self) -> usize {
+        self.ho * self.wo
+    }
+    /// The GEMM depth, `c * kh * kw`.
+    pub fn depth(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+}
+
+/// A raw output pointer shared by rayon tasks that write disjoint regions.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// Writes the im2col columns of output pixels `p0..p0 + n` of one image (`img`: `[c, h, w]`)
+/// into `col[row * ld + j]`, row = `(ci, ki, kj)`, zero where the tap falls in the padding.
+fn im2col(img: &[f32], g: &Conv2dGeom, p0: usize, n: usize, col: &mut [f32], ld: usize) {
+    let (s, pad) = (g.stride as isize, g.padding as isize);
+    for ci in 0..g.c {
+        let plane = &img[ci * g.h * g.w..][..g.h * g.w];
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = &mut col[((ci * g.kh + ki) * g.kw + kj) * ld..][..n];
+                // Output x range whose input x = ox*s + kj - pad lies inside [0, w).
+                let off = kj as isize - pad;
+                let lo = if off >= 0 { 0 } else { ((-off) + s - 1) / s } as usize;
+                let hi = if (g.w as isize) <= off { 0 } else { ((g.w as isize - off + s - 1) / s) as usize };
+                let (lo, hi) = (lo.min(g.wo), hi.min(g.wo).max(lo.min(g.wo)));
+                let mut j = 0;
+                let mut p = p0;
+                while j < n {
+                    let oy = p / g.wo;
+                    let ox0 = p % g.wo;
+                    let len = (g.wo - ox0).min(n - j);
+                    let dst = &mut row[j..j + len];
+                    let iy = oy as isize * s + ki as isize - pad;
+                    if iy < 0 || iy >= g.h as isize {
+                        dst.fill(0.0);
+                    } else {
+                        let src = &plane[iy as usize * g.w..][..g.w];
+                        let (a, b) = (lo.clamp(ox0, ox0 + len), hi.clamp(ox0, ox0 + len));
+                        dst[..a - ox0].fill(0.0);
+                        dst[b - ox0..].fill(0.0);
+                        if b > a {
+                            let first = (a as isize * s + off) as usize;
+                            if s == 1 {
+                                dst[a - ox0..b - ox0].copy_from_slice(&src[first..first + (b - a)]);
+                            } else {
+                                for (d, k) in dst[a - ox0..b - ox0].iter_mut().zip((first..).step_by(g.stride)) {
+                                    *d = src[k];
+                                }
+                            }
+                        }
+                    }
+                    j += len;
+                    p += len;
+                }
+            }
+        }
+    }
+}
+
+/// `c = weight [o, k] x b [k, n]` (+ bias per row), `b` and `c` row strides given.
+///
+/// # Safety
+/// `b` must address `k` rows of `n` floats at stride `rsb`, `c` `o` rows of `n` at stride `rsc`.
+unsafe fn gemm_bias(g: &Conv2dGeom, weight: &[f32], bias: Option<&[f32]>, b: *const f32, rsb: usize, n: usize, c: *mut f32, rsc: usize) {
+    let k = g.depth();
+    matrixmultiply::sgemm(g.o, k, n, 1.0, weight.as_ptr(), k as isize, 1, b, rsb as isize, 1, 0.0, c, rsc as isize, 1);
+    if let Some(bias) = bias {
+        for (oc, &bv) in bias.iter().enumerate() {
+            let row = std::slice::from_raw_parts_mut(c.add(oc * rsc), n);
+            row.iter_mut().for_each(|v| *v += bv);
+        }
+    }
+}
+
+/// `y[b, o, oy, ox] = bias[o] + sum_{c, ki, kj} x[b, c, oy*s + ki - p, ox*s + kj - p] * w[o, c, ki, kj]`
+/// (taps outside the input read 0). `x` is `[b, c, h, w]`, `weight` `[o, c, kh, kw]`, `bias` `[o]`.
+pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
+    let p = g.pixels();
+    let k = g.depth();
+    let mut y = vec![0f32; g.b * g.o * p];
+    if y.is_empty() {
+        return y;
+    }
+    if k == 0 {
+        if let Some(bias) = bias {
+            for (i, v) in y.iter_mut().enumerate() {
+                *v = bias[(i / p) % g.o];
+            }
+        }
+        return y;
+    }
+    let img_len = g.c * g.h * g.w;
+    let out = OutPtr(y.as_mut_ptr());
+    let pointwise = g.kh == 1 && g.kw == 1 && g.stride == 1 && g.padding == 0;
+    if p * 2 >= TILE_COLS || pointwise {
+        // Tiles are pixel ranges of one image; the GEMM writes straight into the output.
+        let per_img = p.div_ceil(TILE_COLS);
+        (0..g.b * per_img).into_par_iter().for_each_init(
+            || if pointwise { Vec::new() } else { vec![0f32; k * TILE_COLS.min(p)] },
+            |col, t| {
+                let (bi, p0) = (t / per_img, (t % per_img) * TILE_COLS);
+                let n = TILE_COLS.min(p - p0);
+                let img = &x[bi * img_len..][..img_len];
+                let out = out;
+                // SAFETY: tile t owns output columns p0..p0+n of image bi in every channel row.
+                unsafe {
+                    let c = out.0.add(bi * g.o * p + p0);
+                    if pointwise {
+                        gemm_bias(g, weight, bias, img.as_ptr().add(p0), p, n, c, p);
+                    } else {
+                        im2col(img, g, p0, n, col, n);
+                        gemm_bias(g, weight, bias, col.as_ptr(), n, n, c, p);
+                    }
+                }
+            },
+        );
+    } else {
+        // Small maps: several whole images per tile, GEMM into a scratch [o, imgs * p], scattered.
+        let per_tile = (TILE_COLS / p).max(1);
+        let tiles = g.b.div_ceil(per_tile);
+        (0..tiles).into_par_iter().for_each_init(
+            || (vec![0f32; k * per_tile * p], vec![0f32; g.o * per_tile * p]),
+            |(col, tmp), t| {
+                let b0 = t * per_tile;
+                let imgs = per_tile.min(g.b - b0);
+                let n = imgs * p;
+                for i in 0..imgs {
+                    let img = &x[(b0 + i) * img_len..][..img_len];
+                    im2col(img, g, 0, p, &mut col[i * p..], n);
+                }
+                let out = out;
+                // SAFETY: tile t owns images b0..b0+imgs of the output; tmp holds o x n floats.
+                unsafe {
+                    gemm_bias(g, weight, bias, col.as_ptr(), n, n, tmp.as_mut_ptr(), n);
+                    for i in 0..imgs {
+                        for oc in 0..g.o {
+                            let src = &tmp[oc * n + i * p..][..p];
+                            let dst = std::slice::from_raw_parts_mut(out.0.add(((b0 + i) * g.o + oc) * p), p);
+                            dst.copy_from_slice(src);
+                        }
+                    }
+                }
+            },
+        );
+    }
+    y
+}
+
+/// The definition, loop by loop: the reference the fast path is tested against.
+pub fn conv2d_naive(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
+    let mut y = vec![0f32; g.b * g.o * g.pixels()];
+    for bi in 0..g.b {
+        for oc in 0..g.o {
+            for oy in 0..g.ho {
+                for ox in 0..g.wo {
+                    let mut acc = bias.map_or(0.0, |b| b[oc] as f64);
+                    for ci in 0..g.c {
+                        for ki in 0..g.kh {
+                            for kj in 0..g.kw {
+                                let iy = (oy * g.stride + ki) as isize - g.padding as isize;
+                                let ix = (ox * g.stride + kj) as isize - g.padding as isize;
+                                if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                                    continue;
+                                }
+                                let xv = x[((bi * g.c + ci) * g.h + iy as usize) * g.w + ix as usize];
+                                let wv = weight[((oc * g.c + ci) * g.kh + ki) * g.kw + kj];
+                                acc += xv as f64 * wv as f64;
+                            }
+                        }
+                    }
+                    y[((bi * g.o + oc) * g.ho + oy) * g.wo + ox] = acc as f32;
+                }
+            }
+        }
+    }
+    y
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn box_filter_stride2_pad1_hand_computed() {
+        // x = 0..16 on a 4x4 image; 3x3 box of ones, stride 2, padding 1 -> 2x2 output.
+        let x: Vec<f32> = (0..16).map(|v| v as f32).collect();
+        let w = vec![1.0; 9];
+        let g = Conv2dGeom::new([1, 1, 4, 4], [1, 1, 3, 3], 2, 1).unwrap();
+        assert_eq!((g.ho, g.wo), (2, 2));
+        // (0,0): rows -1..1, cols -1..1 -> x[0,0..2] + x[1,0..2] = 0+1+4+5 = 10
+        // (0,1): rows -1..1, cols 1..3 -> 1+2+3+5+6+7 = 24
+        // (1,0): rows 1..3, cols -1..1 -> 4+5+8+9+12+13 = 51
+        // (1,1): rows 1..3, cols 1..3 -> 5+6+7+9+10+11+13+14+15 = 90
+        let want = vec![10.0, 24.0, 51.0, 90.0];
+        assert_eq!(conv2d(&x, &w, None, &g), want);
+        assert_eq!(conv2d_naive(&x, &w, None, &g), want);
+        assert_eq!(conv2d(&x, &w, Some(&[0.5]), &g), vec![10.5, 24.5, 51.5, 90.5]);
+    }
+
+    fn check(x: [usize; 4], w: [usize; 4], stride: usize, padding: usize, bias: bool) {
+        let g = Conv2dGeom::new(x, w, stride, padding).unwrap();
+        let xv = rand(x.iter().product(), 1);
+        let wv = rand(w.iter().product(), 2);
+        let bv = rand(w[0], 3);
+        let b = bias.then_some(&bv[..]);
+        let got = conv2d(&xv, &wv, b, &g);
+        let want = conv2d_naive(&xv, &wv, b, &g);
+        for (i, (a, e)) in got.iter().zip(&want).enumerate() {
+            assert!((a - e).abs() <= 1e-4 + 1e-4 * e.abs(), "{x:?} {w:?} s{stride} p{padding}: [{i}] {a} vs {e}");
+        }
+    }
+
+    #[test]
+    fn matches_naive_on_odd_shapes() {
+        check([2, 3, 17, 13], [5, 3, 3, 3], 1, 1, true);
+        check([2, 3, 17, 13], [4, 3, 5, 5], 2, 2, false);
+        check([1, 5, 9, 11], [3, 5, 1, 1], 1, 0, true);
+        check([3, 5, 9, 11], [3, 5, 1, 1], 2, 0, true);
+        check([2, 2, 6, 7], [3, 2, 3, 2], 3, 2, true);
+        check([1, 1, 3, 3], [1, 1, 5, 5], 1, 1, false);
+    }
+
+    #[test]
+    fn large_maps_use_pixel_tiles() {
+        // 50x50 = 2500 pixels > TILE_COLS / 2: the per-image tiled path with a partial last tile.
+        check([2, 3, 50, 50], [4, 3, 3, 3], 1, 1, true);
+        check([1, 4, 70, 64], [2, 4, 1, 1], 1, 0, false);
+    }
+
+    #[test]
+    fn rejects_zero_stride_and_oversized_kernel() {
+        assert!(Conv2dGeom::new([1, 1, 4, 4], [1, 1, 3, 3], 0, 0).is_none());
+        assert!(Conv2dGeom::new([1, 1, 2, 2], [1, 1, 5, 5], 1, 1).is_none());
+        assert!(Conv2dGeom::new([1, 1, 2, 2], [1, 1, 4, 4], 1, 1).is_some());
+    }
+}

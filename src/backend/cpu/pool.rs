@@ -1,1 +1,153 @@
-//! The `pool` kernel family (see DESIGN.md §2 for the pairing of files by name).
+//! 2-D max / average pooling and global average pooling on the CPU over `[b, c, h, w]` data
+//! (any leading planes). GPU twin: `shaders/pool.wgsl` (one thread per output element).
+
+use rayon::prelude::*;
+
+/// The sizes of one pooling, checked by `ops::pool` before any kernel runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PoolGeom {
+    /// Planes (batch x channels).
+    pub planes: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Square window side.
+    pub kernel: usize,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Padding (both sides of both axes).
+    pub padding: usize,
+    /// Output height, `(h + 2 padding - kernel) / stride + 1`.
+    pub ho: usize,
+    /// Output width.
+    pub wo: usize,
+}
+
+impl PoolGeom {
+    /// The window's rows (or columns) inside the input for output coordinate `o` along an axis
+    /// of extent `n`: `[start, end)` after clipping away the padding.
+    fn span(&self, o: usize, n: usize) -> (usize, usize) {
+        let start = (o * self.stride) as isize - self.padding as isize;
+        let end = (start + self.kernel as isize).min(n as isize);
+        (start.max(0) as usize, end.max(0) as usize)
+    }
+}
+
+/// Window maximum and the flat index `iy * w + ix` of its first (row-major) maximal element
+/// within the input plane; padding never wins (PyTorch pads with -inf).
+pub fn max_pool2d(x: &[f32], g: &PoolGeom) -> (Vec<f32>, Vec<u32>) {
+    let (hw, out) = (g.h * g.w, g.ho * g.wo);
+    let mut y = vec![0f32; g.planes * out];
+    let mut idx = vec![0u32; g.planes * out];
+    if y.is_empty() {
+        return (y, idx);
+    }
+    y.par_chunks_mut(out).zip(idx.par_chunks_mut(out)).enumerate().for_each(|(pl, (yp, ip))| {
+        let xp = &x[pl * hw..][..hw];
+        for oy in 0..g.ho {
+            let (y0, y1) = g.span(oy, g.h);
+            for ox in 0..g.wo {
+                let (x0, x1) = g.span(ox, g.w);
+                let (mut best, mut bi) = (f32::NEG_INFINITY, (y0 * g.w + x0) as u32);
+                let mut first = true;
+                for iy in y0..y1 {
+                    for ix in x0..x1 {
+                        let v = xp[iy * g.w + ix];
+                        if first || v > best {
+                            best = v;
+                            bi = (iy * g.w + ix) as u32;
+                            first = false;
+                        }
+                    }
+                }
+                yp[oy * g.wo + ox] = best;
+                ip[oy * g.wo + ox] = bi;
+            }
+        }
+    });
+    (y, idx)
+}
+
+/// Window mean with padded taps counted as zeros, always divided by `kernel^2`
+/// (PyTorch's `count_include_pad=True`; with padding <= kernel/2 no window passes the padding).
+pub fn avg_pool2d(x: &[f32], g: &PoolGeom) -> Vec<f32> {
+    let (hw, out) = (g.h * g.w, g.ho * g.wo);
+    let inv = 1.0 / (g.kernel * g.kernel) as f32;
+    let mut y = vec![0f32; g.planes * out];
+    if y.is_empty() {
+        return y;
+    }
+    y.par_chunks_mut(out).enumerate().for_each(|(pl, yp)| {
+        let xp = &x[pl * hw..][..hw];
+        for oy in 0..g.ho {
+            let (y0, y1) = g.span(oy, g.h);
+            for ox in 0..g.wo {
+                let (x0, x1) = g.span(ox, g.w);
+                let mut acc = 0f32;
+                for iy in y0..y1 {
+                    acc += xp[iy * g.w + x0..iy * g.w + x1].iter().sum::<f32>();
+                }
+                yp[oy * g.wo + ox] = acc * inv;
+            }
+        }
+    });
+    y
+}
+
+/// Mean of each of `planes` contiguous planes of `hw` elements.
+pub fn global_avg_pool(x: &[f32], planes: usize, hw: usize) -> Vec<f32> {
+    if hw == 0 {
+        return vec![f32::NAN; planes];
+    }
+    x.par_chunks(hw).with_min_len(64).map(|p| p.iter().sum::<f32>() / hw as f32).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn geom(planes: usize, h: usize, w: usize, kernel: usize, stride: usize, padding: usize) -> PoolGeom {
+        let ho = (h + 2 * padding - kernel) / stride + 1;
+        let wo = (w + 2 * padding - kernel) / stride + 1;
+        PoolGeom { planes, h, w, kernel, stride, padding, ho, wo }
+    }
+
+    #[test]
+    fn max_pool_3x3_s2_p1_hand_computed() {
+        // 4x4 image 0..16: each window's max is its bottom-right valid element.
+        let x: Vec<f32> = (0..16).map(|v| v as f32).collect();
+        let g = geom(1, 4, 4, 3, 2, 1);
+        let (y, i) = max_pool2d(&x, &g);
+        assert_eq!(y, vec![5.0, 7.0, 13.0, 15.0]);
+        assert_eq!(i, vec![5, 7, 13, 15]);
+    }
+
+    #[test]
+    fn max_pool_ties_take_first_and_padding_never_wins() {
+        // All-negative input: the padded zeros must not be chosen; ties go to the lowest index.
+        let x = vec![-1.0; 9];
+        let (y, i) = max_pool2d(&x, &geom(1, 3, 3, 2, 1, 1));
+        assert_eq!(y.len(), 16);
+        assert!(y.iter().all(|&v| v == -1.0));
+        // output (1,1) covers rows 0..2, cols 0..2 -> first index 0; (3,3) only sees element 8
+        assert_eq!(i[5], 0);
+        assert_eq!(i[0], 0);
+        assert_eq!(i[15], 8);
+    }
+
+    #[test]
+    fn avg_pool_counts_padding() {
+        let x = vec![1.0; 4]; // 2x2 of ones, 2x2 window, stride 2, padding 1 -> 2x2 output
+        let y = avg_pool2d(&x, &geom(1, 2, 2, 2, 2, 1));
+        assert_eq!(y, vec![0.25; 4]);
+        let x: Vec<f32> = (0..16).map(|v| v as f32).collect();
+        let y = avg_pool2d(&x, &geom(1, 4, 4, 2, 2, 0));
+        assert_eq!(y, vec![2.5, 4.5, 10.5, 12.5]);
+    }
+
+    #[test]
+    fn global_avg_of_planes() {
+        assert_eq!(global_avg_pool(&[1.0, 2.0, 3.0, 10.0, 20.0, 30.0], 2, 3), vec![2.0, 20.0]);
+    }
+}
