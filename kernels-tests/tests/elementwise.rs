@@ -52,3 +52,69 @@ fn large_dispatch_spills_into_y() {
     let x = fpvnet::Tensor::from_vec(rand_vec(n, 3, -1.0, 1.0), &[n], fpvnet::Device::Cpu).unwrap();
     parity("relu large", &[x], 0.0, 0.0, |t| Ok(vec![ew::relu(&t[0])?]));
 }
+
+// Backward parity. Tolerance: 1e-5 absolute + 1e-5 relative for per-element derivatives (same
+// formulas); 1e-4 + 1e-4 where a gradient is summed over broadcast axes (the GPU adds in f32 in a
+// tree, the CPU reference in f64).
+
+#[test]
+fn unary_backward_matches_cpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    let x = rand_tensor(&[2, 259], 4);
+    let pos = fpvnet::Tensor::from_vec(rand_vec(300, 5, 0.05, 4.0), &[300], fpvnet::Device::Cpu).unwrap();
+    use Unary::*;
+    for op in [Neg, Relu, GeluErf, GeluTanh, Silu, Mish, Exp, Tanh, Sigmoid, Abs, Square, Sin, Cos, AddScalar(0.5), MulScalar(-3.0), Clamp(-0.3, 0.4), Softplus] {
+        parity(&format!("d{op:?}"), &[x.clone()], 1e-5, 1e-5, |t| input_grads(|i| ew::unary(&i[0], op), t, 9));
+    }
+    for op in [Log, Sqrt, Rsqrt, Recip, PowScalar(1.7)] {
+        parity(&format!("d{op:?}"), &[pos.clone()], 1e-5, 1e-5, |t| input_grads(|i| ew::unary(&i[0], op), t, 9));
+    }
+}
+
+#[test]
+fn binary_backward_broadcasts_like_cpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    let shapes: [(&[usize], &[usize]); 5] = [
+        (&[5, 7], &[5, 7]),
+        (&[2, 3, 33], &[33]),
+        (&[2, 3, 33], &[3, 1]),
+        (&[1, 4, 1, 9], &[6, 1, 5, 1]),
+        (&[300], &[1]),
+    ];
+    for (i, (sa, sb)) in shapes.iter().enumerate() {
+        let a = rand_tensor(sa, 30 + i as u64);
+        let b = fpvnet::Tensor::from_vec(rand_vec(sb.iter().product(), 40 + i as u64, 0.5, 2.0), sb, fpvnet::Device::Cpu).unwrap();
+        for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Maximum, Binary::Minimum] {
+            parity(&format!("d{op:?} {sa:?} {sb:?}"), &[a.clone(), b.clone()], 1e-4, 1e-4, |t| input_grads(|i| ew::binary(&i[0], &i[1], op), t, 11));
+        }
+    }
+    // Exact ties split the gradient in half on both devices.
+    let a = fpvnet::Tensor::from_vec(vec![1.0, 2.0, 3.0], &[3], fpvnet::Device::Cpu).unwrap();
+    parity("dMaximum ties", &[a.clone(), a], 0.0, 0.0, |t| input_grads(|i| ew::maximum(&i[0], &i[1]), t, 12));
+}
+
+#[test]
+fn sum_to_shape_matches_cpu() {
+    if !gpu_available() {
+        return;
+    }
+    // Short sums take the thread-per-output kernel, long ones the workgroup-per-output kernel.
+    let cases: [(&[usize], &[usize]); 6] = [
+        (&[3, 5, 7], &[5, 1]),
+        (&[3, 5, 7], &[7]),
+        (&[40, 33, 3], &[3]),
+        (&[40, 33, 3], &[40, 1, 1]),
+        (&[70001], &[]),
+        (&[2, 1, 3, 4], &[2, 1, 1, 4]),
+    ];
+    for (i, (src, dst)) in cases.iter().enumerate() {
+        let x = rand_tensor(src, 50 + i as u64);
+        parity(&format!("sum_to {src:?} -> {dst:?}"), &[x], 1e-4, 1e-4, |t| Ok(vec![ew::sum_to_shape(&t[0], dst)?]));
+    }
+}

@@ -1,7 +1,9 @@
 //! Reverse-mode autodiff: ops record a [`Node`] on their output when an input needs a gradient.
 //!
 //! Each op in `src/ops/` calls [`record`] with a closure that maps the output's gradient to its
-//! inputs' gradients. The backward pass (issue 3) walks these nodes in reverse topological order.
+//! inputs' gradients. [`backward`] walks these nodes in reverse topological order (iteratively,
+//! so deep graphs do not overflow the stack) and returns a [`Gradients`] map keyed by tensor id.
+//! [`gradcheck`] compares an op's backward with central finite differences.
 
 use crate::{Result, Tensor};
 use std::cell::Cell;
@@ -62,3 +64,10 @@ pub fn record(
         backward: Box::new(backward),
     })
 }
+
+mod engine;
+mod gradcheck;
+
+pub use crate::ops::elementwise::sum_to_shape;
+pub use engine::{backward, backward_with, Gradients};
+pub use gradcheck::{gradcheck, input_grads, weighted_sum_f64};

@@ -2,8 +2,9 @@
 //! broadcasting (shapes are right-aligned; an axis of extent 1 stretches to the other's extent).
 
 use super::{expect_f32, same_device};
+use crate::autograd::record;
 use crate::backend::cpu::elementwise as cpu;
-pub use crate::backend::cpu::elementwise::{Binary, Unary};
+pub use crate::backend::cpu::elementwise::{Binary, Side, SumToPlan, Unary};
 use crate::backend::gpu::elementwise as gpu;
 use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};
@@ -34,9 +35,15 @@ pub fn broadcast_strides(shape: &[usize], out: &[usize]) -> Vec<usize> {
         .collect()
 }
 
-/// `op` applied to every element of `x`.
+/// `op` applied to every element of `x`. Backward: dy * f'(x) (`unary_backward`).
 pub fn unary(x: &Tensor, op: Unary) -> Result<Tensor> {
-    expect_f32("unary", &[x])?;
+    let y = unary_forward(x, op)?;
+    let xc = x.clone();
+    Ok(record(y, op.name(), &[x], move |dy| Ok(vec![Some(unary_backward(&xc, dy, op)?)])))
+}
+
+fn unary_forward(x: &Tensor, op: Unary) -> Result<Tensor> {
+    expect_f32(op.name(), &[x])?;
     let storage = match x.device() {
         Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::unary(x.cpu_f32()?, op))),
         Device::Gpu => Storage::Gpu(gpu::unary(x.gpu_storage()?, x.numel(), op)?),
@@ -44,16 +51,45 @@ pub fn unary(x: &Tensor, op: Unary) -> Result<Tensor> {
     Ok(Tensor::from_storage(storage, x.shape(), DType::F32))
 }
 
-/// `op(a, b)` with broadcasting.
-pub fn binary(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
-    let name = match op {
-        Binary::Add => "add",
-        Binary::Sub => "sub",
-        Binary::Mul => "mul",
-        Binary::Div => "div",
-        Binary::Maximum => "maximum",
-        Binary::Minimum => "minimum",
+/// The input gradient of a unary map: dy * f'(x) elementwise (`x` and `dy` of one shape). At kinks
+/// it follows PyTorch: relu'(0) = abs'(0) = 0; clamp passes dy on the closed interval [lo, hi].
+pub fn unary_backward(x: &Tensor, dy: &Tensor, op: Unary) -> Result<Tensor> {
+    let name = "unary_backward";
+    expect_f32(name, &[x, dy])?;
+    let device = same_device(name, &[x, dy])?;
+    if x.shape() != dy.shape() {
+        return Err(Error::shape(name, format!("{}: x {:?} and dy {:?} differ", op.name(), x.shape(), dy.shape())));
+    }
+    let storage = match device {
+        Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::unary_backward(x.cpu_f32()?, dy.cpu_f32()?, op))),
+        Device::Gpu => Storage::Gpu(gpu::unary_backward(x.gpu_storage()?, dy.gpu_storage()?, x.numel(), op)?),
     };
+    Ok(Tensor::from_storage(storage, x.shape(), DType::F32))
+}
+
+/// `op(a, b)` with broadcasting. Backward: each operand's partial derivative times dy, summed over
+/// the axes that operand was broadcast along ([`sum_to_shape`]).
+pub fn binary(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
+    let out = binary_forward(a, b, op)?;
+    let (ac, bc) = (a.clone(), b.clone());
+    Ok(record(out, op.name(), &[a, b], move |dy| {
+        let grad = |side: Side, t: &Tensor| -> Result<Option<Tensor>> {
+            if !t.requires_grad() {
+                return Ok(None);
+            }
+            let full = match (op, side) {
+                (Binary::Add, _) | (Binary::Sub, Side::Lhs) => dy.clone(),
+                (Binary::Sub, Side::Rhs) => unary_forward(dy, Unary::Neg)?,
+                _ => binary_backward(&ac, &bc, dy, op, side)?,
+            };
+            Ok(Some(sum_to_shape(&full, t.shape())?))
+        };
+        Ok(vec![grad(Side::Lhs, &ac)?, grad(Side::Rhs, &bc)?])
+    }))
+}
+
+fn binary_forward(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
+    let name = op.name();
     expect_f32(name, &[a, b])?;
     let device = same_device(name, &[a, b])?;
     let out_shape = broadcast_shape(name, a.shape(), b.shape())?;
@@ -63,7 +99,7 @@ pub fn binary(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
         Storage::Cpu(CpuStorage::F32(Vec::new()))
     } else if out_shape.is_empty() {
         // Rank-0 tensors: treat as one element of rank 1.
-        return binary(&a.reshape_view(&[1])?, &b.reshape_view(&[1])?, op)?.reshape_view(&[]);
+        return binary_forward(&a.reshape_view(&[1])?, &b.reshape_view(&[1])?, op)?.reshape_view(&[]);
     } else {
         match device {
             Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::binary(a.cpu_f32()?, b.cpu_f32()?, op, &out_shape, &sa, &sb))),
@@ -71,6 +107,63 @@ pub fn binary(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
         }
     };
     Tensor::from_storage(storage, &out_shape, DType::F32).to_device(device)
+}
+
+/// The gradient of operand `side` of `op(a, b)` over the broadcast output shape, before it is
+/// summed back to that operand's shape: d op / d side * dy elementwise. `dy` has the broadcast
+/// shape. Ties of maximum/minimum give each operand half, as PyTorch does.
+pub fn binary_backward(a: &Tensor, b: &Tensor, dy: &Tensor, op: Binary, side: Side) -> Result<Tensor> {
+    let name = "binary_backward";
+    expect_f32(name, &[a, b, dy])?;
+    let device = same_device(name, &[a, b, dy])?;
+    let out_shape = broadcast_shape(name, a.shape(), b.shape())?;
+    if dy.shape() != out_shape.as_slice() {
+        return Err(Error::shape(name, format!("{}: dy {:?} is not the broadcast shape {out_shape:?} of {:?} and {:?}", op.name(), dy.shape(), a.shape(), b.shape())));
+    }
+    if out_shape.is_empty() {
+        let v = |t: &Tensor| t.reshape_view(&[1]);
+        return binary_backward(&v(a)?, &v(b)?, &v(dy)?, op, side)?.reshape_view(&[]);
+    }
+    let sa = broadcast_strides(a.shape(), &out_shape);
+    let sb = broadcast_strides(b.shape(), &out_shape);
+    let storage = if crate::tensor::numel(&out_shape) == 0 {
+        return Tensor::zeros(&out_shape, device);
+    } else {
+        match device {
+            Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::binary_backward(a.cpu_f32()?, b.cpu_f32()?, dy.cpu_f32()?, op, side, &out_shape, &sa, &sb))),
+            Device::Gpu => Storage::Gpu(gpu::binary_backward(a.gpu_storage()?, b.gpu_storage()?, dy.gpu_storage()?, op, side, &out_shape, &sa, &sb)?),
+        }
+    };
+    Ok(Tensor::from_storage(storage, &out_shape, DType::F32))
+}
+
+/// Sums `grad` over the axes along which a tensor of `shape` was broadcast to `grad`'s shape
+/// (numpy rules, right-aligned), giving a tensor of `shape` on `grad`'s device. A no-copy view when
+/// nothing was broadcast. Differentiable (its backward broadcasts back with an add of zeros).
+pub fn sum_to_shape(grad: &Tensor, shape: &[usize]) -> Result<Tensor> {
+    let name = "sum_to_shape";
+    expect_f32(name, &[grad])?;
+    let plan = SumToPlan::new(grad.shape(), shape).ok_or_else(|| {
+        Error::shape(name, format!("shape {shape:?} does not broadcast to the gradient's shape {:?}", grad.shape()))
+    })?;
+    if plan.summed.is_empty() || grad.numel() == 0 {
+        if grad.numel() == 0 {
+            return Tensor::zeros(shape, grad.device());
+        }
+        let v = grad.reshape_view(shape)?;
+        let src_shape = grad.shape().to_vec();
+        return Ok(record(v, name, &[grad], move |dy| Ok(vec![Some(dy.reshape_view(&src_shape)?)])));
+    }
+    let storage = match grad.device() {
+        Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::sum_to(grad.cpu_f32()?, &plan))),
+        Device::Gpu => Storage::Gpu(gpu::sum_to(grad.gpu_storage()?, &plan)?),
+    };
+    let out = Tensor::from_storage(storage, shape, DType::F32);
+    let src_shape = grad.shape().to_vec();
+    Ok(record(out, name, &[grad], move |dy| {
+        let zeros = Tensor::zeros(&src_shape, dy.device())?;
+        Ok(vec![Some(binary_forward(&zeros, dy, Binary::Add)?.reshape_view(&src_shape)?)])
+    }))
 }
 
 /// a + b (broadcasting).
@@ -124,6 +217,42 @@ pub fn exp(x: &Tensor) -> Result<Tensor> {
 /// sqrt(x).
 pub fn sqrt(x: &Tensor) -> Result<Tensor> {
     unary(x, Unary::Sqrt)
+}
+/// -x.
+pub fn neg(x: &Tensor) -> Result<Tensor> {
+    unary(x, Unary::Neg)
+}
+/// tanh x.
+pub fn tanh(x: &Tensor) -> Result<Tensor> {
+    unary(x, Unary::Tanh)
+}
+/// 1 / (1 + e^-x).
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    unary(x, Unary::Sigmoid)
+}
+/// ln x.
+pub fn log(x: &Tensor) -> Result<Tensor> {
+    unary(x, Unary::Log)
+}
+/// x^2.
+pub fn square(x: &Tensor) -> Result<Tensor> {
+    unary(x, Unary::Square)
+}
+/// |x|.
+pub fn abs(x: &Tensor) -> Result<Tensor> {
+    unary(x, Unary::Abs)
+}
+/// x^p.
+pub fn pow_scalar(x: &Tensor, p: f32) -> Result<Tensor> {
+    unary(x, Unary::PowScalar(p))
+}
+/// min(max(x, lo), hi).
+pub fn clamp(x: &Tensor, lo: f32, hi: f32) -> Result<Tensor> {
+    unary(x, Unary::Clamp(lo, hi))
+}
+/// ln(1 + e^x).
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    unary(x, Unary::Softplus)
 }
 /// x + s.
 pub fn add_scalar(x: &Tensor, s: f32) -> Result<Tensor> {

@@ -217,6 +217,313 @@ pub fn binary(a: &[f32], b: &[f32], op: Binary, out_shape: &[usize], sa: &[usize
     out
 }
 
+impl Unary {
+    /// The op's name (autodiff node names, error messages).
+    pub fn name(self) -> &'static str {
+        use Unary::*;
+        match self {
+            Neg => "neg",
+            Relu => "relu",
+            GeluErf => "gelu",
+            GeluTanh => "gelu_tanh",
+            Silu => "silu",
+            Mish => "mish",
+            Exp => "exp",
+            Log => "log",
+            Sqrt => "sqrt",
+            Rsqrt => "rsqrt",
+            Tanh => "tanh",
+            Sigmoid => "sigmoid",
+            Abs => "abs",
+            Square => "square",
+            Recip => "recip",
+            Sin => "sin",
+            Cos => "cos",
+            AddScalar(_) => "add_scalar",
+            MulScalar(_) => "mul_scalar",
+            PowScalar(_) => "pow_scalar",
+            Clamp(..) => "clamp",
+            Softplus => "softplus",
+        }
+    }
+}
+
+impl Binary {
+    /// The op's name (autodiff node names, error messages).
+    pub fn name(self) -> &'static str {
+        match self {
+            Binary::Add => "add",
+            Binary::Sub => "sub",
+            Binary::Mul => "mul",
+            Binary::Div => "div",
+            Binary::Maximum => "maximum",
+            Binary::Minimum => "minimum",
+        }
+    }
+}
+
+/// f'(x) of one unary map, the derivative of exactly the formula `apply_unary` computes (up to the
+/// erf approximation, whose own error is below 1.5e-7). At kinks it takes PyTorch's choice:
+/// relu'(0) = 0, abs'(0) = 0, clamp passes the gradient on the closed interval [lo, hi].
+#[inline]
+pub fn unary_derivative(op: Unary, x: f32) -> f32 {
+    use Unary::*;
+    match op {
+        Neg => -1.0,
+        Relu => {
+            if x > 0.0 {
+                1.0
+            } else {
+                0.0
+            }
+        }
+        GeluErf => {
+            // d/dx [x Phi(x)] = Phi(x) + x phi(x).
+            let cdf = 0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
+            cdf + x * (-0.5 * x * x).exp() * 0.398_942_3
+        }
+        GeluTanh => {
+            let c = 0.797_884_6;
+            let t = (c * (x + 0.044_715 * x * x * x)).tanh();
+            0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044_715 * x * x)
+        }
+        Silu => {
+            let s = sigmoid(x);
+            s + x * s * (1.0 - s)
+        }
+        Mish => {
+            let t = softplus(x).tanh();
+            t + x * (1.0 - t * t) * sigmoid(x)
+        }
+        Exp => x.exp(),
+        Log => 1.0 / x,
+        Sqrt => 0.5 / x.sqrt(),
+        Rsqrt => -0.5 / (x * x.sqrt()),
+        Tanh => {
+            let t = x.tanh();
+            1.0 - t * t
+        }
+        Sigmoid => {
+            let s = sigmoid(x);
+            s * (1.0 - s)
+        }
+        Abs => {
+            if x > 0.0 {
+                1.0
+            } else if x < 0.0 {
+                -1.0
+            } else {
+                0.0
+            }
+        }
+        Square => 2.0 * x,
+        Recip => -1.0 / (x * x),
+        Sin => x.cos(),
+        Cos => -x.sin(),
+        AddScalar(_) => 1.0,
+        MulScalar(a) => a,
+        PowScalar(a) => {
+            if a == 0.0 {
+                0.0
+            } else {
+                a * x.powf(a - 1.0)
+            }
+        }
+        Clamp(lo, hi) => {
+            if x >= lo && x <= hi {
+                1.0
+            } else {
+                0.0
+            }
+        }
+        Softplus => sigmoid(x),
+    }
+}
+
+/// dy * f'(x) elementwise: the input gradient of a unary map.
+pub fn unary_backward(x: &[f32], dy: &[f32], op: Unary) -> Vec<f32> {
+    let mut out = vec![0.0; x.len()];
+    out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).zip(dy.par_chunks(PAR_CHUNK)).for_each(|((o, xs), ds)| {
+        for ((o, &v), &d) in o.iter_mut().zip(xs).zip(ds) {
+            *o = d * unary_derivative(op, v);
+        }
+    });
+    out
+}
+
+/// Which operand of a binary op a gradient is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Side {
+    /// The left operand `a`.
+    Lhs = 0,
+    /// The right operand `b`.
+    Rhs = 1,
+}
+
+/// d op(a, b) / d(side) times dy, for one element. Ties of maximum/minimum split the gradient in
+/// half between the operands, as PyTorch does.
+#[inline]
+pub fn binary_partial(op: Binary, side: Side, a: f32, b: f32, dy: f32) -> f32 {
+    let lhs = side == Side::Lhs;
+    match op {
+        Binary::Add => dy,
+        Binary::Sub => {
+            if lhs {
+                dy
+            } else {
+                -dy
+            }
+        }
+        Binary::Mul => {
+            if lhs {
+                dy * b
+            } else {
+                dy * a
+            }
+        }
+        Binary::Div => {
+            if lhs {
+                dy / b
+            } else {
+                -dy * a / (b * b)
+            }
+        }
+        Binary::Maximum | Binary::Minimum => {
+            let a_wins = if op == Binary::Maximum { a > b } else { a < b };
+            if a == b {
+                0.5 * dy
+            } else if a_wins == lhs {
+                dy
+            } else {
+                0.0
+            }
+        }
+    }
+}
+
+/// The per-element gradient of one operand over the broadcast output shape (before it is summed
+/// back to the operand's shape): `sa`/`sb` as in [`binary`], `dy` contiguous over `out_shape`.
+pub fn binary_backward(
+    a: &[f32],
+    b: &[f32],
+    dy: &[f32],
+    op: Binary,
+    side: Side,
+    out_shape: &[usize],
+    sa: &[usize],
+    sb: &[usize],
+) -> Vec<f32> {
+    let n: usize = out_shape.iter().product();
+    let mut out = vec![0.0; n];
+    if n == 0 {
+        return out;
+    }
+    let rank = out_shape.len();
+    let inner = out_shape[rank - 1];
+    let (ia, ib) = (sa[rank - 1], sb[rank - 1]);
+    out.par_chunks_mut(inner.max(1)).enumerate().for_each(|(row, o)| {
+        let mut rem = row;
+        let (mut oa, mut ob) = (0, 0);
+        for d in (0..rank - 1).rev() {
+            let c = rem % out_shape[d];
+            rem /= out_shape[d];
+            oa += c * sa[d];
+            ob += c * sb[d];
+        }
+        let base = row * inner;
+        for (j, o) in o.iter_mut().enumerate() {
+            *o = binary_partial(op, side, a[oa + j * ia], b[ob + j * ib], dy[base + j]);
+        }
+    });
+    out
+}
+
+/// The axes of a `sum_to` reduction: (extent, stride in the source) of the kept axes, row-major in
+/// the target's layout, and of the summed axes.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct SumToPlan {
+    /// Kept axes (target extent == source extent > 1), outermost first.
+    pub kept: Vec<(usize, usize)>,
+    /// Summed axes (target extent 1 or absent, source extent > 1), outermost first.
+    pub summed: Vec<(usize, usize)>,
+}
+
+impl SumToPlan {
+    /// The plan for summing a contiguous `src` shape down to `target` (right-aligned, numpy rules);
+    /// `None` when `target` does not broadcast to `src`.
+    pub fn new(src: &[usize], target: &[usize]) -> Option<SumToPlan> {
+        if target.len() > src.len() {
+            // Extra leading target axes must be 1.
+            let extra = target.len() - src.len();
+            if target[..extra].iter().any(|&d| d != 1) {
+                return None;
+            }
+            return SumToPlan::new(src, &target[extra..]);
+        }
+        let st = crate::tensor::strides(src);
+        let off = src.len() - target.len();
+        let mut plan = SumToPlan::default();
+        for (d, (&e, &s)) in src.iter().zip(&st).enumerate() {
+            let t = if d < off { 1 } else { target[d - off] };
+            if e == 1 {
+                if t != 1 {
+                    return None;
+                }
+                continue;
+            }
+            if t == e {
+                plan.kept.push((e, s));
+            } else if t == 1 {
+                plan.summed.push((e, s));
+            } else {
+                return None;
+            }
+        }
+        Some(plan)
+    }
+
+    /// Number of output elements.
+    pub fn n_out(&self) -> usize {
+        self.kept.iter().map(|a| a.0).product()
+    }
+
+    /// Number of source elements summed into each output element.
+    pub fn n_sum(&self) -> usize {
+        self.summed.iter().map(|a| a.0).product()
+    }
+}
+
+fn offset_of(mut i: usize, axes: &[(usize, usize)]) -> usize {
+    let mut off = 0;
+    for &(e, s) in axes.iter().rev() {
+        off += (i % e) * s;
+        i /= e;
+    }
+    off
+}
+
+/// Sums `src` over the plan's summed axes (f64 accumulation: this is the reference the GPU's
+/// f32 tree sums are compared against).
+pub fn sum_to(src: &[f32], plan: &SumToPlan) -> Vec<f32> {
+    let n_out = plan.n_out();
+    let n_sum = plan.n_sum();
+    let mut out = vec![0.0; n_out];
+    let work = |(j, o): (usize, &mut f32)| {
+        let base = offset_of(j, &plan.kept);
+        let mut acc = 0f64;
+        for r in 0..n_sum {
+            acc += src[base + offset_of(r, &plan.summed)] as f64;
+        }
+        *o = acc as f32;
+    };
+    if n_out * n_sum >= PAR_CHUNK && n_out > 1 {
+        out.par_iter_mut().enumerate().for_each(work);
+    } else {
+        out.iter_mut().enumerate().for_each(work);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -253,5 +560,51 @@ mod tests {
         let c = [2.0, 3.0];
         assert_eq!(binary(&a, &c, Binary::Mul, &[2, 3], &[3, 1], &[1, 0]), vec![2.0, 4.0, 6.0, 12.0, 15.0, 18.0]);
         assert_eq!(binary(&a, &a, Binary::Sub, &[6], &[1], &[1]), vec![0.0; 6]);
+    }
+
+    #[test]
+    fn derivatives_match_central_differences() {
+        use Unary::*;
+        // f64 central differences of the f32 formula at points away from kinks; h = 1e-3 makes
+        // the f32 rounding error of the quotient ~1e-4, so 2e-3 absolute + relative is the bound.
+        let ops = [Neg, Relu, GeluErf, GeluTanh, Silu, Mish, Exp, Log, Sqrt, Rsqrt, Tanh, Sigmoid, Abs, Square, Recip, Sin, Cos, AddScalar(0.3), MulScalar(-2.0), PowScalar(1.7), Clamp(-0.5, 0.8), Softplus];
+        for op in ops {
+            for &x in &[0.37f32, 1.3, 2.1, -0.71, -1.9] {
+                let positive_only = matches!(op, Log | Sqrt | Rsqrt | PowScalar(_));
+                let x = if positive_only { x.abs() } else { x };
+                let h = 1e-3f32;
+                let num = (apply_unary(op, x + h) as f64 - apply_unary(op, x - h) as f64) / (2.0 * h as f64);
+                let ana = unary_derivative(op, x) as f64;
+                assert!((num - ana).abs() <= 2e-3 * (1.0 + ana.abs()), "{op:?} at {x}: analytic {ana} numeric {num}");
+            }
+        }
+        assert_eq!(unary_backward(&[-1.0, 2.0], &[3.0, 4.0], Relu), vec![0.0, 4.0]);
+    }
+
+    #[test]
+    fn binary_partials_and_ties() {
+        assert_eq!(binary_partial(Binary::Div, Side::Rhs, 3.0, 2.0, 1.0), -0.75);
+        assert_eq!(binary_partial(Binary::Maximum, Side::Lhs, 1.0, 1.0, 2.0), 1.0);
+        assert_eq!(binary_partial(Binary::Maximum, Side::Rhs, 3.0, 1.0, 2.0), 0.0);
+        assert_eq!(binary_partial(Binary::Minimum, Side::Rhs, 3.0, 1.0, 2.0), 2.0);
+        // Broadcast b: [3] over [2, 3]; grad of b's side stays full-size here.
+        let g = binary_backward(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], &[1.0, 2.0, 3.0], &[1.0; 6], Binary::Mul, Side::Rhs, &[2, 3], &[3, 1], &[0, 1]);
+        assert_eq!(g, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    }
+
+    #[test]
+    fn sum_to_reduces_broadcast_axes() {
+        let x: Vec<f32> = (0..24).map(|v| v as f32).collect(); // [2, 3, 4]
+        let p = SumToPlan::new(&[2, 3, 4], &[4]).unwrap();
+        assert_eq!(sum_to(&x, &p), vec![60.0, 66.0, 72.0, 78.0]);
+        let p = SumToPlan::new(&[2, 3, 4], &[3, 1]).unwrap();
+        assert_eq!(sum_to(&x, &p), vec![60.0, 92.0, 124.0]);
+        let p = SumToPlan::new(&[2, 3, 4], &[2, 1, 4]).unwrap();
+        assert_eq!(sum_to(&x, &p), vec![12.0, 15.0, 18.0, 21.0, 48.0, 51.0, 54.0, 57.0]);
+        let p = SumToPlan::new(&[2, 3, 4], &[]).unwrap();
+        assert_eq!(sum_to(&x, &p), vec![276.0]);
+        assert!(SumToPlan::new(&[2, 3], &[2]).is_none());
+        assert!(SumToPlan::new(&[3], &[2, 3]).is_none());
+        assert_eq!(SumToPlan::new(&[3], &[1, 3]).unwrap().summed.len(), 0);
     }
 }

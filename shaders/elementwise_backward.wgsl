@@ -1,0 +1,245 @@
+// Backward kernels of the elementwise family: dy * f'(x) for unary maps, the per-element operand
+// gradient of broadcasting binary ops, and `sum_to` (sum a gradient back over broadcast axes).
+// CPU twin: src/backend/cpu/elementwise.rs (unary_derivative, binary_partial, sum_to).
+
+struct UnaryParams {
+    op: u32,
+    n: u32,
+    a: f32,
+    b: f32,
+}
+
+struct BinaryParams {
+    op: u32,
+    n: u32,
+    rank: u32,
+    side: u32,
+    // Output shape, and the strides of each input in elements (0 on broadcast axes), 8 slots each.
+    shape: array<vec4<u32>, 2>,
+    sa: array<vec4<u32>, 2>,
+    sb: array<vec4<u32>, 2>,
+}
+
+struct SumParams {
+    n_out: u32,
+    n_sum: u32,
+    n_kept_axes: u32,
+    n_sum_axes: u32,
+    // (extent, source stride) of the kept axes and of the summed axes, outermost first.
+    kept_e: array<vec4<u32>, 2>,
+    kept_s: array<vec4<u32>, 2>,
+    sum_e: array<vec4<u32>, 2>,
+    sum_s: array<vec4<u32>, 2>,
+}
+
+const WG: u32 = 256u;
+
+fn erf_approx(x: f32) -> f32 {
+    let s = sign(x);
+    let ax = abs(x);
+    let t = 1.0 / (1.0 + 0.3275911 * ax);
+    let y = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * exp(-ax * ax);
+    return s * y;
+}
+
+fn stable_tanh(x: f32) -> f32 {
+    let e = exp(-2.0 * abs(x));
+    return sign(x) * (1.0 - e) / (1.0 + e);
+}
+
+fn sigmoid(x: f32) -> f32 {
+    if (x >= 0.0) {
+        return 1.0 / (1.0 + exp(-x));
+    }
+    let e = exp(x);
+    return e / (1.0 + e);
+}
+
+fn softplus(x: f32) -> f32 {
+    return max(x, 0.0) + log(1.0 + exp(-abs(x)));
+}
+
+// f'(x) for each unary op code (codes as in elementwise.wgsl).
+fn derivative(op: u32, x: f32, a: f32, b: f32) -> f32 {
+    switch op {
+        case 0u: { return -1.0; }
+        case 1u: { return select(0.0, 1.0, x > 0.0); }
+        case 2u: {
+            let cdf = 0.5 * (1.0 + erf_approx(x * 0.70710678118654752));
+            return cdf + x * exp(-0.5 * x * x) * 0.3989422804014327;
+        }
+        case 3u: {
+            let c = 0.79788456080286536;
+            let t = stable_tanh(c * (x + 0.044715 * x * x * x));
+            return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * x * x);
+        }
+        case 4u: {
+            let s = sigmoid(x);
+            return s + x * s * (1.0 - s);
+        }
+        case 5u: {
+            let t = stable_tanh(softplus(x));
+            return t + x * (1.0 - t * t) * sigmoid(x);
+        }
+        case 6u: { return exp(x); }
+        case 7u: { return 1.0 / x; }
+        case 8u: { return 0.5 / sqrt(x); }
+        case 9u: { return -0.5 / (x * sqrt(x)); }
+        case 10u: {
+            let t = stable_tanh(x);
+            return 1.0 - t * t;
+        }
+        case 11u: {
+            let s = sigmoid(x);
+            return s * (1.0 - s);
+        }
+        case 12u: { return sign(x); }
+        case 13u: { return 2.0 * x; }
+        case 14u: { return -1.0 / (x * x); }
+        case 15u: { return cos(x); }
+        case 16u: { return -sin(x); }
+        case 17u: { return 1.0; }
+        case 18u: { return a; }
+        case 19u: {
+            if (a == 0.0) {
+                return 0.0;
+            }
+            return a * pow(x, a - 1.0);
+        }
+        case 20u: { return select(0.0, 1.0, x >= a && x <= b); }
+        case 21u: { return sigmoid(x); }
+        default: { return 0.0; }
+    }
+}
+
+// d op(a, b) / d(side) times dy; ties of maximum/minimum split the gradient in half.
+fn partial(op: u32, side: u32, a: f32, b: f32, dy: f32) -> f32 {
+    let lhs = side == 0u;
+    switch op {
+        case 0u: { return dy; }
+        case 1u: { return select(-dy, dy, lhs); }
+        case 2u: { return select(dy * a, dy * b, lhs); }
+        case 3u: { return select(-dy * a / (b * b), dy / b, lhs); }
+        case 4u, 5u: {
+            if (a == b) {
+                return 0.5 * dy;
+            }
+            var a_wins = a > b;
+            if (op == 5u) {
+                a_wins = a < b;
+            }
+            return select(0.0, dy, a_wins == lhs);
+        }
+        default: { return 0.0; }
+    }
+}
+
+@group(0) @binding(0) var<storage, read> u_x: array<f32>;
+@group(0) @binding(1) var<storage, read> u_dy: array<f32>;
+@group(0) @binding(2) var<storage, read_write> u_out: array<f32>;
+@group(0) @binding(3) var<uniform> up: UnaryParams;
+
+@compute @workgroup_size(256)
+fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    if (i >= up.n) {
+        return;
+    }
+    u_out[i] = u_dy[i] * derivative(up.op, u_x[i], up.a, up.b);
+}
+
+@group(0) @binding(0) var<storage, read> b_lhs: array<f32>;
+@group(0) @binding(1) var<storage, read> b_rhs: array<f32>;
+@group(0) @binding(2) var<storage, read> b_dy: array<f32>;
+@group(0) @binding(3) var<storage, read_write> b_out: array<f32>;
+@group(0) @binding(4) var<uniform> bp: BinaryParams;
+
+@compute @workgroup_size(256)
+fn binary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    if (i >= bp.n) {
+        return;
+    }
+    var rem = i;
+    var ia = 0u;
+    var ib = 0u;
+    for (var d = i32(bp.rank) - 1; d >= 0; d = d - 1) {
+        let du = u32(d);
+        let extent = bp.shape[du / 4u][du % 4u];
+        let c = rem % extent;
+        rem = rem / extent;
+        ia = ia + c * bp.sa[du / 4u][du % 4u];
+        ib = ib + c * bp.sb[du / 4u][du % 4u];
+    }
+    b_out[i] = partial(bp.op, bp.side, b_lhs[ia], b_rhs[ib], b_dy[i]);
+}
+
+@group(0) @binding(0) var<storage, read> s_src: array<f32>;
+@group(0) @binding(1) var<storage, read_write> s_out: array<f32>;
+@group(0) @binding(2) var<uniform> sp: SumParams;
+
+fn kept_offset(j: u32) -> u32 {
+    var rem = j;
+    var off = 0u;
+    for (var d = i32(sp.n_kept_axes) - 1; d >= 0; d = d - 1) {
+        let du = u32(d);
+        let e = sp.kept_e[du / 4u][du % 4u];
+        off = off + (rem % e) * sp.kept_s[du / 4u][du % 4u];
+        rem = rem / e;
+    }
+    return off;
+}
+
+fn summed_offset(r: u32) -> u32 {
+    var rem = r;
+    var off = 0u;
+    for (var d = i32(sp.n_sum_axes) - 1; d >= 0; d = d - 1) {
+        let du = u32(d);
+        let e = sp.sum_e[du / 4u][du % 4u];
+        off = off + (rem % e) * sp.sum_s[du / 4u][du % 4u];
+        rem = rem / e;
+    }
+    return off;
+}
+
+// One thread per output element: for short sums (few summed elements per output).
+@compute @workgroup_size(256)
+fn sum_to_thread(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let j = gid.x + gid.y * nwg.x * WG;
+    if (j >= sp.n_out) {
+        return;
+    }
+    let base = kept_offset(j);
+    var acc = 0.0;
+    for (var r = 0u; r < sp.n_sum; r = r + 1u) {
+        acc = acc + s_src[base + summed_offset(r)];
+    }
+    s_out[j] = acc;
+}
+
+var<workgroup> partials: array<f32, 256>;
+
+// One workgroup per output element: long sums (bias gradients, a whole-tensor sum).
+@compute @workgroup_size(256)
+fn sum_to_group(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let j = wid.x + wid.y * nwg.x;
+    // Every invocation reaches the barriers; out-of-range groups just add zeros.
+    var acc = 0.0;
+    if (j < sp.n_out) {
+        let base = kept_offset(j);
+        for (var r = lid; r < sp.n_sum; r = r + WG) {
+            acc = acc + s_src[base + summed_offset(r)];
+        }
+    }
+    partials[lid] = acc;
+    workgroupBarrier();
+    for (var w = WG / 2u; w > 0u; w = w / 2u) {
+        if (lid < w) {
+            partials[lid] = partials[lid] + partials[lid + w];
+        }
+        workgroupBarrier();
+    }
+    if (lid == 0u && j < sp.n_out) {
+        s_out[j] = partials[0];
+    }
+}
