@@ -1,1 +1,310 @@
-//! The `attention` kernel family (see DESIGN.md §2 for the pairing of files by name).
+//! Scaled dot-product attention on the CPU: per (batch, head) two GEMMs with a numerically stable
+//! softmax between them, heads in parallel with rayon.
+//! GPU twin: `shaders/attention.wgsl` (fused, online softmax; same masking rules).
+
+use super::matmul::sgemm_strided;
+use rayon::prelude::*;
+
+/// Sizes of one attention call: `bh` = batch * heads independent problems.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AttnShape {
+    /// Batch times heads.
+    pub bh: usize,
+    /// Query length.
+    pub l: usize,
+    /// Key / value length.
+    pub s: usize,
+    /// Head dimension.
+    pub d: usize,
+}
+
+/// out[bh, l, :] = sum_s softmax_s(q.k_s / sqrt(d), masked entries at -inf) v_s; a row whose keys
+/// are all masked (or S = 0) is all zeros. `mask` is [L, S], 1 = keep, shared by every (b, h).
+pub fn attention(sh: &AttnShape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&[u32]>, out: &mut [f32]) {
+    let AttnShape { bh, l, s, d } = *sh;
+    assert_eq!(q.len(), bh * l * d, "attention: q length");
+    assert_eq!(k.len(), bh * s * d, "attention: k length");
+    assert_eq!(v.len(), bh * s * d, "attention: v length");
+    assert_eq!(out.len(), bh * l * d, "attention: out length");
+    if let Some(m) = mask {
+        assert_eq!(m.len(), l * s, "attention: mask length");
+    }
+    if l == 0 || d == 0 {
+        return;
+    }
+    if s == 0 {
+        out.fill(0.0);
+        return;
+    }
+    let scale = 1.0 / (d as f32).sqrt();
+    let head = |i: usize, o: &mut [f32], scores: &mut Vec<f32>, sums: &mut Vec<f32>| {
+        scores.resize(l * s, 0.0);
+        sums.resize(l, 0.0);
+        let (q, k, v) = (&q[i * l * d..(i + 1) * l * d], &k[i * s * d..(i + 1) * s * d], &v[i * s * d..(i + 1) * s * d]);
+        // scores = scale * Q K^T: K is [S, D] row-major, read as its transpose through strides.
+        sgemm_strided(l, d, s, scale, q, d, 1, k, 1, d, 0.0, scores, s);
+        softmax_rows(scores, s, mask, sums);
+        // out = P V with P unnormalised; rows are divided by their sums afterwards (D work per
+        // row instead of S).
+        sgemm_strided(l, s, d, 1.0, scores, s, 1, v, d, 1, 0.0, o, d);
+        for (row, &sum) in o.chunks_exact_mut(d).zip(sums.iter()) {
+            let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+            row.iter_mut().for_each(|x| *x *= inv);
+        }
+    };
+    if bh == 1 {
+        let (mut sc, mut su) = (Vec::new(), Vec::new());
+        head(0, out, &mut sc, &mut su);
+    } else {
+        out.par_chunks_mut(l * d)
+            .enumerate()
+            .for_each_init(|| (Vec::new(), Vec::new()), |(sc, su), (i, o)| head(i, o, sc, su));
+    }
+}
+
+/// In place over each row of `scores` ([rows, s]): p = exp(x - max) for kept entries, 0 for masked
+/// ones; `sums[row]` receives the row's sum (0 when every entry is masked).
+fn softmax_rows(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function is compiled for (checked above).
+            unsafe { softmax_rows_avx2(scores, s, mask, sums) };
+            return;
+        }
+    }
+    softmax_rows_generic(scores, s, mask, sums);
+}
+
+/// The same loop compiled with AVX2 + FMA so the exp polynomial and reductions vectorise 8-wide.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_rows_avx2(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
+    softmax_rows_generic(scores, s, mask, sums)
+}
+
+#[inline(always)]
+fn softmax_rows_generic(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
+    for (r, (row, sum)) in scores.chunks_exact_mut(s).zip(sums.iter_mut()).enumerate() {
+        *sum = match mask {
+            None => softmax_row(row, None),
+            Some(m) => softmax_row(row, Some(&m[r * s..(r + 1) * s])),
+        };
+    }
+}
+
+/// Lanes of the manual reductions: independent accumulators let LLVM vectorise max and sum,
+/// which it will not do for a single serial float accumulator.
+const LANES: usize = 8;
+
+#[inline(always)]
+fn softmax_row(row: &mut [f32], keep: Option<&[u32]>) -> f32 {
+    let masked = |i: usize| keep.is_some_and(|k| k[i] == 0);
+    // Row max over kept entries.
+    let mut mx = [f32::NEG_INFINITY; LANES];
+    let n8 = row.len() / LANES * LANES;
+    match keep {
+        None => {
+            for c in row[..n8].chunks_exact(LANES) {
+                for j in 0..LANES {
+                    mx[j] = if c[j] > mx[j] { c[j] } else { mx[j] };
+                }
+            }
+        }
+        Some(kp) => {
+            for (c, kc) in row[..n8].chunks_exact(LANES).zip(kp[..n8].chunks_exact(LANES)) {
+                for j in 0..LANES {
+                    let x = if kc[j] != 0 { c[j] } else { f32::NEG_INFINITY };
+                    mx[j] = if x > mx[j] { x } else { mx[j] };
+                }
+            }
+        }
+    }
+    let mut m = mx.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
+    for (i, &x) in row.iter().enumerate().skip(n8) {
+        if !masked(i) && x > m {
+            m = x;
+        }
+    }
+    if m == f32::NEG_INFINITY {
+        // Every key masked: the row contributes nothing (zeros out), by definition here.
+        row.fill(0.0);
+        return 0.0;
+    }
+    let mut acc = [0f32; LANES];
+    match keep {
+        None => {
+            for c in row[..n8].chunks_exact_mut(LANES) {
+                for j in 0..LANES {
+                    c[j] = exp_fast(c[j] - m);
+                    acc[j] += c[j];
+                }
+            }
+        }
+        Some(kp) => {
+            for (c, kc) in row[..n8].chunks_exact_mut(LANES).zip(kp[..n8].chunks_exact(LANES)) {
+                for j in 0..LANES {
+                    let e = exp_fast(c[j] - m);
+                    c[j] = if kc[j] != 0 { e } else { 0.0 };
+                    acc[j] += c[j];
+                }
+            }
+        }
+    }
+    let mut sum: f32 = acc.iter().sum();
+    for i in n8..row.len() {
+        row[i] = if masked(i) { 0.0 } else { exp_fast(row[i] - m) };
+        sum += row[i];
+    }
+    sum
+}
+
+/// e^x for x <= 0 (softmax arguments; results under e^-87 ~ 1.6e-38 flush to 0), branch-free so it vectorises: x = n ln2 + r with
+/// |r| <= ln2/2, e^r by a degree-6 Taylor/Horner polynomial (relative error ~2e-7), 2^n by
+/// building the exponent bits. Arguments below -87 flush to 0.
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // 1.5 * 2^23: adding it rounds to the nearest integer and leaves n in the low mantissa bits.
+    const MAGIC: f32 = 12_582_912.0;
+    let x = if x < -87.0 { -87.0 } else { x };
+    let x = if x > 88.0 { 88.0 } else { x };
+    let t = x * LOG2E + MAGIC;
+    let n = t - MAGIC;
+    let ni = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0 / 720.0;
+    let p = p * r + 1.0 / 120.0;
+    let p = p * r + 1.0 / 24.0;
+    let p = p * r + 1.0 / 6.0;
+    let p = p * r + 0.5;
+    let p = p * r + 1.0;
+    let p = p * r + 1.0;
+    let e = p * f32::from_bits(((ni + 127) as u32) << 23);
+    // x == -87 (clamped) stands for "far below": softmax weights that small are 0 in f32 anyway.
+    if x <= -87.0 { 0.0 } else { e }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vals(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// Independent reference: one query row at a time, f64, libm exp, explicit masking.
+    fn naive(sh: &AttnShape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&[u32]>) -> Vec<f32> {
+        let AttnShape { bh, l, s, d } = *sh;
+        let mut out = vec![0f32; bh * l * d];
+        for z in 0..bh {
+            for i in 0..l {
+                let qi = &q[(z * l + i) * d..][..d];
+                let scores: Vec<Option<f64>> = (0..s)
+                    .map(|j| {
+                        if mask.is_some_and(|m| m[i * s + j] == 0) {
+                            return None;
+                        }
+                        let kj = &k[(z * s + j) * d..][..d];
+                        Some(qi.iter().zip(kj).map(|(a, b)| *a as f64 * *b as f64).sum::<f64>() / (d as f64).sqrt())
+                    })
+                    .collect();
+                let m = scores.iter().flatten().cloned().fold(f64::NEG_INFINITY, f64::max);
+                if m == f64::NEG_INFINITY {
+                    continue;
+                }
+                let w: Vec<f64> = scores.iter().map(|x| x.map_or(0.0, |x| (x - m).exp())).collect();
+                let total: f64 = w.iter().sum();
+                for c in 0..d {
+                    let acc: f64 = (0..s).map(|j| w[j] * v[(z * s + j) * d + c] as f64).sum();
+                    out[(z * l + i) * d + c] = (acc / total) as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn check(sh: AttnShape, mask: Option<Vec<u32>>, amp: f32) {
+        let q: Vec<f32> = vals(sh.bh * sh.l * sh.d, 1).iter().map(|x| x * amp).collect();
+        let k = vals(sh.bh * sh.s * sh.d, 2);
+        let v = vals(sh.bh * sh.s * sh.d, 3);
+        let mut out = vec![f32::NAN; sh.bh * sh.l * sh.d];
+        attention(&sh, &q, &k, &v, mask.as_deref(), &mut out);
+        let want = naive(&sh, &q, &k, &v, mask.as_deref());
+        for (i, (x, y)) in out.iter().zip(&want).enumerate() {
+            assert!((x - y).abs() <= 2e-5 + 1e-4 * y.abs(), "{sh:?}: [{i}] {x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn exp_fast_is_accurate() {
+        let mut x = -100.0f32;
+        while x <= 0.0 {
+            let (g, w) = (exp_fast(x), (x as f64).exp());
+            assert!((g as f64 - w).abs() <= 3e-7 * w + 2e-38, "exp({x}) = {g}, want {w}");
+            x += 0.0137;
+        }
+        assert_eq!(exp_fast(0.0), 1.0);
+        assert_eq!(exp_fast(f32::NEG_INFINITY), 0.0);
+    }
+
+    #[test]
+    fn matches_naive_unmasked() {
+        for &(bh, l, s, d) in &[(1, 1, 1, 1), (1, 5, 7, 8), (3, 17, 9, 32), (2, 9, 33, 64), (4, 267, 267, 32)] {
+            check(AttnShape { bh, l, s, d }, None, 1.0);
+        }
+        // Large logits: the max subtraction must keep exp from overflowing.
+        check(AttnShape { bh: 2, l: 6, s: 11, d: 8 }, None, 200.0);
+    }
+
+    #[test]
+    fn matches_naive_masked_with_fully_masked_rows() {
+        let (l, s) = (13, 21);
+        let mut mask: Vec<u32> = (0..l * s).map(|i| ((i * 7 + i / s) % 3 != 0) as u32).collect();
+        mask[2 * s..3 * s].fill(0); // row 2 sees nothing -> zeros
+        mask[5 * s..6 * s].fill(0);
+        mask[7 * s + 20] = 1; // row 7 sees only the last key
+        mask[7 * s..7 * s + 20].fill(0);
+        for d in [8, 32] {
+            check(AttnShape { bh: 3, l, s, d }, Some(mask.clone()), 1.0);
+        }
+        let sh = AttnShape { bh: 1, l, s, d: 8 };
+        let q = vals(l * 8, 4);
+        let k = vals(s * 8, 5);
+        let v = vals(s * 8, 6);
+        let mut out = vec![f32::NAN; l * 8];
+        attention(&sh, &q, &k, &v, Some(&mask), &mut out);
+        assert!(out[2 * 8..3 * 8].iter().all(|&x| x == 0.0), "fully masked row is zeros");
+        assert_eq!(&out[7 * 8..8 * 8], &v[20 * 8..21 * 8], "a single kept key copies its value");
+    }
+
+    #[test]
+    fn causal_mask_first_row_copies_first_value() {
+        let (l, d) = (4, 3);
+        let mask: Vec<u32> = (0..l * l).map(|i| (i % l <= i / l) as u32).collect();
+        let sh = AttnShape { bh: 1, l, s: l, d };
+        let (q, k, v) = (vals(l * d, 7), vals(l * d, 8), vals(l * d, 9));
+        let mut out = vec![0f32; l * d];
+        attention(&sh, &q, &k, &v, Some(&mask), &mut out);
+        assert_eq!(&out[..d], &v[..d]);
+        check(sh, Some(mask), 1.0);
+    }
+
+    #[test]
+    fn empty_keys_give_zeros() {
+        let sh = AttnShape { bh: 2, l: 3, s: 0, d: 4 };
+        let mut out = vec![f32::NAN; 24];
+        attention(&sh, &vals(24, 1), &[], &[], None, &mut out);
+        assert_eq!(out, vec![0.0; 24]);
+    }
+}

@@ -1,1 +1,235 @@
-//! The `matmul` kernel family (see DESIGN.md §2 for the pairing of files by name).
+//! Batched GEMM on the CPU over `matrixmultiply::sgemm` (strided, so transposes cost nothing).
+//! GPU twin: `shaders/matmul.wgsl` (same layouts, same fused bias).
+
+use rayon::prelude::*;
+
+/// matrixmultiply only threads a product when `m*k + k*n` reaches 2^14 per thread (2 threads need
+/// 2^15); below that it runs on one thread and a batch is better spread over rayon's threads.
+const MM_THREAD_FACTOR: usize = 1 << 15;
+
+/// One batched product: `batch` times C[M,N] = op(A)[M,K] op(B)[K,N] (+ bias[N] on every row).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Gemm {
+    /// Number of products (1 for a plain 2-D matmul).
+    pub batch: usize,
+    /// Rows of the output.
+    pub m: usize,
+    /// The contracted dimension.
+    pub k: usize,
+    /// Columns of the output.
+    pub n: usize,
+    /// A is stored as [K, M] per batch item instead of [M, K].
+    pub trans_a: bool,
+    /// B is stored as [N, K] per batch item instead of [K, N].
+    pub trans_b: bool,
+    /// B has one matrix per batch item; false means one 2-D B shared by all items.
+    pub b_batched: bool,
+}
+
+impl Gemm {
+    /// Row and column strides of A's logical [M, K] view.
+    pub fn a_strides(&self) -> (usize, usize) {
+        if self.trans_a { (1, self.m) } else { (self.k, 1) }
+    }
+    /// Row and column strides of B's logical [K, N] view.
+    pub fn b_strides(&self) -> (usize, usize) {
+        if self.trans_b { (1, self.k) } else { (self.n, 1) }
+    }
+    /// Elements between consecutive B matrices (0 when B is broadcast).
+    pub fn b_batch_stride(&self) -> usize {
+        if self.b_batched { self.k * self.n } else { 0 }
+    }
+    /// The same product with a broadcast B and untransposed A folded into one [batch*M, K] GEMM:
+    /// identical memory, one large call instead of many small ones.
+    pub fn folded(&self) -> Gemm {
+        if self.batch > 1 && !self.b_batched && !self.trans_a {
+            Gemm { batch: 1, m: self.batch * self.m, ..*self }
+        } else {
+            *self
+        }
+    }
+}
+
+/// C = alpha * A B + beta * C for one strided product, C row-major with row stride `rsc`.
+/// Bounds are checked here so the unsafe call below cannot read or write out of the slices.
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_strided(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: &[f32],
+    rsa: usize,
+    csa: usize,
+    b: &[f32],
+    rsb: usize,
+    csb: usize,
+    beta: f32,
+    c: &mut [f32],
+    rsc: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(c.len() > (m - 1) * rsc + (n - 1), "sgemm_strided: C too small");
+    if k == 0 {
+        for i in 0..m {
+            // beta == 0 means C may be uninitialised (as in BLAS), so it is overwritten, not scaled.
+            c[i * rsc..i * rsc + n].iter_mut().for_each(|x| *x = if beta == 0.0 { 0.0 } else { *x * beta });
+        }
+        return;
+    }
+    assert!(a.len() > (m - 1) * rsa + (k - 1) * csa, "sgemm_strided: A too small");
+    assert!(b.len() > (k - 1) * rsb + (n - 1) * csb, "sgemm_strided: B too small");
+    // SAFETY: every index the GEMM touches is within the slices (asserted above); C is borrowed
+    // mutably so nothing aliases it.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            alpha,
+            a.as_ptr(),
+            rsa as isize,
+            csa as isize,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            beta,
+            c.as_mut_ptr(),
+            rsc as isize,
+            1,
+        );
+    }
+}
+
+/// One batch item: fills `c` [M, N] with bias rows (or zeros) and accumulates A B into it.
+fn gemm_one(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
+    let beta = match bias {
+        Some(bias) => {
+            for row in c.chunks_exact_mut(g.n) {
+                row.copy_from_slice(bias);
+            }
+            1.0
+        }
+        None => 0.0,
+    };
+    let (rsa, csa) = g.a_strides();
+    let (rsb, csb) = g.b_strides();
+    sgemm_strided(g.m, g.k, g.n, 1.0, a, rsa, csa, b, rsb, csb, beta, c, g.n);
+}
+
+/// Batched C = op(A) op(B) (+ bias). `a` holds `batch` matrices of M*K, `b` holds `batch` (or one,
+/// when `!b_batched`) of K*N, `out` receives `batch` row-major [M, N] matrices.
+pub fn gemm(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [f32]) {
+    let g = g.folded();
+    let (mk, kn, mn) = (g.m * g.k, g.k * g.n, g.m * g.n);
+    assert_eq!(a.len(), g.batch * mk, "gemm: A length");
+    assert_eq!(b.len(), if g.b_batched { g.batch * kn } else { kn }, "gemm: B length");
+    assert_eq!(out.len(), g.batch * mn, "gemm: C length");
+    if let Some(bias) = bias {
+        assert_eq!(bias.len(), g.n, "gemm: bias length");
+    }
+    if mn == 0 {
+        return;
+    }
+    let bs = g.b_batch_stride();
+    let item = |i: usize, c: &mut [f32]| gemm_one(&g, &a[i * mk..(i + 1) * mk], &b[i * bs..i * bs + kn], bias, c);
+    // Small products in a batch: rayon over items (matrixmultiply would run each single-threaded
+    // anyway, so there is no oversubscription). Large ones: sequential, matrixmultiply threads.
+    if g.batch > 1 && mk + kn < MM_THREAD_FACTOR {
+        out.par_chunks_mut(mn).enumerate().for_each(|(i, c)| item(i, c));
+    } else {
+        out.chunks_mut(mn).enumerate().for_each(|(i, c)| item(i, c));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vals(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The independent reference: a triple loop over the stored layouts, in f64.
+    fn naive(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+        let mut out = vec![0f32; g.batch * g.m * g.n];
+        for z in 0..g.batch {
+            let a = &a[z * g.m * g.k..];
+            let b = if g.b_batched { &b[z * g.k * g.n..] } else { b };
+            for i in 0..g.m {
+                for j in 0..g.n {
+                    let mut s = bias.map_or(0.0, |b| b[j] as f64);
+                    for p in 0..g.k {
+                        let av = if g.trans_a { a[p * g.m + i] } else { a[i * g.k + p] };
+                        let bv = if g.trans_b { b[j * g.k + p] } else { b[p * g.n + j] };
+                        s += av as f64 * bv as f64;
+                    }
+                    out[z * g.m * g.n + i * g.n + j] = s as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn check(g: Gemm, with_bias: bool) {
+        let a = vals(g.batch * g.m * g.k, 1);
+        let b = vals(if g.b_batched { g.batch } else { 1 } * g.k * g.n, 2);
+        let bias = with_bias.then(|| vals(g.n, 3));
+        let mut out = vec![f32::NAN; g.batch * g.m * g.n];
+        gemm(&g, &a, &b, bias.as_deref(), &mut out);
+        let want = naive(&g, &a, &b, bias.as_deref());
+        for (i, (x, y)) in out.iter().zip(&want).enumerate() {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + g.k as f32).sqrt() + 1e-5 * y.abs(), "{g:?} bias {with_bias}: [{i}] {x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn matches_triple_loop_all_layouts() {
+        for &(batch, m, k, n) in &[(1, 1, 1, 1), (1, 3, 17, 5), (3, 33, 65, 17), (2, 7, 1, 9), (5, 4, 8, 2)] {
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    for bb in [true, false] {
+                        for bias in [false, true] {
+                            check(Gemm { batch, m, k, n, trans_a: ta, trans_b: tb, b_batched: bb }, bias);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn large_batch_and_large_matrix_paths() {
+        // Exercises rayon over many small items and matrixmultiply's own threads on a big one.
+        check(Gemm { batch: 64, m: 9, k: 12, n: 10, trans_a: false, trans_b: true, b_batched: true }, true);
+        check(Gemm { batch: 1, m: 200, k: 190, n: 210, trans_a: true, trans_b: false, b_batched: true }, false);
+    }
+
+    #[test]
+    fn hand_computed_2x2() {
+        let g = Gemm { batch: 1, m: 2, k: 2, n: 2, trans_a: false, trans_b: false, b_batched: true };
+        let mut out = vec![0f32; 4];
+        gemm(&g, &[1., 2., 3., 4.], &[5., 6., 7., 8.], Some(&[10., 20.]), &mut out);
+        assert_eq!(out, vec![29., 42., 53., 70.]);
+    }
+
+    #[test]
+    fn zero_k_gives_bias_or_zeros() {
+        let g = Gemm { batch: 2, m: 2, k: 0, n: 3, trans_a: false, trans_b: false, b_batched: true };
+        let mut out = vec![f32::NAN; 12];
+        gemm(&g, &[], &[], None, &mut out);
+        assert_eq!(out, vec![0.0; 12]);
+        gemm(&g, &[], &[], Some(&[1., 2., 3.]), &mut out);
+        assert_eq!(out, [1., 2., 3.].repeat(4));
+    }
+}

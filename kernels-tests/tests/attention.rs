@@ -1,0 +1,91 @@
+//! `attention`: the fused online-softmax WGSL kernel against the CPU GEMM + softmax path.
+//!
+//! Tolerance: |gpu - cpu| <= 2e-5 + 1e-4 |cpu|. Outputs are convex combinations of values in
+//! [-1, 1); the two paths differ only in rounding (the GPU rescales its running sums once per
+//! 16-key tile, the CPU uses a polynomial exp with ~2e-7 relative error), i.e. ~1e-6 here.
+
+use fpvnet::ops::attention::attention;
+use fpvnet::{Device, Tensor};
+use kernels_tests::*;
+
+const ATOL: f32 = 2e-5;
+const RTOL: f32 = 1e-4;
+
+fn mask_tensor(l: usize, s: usize, seed: usize, dead_rows: &[usize]) -> Tensor {
+    let mut m: Vec<u32> = (0..l * s).map(|i| ((i * 7 + seed + i / s) % 4 != 0) as u32).collect();
+    for &r in dead_rows {
+        m[r * s..(r + 1) * s].fill(0);
+    }
+    Tensor::from_u32(m, &[l, s], Device::Cpu).unwrap()
+}
+
+fn check(b: usize, h: usize, l: usize, s: usize, d: usize, mask: Option<Tensor>, seed: u64) {
+    let mut ins = vec![rand_tensor(&[b, h, l, d], seed), rand_tensor(&[b, h, s, d], seed + 1), rand_tensor(&[b, h, s, d], seed + 2)];
+    let masked = mask.is_some();
+    ins.extend(mask);
+    let what = format!("attention B{b} H{h} L{l} S{s} D{d} mask {masked}");
+    parity(&what, &ins, ATOL, RTOL, |t| Ok(vec![attention(&t[0], &t[1], &t[2], t.get(3))?]));
+}
+
+#[test]
+fn unmasked_odd_lengths() {
+    if !gpu_available() {
+        return;
+    }
+    // L != S, S not a multiple of the 16-key tile, L not a multiple of the 64-row workgroup.
+    check(1, 1, 1, 1, 8, None, 1);
+    check(1, 2, 5, 37, 8, None, 2);
+    check(2, 3, 70, 19, 32, None, 3);
+    check(1, 2, 33, 65, 64, None, 4);
+    check(2, 1, 17, 16, 128, None, 5);
+}
+
+#[test]
+fn masked_with_fully_masked_rows() {
+    if !gpu_available() {
+        return;
+    }
+    for (i, &d) in [8usize, 32, 64].iter().enumerate() {
+        let (l, s) = (21, 45);
+        check(1, 2, l, s, d, Some(mask_tensor(l, s, i, &[0, 7, 20])), 10 + i as u64);
+        check(3, 2, l, s, d, Some(mask_tensor(l, s, i + 5, &[3])), 20 + i as u64);
+    }
+    // The fully masked rows are zeros on the GPU, not NaN.
+    let (l, s, d) = (5, 18, 8);
+    let g = |t: Tensor| t.to_device(Device::Gpu).unwrap();
+    let out = attention(
+        &g(rand_tensor(&[1, 1, l, d], 1)),
+        &g(rand_tensor(&[1, 1, s, d], 2)),
+        &g(rand_tensor(&[1, 1, s, d], 3)),
+        Some(&g(mask_tensor(l, s, 0, &[2]))),
+    )
+    .unwrap()
+    .to_vec_f32()
+    .unwrap();
+    assert!(out[2 * d..3 * d].iter().all(|&x| x == 0.0), "row 2: {:?}", &out[2 * d..3 * d]);
+    assert!(out.iter().all(|x| x.is_finite()));
+}
+
+#[test]
+fn causal_mask_and_large_logits() {
+    if !gpu_available() {
+        return;
+    }
+    let l = 40;
+    let causal: Vec<u32> = (0..l * l).map(|i| (i % l <= i / l) as u32).collect();
+    check(2, 2, l, l, 32, Some(Tensor::from_u32(causal, &[l, l], Device::Cpu).unwrap()), 30);
+    // Scaled-up queries: scores of several hundred, where a softmax without max subtraction overflows.
+    let q: Vec<f32> = rand_vec(2 * 9 * 16, 40, -30.0, 30.0);
+    let ins = [Tensor::from_vec(q, &[1, 2, 9, 16], Device::Cpu).unwrap(), rand_tensor(&[1, 2, 50, 16], 41), rand_tensor(&[1, 2, 50, 16], 42)];
+    parity("attention large logits", &ins, ATOL, RTOL, |t| Ok(vec![attention(&t[0], &t[1], &t[2], None)?]));
+}
+
+#[test]
+fn head_dim_over_128_is_an_error_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    let g = |s: &[usize]| rand_tensor(s, 1).to_device(Device::Gpu).unwrap();
+    let e = attention(&g(&[1, 1, 2, 129]), &g(&[1, 1, 3, 129]), &g(&[1, 1, 3, 129]), None).unwrap_err().to_string();
+    assert!(e.contains("attention") && e.contains("129"), "{e}");
+}

@@ -1,0 +1,115 @@
+// Fused scaled dot-product attention with an online softmax (flash-attention style).
+// CPU twin: src/backend/cpu/attention.rs. out[bh, i] = sum_j softmax_j(q_i.k_j / sqrt(D)) v_j over
+// kept keys j (mask[i, j] != 0 when a mask is bound); a row with no kept key is all zeros.
+// One thread owns one query row (its scaled q and its output accumulator live in registers);
+// a workgroup of BR rows walks S in tiles of BC keys staged in workgroup memory, keeping a
+// running max and running sum, so the L x S score matrix never exists. D <= DMAX.
+
+struct Params {
+    l: u32,
+    s: u32,
+    d: u32,
+    has_mask: u32,
+    scale: f32,
+    bh0: u32,    // first (batch, head) of this dispatch (more than 65535 take several)
+}
+
+@group(0) @binding(0) var<storage, read> q: array<f32>;
+@group(0) @binding(1) var<storage, read> k: array<f32>;
+@group(0) @binding(2) var<storage, read> v: array<f32>;
+@group(0) @binding(3) var<storage, read> mask: array<u32>;
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
+@group(0) @binding(5) var<uniform> p: Params;
+
+const BR: u32 = 64u;
+const BC: u32 = 16u;
+const DMAX: u32 = 128u;
+// Below every real score; stands for -inf (WGSL has no infinity literal).
+const NEG_BIG: f32 = -3.0e38;
+
+var<workgroup> Ks: array<f32, 2048>; // [BC][d], d <= DMAX
+var<workgroup> Vs: array<f32, 2048>;
+
+@compute @workgroup_size(64, 1, 1)
+fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    let bh = wid.y + p.bh0;
+    let row = wid.x * BR + lid.x;
+    let valid = row < p.l;
+    let d = p.d;
+
+    var qr: array<f32, 128>;
+    var o: array<f32, 128>;
+    let q_base = (bh * p.l + row) * d;
+    for (var c = 0u; c < d; c++) {
+        var x = 0.0;
+        if (valid) {
+            x = q[q_base + c] * p.scale;
+        }
+        qr[c] = x;
+        o[c] = 0.0;
+    }
+    var m = NEG_BIG;
+    var lsum = 0.0;
+    let kv_base = bh * p.s * d;
+
+    for (var s0 = 0u; s0 < p.s; s0 += BC) {
+        let nk = min(BC, p.s - s0);
+        for (var e = lid.x; e < nk * d; e += BR) {
+            let g = kv_base + s0 * d + e;
+            Ks[e] = k[g];
+            Vs[e] = v[g];
+        }
+        workgroupBarrier();
+
+        // Scores of this tile, which keys are kept (bit j), and the tile max.
+        var sc: array<f32, 16>;
+        var keep = 0u;
+        var tmax = NEG_BIG;
+        for (var j = 0u; j < nk; j++) {
+            var kept = valid;
+            if (valid && p.has_mask != 0u) {
+                kept = mask[row * p.s + s0 + j] != 0u;
+            }
+            var dot = 0.0;
+            if (kept) {
+                for (var c = 0u; c < d; c++) {
+                    dot = fma(qr[c], Ks[j * d + c], dot);
+                }
+                keep |= 1u << j;
+                tmax = max(tmax, dot);
+            }
+            sc[j] = dot;
+        }
+
+        if (keep != 0u) {
+            let m_new = max(m, tmax);
+            // Rescale what was accumulated under the old max (nothing yet when m is NEG_BIG).
+            let corr = select(exp(m - m_new), 0.0, m == NEG_BIG);
+            lsum *= corr;
+            for (var c = 0u; c < d; c++) {
+                o[c] *= corr;
+            }
+            for (var j = 0u; j < nk; j++) {
+                if ((keep & (1u << j)) != 0u) {
+                    let pj = exp(sc[j] - m_new);
+                    lsum += pj;
+                    for (var c = 0u; c < d; c++) {
+                        o[c] = fma(pj, Vs[j * d + c], o[c]);
+                    }
+                }
+            }
+            m = m_new;
+        }
+        workgroupBarrier();
+    }
+
+    if (valid) {
+        var inv = 0.0;
+        if (lsum > 0.0) {
+            inv = 1.0 / lsum;
+        }
+        for (var c = 0u; c < d; c++) {
+            out[q_base + c] = o[c] * inv;
+        }
+    }
+}
