@@ -8,6 +8,8 @@ pub mod backend;
 pub mod data;
 pub mod diffusion;
 pub mod ops;
+#[cfg(feature = "sim")]
+pub mod sim;
 pub mod tensor;
 
 pub use tensor::{DType, Device, Error, Result, Tensor};

@@ -4,6 +4,9 @@
 
 use clap::{Parser, Subcommand};
 
+#[cfg(feature = "sim")]
+mod sim_cmds;
+
 #[derive(Parser)]
 #[command(name = "fpv", version, about = "FPV-Net: point cloud + RGB imitation learning")]
 struct Cli {
@@ -15,6 +18,12 @@ struct Cli {
 enum Command {
     /// Show which compute device would be used (FPV_DEVICE=cpu|gpu|auto).
     Device,
+    /// List the 24 tasks with their group and horizon.
+    #[cfg(feature = "sim")]
+    Tasks,
+    /// Run the scripted expert and report its success rate.
+    #[cfg(feature = "sim")]
+    Expert(sim_cmds::ExpertArgs),
 }
 
 fn main() {
@@ -30,6 +39,10 @@ fn main() {
                 Err(e) => Err(e.into()),
             }
         }
+        #[cfg(feature = "sim")]
+        Command::Tasks => sim_cmds::tasks(),
+        #[cfg(feature = "sim")]
+        Command::Expert(a) => sim_cmds::expert(&a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

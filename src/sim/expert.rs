@@ -1,0 +1,455 @@
+//! Scripted experts: per-task stage machines over privileged state (object and handle poses,
+//! joint angles). Each stage tracks a (possibly moving) end-effector target with a top-down hand
+//! of a given yaw; small Gaussian noise on the motion components makes demonstrations vary.
+
+use super::env::Env;
+use super::kitchen::{ObjectInfo, COUNTER_Z};
+use super::math;
+use super::rng::Rng;
+use super::robot::{self, MAX_DPOS, MAX_DROT};
+use super::tasks::TaskKind;
+use super::{SimError, Split};
+use std::f64::consts::FRAC_PI_2;
+use std::rc::Rc;
+
+type TargetFn = Rc<dyn Fn(&Env) -> ([f64; 3], f64)>;
+type CondFn = Rc<dyn Fn(&Env) -> bool>;
+
+enum Until {
+    /// Position within this distance (m) and orientation within 0.08 rad.
+    Reached(f64),
+    /// A fixed number of control steps.
+    Steps(usize),
+    /// A state predicate.
+    Cond(CondFn),
+}
+
+struct Stage {
+    target: TargetFn,
+    grip: f64,
+    until: Until,
+    max_steps: usize,
+    /// When this predicate holds, jump back to the given stage (e.g. a lost grasp).
+    retry: Option<(CondFn, usize)>,
+}
+
+/// A scripted expert for one episode.
+pub struct Expert {
+    stages: Vec<Stage>,
+    idx: usize,
+    steps_in_stage: usize,
+    rng: Rng,
+    noise: f64,
+    retries: usize,
+}
+
+fn fixed(p: [f64; 3], yaw: f64) -> TargetFn {
+    Rc::new(move |_| (p, yaw))
+}
+
+fn mv(target: TargetFn, grip: f64, tol: f64) -> Stage {
+    Stage { target, grip, until: Until::Reached(tol), max_steps: 120, retry: None }
+}
+
+fn wait(target: TargetFn, grip: f64, n: usize) -> Stage {
+    Stage { target, grip, until: Until::Steps(n), max_steps: n + 1, retry: None }
+}
+
+fn until(target: TargetFn, grip: f64, cond: CondFn, max_steps: usize) -> Stage {
+    Stage { target, grip, until: Until::Cond(cond), max_steps, retry: None }
+}
+
+/// Grasp height above an object's bottom: low on tall objects, fingertips clear of the support.
+fn grasp_h(o: &ObjectInfo) -> f64 {
+    (o.height - 0.025).clamp(0.024, 0.06)
+}
+
+const OPEN: f64 = -1.0;
+const CLOSE: f64 = 1.0;
+
+/// Where an object is picked from or put: from above, or horizontally through a front opening.
+#[derive(Clone, Copy)]
+enum Access {
+    Top,
+    Front { front_y: f64 },
+}
+
+/// A vertical-axis rotating part grasped at a radius: doors, knobs, faucet handle, spout.
+#[derive(Clone)]
+struct Lever {
+    joint: String,
+    axis_xy: [f64; 2],
+    /// Grasp point relative to the axis at joint angle 0 (xy) and its height.
+    v0: [f64; 2],
+    z: f64,
+    /// World rotation about +z per unit joint angle (+1 or -1).
+    s: f64,
+    /// Hand yaw at joint angle 0.
+    yaw0: f64,
+}
+
+impl Lever {
+    fn at(&self, th: f64) -> ([f64; 3], f64) {
+        let a = self.s * th;
+        let (sn, c) = a.sin_cos();
+        let p = [
+            self.axis_xy[0] + c * self.v0[0] - sn * self.v0[1],
+            self.axis_xy[1] + sn * self.v0[0] + c * self.v0[1],
+            self.z,
+        ];
+        (p, self.yaw0 + a)
+    }
+}
+
+impl Expert {
+    /// The expert for `env`'s task, built from the episode's initial state; `seed` drives the noise.
+    pub fn new(env: &Env, seed: u64) -> Expert {
+        let stages = build(env);
+        Expert { stages, idx: 0, steps_in_stage: 0, rng: Rng::derive(seed, 0x6578_7074), noise: 0.04, retries: 0 }
+    }
+
+    /// Set the action noise (std of the motion components, in action units; default 0.04).
+    pub fn with_noise(mut self, noise: f64) -> Expert {
+        self.noise = noise.max(0.0);
+        self
+    }
+
+    /// Whether every stage has been executed.
+    pub fn finished(&self) -> bool {
+        self.idx >= self.stages.len()
+    }
+
+    /// The next 7-D action for the current state.
+    pub fn action(&mut self, env: &Env) -> [f32; 7] {
+        let (p, r) = env.eef_pose();
+        // Advance through finished stages (several may finish at once).
+        while self.idx < self.stages.len() {
+            let st = &self.stages[self.idx];
+            if let Some((cond, back)) = &st.retry {
+                if cond(env) && self.retries < 3 {
+                    self.retries += 1;
+                    self.idx = *back;
+                    self.steps_in_stage = 0;
+                    continue;
+                }
+            }
+            let (tp, yaw) = (st.target)(env);
+            let done = match &st.until {
+                Until::Reached(tol) => {
+                    let er = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(&r)));
+                    math::norm(math::sub(tp, p)) < *tol && math::norm(er) < 0.08
+                }
+                Until::Steps(n) => self.steps_in_stage >= *n,
+                Until::Cond(c) => c(env),
+            };
+            if done || self.steps_in_stage >= st.max_steps {
+                self.idx += 1;
+                self.steps_in_stage = 0;
+            } else {
+                break;
+            }
+        }
+        let st = match self.stages.get(self.idx).or(self.stages.last()) {
+            Some(s) => s,
+            None => return [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
+        };
+        self.steps_in_stage += 1;
+        let (tp, yaw) = (st.target)(env);
+        let gain = 0.8;
+        let dp = math::scale(math::sub(tp, p), gain / MAX_DPOS);
+        let dr = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(&r)));
+        let dr = math::scale(dr, gain / MAX_DROT);
+        let mut a = [0.0f32; 7];
+        for i in 0..3 {
+            a[i] = (dp[i] + self.noise * self.rng.normal()).clamp(-1.0, 1.0) as f32;
+            a[i + 3] = (dr[i] + self.noise * self.rng.normal()).clamp(-1.0, 1.0) as f32;
+        }
+        a[6] = st.grip as f32;
+        a
+    }
+}
+
+/// Stages that rise to a safe height above the current hand position first.
+fn rise(env: &Env, z: f64, yaw: f64, grip: f64) -> Stage {
+    let (p, _) = env.eef_pose();
+    mv(fixed([p[0], p[1], p[2].max(z)], yaw), grip, 0.03)
+}
+
+fn pnp_stages(
+    env: &Env,
+    obj: &ObjectInfo,
+    src: Access,
+    dst: Access,
+    place: [f64; 3],
+    yaw_obj: f64,
+    out: &mut Vec<Stage>,
+) {
+    let name = obj.name.clone();
+    let gh = grasp_h(obj);
+    let (o0, _) = env.object_pose(&name);
+    let yaw = math::wrap(FRAC_PI_2 + yaw_obj);
+    let follow = {
+        let name = name.clone();
+        move |dz: f64| -> TargetFn {
+            let name = name.clone();
+            Rc::new(move |e: &Env| {
+                let (o, _) = e.object_pose(&name);
+                ([o[0], o[1], o[2] + dz], yaw)
+            })
+        }
+    };
+    // Height at which the object's bottom travels between supports.
+    let carry_bottom = place[2].max(o0[2]).max(COUNTER_Z) + 0.09;
+    let bottom0 = o0[2];
+    let lost = {
+        let name = name.clone();
+        Rc::new(move |e: &Env| {
+            let (o, _) = e.object_pose(&name);
+            let (p, _) = e.eef_pose();
+            math::norm(math::sub([o[0], o[1], o[2] + gh], p)) > 0.05
+        }) as CondFn
+    };
+    let start = out.len();
+    match src {
+        Access::Top => {
+            let z_hi = (bottom0 + obj.height + 0.07).max(COUNTER_Z + 0.15);
+            out.push(mv(fixed([o0[0], o0[1], z_hi], yaw), OPEN, 0.02));
+            out.push(mv(follow(gh), OPEN, 0.006));
+            out.push(wait(follow(gh), CLOSE, 10));
+            out.push(mv(fixed([o0[0], o0[1], carry_bottom.max(bottom0 + 0.09) + gh], yaw), CLOSE, 0.02));
+        }
+        Access::Front { front_y } => {
+            let ay = front_y - 0.12;
+            out.push(mv(fixed([o0[0], ay, bottom0 + gh + 0.01], yaw), OPEN, 0.02));
+            out.push(mv(follow(gh), OPEN, 0.006));
+            out.push(wait(follow(gh), CLOSE, 10));
+            out.push(mv(fixed([o0[0], o0[1], bottom0 + gh + 0.025], yaw), CLOSE, 0.01));
+            out.push(mv(fixed([o0[0], ay, bottom0 + gh + 0.025], yaw), CLOSE, 0.02));
+        }
+    }
+    let grasped_from = start + 1;
+    match dst {
+        Access::Top => {
+            let mut s = mv(fixed([place[0], place[1], carry_bottom + gh], yaw), CLOSE, 0.02);
+            s.retry = Some((lost.clone(), grasped_from - 1));
+            out.push(s);
+            let mut s = mv(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), CLOSE, 0.008);
+            s.retry = Some((lost, grasped_from - 1));
+            out.push(s);
+            out.push(wait(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), OPEN, 8));
+            out.push(mv(fixed([place[0], place[1], place[2] + gh + 0.12], yaw), OPEN, 0.02));
+        }
+        Access::Front { front_y } => {
+            let ay = front_y - 0.12;
+            let zin = place[2] + 0.03 + gh;
+            let mut s = mv(fixed([place[0], ay, zin], yaw), CLOSE, 0.02);
+            s.retry = Some((lost.clone(), grasped_from - 1));
+            out.push(s);
+            out.push(mv(fixed([place[0], place[1], zin], yaw), CLOSE, 0.01));
+            out.push(mv(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), CLOSE, 0.008));
+            out.push(wait(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), OPEN, 8));
+            out.push(mv(fixed([place[0], ay, place[2] + 0.012 + gh], yaw), OPEN, 0.02));
+        }
+    }
+}
+
+/// Grasp a lever at its grip point, rotate it to `goal` (joint angle), release and lift.
+fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, out: &mut Vec<Stage>) {
+    let g_open = robot::grip_for_opening(opening);
+    let cur = {
+        let lv = lv.clone();
+        move |e: &Env| lv.at(e.joint_qpos(&lv.joint))
+    };
+    let above = {
+        let cur = cur.clone();
+        Rc::new(move |e: &Env| {
+            let (p, y) = cur(e);
+            ([p[0], p[1], p[2] + 0.07], y)
+        }) as TargetFn
+    };
+    let at = Rc::new(cur.clone()) as TargetFn;
+    let start = out.len();
+    out.push(mv(above.clone(), g_open, 0.015));
+    out.push(mv(at.clone(), g_open, 0.006));
+    out.push(wait(at, CLOSE, 8));
+    let turn = {
+        let lv = lv.clone();
+        Rc::new(move |e: &Env| {
+            let th = e.joint_qpos(&lv.joint);
+            let tn = th + (goal - th).clamp(-lead, lead);
+            lv.at(tn)
+        }) as TargetFn
+    };
+    let lost = {
+        let lv = lv.clone();
+        Rc::new(move |e: &Env| {
+            let (p, _) = lv.at(e.joint_qpos(&lv.joint));
+            let (q, _) = e.eef_pose();
+            math::norm(math::sub(p, q)) > 0.045
+        }) as CondFn
+    };
+    let mut s = until(turn, CLOSE, done_at, 150);
+    s.retry = Some((lost, start));
+    out.push(s);
+    let hold = {
+        let cur = cur.clone();
+        Rc::new(move |e: &Env| cur(e)) as TargetFn
+    };
+    out.push(wait(hold, OPEN, 6));
+    out.push(mv(above, OPEN, 0.02));
+}
+
+fn build(env: &Env) -> Vec<Stage> {
+    use TaskKind::*;
+    let lay = env.layout().clone();
+    let ep = env.episode().clone();
+    let mut out = Vec::new();
+    let kind = env.spec().kind;
+    match kind {
+        PnPCounterToCab | PnPCabToCounter | PnPCounterToSink | PnPSinkToCounter | PnPCounterToMicrowave
+        | PnPMicrowaveToCounter | PnPStoveToCounter | PnPCounterToStove => {
+            let obj = lay.objects[ep.object.unwrap_or(0)].clone();
+            let (_, yaw_obj) = env.object_pose(&obj.name);
+            let cab_front = lay.single_cab.interior.lo[1] - 0.02;
+            let mw_front = lay.microwave.interior.lo[1] - 0.03;
+            let (src, dst) = match kind {
+                PnPCounterToCab => (Access::Top, Access::Front { front_y: cab_front }),
+                PnPCabToCounter => (Access::Front { front_y: cab_front }, Access::Top),
+                PnPCounterToMicrowave => (Access::Top, Access::Front { front_y: mw_front }),
+                PnPMicrowaveToCounter => (Access::Front { front_y: mw_front }, Access::Top),
+                _ => (Access::Top, Access::Top),
+            };
+            pnp_stages(env, &obj, src, dst, ep.place_at, yaw_obj, &mut out);
+        }
+        CoffeeSetupMug | CoffeeServeMug => {
+            let mug = lay.mug.clone();
+            let (_, yaw_obj) = env.object_pose("mug");
+            let front = Access::Front { front_y: lay.coffee.holder_top[1] - 0.04 };
+            let (src, dst) = if kind == CoffeeSetupMug { (Access::Top, front) } else { (front, Access::Top) };
+            pnp_stages(env, &mug, src, dst, ep.place_at, yaw_obj, &mut out);
+        }
+        OpenSingleDoor | CloseSingleDoor | OpenDoubleDoor | CloseDoubleDoor => {
+            let open = matches!(kind, OpenSingleDoor | OpenDoubleDoor);
+            let doors = if matches!(kind, OpenSingleDoor | CloseSingleDoor) { &lay.single_cab.doors } else { &lay.double_cab.doors };
+            for d in doors {
+                let th = env.joint_qpos(&d.joint);
+                let h = env.site_pos(&d.handle_site);
+                let s = -d.side;
+                let v = [h[0] - d.hinge_xy[0], h[1] - d.hinge_xy[1]];
+                let (sn, c) = (-s * th).sin_cos();
+                let v0 = [c * v[0] - sn * v[1], sn * v[0] + c * v[1]];
+                let lv = Lever { joint: d.joint.clone(), axis_xy: d.hinge_xy, v0, z: h[2], s, yaw0: 0.0 };
+                let goal = if open { 0.97 * d.range } else { -0.05 };
+                let (j, r) = (d.joint.clone(), d.range);
+                let done: CondFn = if open {
+                    Rc::new(move |e: &Env| e.joint_qpos(&j) > 0.94 * r)
+                } else {
+                    Rc::new(move |e: &Env| e.joint_qpos(&j) < 0.02 * r)
+                };
+                lever_stages(lv, 0.028, goal, 0.12, done, &mut out);
+            }
+        }
+        OpenDrawer | CloseDrawer => {
+            let d = lay.drawers[ep.part].clone();
+            let open = kind == OpenDrawer;
+            let g_open = robot::grip_for_opening(0.028);
+            let hs = d.handle_site.clone();
+            let at: TargetFn = Rc::new(move |e: &Env| (e.site_pos(&hs), 0.0));
+            let hs = d.handle_site.clone();
+            let above: TargetFn = Rc::new(move |e: &Env| {
+                let p = e.site_pos(&hs);
+                ([p[0], p[1], p[2] + 0.07], 0.0)
+            });
+            let hs = d.handle_site.clone();
+            let dy = if open { -0.06 } else { 0.06 };
+            let pull: TargetFn = Rc::new(move |e: &Env| {
+                let p = e.site_pos(&hs);
+                ([p[0], p[1] + dy, p[2]], 0.0)
+            });
+            let (j, tr) = (d.joint.clone(), d.travel);
+            let done: CondFn = if open {
+                Rc::new(move |e: &Env| e.joint_qpos(&j) > 0.95 * tr)
+            } else {
+                Rc::new(move |e: &Env| e.joint_qpos(&j) < 0.015 * tr)
+            };
+            out.push(mv(above.clone(), g_open, 0.015));
+            out.push(mv(at.clone(), g_open, 0.006));
+            out.push(wait(at.clone(), CLOSE, 8));
+            out.push(until(pull, CLOSE, done, 120));
+            out.push(wait(at, OPEN, 6));
+            out.push(mv(above, OPEN, 0.02));
+        }
+        TurnOnStove | TurnOffStove => {
+            let k = ep.part;
+            let joint = format!("stove_knob{k}");
+            let g = env.site_pos(&format!("stove_knob{k}_grip"));
+            let lv = Lever { joint: joint.clone(), axis_xy: [g[0], g[1]], v0: [0.0, 0.0], z: g[2] + 0.008, s: 1.0, yaw0: FRAC_PI_2 };
+            let on = kind == TurnOnStove;
+            let done: CondFn = if on {
+                Rc::new(move |e: &Env| e.joint_qpos(&joint) > 0.6)
+            } else {
+                Rc::new(move |e: &Env| e.joint_qpos(&joint) < 0.1)
+            };
+            out.push(rise(env, COUNTER_Z + 0.15, 0.0, OPEN));
+            lever_stages(lv, 0.022, if on { 0.8 } else { -0.1 }, 0.25, done, &mut out);
+        }
+        TurnOnSinkFaucet | TurnOffSinkFaucet | TurnSinkSpout => {
+            let (joint, axis, r) = if kind == TurnSinkSpout {
+                ("sink_spout", lay.sink.spout_axis, 0.16)
+            } else {
+                ("sink_handle", lay.sink.handle_axis, 0.08)
+            };
+            let g = env.site_pos(&format!("{joint}_grip"));
+            let lv = Lever { joint: joint.into(), axis_xy: axis, v0: [0.0, -r], z: g[2], s: 1.0, yaw0: FRAC_PI_2 };
+            let (goal, done): (f64, CondFn) = match kind {
+                TurnOnSinkFaucet => (0.75, Rc::new(|e: &Env| e.joint_qpos("sink_handle") > 0.6)),
+                TurnOffSinkFaucet => (-0.08, Rc::new(|e: &Env| e.joint_qpos("sink_handle") < 0.05)),
+                _ => {
+                    let d = ep.direction;
+                    (0.75 * d, Rc::new(move |e: &Env| e.joint_qpos("sink_spout") * d > 0.65))
+                }
+            };
+            out.push(rise(env, g[2] + 0.08, FRAC_PI_2, OPEN));
+            lever_stages(lv, 0.025, goal, 0.15, done, &mut out);
+        }
+        CoffeePressButton => {
+            let b = env.site_pos("coffee_button_top");
+            out.push(mv(fixed([b[0], 0.15, b[2] + 0.1], FRAC_PI_2), CLOSE, 0.03));
+            out.push(mv(fixed([b[0], b[1], b[2] + 0.08], FRAC_PI_2), CLOSE, 0.01));
+            let pressed: CondFn = Rc::new(|e: &Env| e.data().userdata()[super::env::UD_COFFEE_ON] > 0.5);
+            out.push(until(fixed([b[0], b[1], b[2] - 0.012 + 0.02], FRAC_PI_2), CLOSE, pressed, 40));
+            out.push(mv(fixed([b[0], b[1], b[2] + 0.1], FRAC_PI_2), CLOSE, 0.02));
+        }
+        TurnOnMicrowave | TurnOffMicrowave => {
+            let on = kind == TurnOnMicrowave;
+            let b = env.site_pos(if on { "microwave_start_btn" } else { "microwave_stop_btn" });
+            out.push(mv(fixed([b[0], b[1] - 0.09, b[2]], FRAC_PI_2), CLOSE, 0.01));
+            let pressed: CondFn = Rc::new(move |e: &Env| (e.data().userdata()[super::env::UD_MICROWAVE_ON] > 0.5) == on);
+            out.push(until(fixed([b[0], b[1] - 0.015 + 0.009, b[2]], FRAC_PI_2), CLOSE, pressed, 40));
+            out.push(mv(fixed([b[0], b[1] - 0.14, b[2]], FRAC_PI_2), CLOSE, 0.02));
+        }
+    }
+    out
+}
+
+/// Outcome of one expert episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ExpertOutcome {
+    /// Whether the task succeeded within its horizon.
+    pub success: bool,
+    /// Control steps taken (up to success or the horizon).
+    pub steps: usize,
+}
+
+/// Run the scripted expert on `task` for one episode from `seed` in `split`.
+pub fn run_expert_episode(task: &str, seed: u64, split: Split) -> Result<ExpertOutcome, SimError> {
+    let mut env = Env::new(task, seed, split)?;
+    let mut ex = Expert::new(&env, seed);
+    loop {
+        let a = ex.action(&env);
+        let r = env.step(&a);
+        if r.done {
+            return Ok(ExpertOutcome { success: r.success, steps: env.t() });
+        }
+    }
+}
