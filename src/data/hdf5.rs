@@ -123,6 +123,7 @@ pub struct DemoWriter {
     num_demos: usize,
     total: usize,
     env: EnvArgs,
+    last_seed: Option<u64>,
 }
 
 impl DemoWriter {
@@ -147,7 +148,7 @@ impl DemoWriter {
         let data = file.create_group("data").map_err(h5err(format!("{ctx}: create group `data`")))?;
         write_str_attr(&data, "env_args", &serde_json::to_string(&env_args_json(env))?, &ctx)?;
         file.flush().map_err(h5err(format!("flush {ctx}")))?;
-        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: 0, total: 0, env: env.clone() })
+        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: 0, total: 0, env: env.clone(), last_seed: None })
     }
 
     /// Continues `<out>.partial` from an interrupted run: keeps its finished demos, drops a demo
@@ -183,8 +184,12 @@ impl DemoWriter {
             }
         }
         let mut total = 0usize;
+        let mut last_seed = None;
         for n in &names {
             let g = data.group(n).map_err(h5err(format!("{ctx}: open {n}")))?;
+            if let Some(s) = g.attr("seed").ok().and_then(|a| a.read_scalar::<i64>().ok()) {
+                last_seed = last_seed.max(Some(s as u64));
+            }
             let a = g.attr("num_samples").map_err(h5err(format!("{ctx}: {n}.attrs[num_samples]")))?;
             total += a.read_scalar::<i64>().map_err(h5err(format!("{ctx}: {n}.attrs[num_samples]")))? as usize;
         }
@@ -196,12 +201,17 @@ impl DemoWriter {
                 )));
             }
         }
-        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: names.len(), total, env: stored })
+        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: names.len(), total, env: stored, last_seed })
     }
 
     /// Demos written so far (including those found by [`DemoWriter::resume`]).
     pub fn num_demos(&self) -> usize {
         self.num_demos
+    }
+
+    /// The largest per-demo `seed` found by [`DemoWriter::resume`] (a resumed run continues after it).
+    pub fn last_seed(&self) -> Option<u64> {
+        self.last_seed
     }
 
     /// The set-up this file is being collected with.
@@ -247,6 +257,9 @@ impl DemoWriter {
         put(&g, "dones", &dones, &[t], &[t], &ctx)?;
         write_str_attr(&g, "model_file", &ep.model_file, &ctx)?;
         write_str_attr(&g, "lang", &ep.lang, &ctx)?;
+        if let Some(seed) = ep.seed {
+            write_i64_attr(&g, "seed", seed as i64, &ctx)?;
+        }
         // Written last: its presence marks the demo complete for `resume`.
         write_i64_attr(&g, "num_samples", t as i64, &ctx)?;
         self.file.flush().map_err(h5err(format!("{ctx}: flush")))?;
@@ -460,6 +473,7 @@ impl DemoFile {
         ep.model_file = read_str_attr(&g, "model_file", &self.path, &gk)?;
         // robomimic files have no instruction; RoboCasa's keep it in ep_meta. Empty is allowed.
         ep.lang = read_str_attr(&g, "lang", &self.path, &gk).unwrap_or_default();
+        ep.seed = g.attr("seed").ok().and_then(|a| a.read_scalar::<i64>().ok()).map(|s| s as u64);
         self.check_num_samples(&g, &gk, t)?;
         ep.validate()?;
         Ok(ep)
@@ -568,6 +582,7 @@ mod tests {
         }
         ep.model_file = "<mujoco model=\"kitchen\"/>".into();
         ep.lang = "open the drawer — gently".into();
+        ep.seed = Some(100 + tag as u64);
         ep
     }
 
@@ -638,6 +653,7 @@ mod tests {
         assert!(DemoWriter::resume(&out, &e2).is_err(), "a different set-up must not be resumed");
         let mut w = DemoWriter::resume(&out, &env()).unwrap();
         assert_eq!(w.num_demos(), 1);
+        assert_eq!(w.last_seed(), Some(101));
         assert_eq!(w.write_demo(&episode(4, 2)).unwrap(), 1);
         w.finish().unwrap();
         let f = DemoFile::open(&out).unwrap();

@@ -177,6 +177,8 @@ pub struct Episode {
     pub model_file: String,
     /// The language instruction.
     pub lang: String,
+    /// Scene seed of this episode, when known (stored as the demo attribute `seed`).
+    pub seed: Option<u64>,
 }
 
 impl Episode {

@@ -223,7 +223,6 @@ impl Cameras {
             .height(h as u32)
             .rgb(true)
             .depth(true)
-            .num_visual_internal_geom(0)
             .build(model)
             .map_err(|e| CameraError::Render(e.to_string()))?;
         let map = &model.vis().map;

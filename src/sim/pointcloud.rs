@@ -48,6 +48,11 @@ impl std::str::FromStr for Aabb {
     }
 }
 
+/// The kitchen's workspace in the robot base frame (base at world (0, -0.25, 0.8), unrotated):
+/// the counter run (world x ±0.85), fixtures below and wall cabinets above it, the arm; it drops
+/// the floor (world z < 0.05) and the back wall (world y >= 0.63), which carry no task information.
+pub const KITCHEN_WORKSPACE: Aabb = Aabb { min: [-0.9, -0.7, -0.75], max: [0.9, 0.88, 1.3] };
+
 /// How to build the stored point cloud.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PointCloudConfig {

@@ -5,6 +5,12 @@
 use clap::{Parser, Subcommand};
 
 #[cfg(feature = "sim")]
+mod collect;
+#[cfg(feature = "sim")]
+mod render;
+#[cfg(feature = "sim")]
+mod replay;
+#[cfg(feature = "sim")]
 mod sim_cmds;
 
 #[derive(Parser)]
@@ -18,6 +24,15 @@ struct Cli {
 enum Command {
     /// Show which compute device would be used (FPV_DEVICE=cpu|gpu|auto).
     Device,
+    /// Collect expert demonstrations into an HDF5 file (robomimic layout).
+    #[cfg(feature = "sim")]
+    Collect(collect::CollectArgs),
+    /// Render a kitchen's cameras, depths and point cloud to PNG files.
+    #[cfg(feature = "sim")]
+    Render(render::RenderArgs),
+    /// Replay a stored demo's states and write a GIF of one camera.
+    #[cfg(feature = "sim")]
+    Replay(replay::ReplayArgs),
     /// List the 24 tasks with their group and horizon.
     #[cfg(feature = "sim")]
     Tasks,
@@ -39,6 +54,12 @@ fn main() {
                 Err(e) => Err(e.into()),
             }
         }
+        #[cfg(feature = "sim")]
+        Command::Collect(a) => collect::run(&a),
+        #[cfg(feature = "sim")]
+        Command::Render(a) => render::run(&a),
+        #[cfg(feature = "sim")]
+        Command::Replay(a) => replay::run(&a),
         #[cfg(feature = "sim")]
         Command::Tasks => sim_cmds::tasks(),
         #[cfg(feature = "sim")]
