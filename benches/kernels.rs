@@ -31,10 +31,12 @@ mod fps;
 mod knn;
 #[path = "kernels/layout.rs"]
 mod layout;
+#[path = "kernels/adamw.rs"]
+mod adamw;
 
 criterion_group!(
     name = benches;
     config = criterion::Criterion::default().sample_size(10).warm_up_time(std::time::Duration::from_millis(500)).measurement_time(std::time::Duration::from_secs(2));
-    targets = elementwise::bench, matmul::bench, attention::bench, reduce::bench, softmax::bench, layer_norm::bench, adaln::bench, conv2d::bench, batch_norm::bench, group_norm::bench, pool::bench, fps::bench, knn::bench, layout::bench, 
+    targets = elementwise::bench, matmul::bench, attention::bench, reduce::bench, softmax::bench, layer_norm::bench, adaln::bench, conv2d::bench, batch_norm::bench, group_norm::bench, pool::bench, fps::bench, knn::bench, layout::bench, adamw::bench, 
 );
 criterion_main!(benches);

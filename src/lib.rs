@@ -6,8 +6,10 @@
 pub mod autograd;
 pub mod backend;
 pub mod data;
+pub mod nn;
 pub mod diffusion;
 pub mod ops;
+pub mod optim;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod tensor;

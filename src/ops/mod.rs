@@ -14,6 +14,7 @@ pub mod pool;
 pub mod fps;
 pub mod knn;
 pub mod layout;
+pub mod adamw;
 
 use crate::{DType, Device, Error, Result, Tensor};
 

@@ -412,3 +412,4 @@ pub mod pool;
 pub mod fps;
 pub mod knn;
 pub mod layout;
+pub mod adamw;

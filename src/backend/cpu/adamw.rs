@@ -1,0 +1,126 @@
+//! Optimiser kernels on the CPU: the fused AdamW step and the EMA update.
+//! GPU twin: `shaders/adamw.wgsl` (same formulas, same order of operations).
+
+use rayon::prelude::*;
+
+/// Elements per rayon task.
+const PAR_CHUNK: usize = 1 << 14;
+
+/// Hyper-parameters of one AdamW step (PyTorch's `torch.optim.AdamW` semantics).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamWStep {
+    /// Learning rate.
+    pub lr: f32,
+    /// First-moment decay.
+    pub beta1: f32,
+    /// Second-moment decay.
+    pub beta2: f32,
+    /// Added to sqrt(v_hat) in the denominator.
+    pub eps: f32,
+    /// Decoupled weight decay: p *= 1 - lr * weight_decay before the Adam update.
+    pub weight_decay: f32,
+    /// 1 - beta1^t (t = 1 on the first step).
+    pub bias_correction1: f32,
+    /// sqrt(1 - beta2^t).
+    pub bias_correction2_sqrt: f32,
+}
+
+impl AdamWStep {
+    /// The step for iteration `t` (1-based), bias corrections computed in f64.
+    pub fn new(lr: f32, beta1: f32, beta2: f32, eps: f32, weight_decay: f32, t: u64) -> AdamWStep {
+        let t = t.max(1) as i32;
+        AdamWStep {
+            lr,
+            beta1,
+            beta2,
+            eps,
+            weight_decay,
+            bias_correction1: (1.0 - (beta1 as f64).powi(t)) as f32,
+            bias_correction2_sqrt: (1.0 - (beta2 as f64).powi(t)).sqrt() as f32,
+        }
+    }
+}
+
+/// One AdamW step for one element: returns (p', m', v'); `scale` multiplies the gradient.
+#[inline]
+pub fn adamw_elem(h: &AdamWStep, scale: f32, p: f32, g: f32, m: f32, v: f32) -> (f32, f32, f32) {
+    let g = g * scale;
+    let m = h.beta1 * m + (1.0 - h.beta1) * g;
+    let v = h.beta2 * v + (1.0 - h.beta2) * g * g;
+    let p = p * (1.0 - h.lr * h.weight_decay);
+    let denom = v.sqrt() / h.bias_correction2_sqrt + h.eps;
+    (p - (h.lr / h.bias_correction1) * (m / denom), m, v)
+}
+
+/// The AdamW step over whole tensors: returns (p', m', v').
+pub fn adamw(p: &[f32], g: &[f32], m: &[f32], v: &[f32], scale: f32, h: &AdamWStep) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let n = p.len();
+    let (mut po, mut mo, mut vo) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    po.par_chunks_mut(PAR_CHUNK)
+        .zip(mo.par_chunks_mut(PAR_CHUNK))
+        .zip(vo.par_chunks_mut(PAR_CHUNK))
+        .enumerate()
+        .for_each(|(c, ((po, mo), vo))| {
+            let base = c * PAR_CHUNK;
+            for j in 0..po.len() {
+                let i = base + j;
+                (po[j], mo[j], vo[j]) = adamw_elem(h, scale, p[i], g[i], m[i], v[i]);
+            }
+        });
+    (po, mo, vo)
+}
+
+/// shadow + (1 - decay) (p - shadow), elementwise (PyTorch's `shadow.lerp_(p, 1 - decay)`).
+pub fn ema(shadow: &[f32], p: &[f32], decay: f32) -> Vec<f32> {
+    let mut out = vec![0.0; p.len()];
+    out.par_chunks_mut(PAR_CHUNK).enumerate().for_each(|(c, o)| {
+        let base = c * PAR_CHUNK;
+        for (j, o) in o.iter_mut().enumerate() {
+            let s = shadow[base + j];
+            *o = s + (1.0 - decay) * (p[base + j] - s);
+        }
+    });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn first_step_moves_by_lr_times_sign() {
+        // With bias correction, step 1 gives m_hat = g, v_hat = g^2, so p moves by lr * g/(|g|+eps).
+        let h = AdamWStep::new(0.1, 0.9, 0.999, 1e-8, 0.0, 1);
+        let (p, m, v) = adamw(&[1.0, 1.0], &[0.5, -2.0], &[0.0; 2], &[0.0; 2], 1.0, &h);
+        assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] - 1.1).abs() < 1e-6, "{p:?}");
+        assert!((m[0] - 0.05).abs() < 1e-7 && (v[1] - 0.004).abs() < 1e-7, "{m:?} {v:?}");
+    }
+
+    #[test]
+    fn matches_hand_computed_torch_adamw_steps() {
+        // torch.optim.AdamW semantics by hand in f64 for 3 steps, lr 1e-2, wd 0.05, scale 0.5.
+        let (lr, b1, b2, eps, wd) = (1e-2f64, 0.9f64, 0.999f64, 1e-8f64, 0.05f64);
+        let grads = [0.3f64, -0.7, 1.1];
+        let (mut p, mut m, mut v) = (0.8f64, 0.0f64, 0.0f64);
+        let (mut pf, mut mf, mut vf) = (0.8f32, 0.0f32, 0.0f32);
+        for (t, &g) in grads.iter().enumerate() {
+            let t = t as i32 + 1;
+            let g = g * 0.5;
+            p *= 1.0 - lr * wd;
+            m = b1 * m + (1.0 - b1) * g;
+            v = b2 * v + (1.0 - b2) * g * g;
+            let mh = m / (1.0 - b1.powi(t));
+            let vh = v / (1.0 - b2.powi(t));
+            p -= lr * mh / (vh.sqrt() + eps);
+            let h = AdamWStep::new(lr as f32, b1 as f32, b2 as f32, eps as f32, wd as f32, t as u64);
+            (pf, mf, vf) = adamw_elem(&h, 0.5, pf, grads[t as usize - 1] as f32, mf, vf);
+        }
+        assert!((pf as f64 - p).abs() < 1e-6, "p {pf} vs {p}");
+        assert!((mf as f64 - m).abs() < 1e-7 && (vf as f64 - v).abs() < 1e-8);
+    }
+
+    #[test]
+    fn ema_interpolates() {
+        assert_eq!(ema(&[1.0, 0.0], &[3.0, 2.0], 0.75), vec![1.5, 0.5]);
+    }
+}
