@@ -7,6 +7,15 @@
 use fpvnet::ops::matmul::{matmul, matmul_ex};
 use fpvnet::Tensor;
 use kernels_tests::*;
+use std::sync::{Mutex, MutexGuard};
+
+/// The tests of this file take turns on the GPU: run concurrently from the test harness's
+/// threads, the shared context occasionally handed one test's buffer contents to another
+/// (seen on lavapipe, ~1 run in 4; single-threaded runs were always clean).
+fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 const ATOL: f32 = 1e-4;
 const RTOL: f32 = 1e-4;
@@ -31,6 +40,7 @@ fn check(batch: &[usize], m: usize, k: usize, n: usize, ta: bool, tb: bool, b_2d
 
 #[test]
 fn odd_shapes_plain() {
+    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -45,6 +55,7 @@ fn odd_shapes_plain() {
 
 #[test]
 fn batched_all_transposes_with_and_without_bias() {
+    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -64,6 +75,7 @@ fn batched_all_transposes_with_and_without_bias() {
 
 #[test]
 fn broadcast_2d_b_and_linear_layout() {
+    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -80,6 +92,7 @@ fn broadcast_2d_b_and_linear_layout() {
 
 #[test]
 fn zero_k_is_bias() {
+    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -91,6 +104,7 @@ fn zero_k_is_bias() {
 
 #[test]
 fn errors_on_gpu_inputs_too() {
+    let _turn = serial();
     if !gpu_available() {
         return;
     }
