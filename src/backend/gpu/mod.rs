@@ -161,9 +161,14 @@ impl GpuContext {
 
     /// A buffer holding `data`.
     pub fn upload(&'static self, data: &[u8]) -> GpuStorage {
-        // A reused buffer may still be read by recorded-but-unsubmitted work, and queue writes run
-        // before the next submit's commands: submit what is pending first so order is kept.
-        self.flush();
+        // A pooled buffer may still be read by recorded-but-unsubmitted work, and queue writes run
+        // before the next submit's commands. Holding the pending lock across submit, alloc and
+        // write keeps any other thread from recording a reader of the reused buffer in between.
+        let mut pending = self.pending.lock().unwrap();
+        if let Some(enc) = pending.encoder.take() {
+            pending.dispatches = 0;
+            self.queue.submit([enc.finish()]);
+        }
         let s = self.alloc(data.len() as u64);
         if !data.is_empty() {
             let padded = data.len().next_multiple_of(4);
@@ -175,6 +180,7 @@ impl GpuContext {
                 self.queue.write_buffer(s.buffer(), 0, &v);
             }
         }
+        drop(pending);
         s
     }
 

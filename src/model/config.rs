@@ -1,0 +1,362 @@
+//! Model, diffusion and training hyperparameters. Every field defaults to the paper's value
+//! (DESIGN.md §4, the paper's hyperparameter table); `configs/*.toml` override only what differs.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Which modalities go where (the paper's fusion study).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// Point + language tokens; the condition is the noise level only.
+    PcOnly,
+    /// Image + language tokens; the condition is the noise level only.
+    RgbOnly,
+    /// Point + image + language tokens; the condition is the noise level only.
+    Concat,
+    /// Image + language tokens; the condition is the point CLS vector.
+    CondOnPc,
+    /// FPV-Net: point + language tokens; the condition is the image CLS vector.
+    CondOnRgb,
+}
+
+/// Which image features become tokens.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageTokens {
+    /// One global-average-pooled token per view.
+    Global,
+    /// Global token + the flattened ResNet stage-4 map: 4x4 at 128 px (17 tokens per view).
+    Local4x4,
+    /// Global token + the flattened ResNet stage-3 map: 8x8 at 128 px (65 tokens per view;
+    /// 4x4 at the tiny preset's 64 px).
+    Local8x8,
+}
+
+/// How the condition vector is obtained from the conditioning modality's tokens.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CondVector {
+    /// A learnable CLS token through a small transformer; its output is the condition.
+    Cls,
+    /// Max-pool over the tokens (ablation).
+    Maxpool,
+}
+
+/// The point-patch encoder psi.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointEncoder {
+    /// Per-point Linear 3->64->128->256 with LayerNorm + ReLU, max-pool, Linear to the width.
+    Mlp,
+    /// Point-BERT style mini-PointNet + a 12-layer transformer (SUGAR), weights from safetensors.
+    Sugar,
+}
+
+/// The network.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Fusion variant.
+    pub variant: Variant,
+    /// Image tokens (global only, 4x4 from stage 4, 8x8 from stage 3).
+    pub image_tokens: ImageTokens,
+    /// Condition vector from CLS transformer or max-pool.
+    pub cond_vector: CondVector,
+    /// Point-patch encoder.
+    pub point_encoder: PointEncoder,
+    /// Points kept from the fused cloud by FPS.
+    pub num_points: usize,
+    /// Patch centres chosen by FPS.
+    pub num_groups: usize,
+    /// Neighbours per centre (KNN).
+    pub group_size: usize,
+    /// Channels per point: 3 (xyz) or 6 (xyz + rgb).
+    pub point_channels: usize,
+    /// Hidden widths of the MLP point encoder.
+    pub point_mlp: Vec<usize>,
+    /// Token width of the policy transformer.
+    pub embed_dim: usize,
+    /// DiT blocks.
+    pub blocks: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// MLP hidden width / embed_dim.
+    pub mlp_ratio: usize,
+    /// Camera views (left, right agent view; eye in hand).
+    pub cameras: usize,
+    /// Square image side in pixels.
+    pub image_size: usize,
+    /// Base width of the FiLM-ResNet-18 (64 in the paper; stages are 1x, 2x, 4x, 8x).
+    pub resnet_width: usize,
+    /// Layers of the small transformer that makes the image (or point) CLS vector.
+    pub cond_layers: usize,
+    /// Width of the frozen text embedding (384 for all-MiniLM-L6-v2, 512 for CLIP).
+    pub text_dim: usize,
+    /// Proprioception width (eef pos 3 + quat 4 + gripper 2).
+    pub proprio_dim: usize,
+    /// Action width: delta position, delta axis-angle, gripper.
+    pub action_dim: usize,
+    /// Action chunk length H (all executed).
+    pub horizon: usize,
+    /// Observation horizon.
+    pub obs_horizon: usize,
+    /// SUGAR transformer layers, width and heads, and how many leading layers stay frozen.
+    pub sugar_layers: usize,
+    /// SUGAR width.
+    pub sugar_width: usize,
+    /// SUGAR heads.
+    pub sugar_heads: usize,
+    /// SUGAR layers kept frozen from the start.
+    pub sugar_frozen_layers: usize,
+    /// Optional SUGAR weights (safetensors).
+    pub sugar_weights: Option<String>,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            variant: Variant::CondOnRgb,
+            image_tokens: ImageTokens::Local8x8,
+            cond_vector: CondVector::Cls,
+            point_encoder: PointEncoder::Mlp,
+            num_points: 4096,
+            num_groups: 256,
+            group_size: 32,
+            point_channels: 3,
+            point_mlp: vec![64, 128, 256],
+            embed_dim: 128,
+            blocks: 6,
+            heads: 4,
+            mlp_ratio: 4,
+            cameras: 3,
+            image_size: 128,
+            resnet_width: 64,
+            cond_layers: 2,
+            text_dim: 384,
+            proprio_dim: 9,
+            action_dim: 7,
+            horizon: 10,
+            obs_horizon: 1,
+            sugar_layers: 12,
+            sugar_width: 384,
+            sugar_heads: 6,
+            sugar_frozen_layers: 0,
+            sugar_weights: None,
+        }
+    }
+}
+
+/// EDM diffusion and DDIM sampling.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DiffusionConfig {
+    /// sigma_data.
+    pub sigma_data: f32,
+    /// Smallest noise level.
+    pub sigma_min: f32,
+    /// Largest noise level (sampling starts from N(0, sigma_max^2)).
+    pub sigma_max: f32,
+    /// Location of the log-logistic training sigma distribution (ln 0.5).
+    pub sigma_loc: f32,
+    /// Scale of the log-logistic training sigma distribution.
+    pub sigma_scale: f32,
+    /// DDIM steps per action chunk.
+    pub sampling_steps: usize,
+}
+
+impl Default for DiffusionConfig {
+    fn default() -> Self {
+        DiffusionConfig {
+            sigma_data: 0.5,
+            sigma_min: 0.001,
+            sigma_max: 80.0,
+            sigma_loc: 0.5f32.ln(),
+            sigma_scale: 0.5,
+            sampling_steps: 4,
+        }
+    }
+}
+
+/// Optimisation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// AdamW learning rate.
+    pub lr: f32,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f32,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Passes over the data.
+    pub epochs: usize,
+    /// EMA decay of the weights used for evaluation.
+    pub ema_decay: f32,
+    /// Global-norm gradient clipping (none in the paper).
+    pub grad_clip: Option<f32>,
+    /// Linear warm-up steps before the constant / cosine schedule.
+    pub warmup_steps: usize,
+    /// Seed of initialisation, batching and noise.
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            lr: 1e-4,
+            weight_decay: 0.05,
+            batch_size: 256,
+            epochs: 100,
+            ema_decay: 0.995,
+            grad_clip: None,
+            warmup_steps: 0,
+            seed: 0,
+        }
+    }
+}
+
+/// A whole run's configuration (`configs/*.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// A name for tables and plots.
+    pub name: String,
+    /// The network.
+    pub model: ModelConfig,
+    /// Diffusion.
+    pub diffusion: DiffusionConfig,
+    /// Optimisation.
+    pub train: TrainConfig,
+}
+
+/// A config that cannot be read or does not describe a buildable model.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("config {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The TOML does not parse or names unknown fields.
+    #[error("config {path}: {message}")]
+    Parse {
+        /// The file.
+        path: String,
+        /// The parser's message (with the line).
+        message: String,
+    },
+    /// Values that do not fit together.
+    #[error("config {path}: {message}")]
+    Invalid {
+        /// The file (or "<inline>").
+        path: String,
+        /// What was expected and what was found.
+        message: String,
+    },
+}
+
+impl Config {
+    /// Parses TOML text; `path` is only used in messages.
+    pub fn from_toml(text: &str, path: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), message: e.to_string() })?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let p = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: p.clone(), source })?;
+        Config::from_toml(&text, &p)
+    }
+
+    /// The TOML text of this config (stored next to checkpoints).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a Config always serialises")
+    }
+
+    /// Checks that the sizes fit together.
+    pub fn validate(&self, path: &str) -> Result<(), ConfigError> {
+        let m = &self.model;
+        let bad = |message: String| Err(ConfigError::Invalid { path: path.into(), message });
+        if m.embed_dim == 0 || m.heads == 0 || m.embed_dim % m.heads != 0 {
+            return bad(format!("model.embed_dim ({}) must be a positive multiple of model.heads ({})", m.embed_dim, m.heads));
+        }
+        if m.num_groups == 0 || m.num_groups > m.num_points {
+            return bad(format!("model.num_groups ({}) must be in 1..=num_points ({})", m.num_groups, m.num_points));
+        }
+        if m.group_size == 0 || m.group_size > m.num_points {
+            return bad(format!("model.group_size ({}) must be in 1..=num_points ({})", m.group_size, m.num_points));
+        }
+        if m.point_channels != 3 && m.point_channels != 6 {
+            return bad(format!("model.point_channels must be 3 (xyz) or 6 (xyz+rgb), found {}", m.point_channels));
+        }
+        // ResNet-18 halves the resolution 5 times (stem conv, max-pool, stages 2-4).
+        if m.image_size % 32 != 0 || m.image_size == 0 {
+            return bad(format!("model.image_size must be a multiple of 32 (ResNet-18 downsamples by 32), found {}", m.image_size));
+        }
+        if m.horizon == 0 || m.action_dim == 0 {
+            return bad(format!("model.horizon ({}) and model.action_dim ({}) must be positive", m.horizon, m.action_dim));
+        }
+        let d = &self.diffusion;
+        if !(d.sigma_min > 0.0 && d.sigma_min < d.sigma_max) || d.sampling_steps == 0 {
+            return bad(format!(
+                "diffusion needs 0 < sigma_min ({}) < sigma_max ({}) and sampling_steps > 0 (found {})",
+                d.sigma_min, d.sigma_max, d.sampling_steps
+            ));
+        }
+        if self.train.batch_size == 0 || !(self.train.lr > 0.0) {
+            return bad(format!("train.batch_size ({}) and train.lr ({}) must be positive", self.train.batch_size, self.train.lr));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers() {
+        let c = Config::default();
+        assert_eq!((c.model.num_points, c.model.num_groups, c.model.group_size), (4096, 256, 32));
+        assert_eq!((c.model.embed_dim, c.model.horizon, c.model.action_dim), (128, 10, 7));
+        assert_eq!((c.train.lr, c.train.weight_decay, c.train.batch_size, c.train.ema_decay), (1e-4, 0.05, 256, 0.995));
+        assert_eq!(c.diffusion.sampling_steps, 4);
+        c.validate("<default>").unwrap();
+    }
+
+    #[test]
+    fn partial_toml_overrides_and_round_trips() {
+        let c = Config::from_toml("name = \"t\"\n[model]\nembed_dim = 64\nvariant = \"pc_only\"\n", "<t>").unwrap();
+        assert_eq!((c.model.embed_dim, c.model.variant, c.model.blocks), (64, Variant::PcOnly, 6));
+        assert_eq!(Config::from_toml(&c.to_toml(), "<rt>").unwrap(), c);
+    }
+
+    #[test]
+    fn bad_configs_name_the_problem() {
+        let e = Config::from_toml("[model]\nembed_dim = 65\n", "x.toml").unwrap_err().to_string();
+        assert!(e.contains("x.toml") && e.contains("embed_dim (65)") && e.contains("heads (4)"), "{e}");
+        let e = Config::from_toml("[model]\nembed_dims = 64\n", "y.toml").unwrap_err().to_string();
+        assert!(e.contains("y.toml") && e.contains("embed_dims"), "{e}");
+        let e = Config::from_toml("[model]\nnum_groups = 5000\n", "z.toml").unwrap_err().to_string();
+        assert!(e.contains("num_groups (5000)"), "{e}");
+    }
+
+    #[test]
+    fn every_shipped_config_loads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().and_then(|x| x.to_str()) == Some("toml") {
+                Config::load(&p).unwrap_or_else(|e| panic!("{e}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 6, "expected at least 6 configs in {}, found {n}", dir.display());
+    }
+}
