@@ -165,10 +165,7 @@ impl GpuContext {
         // before the next submit's commands. Holding the pending lock across submit, alloc and
         // write keeps any other thread from recording a reader of the reused buffer in between.
         let mut pending = self.pending.lock().unwrap();
-        if let Some(enc) = pending.encoder.take() {
-            pending.dispatches = 0;
-            self.queue.submit([enc.finish()]);
-        }
+        Self::submit_locked(&self.queue, &mut pending);
         let s = self.alloc(data.len() as u64);
         if !data.is_empty() {
             let padded = data.len().next_multiple_of(4);
@@ -256,12 +253,16 @@ impl GpuContext {
         }
         pending.dispatches += 1;
         if pending.dispatches >= MAX_PENDING_DISPATCHES {
-            let enc = pending.encoder.take();
-            pending.dispatches = 0;
-            drop(pending);
-            if let Some(enc) = enc {
-                self.queue.submit([enc.finish()]);
-            }
+            Self::submit_locked(&self.queue, &mut pending);
+        }
+    }
+
+    /// Submits the pending encoder. Callers hold the pending lock through the submit: otherwise
+    /// another thread could record and submit a newer encoder first, reordering the queue.
+    fn submit_locked(queue: &wgpu::Queue, pending: &mut Pending) {
+        pending.dispatches = 0;
+        if let Some(enc) = pending.encoder.take() {
+            queue.submit([enc.finish()]);
         }
     }
 
@@ -280,14 +281,8 @@ impl GpuContext {
 
     /// Submits recorded work without waiting.
     pub fn flush(&self) {
-        let enc = {
-            let mut pending = self.pending.lock().unwrap();
-            pending.dispatches = 0;
-            pending.encoder.take()
-        };
-        if let Some(enc) = enc {
-            self.queue.submit([enc.finish()]);
-        }
+        let mut pending = self.pending.lock().unwrap();
+        Self::submit_locked(&self.queue, &mut pending);
     }
 
     /// Submits recorded work and waits until the device is idle (for timing).
