@@ -1,6 +1,78 @@
-//! Benchmarks of the `conv2d` kernel family, CPU and GPU.
+//! Benchmarks of the `conv2d` kernel family, CPU and GPU: the FiLM-ResNet-18 stem-sized
+//! 3x64x128x128 -> 64, 3x3, stride 1, padding 1 (issue target: <= 1.2x torch CPU's 19.2 ms),
+//! plus a stride-2 3x3 and a 1x1 downsample shortcut at stage-2 sizes.
 
 use criterion::Criterion;
+use std::hint::black_box;
+use fpvnet::ops::conv2d::conv2d;
+use fpvnet::{Device, Tensor};
+
+fn rand(shape: &[usize], seed: u64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let v = (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        })
+        .collect();
+    Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+}
+
+/// Whether to time the GPU: a hardware adapter, or `BENCH_GPU=1` for a software one.
+fn gpu_wanted() -> bool {
+    match fpvnet::backend::gpu::context() {
+        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
+        Err(_) => false,
+    }
+}
 
 /// Registers this family's benchmarks.
-pub fn bench(_c: &mut Criterion) {}
+pub fn bench(c: &mut Criterion) {
+    let mut g = c.benchmark_group("conv2d");
+    let cases: [(&str, [usize; 4], [usize; 4], usize, usize); 3] = [
+        ("3x64x128x128_k3_o64_s1_p1", [3, 64, 128, 128], [64, 64, 3, 3], 1, 1),
+        ("3x64x64x64_k3_o128_s2_p1", [3, 64, 64, 64], [128, 64, 3, 3], 2, 1),
+        ("3x64x64x64_k1_o128_s2_p0", [3, 64, 64, 64], [128, 64, 1, 1], 2, 0),
+    ];
+    // The same FLOPs as the first case as three bare GEMMs (64 x 576 x 16384): the floor an
+    // im2col conv can reach on this machine at this moment, which the noisy shared box needs.
+    {
+        let (m, k, n) = (64usize, 576usize, 128 * 128);
+        let a = vec![0.5f32; m * k];
+        let bm = vec![0.25f32; k * n];
+        let mut cm = vec![0f32; m * n];
+        g.bench_function("cpu/sgemm_floor_3x_64x576x16384", |bn| {
+            bn.iter(|| {
+                for _ in 0..3 {
+                    // SAFETY: a, bm, cm hold m*k, k*n, m*n floats, row-major.
+                    unsafe {
+                        matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), k as isize, 1, bm.as_ptr(), n as isize, 1, 0.0, cm.as_mut_ptr(), n as isize, 1)
+                    };
+                }
+                black_box(cm[0])
+            })
+        });
+    }
+    let gpu = gpu_wanted();
+    for (name, xs, ws, stride, padding) in cases {
+        let x = rand(&xs, 1);
+        let w = rand(&ws, 2);
+        let b = rand(&[ws[0]], 3);
+        g.bench_function(format!("cpu/{name}"), |bn| bn.iter(|| black_box(conv2d(&x, &w, Some(&b), stride, padding).unwrap())));
+        if gpu {
+            let ctx = fpvnet::backend::gpu::context().unwrap();
+            let (xg, wg, bg) = (x.to_device(Device::Gpu).unwrap(), w.to_device(Device::Gpu).unwrap(), b.to_device(Device::Gpu).unwrap());
+            g.bench_function(format!("gpu/{name}"), |bn| {
+                bn.iter(|| {
+                    let y = conv2d(&xg, &wg, Some(&bg), stride, padding).unwrap();
+                    ctx.sync().unwrap();
+                    black_box(y)
+                })
+            });
+        }
+    }
+    g.finish();
+}
