@@ -13,5 +13,6 @@ pub mod optim;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod tensor;
+pub mod text;
 
 pub use tensor::{DType, Device, Error, Result, Tensor};
