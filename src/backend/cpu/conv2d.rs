@@ -1,6 +1,8 @@
-//! 2-D convolution on the CPU (NCHW, groups = 1, zero padding): im2col over column tiles that
-//! fit in cache, then `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input
-//! directly as the GEMM's right operand. GPU twin: `shaders/conv2d.wgsl` (implicit GEMM).
+//! 2-D convolution on the CPU (NCHW, groups = 1, zero padding). 3x3 stride-1 convs with enough
+//! channels use Winograd F(2x2, 3x3) (2.25x fewer multiplies; the CPU is GEMM-bound, so this is
+//! the lever that matters); other convs im2col over column tiles that fit in cache, then
+//! `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input directly as the GEMM's
+//! right operand. GPU twin: `shaders/conv2d.wgsl` (direct implicit GEMM).
 
 use rayon::prelude::*;
 
@@ -143,6 +145,10 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -
         }
         return y;
     }
+    if use_winograd(g) {
+        winograd_3x3(x, weight, bias, g, &mut y);
+        return y;
+    }
     let img_len = g.c * g.h * g.w;
     let out = OutPtr(y.as_mut_ptr());
     let pointwise = g.kh == 1 && g.kw == 1 && g.stride == 1 && g.padding == 0;
@@ -198,6 +204,129 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -
         );
     }
     y
+}
+
+/// Whether `g` takes the Winograd path: 3x3, stride 1, and channels enough that the GEMMs
+/// (depth `c`) stay efficient and the transforms are amortised.
+pub fn use_winograd(g: &Conv2dGeom) -> bool {
+    g.kh == 3 && g.kw == 3 && g.stride == 1 && g.c >= 16 && g.o >= 16
+}
+
+/// Winograd F(2x2, 3x3): per 2x2 output tile, `Y = A^T [sum_c (G g G^T) .* (B^T d B)] A` over the
+/// 4x4 input patch `d`; the channel sum is 16 GEMMs `[o, c] x [c, tiles]`, one per patch position.
+fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom, y: &mut [f32]) {
+    let (c, o) = (g.c, g.o);
+    let (th, tw) = (g.ho.div_ceil(2), g.wo.div_ceil(2));
+    let tiles = th * tw;
+    // u[xi][o][c] = (G f G^T)[xi] with G = [[1,0,0],[.5,.5,.5],[.5,-.5,.5],[0,0,1]].
+    let mut u = vec![0f32; 16 * o * c];
+    for oc in 0..o {
+        for ci in 0..c {
+            let f = &weight[(oc * c + ci) * 9..][..9];
+            let mut gf = [[0f32; 3]; 4];
+            for j in 0..3 {
+                let (a, b, d) = (f[j], f[3 + j], f[6 + j]);
+                gf[0][j] = a;
+                gf[1][j] = 0.5 * (a + b + d);
+                gf[2][j] = 0.5 * (a - b + d);
+                gf[3][j] = d;
+            }
+            for (i, r) in gf.iter().enumerate() {
+                let row = [r[0], 0.5 * (r[0] + r[1] + r[2]), 0.5 * (r[0] - r[1] + r[2]), r[2]];
+                for (j, v) in row.into_iter().enumerate() {
+                    u[((i * 4 + j) * o + oc) * c + ci] = v;
+                }
+            }
+        }
+    }
+    // Zero-padded copy big enough for every tile's 4x4 patch, so the transform needs no bounds.
+    let (hp, wp) = (2 * th + 2, 2 * tw + 2);
+    let mut xp = vec![0f32; g.b * c * hp * wp];
+    xp.par_chunks_mut(hp * wp).enumerate().for_each(|(pl, dst)| {
+        let src = &x[pl * g.h * g.w..][..g.h * g.w];
+        for iy in 0..g.h.min(hp - g.padding) {
+            let n = g.w.min(wp - g.padding);
+            dst[(iy + g.padding) * wp + g.padding..][..n].copy_from_slice(&src[iy * g.w..][..n]);
+        }
+    });
+    // Tiles per work item: V and M chunks (16 x (c + o) x tc floats) fit in about 2 MB of cache.
+    let tc = (32768 / (c + o)).clamp(16, 256).min(tiles);
+    let per_img = tiles.div_ceil(tc);
+    let out = OutPtr(y.as_mut_ptr());
+    let npix = g.pixels();
+    (0..g.b * per_img).into_par_iter().for_each_init(
+        || (vec![0f32; 16 * c * tc], vec![0f32; 16 * o * tc]),
+        |(v, m), item| {
+            let (bi, t0) = (item / per_img, (item % per_img) * tc);
+            let n = tc.min(tiles - t0);
+            // V[xi][c][t] = (B^T d B)[xi], B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]].
+            for ci in 0..c {
+                let plane = &xp[(bi * c + ci) * hp * wp..][..hp * wp];
+                for j in 0..n {
+                    let t = t0 + j;
+                    let base = 2 * (t / tw) * wp + 2 * (t % tw);
+                    let r = |k: usize| -> [f32; 4] {
+                        let p = &plane[base + k * wp..][..4];
+                        [p[0], p[1], p[2], p[3]]
+                    };
+                    let (d0, d1, d2, d3) = (r(0), r(1), r(2), r(3));
+                    let mut tt = [[0f32; 4]; 4];
+                    for k in 0..4 {
+                        tt[0][k] = d0[k] - d2[k];
+                        tt[1][k] = d1[k] + d2[k];
+                        tt[2][k] = d2[k] - d1[k];
+                        tt[3][k] = d1[k] - d3[k];
+                    }
+                    for (i, q) in tt.iter().enumerate() {
+                        let row = [q[0] - q[2], q[1] + q[2], q[2] - q[1], q[1] - q[3]];
+                        for (jj, val) in row.into_iter().enumerate() {
+                            v[((i * 4 + jj) * c + ci) * tc + j] = val;
+                        }
+                    }
+                }
+            }
+            for xi in 0..16 {
+                // SAFETY: u[xi] is o x c, v[xi] c x n (stride tc), m[xi] o x n (stride tc).
+                unsafe {
+                    matrixmultiply::sgemm(
+                        o, c, n, 1.0,
+                        u.as_ptr().add(xi * o * c), c as isize, 1,
+                        v.as_ptr().add(xi * c * tc), tc as isize, 1,
+                        0.0,
+                        m.as_mut_ptr().add(xi * o * tc), tc as isize, 1,
+                    );
+                }
+            }
+            // Y = A^T M A, A^T = [[1,1,1,0],[0,1,-1,-1]]; tiles past the edge are clipped.
+            let out = out;
+            for oc in 0..o {
+                let bv = bias.map_or(0.0, |b| b[oc]);
+                // SAFETY: this item alone writes its tiles' pixels of image bi.
+                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((bi * o + oc) * npix), npix) };
+                for j in 0..n {
+                    let t = t0 + j;
+                    let mv = |xi: usize| m[(xi * o + oc) * tc + j];
+                    let mut s = [[0f32; 4]; 2];
+                    for k in 0..4 {
+                        let (a, b, cc, d) = (mv(k), mv(4 + k), mv(8 + k), mv(12 + k));
+                        s[0][k] = a + b + cc;
+                        s[1][k] = b - cc - d;
+                    }
+                    let (oy, ox) = (2 * (t / tw), 2 * (t % tw));
+                    for (i, q) in s.iter().enumerate() {
+                        if oy + i >= g.ho {
+                            break;
+                        }
+                        let row = &mut dst[(oy + i) * g.wo..][..g.wo];
+                        row[ox] = q[0] + q[1] + q[2] + bv;
+                        if ox + 1 < g.wo {
+                            row[ox + 1] = q[1] - q[2] - q[3] + bv;
+                        }
+                    }
+                }
+            }
+        },
+    );
 }
 
 /// The definition, loop by loop: the reference the fast path is tested against.
@@ -284,6 +413,21 @@ mod tests {
         check([3, 5, 9, 11], [3, 5, 1, 1], 2, 0, true);
         check([2, 2, 6, 7], [3, 2, 3, 2], 3, 2, true);
         check([1, 1, 3, 3], [1, 1, 5, 5], 1, 1, false);
+    }
+
+    #[test]
+    fn winograd_matches_naive() {
+        // Odd output sizes (partial 2x2 tiles), paddings 0..2, tile chunks split across images.
+        for (x, w, p) in [
+            ([2, 16, 17, 13], [16, 16, 3, 3], 1),
+            ([1, 20, 9, 11], [17, 20, 3, 3], 0),
+            ([3, 16, 7, 6], [24, 16, 3, 3], 2),
+            ([1, 64, 40, 36], [32, 64, 3, 3], 1),
+        ] {
+            assert!(use_winograd(&Conv2dGeom::new(x, w, 1, p).unwrap()));
+            check(x, w, 1, p, true);
+            check(x, w, 1, p, false);
+        }
     }
 
     #[test]
