@@ -4,6 +4,7 @@
 //! The types here hold flat `Vec` buffers and know nothing about HDF5, so that the model and the
 //! trainer can use them in builds without the `sim` feature.
 
+pub mod dataset;
 #[cfg(feature = "sim")]
 pub mod hdf5;
 

@@ -2,4 +2,4 @@
 
 pub mod config;
 
-pub use config::{CondVector, Config, ImageTokens, ModelConfig, PointEncoder, Variant};
+pub use config::{CondVector, Config, ImageTokens, ModelConfig, PointEncoder as PointEncoderKind, Variant};

@@ -1,0 +1,368 @@
+//! Training samples from demonstrations: z-score statistics, (observation, action chunk) pairs
+//! with padding at episode ends, and a background loader thread that prepares batches while the
+//! model trains (DESIGN.md §4: chunk H = 10, observation horizon 1).
+
+use super::{DataError, Episode, Result, ACTION_DIM, POINT_DIM};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+
+/// Width of the proprioception vector: eef position (3), eef quaternion (4), gripper (2).
+pub const PROPRIO_DIM: usize = 9;
+
+/// ImageNet channel statistics: the ResNet's input convention.
+const IMAGE_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGE_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Per-dimension z-score statistics of actions and proprioception (stored in checkpoints).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalizer {
+    /// Action mean.
+    pub action_mean: Vec<f32>,
+    /// Action standard deviation (floored so constant dimensions stay finite).
+    pub action_std: Vec<f32>,
+    /// Proprioception mean.
+    pub proprio_mean: Vec<f32>,
+    /// Proprioception standard deviation (floored).
+    pub proprio_std: Vec<f32>,
+}
+
+/// Smallest standard deviation used for scaling (a gripper that never moves has std 0).
+const STD_FLOOR: f32 = 1e-3;
+
+fn mean_std(rows: impl Iterator<Item = Vec<f32>>, dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let (mut s, mut s2, mut n) = (vec![0f64; dim], vec![0f64; dim], 0usize);
+    for r in rows {
+        for j in 0..dim {
+            s[j] += r[j] as f64;
+            s2[j] += (r[j] as f64).powi(2);
+        }
+        n += 1;
+    }
+    let n = n.max(1) as f64;
+    let mean: Vec<f32> = s.iter().map(|v| (v / n) as f32).collect();
+    let std = s2
+        .iter()
+        .zip(&s)
+        .map(|(q, v)| (((q / n) - (v / n).powi(2)).max(0.0).sqrt() as f32).max(STD_FLOOR))
+        .collect();
+    (mean, std)
+}
+
+/// The proprioception vector of step `t`.
+pub fn proprio_row(ep: &Episode, t: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(PROPRIO_DIM);
+    v.extend_from_slice(&ep.eef_pos[t * 3..t * 3 + 3]);
+    v.extend_from_slice(&ep.eef_quat[t * 4..t * 4 + 4]);
+    v.extend_from_slice(&ep.gripper_qpos[t * 2..t * 2 + 2]);
+    v
+}
+
+impl Normalizer {
+    /// Statistics over every step of `episodes`.
+    pub fn fit(episodes: &[Episode]) -> Result<Normalizer> {
+        if episodes.iter().all(|e| e.is_empty()) {
+            return Err(DataError::Invalid("cannot compute statistics: the dataset has no steps".into()));
+        }
+        let acts = episodes.iter().flat_map(|e| e.actions.chunks_exact(ACTION_DIM).map(|c| c.to_vec()));
+        let (action_mean, action_std) = mean_std(acts, ACTION_DIM);
+        let props = episodes.iter().flat_map(|e| (0..e.len()).map(move |t| proprio_row(e, t)));
+        let (proprio_mean, proprio_std) = mean_std(props, PROPRIO_DIM);
+        Ok(Normalizer { action_mean, action_std, proprio_mean, proprio_std })
+    }
+
+    /// Normalises one action row in place.
+    pub fn normalize_action(&self, a: &mut [f32]) {
+        for (j, v) in a.iter_mut().enumerate() {
+            *v = (*v - self.action_mean[j]) / self.action_std[j];
+        }
+    }
+
+    /// Maps a normalised action row back to the environment's units.
+    pub fn denormalize_action(&self, a: &mut [f32]) {
+        for (j, v) in a.iter_mut().enumerate() {
+            *v = *v * self.action_std[j] + self.action_mean[j];
+        }
+    }
+
+    /// Normalises one proprioception row in place.
+    pub fn normalize_proprio(&self, p: &mut [f32]) {
+        for (j, v) in p.iter_mut().enumerate() {
+            *v = (*v - self.proprio_mean[j]) / self.proprio_std[j];
+        }
+    }
+}
+
+/// Converts an RGB image `[H, W, 3]` u8 to `[3, S, S]` f32, ImageNet-normalised, box-filtered
+/// down by the integer factor H / S (the demos are stored at 128 px; the tiny preset trains at 64).
+pub fn image_to_chw(rgb: &[u8], h: usize, w: usize, size: usize) -> Result<Vec<f32>> {
+    if size == 0 || h % size != 0 || w % size != 0 || h / size != w / size || rgb.len() != h * w * 3 {
+        return Err(DataError::Invalid(format!(
+            "image {h}x{w} ({} bytes) cannot be reduced to {size}x{size} by an integer factor",
+            rgb.len()
+        )));
+    }
+    let f = h / size;
+    let inv = 1.0 / (255.0 * (f * f) as f32);
+    let mut out = vec![0f32; 3 * size * size];
+    for y in 0..size {
+        for x in 0..size {
+            for c in 0..3 {
+                let mut acc = 0u32;
+                for dy in 0..f {
+                    for dx in 0..f {
+                        acc += rgb[((y * f + dy) * w + (x * f + dx)) * 3 + c] as u32;
+                    }
+                }
+                out[c * size * size + y * size + x] = (acc as f32 * inv - IMAGE_MEAN[c]) / IMAGE_STD[c];
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A batch in host memory, shaped for `model::Observation` and the action chunk.
+#[derive(Clone, Debug)]
+pub struct Batch {
+    /// Samples in the batch.
+    pub size: usize,
+    /// `[B, N, 6]` point clouds.
+    pub points: Vec<f32>,
+    /// Points per cloud.
+    pub num_points: usize,
+    /// `[B, V, 3, S, S]` images.
+    pub images: Vec<f32>,
+    /// Views.
+    pub views: usize,
+    /// Image side.
+    pub image_size: usize,
+    /// `[B, text_dim]` instruction embeddings.
+    pub lang: Vec<f32>,
+    /// Embedding width.
+    pub text_dim: usize,
+    /// `[B, 9]` normalised proprioception.
+    pub proprio: Vec<f32>,
+    /// `[B, H, 7]` normalised action chunks.
+    pub actions: Vec<f32>,
+    /// Chunk length.
+    pub horizon: usize,
+}
+
+/// Demonstrations indexed by (episode, step), with the statistics and text embeddings they need.
+pub struct Dataset {
+    episodes: Vec<Episode>,
+    index: Vec<(usize, usize)>,
+    /// Action and proprio statistics.
+    pub normalizer: Normalizer,
+    /// Instruction -> frozen text embedding.
+    pub embeddings: HashMap<String, Vec<f32>>,
+    /// Chunk length.
+    pub horizon: usize,
+    /// Image side fed to the model.
+    pub image_size: usize,
+}
+
+impl Dataset {
+    /// A dataset over `episodes`; `embeddings` must hold every episode's instruction.
+    pub fn new(
+        episodes: Vec<Episode>,
+        normalizer: Normalizer,
+        embeddings: HashMap<String, Vec<f32>>,
+        horizon: usize,
+        image_size: usize,
+    ) -> Result<Dataset> {
+        if episodes.is_empty() {
+            return Err(DataError::Invalid("the dataset has no episodes".into()));
+        }
+        let first = &episodes[0];
+        for (i, e) in episodes.iter().enumerate() {
+            e.validate()?;
+            if e.cameras != first.cameras || e.height != first.height || e.width != first.width || e.num_points != first.num_points {
+                return Err(DataError::Invalid(format!(
+                    "episode {i} has cameras {:?} at {}x{} with {} points; episode 0 has {:?} at {}x{} with {} points",
+                    e.cameras, e.height, e.width, e.num_points, first.cameras, first.height, first.width, first.num_points
+                )));
+            }
+            if !embeddings.contains_key(&e.lang) {
+                return Err(DataError::Invalid(format!("episode {i}: no text embedding for instruction {:?}", e.lang)));
+            }
+        }
+        image_to_chw(&vec![0; first.height * first.width * 3], first.height, first.width, image_size)?;
+        let index = episodes.iter().enumerate().flat_map(|(i, e)| (0..e.len()).map(move |t| (i, t))).collect();
+        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size })
+    }
+
+    /// Number of samples (one per step of every episode).
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    /// Whether there are no samples.
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    /// The episodes.
+    pub fn episodes(&self) -> &[Episode] {
+        &self.episodes
+    }
+
+    /// Builds the batch of samples `ids`. Chunks that run past an episode's end repeat its last
+    /// action (the robot holds still at the end of a demonstration, so this is what it did next).
+    pub fn batch(&self, ids: &[usize]) -> Result<Batch> {
+        let first = &self.episodes[0];
+        let (views, s, n) = (first.cameras.len(), self.image_size, first.num_points);
+        let text_dim = self.embeddings.values().next().map(|v| v.len()).unwrap_or(0);
+        let mut b = Batch {
+            size: ids.len(),
+            points: Vec::with_capacity(ids.len() * n * POINT_DIM),
+            num_points: n,
+            images: Vec::with_capacity(ids.len() * views * 3 * s * s),
+            views,
+            image_size: s,
+            lang: Vec::with_capacity(ids.len() * text_dim),
+            text_dim,
+            proprio: Vec::with_capacity(ids.len() * PROPRIO_DIM),
+            actions: Vec::with_capacity(ids.len() * self.horizon * ACTION_DIM),
+            horizon: self.horizon,
+        };
+        for &id in ids {
+            let &(e, t) = self.index.get(id).ok_or_else(|| DataError::Invalid(format!("sample {id} out of range (len {})", self.len())))?;
+            let ep = &self.episodes[e];
+            b.points.extend_from_slice(&ep.point_cloud[t * n * POINT_DIM..(t + 1) * n * POINT_DIM]);
+            for v in 0..views {
+                let img = ep.image(v, t).ok_or_else(|| DataError::Invalid(format!("episode {e} step {t}: no image for view {v}")))?;
+                b.images.extend(image_to_chw(img, ep.height, ep.width, s)?);
+            }
+            b.lang.extend_from_slice(&self.embeddings[&ep.lang]);
+            let mut p = proprio_row(ep, t);
+            self.normalizer.normalize_proprio(&mut p);
+            b.proprio.extend(p);
+            for k in 0..self.horizon {
+                let tt = (t + k).min(ep.len() - 1);
+                let mut a = ep.actions[tt * ACTION_DIM..(tt + 1) * ACTION_DIM].to_vec();
+                self.normalizer.normalize_action(&mut a);
+                b.actions.extend(a);
+            }
+        }
+        Ok(b)
+    }
+}
+
+/// A small deterministic RNG for shuffling (splitmix64), so loaders need no extra dependency.
+fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The sample order of one epoch: a seeded shuffle, cut into batches of `batch_size`; the last
+/// partial batch is dropped when `drop_last` (it would give a noisier step).
+pub fn epoch_batches(len: usize, batch_size: usize, seed: u64, epoch: u64, drop_last: bool) -> Vec<Vec<usize>> {
+    let mut order: Vec<usize> = (0..len).collect();
+    let mut st = seed ^ epoch.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    for i in (1..len).rev() {
+        let j = (splitmix(&mut st) % (i as u64 + 1)) as usize;
+        order.swap(i, j);
+    }
+    let mut out: Vec<Vec<usize>> = order.chunks(batch_size.max(1)).map(|c| c.to_vec()).collect();
+    if drop_last && out.len() > 1 && out.last().map(|c| c.len() < batch_size).unwrap_or(false) {
+        out.pop();
+    }
+    out
+}
+
+/// Prepares the batches of one epoch on a background thread, two ahead of the consumer, so the
+/// model never waits for image conversion.
+pub fn spawn_loader(data: Arc<Dataset>, batches: Vec<Vec<usize>>) -> Receiver<Result<Batch>> {
+    let (tx, rx) = sync_channel(2);
+    std::thread::spawn(move || {
+        for ids in batches {
+            if tx.send(data.batch(&ids)).is_err() {
+                return; // the consumer stopped (e.g. NaN loss or Ctrl-C)
+            }
+        }
+    });
+    rx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(t: usize, lang: &str) -> Episode {
+        let cams = vec!["a".to_string()];
+        let mut e = Episode::new(&cams, 4, 4);
+        e.num_points = 2;
+        e.joint_dim = 1;
+        e.state_dim = 1;
+        for i in 0..t {
+            e.actions.extend([i as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+            e.images[0].extend(std::iter::repeat(i as u8).take(48));
+            e.depths[0].extend(std::iter::repeat(1.0).take(16));
+            e.point_cloud.extend(std::iter::repeat(i as f32).take(12));
+            e.eef_pos.extend([i as f32, 0.0, 0.0]);
+            e.eef_quat.extend([1.0, 0.0, 0.0, 0.0]);
+            e.gripper_qpos.extend([0.0, 0.0]);
+            e.joint_pos.push(0.0);
+            e.states.push(0.0);
+            e.rewards.push(0.0);
+            e.dones.push(i + 1 == t);
+        }
+        e.lang = lang.into();
+        e
+    }
+
+    #[test]
+    fn statistics_and_chunk_padding() {
+        let eps = vec![episode(3, "x")];
+        let norm = Normalizer::fit(&eps).unwrap();
+        assert!((norm.action_mean[0] - 1.0).abs() < 1e-6);
+        let want_std = (2.0f32 / 3.0).sqrt();
+        assert!((norm.action_std[0] - want_std).abs() < 1e-5, "{}", norm.action_std[0]);
+        assert_eq!(norm.action_std[1], STD_FLOOR);
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let ds = Dataset::new(eps, norm.clone(), emb, 4, 2).unwrap();
+        assert_eq!(ds.len(), 3);
+        let b = ds.batch(&[1]).unwrap();
+        // Steps 1, 2, then the last action repeated twice; first action component normalised.
+        let first: Vec<f32> = b.actions.chunks(7).map(|a| a[0] * want_std + 1.0).collect();
+        for (g, w) in first.iter().zip([1.0, 2.0, 2.0, 2.0]) {
+            assert!((g - w).abs() < 1e-5, "{first:?}");
+        }
+        assert_eq!(b.images.len(), 3 * 2 * 2);
+        assert_eq!(b.lang, vec![0.5, 0.25]);
+        assert_eq!(b.points, vec![1.0; 12]);
+    }
+
+    #[test]
+    fn image_downsampling_averages_blocks() {
+        // 2x2 image, one channel pattern: mean of all four pixels after a factor-2 reduction.
+        let rgb = [0u8, 0, 0, 255, 255, 255, 255, 255, 255, 0, 0, 0];
+        let out = image_to_chw(&rgb, 2, 2, 1).unwrap();
+        assert!((out[0] - (0.5 - 0.485) / 0.229).abs() < 1e-5, "{out:?}");
+        assert!(image_to_chw(&rgb, 2, 2, 3).is_err());
+    }
+
+    #[test]
+    fn shuffles_are_seeded_permutations() {
+        let a = epoch_batches(10, 3, 7, 0, false);
+        assert_eq!(a, epoch_batches(10, 3, 7, 0, false));
+        assert_ne!(a, epoch_batches(10, 3, 7, 1, false));
+        let mut all: Vec<usize> = a.concat();
+        all.sort();
+        assert_eq!(all, (0..10).collect::<Vec<_>>());
+        assert_eq!(epoch_batches(10, 3, 7, 0, true).len(), 3);
+    }
+
+    #[test]
+    fn mismatched_episodes_and_missing_text_are_errors() {
+        let eps = vec![episode(2, "x")];
+        let norm = Normalizer::fit(&eps).unwrap();
+        let e = Dataset::new(eps, norm, HashMap::new(), 4, 2).err().unwrap().to_string();
+        assert!(e.contains("no text embedding") && e.contains("\"x\""), "{e}");
+    }
+}
