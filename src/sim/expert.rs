@@ -10,6 +10,7 @@ use super::robot::{self, MAX_DPOS, MAX_DROT};
 use super::tasks::TaskKind;
 use super::{SimError, Split};
 use std::f64::consts::FRAC_PI_2;
+use mujoco_rs::prelude::*;
 use std::rc::Rc;
 
 type TargetFn = Rc<dyn Fn(&Env) -> ([f64; 3], f64)>;
@@ -112,6 +113,16 @@ impl Expert {
     pub fn with_noise(mut self, noise: f64) -> Expert {
         self.noise = noise.max(0.0);
         self
+    }
+
+    /// Index of the current stage and the number of stages (for traces).
+    pub fn progress(&self) -> (usize, usize) {
+        (self.idx, self.stages.len())
+    }
+
+    /// The current stage's target (position, hand yaw), for traces.
+    pub fn current_target(&self, env: &Env) -> Option<([f64; 3], f64)> {
+        self.stages.get(self.idx).map(|s| (s.target)(env))
     }
 
     /// Whether every stage has been executed.
@@ -412,19 +423,17 @@ fn build(env: &Env) -> Vec<Stage> {
             out.push(rise(env, g[2] + 0.08, FRAC_PI_2, OPEN));
             lever_stages(lv, 0.025, goal, 0.15, done, &mut out);
         }
-        CoffeePressButton => {
-            let b = env.site_pos("coffee_button_top");
-            out.push(mv(fixed([b[0], 0.15, b[2] + 0.1], FRAC_PI_2), CLOSE, 0.03));
-            out.push(mv(fixed([b[0], b[1], b[2] + 0.08], FRAC_PI_2), CLOSE, 0.01));
-            let pressed: CondFn = Rc::new(|e: &Env| e.data().userdata()[super::env::UD_COFFEE_ON] > 0.5);
-            out.push(until(fixed([b[0], b[1], b[2] - 0.012 + 0.02], FRAC_PI_2), CLOSE, pressed, 40));
-            out.push(mv(fixed([b[0], b[1], b[2] + 0.1], FRAC_PI_2), CLOSE, 0.02));
-        }
-        TurnOnMicrowave | TurnOffMicrowave => {
-            let on = kind == TurnOnMicrowave;
-            let b = env.site_pos(if on { "microwave_start_btn" } else { "microwave_stop_btn" });
+        TurnOnMicrowave | TurnOffMicrowave | CoffeePressButton => {
+            // Push with the flat front of the closed fingers (hand x points into the panel).
+            let on = kind != TurnOffMicrowave;
+            let (site, slot) = match kind {
+                TurnOnMicrowave => ("microwave_start_btn", super::env::UD_MICROWAVE_ON),
+                TurnOffMicrowave => ("microwave_stop_btn", super::env::UD_MICROWAVE_ON),
+                _ => ("coffee_button_btn", super::env::UD_COFFEE_ON),
+            };
+            let b = env.site_pos(site);
             out.push(mv(fixed([b[0], b[1] - 0.09, b[2]], FRAC_PI_2), CLOSE, 0.01));
-            let pressed: CondFn = Rc::new(move |e: &Env| (e.data().userdata()[super::env::UD_MICROWAVE_ON] > 0.5) == on);
+            let pressed: CondFn = Rc::new(move |e: &Env| (e.data().userdata()[slot] > 0.5) == on);
             out.push(until(fixed([b[0], b[1] - 0.015 + 0.009, b[2]], FRAC_PI_2), CLOSE, pressed, 40));
             out.push(mv(fixed([b[0], b[1] - 0.14, b[2]], FRAC_PI_2), CLOSE, 0.02));
         }
@@ -445,8 +454,37 @@ pub struct ExpertOutcome {
 pub fn run_expert_episode(task: &str, seed: u64, split: Split) -> Result<ExpertOutcome, SimError> {
     let mut env = Env::new(task, seed, split)?;
     let mut ex = Expert::new(&env, seed);
+    // FPV_EXPERT_TRACE=1 prints one line per control step (debugging the scripts).
+    let trace = std::env::var_os("FPV_EXPERT_TRACE").is_some();
     loop {
         let a = ex.action(&env);
+        if trace {
+            let (p, r) = env.eef_pose();
+            let (i, n) = ex.progress();
+            let tg = ex.current_target(&env);
+            eprintln!(
+                "t={:3} stage {i}/{n} eef=({:.3},{:.3},{:.3}) yaw={:.2} target={:?} grip={:.3} a={:?}",
+                env.t(), p[0], p[1], p[2], robot::hand_yaw(&r), tg.map(|(q, y)| ([(q[0] * 1000.0).round() / 1000.0, (q[1] * 1000.0).round() / 1000.0, (q[2] * 1000.0).round() / 1000.0], (y * 100.0).round() / 100.0)),
+                env.proprio().gripper_qpos[0], a
+            );
+            if std::env::var_os("FPV_EXPERT_TRACE_CONTACTS").is_some() {
+                let m = env.model();
+                for g in ["gripper0_pad0", "gripper0_pad1", "gripper0_palm"] {
+                    if let Some(id) = m.name_to_id(MjtObjBase::mjOBJ_GEOM, g) {
+                        eprintln!("    {g} at {:?}", env.data().geom_xpos()[id]);
+                    }
+                }
+                eprintln!("    btn {:.4} q={:?} ctrl={:?}", env.joint_qpos("microwave_start"), env.proprio().joint_pos, &env.data().ctrl()[..7]);
+                let m = env.model();
+                for c in env.data().contact() {
+                    let n = |g: i32| {
+                        let b = m.geom_bodyid()[g as usize] as usize;
+                        format!("{}/{}", m.id_to_name(MjtObjBase::mjOBJ_BODY, b).unwrap_or("?"), m.id_to_name(MjtObjBase::mjOBJ_GEOM, g as usize).unwrap_or("-"))
+                    };
+                    eprintln!("    contact {} <-> {} dist {:.4}", n(c.geom[0]), n(c.geom[1]), c.dist);
+                }
+            }
+        }
         let r = env.step(&a);
         if r.done {
             return Ok(ExpertOutcome { success: r.success, steps: env.t() });

@@ -585,12 +585,14 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
         r#"<visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="480"/><headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0.1 0.1 0.1"/></visual>"#
     );
     let _ = writeln!(x, r#"<default>"#);
+    // Collision bits: 1 = world, objects, hand; 2 = push buttons. Buttons sit flush in their
+    // panels, so they only collide with the fingers (bits 1|2) and never jam against the panel.
     let _ = writeln!(x, r#"  <geom contype="1" conaffinity="1" friction="1 0.01 0.001" solref="0.004 1"/>"#);
     let _ = writeln!(x, r#"  <default class="obj"><geom density="400" friction="1.2 0.01 0.001" condim="4"/></default>"#);
     // Arm links do not collide: only the hand and fingers touch the world, which keeps the
     // scripted experts free of arm-vs-cabinet contacts (documented simplification).
     let _ = writeln!(x, r#"  <default class="arm"><geom contype="0" conaffinity="0" density="300" rgba="0.85 0.85 0.88 1"/><joint armature="0.1" damping="60"/></default>"#);
-    let _ = writeln!(x, r#"  <default class="finger"><geom friction="2 0.05 0.001" condim="4" solref="0.004 1" density="800" rgba="0.2 0.2 0.22 1"/></default>"#);
+    let _ = writeln!(x, r#"  <default class="finger"><geom contype="3" conaffinity="3" friction="2 0.05 0.001" condim="4" solref="0.004 1" density="800" rgba="0.2 0.2 0.22 1"/></default>"#);
     let _ = writeln!(x, r#"  <default class="vis"><geom contype="0" conaffinity="0"/></default>"#);
     let _ = writeln!(x, r#"</default>"#);
     let _ = writeln!(x, r#"<worldbody>"#);
@@ -758,11 +760,11 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let _ = writeln!(x, r#"<site name="microwave_door_handle" pos="0.24 -0.055 0" size="0.01"/>"#);
     let _ = writeln!(x, "</body>");
     for (k, (nm, col)) in [("microwave_start", [0.1, 0.7, 0.2]), ("microwave_stop", [0.8, 0.1, 0.1])].iter().enumerate() {
-        let bx = mx + 0.11 + 0.05 * k as f64;
+        let bx = mx + 0.12 + 0.05 * k as f64;
         let _ = writeln!(x, r#"<body name="{nm}" pos="{:.4} 0.2525 1.08">"#, bx);
         // Spring-loaded push button: travel 1 cm into the panel.
         let _ = writeln!(x, r#"<joint name="{nm}" type="slide" axis="0 1 0" range="0 0.01" stiffness="300" springref="-0.005" damping="2"/>"#);
-        let _ = writeln!(x, r#"<geom type="box" size="0.012 0.0075 0.012" rgba="{}"/>"#, rgba(*col));
+        let _ = writeln!(x, r#"<geom type="box" size="0.012 0.0075 0.012" rgba="{}" contype="2" conaffinity="2"/>"#, rgba(*col));
         let _ = writeln!(x, r#"<site name="{nm}_btn" pos="0 -0.0075 0" size="0.005"/>"#);
         let _ = writeln!(x, "</body>");
     }
@@ -786,10 +788,12 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let holder_top = [cx, 0.33, COUNTER_Z + 0.01];
     let _ = writeln!(x, r#"<geom name="coffee_holder" type="cylinder" pos="{:.4} 0.33 {:.4}" size="0.05 0.005" rgba="0.1 0.1 0.1 1"/>"#, cx, COUNTER_Z + 0.005);
     let _ = writeln!(x, r#"<site name="coffee_holder" pos="{}" size="0.01"/>"#, v3(holder_top));
-    let _ = writeln!(x, r#"<body name="coffee_button" pos="{:.4} 0.52 1.286">"#, cx);
-    let _ = writeln!(x, r#"<joint name="coffee_button" type="slide" axis="0 0 -1" range="0 0.008" stiffness="400" springref="-0.004" damping="2"/>"#);
-    let _ = writeln!(x, r#"<geom type="cylinder" size="0.018 0.006" rgba="0.9 0.6 0.1 1"/>"#);
-    let _ = writeln!(x, r#"<site name="coffee_button_top" pos="0 0 0.006" size="0.005"/>"#);
+    // The button faces the robot on the overhang front: the wall cabinet above leaves no room
+    // to press from the top.
+    let _ = writeln!(x, r#"<body name="coffee_button" pos="{:.4} 0.3125 1.23">"#, cx);
+    let _ = writeln!(x, r#"<joint name="coffee_button" type="slide" axis="0 1 0" range="0 0.01" stiffness="300" springref="-0.005" damping="2"/>"#);
+    let _ = writeln!(x, r#"<geom type="box" size="0.014 0.0075 0.014" rgba="0.9 0.6 0.1 1" contype="2" conaffinity="2"/>"#);
+    let _ = writeln!(x, r#"<site name="coffee_button_btn" pos="0 -0.0075 0" size="0.005"/>"#);
     let _ = writeln!(x, "</body>");
 
     // ---- Wall cabinets above the counter back.
