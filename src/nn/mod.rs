@@ -1,10 +1,12 @@
 //! Neural-network building blocks over the op set: named parameters ([`Param`], [`ParamStore`]),
 //! seeded PyTorch-default initialisation ([`Builder`], [`Init`]), and layers.
 
+pub mod checkpoint;
 mod init;
 mod layers;
 mod param;
 
+pub use checkpoint::{load_checkpoint, load_optimizer, optimizer_path, save_checkpoint, save_optimizer, CheckpointError, CheckpointMeta};
 pub use init::{Builder, Init, Rng};
 pub use layers::{sinusoidal_embedding, Activation, BatchNorm2d, Conv2d, Dropout, GroupNorm, LayerNorm, Linear, Mlp, RmsNorm};
 pub use param::{Param, ParamStore};

@@ -1,0 +1,507 @@
+//! Checkpoints in safetensors: every parameter and buffer of a [`ParamStore`] plus JSON metadata
+//! (format, step, config) in the `__metadata__` header, and the optimiser state (AdamW moments
+//! and step counts, EMA shadows) in a companion file ([`optimizer_path`]).
+//!
+//! Writes are atomic: the bytes go to a temporary file in the same directory, are synced, then
+//! renamed over the target, so a crash leaves the old checkpoint or the new one, never half of one.
+//! Loads check every name, shape and dtype before touching the store and report all mismatches
+//! in one error; a truncated or corrupt file is an error, never a panic.
+
+use super::param::ParamStore;
+use crate::optim::{AdamW, AdamWState, Ema};
+use crate::{DType, Device, Tensor};
+use safetensors::tensor::{Dtype as StDtype, SafeTensors, TensorView};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+/// The `format` metadata value this code writes and accepts.
+pub const FORMAT: &str = "fpvnet-checkpoint-1";
+/// The `format` of optimiser companion files.
+pub const OPTIM_FORMAT: &str = "fpvnet-optimizer-1";
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A file-system failure.
+    #[error("checkpoint {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// Not a readable safetensors file (truncated, corrupt header, bad offsets) or not ours.
+    #[error("checkpoint {path}: corrupt or not a fpvnet checkpoint: {detail}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What was wrong.
+        detail: String,
+    },
+    /// The file is readable but does not fit the model: every problem found, one per line.
+    #[error("checkpoint {path} does not match the model ({} problems):\n  {}", problems.len(), problems.join("\n  "))]
+    Mismatch {
+        /// The file.
+        path: PathBuf,
+        /// Missing, unexpected, wrong-shape and wrong-dtype entries.
+        problems: Vec<String>,
+    },
+    /// A tensor operation failed (moving data between devices).
+    #[error("checkpoint: {0}")]
+    Tensor(#[from] crate::Error),
+}
+
+/// Result of checkpoint operations.
+pub type CkptResult<T> = std::result::Result<T, CheckpointError>;
+
+/// What a checkpoint carries besides the tensors.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CheckpointMeta {
+    /// Optimiser steps taken when it was written.
+    pub step: u64,
+    /// The model / training configuration (any JSON).
+    pub config: serde_json::Value,
+}
+
+/// The optimiser companion file of a checkpoint: `model.safetensors` -> `model.optim.safetensors`.
+pub fn optimizer_path(path: &Path) -> PathBuf {
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!("{stem}.optim.safetensors"))
+}
+
+/// Host bytes (little endian) and safetensors dtype of a tensor.
+fn tensor_bytes(t: &Tensor) -> crate::Result<(StDtype, Vec<u8>)> {
+    Ok(match t.dtype() {
+        DType::F32 => (StDtype::F32, t.to_vec_f32()?.iter().flat_map(|v| v.to_le_bytes()).collect()),
+        DType::U32 => (StDtype::U32, t.to_vec_u32()?.iter().flat_map(|v| v.to_le_bytes()).collect()),
+    })
+}
+
+fn dtype_name(d: StDtype) -> String {
+    format!("{d:?}")
+}
+
+fn our_dtype(d: DType) -> StDtype {
+    match d {
+        DType::F32 => StDtype::F32,
+        DType::U32 => StDtype::U32,
+    }
+}
+
+/// A tensor from a safetensors view (F32 or U32) on `device`.
+fn from_view(v: &TensorView<'_>, device: Device) -> crate::Result<Tensor> {
+    let data = v.data();
+    match v.dtype() {
+        StDtype::F32 => {
+            let vals = data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            Tensor::from_vec(vals, v.shape(), device)
+        }
+        StDtype::U32 => {
+            let vals = data.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            Tensor::from_u32(vals, v.shape(), device)
+        }
+        other => Err(crate::Error::invalid("checkpoint", format!("unsupported dtype {other:?}"))),
+    }
+}
+
+/// Serialises `tensors` with `metadata` and writes them atomically to `path`.
+fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>, metadata: HashMap<String, String>) -> CkptResult<()> {
+    let mut owned = Vec::with_capacity(tensors.len());
+    for (name, t) in &tensors {
+        let (dt, bytes) = tensor_bytes(t)?;
+        owned.push((name.clone(), dt, t.shape().to_vec(), bytes));
+    }
+    let views: Vec<(String, TensorView<'_>)> = owned
+        .iter()
+        .map(|(n, dt, shape, bytes)| {
+            TensorView::new(*dt, shape.clone(), bytes)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| CheckpointError::Corrupt { path: path.to_path_buf(), detail: format!("{n}: {e}") })
+        })
+        .collect::<CkptResult<_>>()?;
+    let bytes = safetensors::tensor::serialize(views, Some(metadata))
+        .map_err(|e| CheckpointError::Corrupt { path: path.to_path_buf(), detail: format!("serialize: {e}") })?;
+    atomic_write(path, &bytes)
+}
+
+/// Writes `bytes` to a temporary sibling of `path`, syncs it, and renames it over `path`.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> CkptResult<()> {
+    use std::io::Write;
+    let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        drop(f);
+        std::fs::rename(&tmp, path)?;
+        // Persist the rename itself (best effort: not every platform opens directories).
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map_err(io)
+}
+
+fn read_file(path: &Path) -> CkptResult<Vec<u8>> {
+    std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
+}
+
+fn parse<'a>(path: &Path, bytes: &'a [u8], format: &str) -> CkptResult<(SafeTensors<'a>, HashMap<String, String>)> {
+    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_path_buf(), detail };
+    let st = SafeTensors::deserialize(bytes).map_err(|e| corrupt(e.to_string()))?;
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| corrupt(e.to_string()))?;
+    let md = meta.metadata().clone().unwrap_or_default();
+    match md.get("format") {
+        Some(f) if f == format => {}
+        Some(f) => return Err(corrupt(format!("format {f:?}, expected {format:?}"))),
+        None => return Err(corrupt(format!("no \"format\" entry in __metadata__ (expected {format:?})"))),
+    }
+    Ok((st, md))
+}
+
+/// Saves every parameter and buffer of `store` to `path` (atomically) with `meta`.
+pub fn save_checkpoint(path: &Path, store: &ParamStore, meta: &CheckpointMeta) -> CkptResult<()> {
+    let mut kinds = BTreeMap::new();
+    let mut tensors = Vec::new();
+    for p in store.all() {
+        kinds.insert(p.name().to_string(), if p.is_buffer() { "buffer" } else { "weight" });
+        tensors.push((p.name().to_string(), p.value()));
+    }
+    let mut md = HashMap::new();
+    md.insert("format".to_string(), FORMAT.to_string());
+    md.insert("step".to_string(), meta.step.to_string());
+    md.insert("config".to_string(), meta.config.to_string());
+    md.insert("kinds".to_string(), serde_json::to_string(&kinds).expect("a map of strings serialises"));
+    write_safetensors(path, tensors, md)
+}
+
+/// Loads `path` into `store`: every entry of the store must be in the file with the same shape
+/// and dtype, and the file must hold nothing else; otherwise nothing is changed and the error
+/// lists every problem. Tensors go to each parameter's current device.
+pub fn load_checkpoint(path: &Path, store: &ParamStore) -> CkptResult<CheckpointMeta> {
+    let bytes = read_file(path)?;
+    let (st, md) = parse(path, &bytes, FORMAT)?;
+    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_path_buf(), detail };
+    let step = md.get("step").map(|s| s.parse::<u64>()).transpose().map_err(|e| corrupt(format!("step: {e}")))?.unwrap_or(0);
+    let config = match md.get("config") {
+        Some(c) => serde_json::from_str(c).map_err(|e| corrupt(format!("config: {e}")))?,
+        None => serde_json::Value::Null,
+    };
+    let params = store.all();
+    let mut problems = Vec::new();
+    let mut views = Vec::with_capacity(params.len());
+    for p in &params {
+        match st.tensor(p.name()) {
+            Ok(v) => {
+                let want_shape = p.shape();
+                let want_dt = our_dtype(p.dtype());
+                if v.shape() != want_shape.as_slice() {
+                    problems.push(format!("{}: shape {:?} in file, model expects {want_shape:?}", p.name(), v.shape()));
+                }
+                if v.dtype() != want_dt {
+                    problems.push(format!("{}: dtype {} in file, model expects {}", p.name(), dtype_name(v.dtype()), dtype_name(want_dt)));
+                }
+                views.push(Some(v));
+            }
+            Err(_) => {
+                problems.push(format!("{}: missing from the file (model expects {:?})", p.name(), p.shape()));
+                views.push(None);
+            }
+        }
+    }
+    let known: std::collections::HashSet<&str> = params.iter().map(|p| p.name()).collect();
+    let mut extra: Vec<&str> = st.names().into_iter().filter(|n| !known.contains(n)).collect();
+    extra.sort_unstable();
+    for n in extra {
+        problems.push(format!("{n}: in the file but not in the model"));
+    }
+    if !problems.is_empty() {
+        return Err(CheckpointError::Mismatch { path: path.to_path_buf(), problems });
+    }
+    // Convert everything first so a failure cannot leave the store half loaded.
+    let mut loaded = Vec::with_capacity(params.len());
+    for (p, v) in params.iter().zip(&views) {
+        loaded.push(from_view(v.as_ref().expect("checked above"), p.device())?);
+    }
+    for (p, t) in params.iter().zip(loaded) {
+        p.set(t)?;
+    }
+    Ok(CheckpointMeta { step, config })
+}
+
+/// Saves the AdamW state (moments `adamw.m.<name>`, `adamw.v.<name>`, per-parameter step counts
+/// and hyper-parameters in the metadata) and, when given, the EMA shadows (`ema.<name>`).
+pub fn save_optimizer(path: &Path, opt: &AdamW, ema: Option<&Ema>) -> CkptResult<()> {
+    let mut tensors = Vec::new();
+    let mut steps = BTreeMap::new();
+    for (i, p) in opt.params().iter().enumerate() {
+        if let Some(s) = opt.state(i) {
+            tensors.push((format!("adamw.m.{}", p.name()), s.m.clone()));
+            tensors.push((format!("adamw.v.{}", p.name()), s.v.clone()));
+            steps.insert(p.name().to_string(), s.step);
+        }
+    }
+    if let Some(e) = ema {
+        for (n, t) in e.tensors() {
+            tensors.push((format!("ema.{n}"), t));
+        }
+    }
+    let mut md = HashMap::new();
+    md.insert("format".to_string(), OPTIM_FORMAT.to_string());
+    md.insert("steps".to_string(), opt.steps().to_string());
+    md.insert("param_steps".to_string(), serde_json::to_string(&steps).expect("a map serialises"));
+    md.insert("adamw".to_string(), serde_json::to_string(opt.config()).expect("config serialises"));
+    if let Some(e) = ema {
+        md.insert("ema_decay".to_string(), e.decay().to_string());
+    }
+    write_safetensors(path, tensors, md)
+}
+
+/// Loads a file written by [`save_optimizer`] into `opt` (and `ema`): checks that every state
+/// tensor belongs to one of `opt`'s parameters with its shape, and that the EMA has every
+/// weight, reporting all problems at once; nothing is changed on error. The learning rate and
+/// other hyper-parameters of `opt` are kept (the saved ones are informational).
+pub fn load_optimizer(path: &Path, opt: &mut AdamW, ema: Option<&mut Ema>) -> CkptResult<()> {
+    let bytes = read_file(path)?;
+    let (st, md) = parse(path, &bytes, OPTIM_FORMAT)?;
+    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_path_buf(), detail };
+    let steps: u64 = md.get("steps").map(|s| s.parse()).transpose().map_err(|e| corrupt(format!("steps: {e}")))?.unwrap_or(0);
+    let param_steps: BTreeMap<String, u64> = match md.get("param_steps") {
+        Some(s) => serde_json::from_str(s).map_err(|e| corrupt(format!("param_steps: {e}")))?,
+        None => BTreeMap::new(),
+    };
+    let mut problems = Vec::new();
+    let mut used = std::collections::HashSet::new();
+    let mut states = Vec::with_capacity(opt.params().len());
+    for p in opt.params() {
+        let (mn, vn) = (format!("adamw.m.{}", p.name()), format!("adamw.v.{}", p.name()));
+        match (st.tensor(&mn), st.tensor(&vn), param_steps.get(p.name())) {
+            (Ok(m), Ok(v), Some(&step)) => {
+                used.insert(mn.clone());
+                used.insert(vn.clone());
+                let shape = p.shape();
+                let mut ok = true;
+                for (n, t) in [(&mn, &m), (&vn, &v)] {
+                    if t.shape() != shape.as_slice() || t.dtype() != StDtype::F32 {
+                        problems.push(format!("{n}: {} {:?} in file, parameter is F32 {shape:?}", dtype_name(t.dtype()), t.shape()));
+                        ok = false;
+                    }
+                }
+                states.push(if ok { Some((m, v, step)) } else { None });
+            }
+            (Err(_), Err(_), None) => states.push(None),
+            _ => {
+                problems.push(format!("{}: incomplete AdamW state (needs {mn}, {vn} and a step count)", p.name()));
+                states.push(None);
+            }
+        }
+    }
+    let mut ema_loaded = Vec::new();
+    if let Some(e) = ema.as_deref() {
+        for (n, t) in e.tensors() {
+            let key = format!("ema.{n}");
+            match st.tensor(&key) {
+                Ok(v) if v.shape() == t.shape() && v.dtype() == StDtype::F32 => {
+                    used.insert(key);
+                    ema_loaded.push((n, v));
+                }
+                Ok(v) => {
+                    used.insert(key.clone());
+                    problems.push(format!("{key}: {} {:?} in file, EMA expects F32 {:?}", dtype_name(v.dtype()), v.shape(), t.shape()));
+                }
+                Err(_) => problems.push(format!("{key}: missing from the file")),
+            }
+        }
+    }
+    let mut extra: Vec<&str> = st.names().into_iter().filter(|n| !used.contains(*n)).collect();
+    extra.sort_unstable();
+    for n in extra {
+        if !(ema.is_none() && n.starts_with("ema.")) {
+            problems.push(format!("{n}: in the file but not in the optimiser"));
+        }
+    }
+    if !problems.is_empty() {
+        return Err(CheckpointError::Mismatch { path: path.to_path_buf(), problems });
+    }
+    let mut new_states = Vec::with_capacity(states.len());
+    for (p, s) in opt.params().iter().zip(states) {
+        new_states.push(match s {
+            Some((m, v, step)) => Some(AdamWState { m: from_view(&m, p.device())?, v: from_view(&v, p.device())?, step }),
+            None => None,
+        });
+    }
+    let mut ema_tensors = Vec::with_capacity(ema_loaded.len());
+    for (n, v) in &ema_loaded {
+        ema_tensors.push((n.clone(), from_view(v, Device::Cpu)?));
+    }
+    opt.load_state(new_states, steps)?;
+    if let Some(e) = ema {
+        for (n, t) in ema_tensors {
+            e.set(&n, t)?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{BatchNorm2d, Builder, Init, Linear};
+    use crate::optim::AdamWConfig;
+
+    fn tmpdir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("fpvnet-ckpt-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn model(seed: u64, hidden: usize) -> ParamStore {
+        let store = ParamStore::new();
+        let b = Builder::new(&store, Device::Cpu, seed);
+        Linear::new(&b.pp("blocks").pp(0).pp("fc"), 4, hidden, true).unwrap();
+        BatchNorm2d::new(&b.pp("bn"), 3).unwrap();
+        b.buffer("index", Tensor::from_u32(vec![7, 8, 9], &[3], Device::Cpu).unwrap()).unwrap();
+        store
+    }
+
+    fn bits(store: &ParamStore) -> Vec<(String, Vec<u32>)> {
+        store
+            .all()
+            .iter()
+            .map(|p| {
+                let v = p.value();
+                let b = match v.dtype() {
+                    DType::F32 => v.to_vec_f32().unwrap().iter().map(|x| x.to_bits()).collect(),
+                    DType::U32 => v.to_vec_u32().unwrap(),
+                };
+                (p.name().to_string(), b)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn round_trip_is_bit_exact() {
+        let dir = tmpdir("rt");
+        let path = dir.join("model.safetensors");
+        let a = model(1, 5);
+        // Awkward values survive as bits: NaN payload, -0, subnormal, infinity.
+        a.get("bn.running_mean").unwrap().set(Tensor::from_vec(vec![f32::from_bits(0x7fc0_1234), -0.0, 1e-45], &[3], Device::Cpu).unwrap()).unwrap();
+        a.get("bn.running_var").unwrap().set(Tensor::from_vec(vec![f32::INFINITY, 3.0, 1.0], &[3], Device::Cpu).unwrap()).unwrap();
+        let meta = CheckpointMeta { step: 1234, config: serde_json::json!({"hidden": 5, "name": "dit"}) };
+        save_checkpoint(&path, &a, &meta).unwrap();
+        let b = model(2, 5);
+        assert_ne!(bits(&a), bits(&b));
+        let got = load_checkpoint(&path, &b).unwrap();
+        assert_eq!(got, meta);
+        assert_eq!(bits(&a), bits(&b));
+        assert!(b.get("blocks.0.fc.weight").unwrap().value().requires_grad(), "loaded weights stay trainable");
+        assert!(!b.get("bn.running_var").unwrap().value().requires_grad());
+        // No temporary files are left behind.
+        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left.len(), 1, "{left:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn mismatches_are_all_reported_and_nothing_changes() {
+        let dir = tmpdir("mm");
+        let path = dir.join("m.safetensors");
+        save_checkpoint(&path, &model(1, 5), &CheckpointMeta::default()).unwrap();
+        // Different hidden size (2 shape problems), an extra weight (missing), a u32 vs f32 buffer.
+        let other = model(3, 6);
+        let b = Builder::new(&other, Device::Cpu, 0);
+        b.weight("head.weight", &[2], Init::Zeros).unwrap();
+        let before = bits(&other);
+        let err = load_checkpoint(&path, &other).unwrap_err();
+        let msg = err.to_string();
+        match &err {
+            CheckpointError::Mismatch { problems, .. } => assert_eq!(problems.len(), 3, "{msg}"),
+            e => panic!("expected a mismatch, got {e}"),
+        }
+        assert!(msg.contains("blocks.0.fc.weight: shape [5, 4] in file, model expects [6, 4]"), "{msg}");
+        assert!(msg.contains("blocks.0.fc.bias") && msg.contains("head.weight: missing"), "{msg}");
+        assert_eq!(before, bits(&other), "a failed load changes nothing");
+        // A file holding more than the model: reported as unexpected; dtype mismatch reported too.
+        let small = ParamStore::new();
+        let sb = Builder::new(&small, Device::Cpu, 0);
+        Linear::new(&sb.pp("blocks").pp(0).pp("fc"), 4, 5, true).unwrap();
+        sb.weight("index", &[3], Init::Zeros).unwrap();
+        let msg = load_checkpoint(&path, &small).unwrap_err().to_string();
+        assert!(msg.contains("bn.running_mean: in the file but not in the model"), "{msg}");
+        assert!(msg.contains("index: dtype U32 in file, model expects F32"), "{msg}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn truncated_and_garbage_files_are_errors() {
+        let dir = tmpdir("bad");
+        let path = dir.join("m.safetensors");
+        let store = model(1, 5);
+        save_checkpoint(&path, &store, &CheckpointMeta::default()).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        for cut in [0usize, 3, 8, 20, bytes.len() / 2, bytes.len() - 1] {
+            let p = dir.join(format!("cut{cut}.safetensors"));
+            std::fs::write(&p, &bytes[..cut]).unwrap();
+            let e = load_checkpoint(&p, &store).unwrap_err();
+            assert!(matches!(e, CheckpointError::Corrupt { .. }), "cut {cut}: {e}");
+        }
+        let p = dir.join("garbage.safetensors");
+        let mut g = bytes.clone();
+        g[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+        std::fs::write(&p, &g).unwrap();
+        assert!(matches!(load_checkpoint(&p, &store), Err(CheckpointError::Corrupt { .. })));
+        // A valid safetensors file without our format tag.
+        let p = dir.join("foreign.safetensors");
+        let v = TensorView::new(StDtype::F32, vec![1], &[0u8; 4]).unwrap();
+        std::fs::write(&p, safetensors::tensor::serialize([("x", v)], None).unwrap()).unwrap();
+        let msg = load_checkpoint(&p, &store).unwrap_err().to_string();
+        assert!(msg.contains("format"), "{msg}");
+        let e = load_checkpoint(&dir.join("nope.safetensors"), &store).unwrap_err();
+        assert!(matches!(e, CheckpointError::Io { .. }), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn optimizer_state_round_trips() {
+        let dir = tmpdir("opt");
+        let path = optimizer_path(&dir.join("model.safetensors"));
+        assert!(path.ends_with("model.optim.safetensors"));
+        let store = model(1, 5);
+        let mut opt = AdamW::new(store.trainable(), AdamWConfig::default());
+        let mut ema = Ema::new(&store.trainable(), 0.995);
+        let mut g = crate::autograd::Gradients::new();
+        for p in store.trainable() {
+            g.insert(&p.value(), Tensor::full(&p.shape(), 0.5, Device::Cpu).unwrap());
+        }
+        opt.step(&g).unwrap();
+        ema.update().unwrap();
+        save_optimizer(&path, &opt, Some(&ema)).unwrap();
+        let mut opt2 = AdamW::new(store.trainable(), AdamWConfig::default());
+        let mut ema2 = Ema::new(&store.trainable(), 0.995);
+        load_optimizer(&path, &mut opt2, Some(&mut ema2)).unwrap();
+        assert_eq!(opt2.steps(), 1);
+        for i in 0..opt.params().len() {
+            let (a, b) = (opt.state(i).unwrap(), opt2.state(i).unwrap());
+            assert_eq!(a.step, b.step);
+            assert_eq!(a.m.to_vec_f32().unwrap(), b.m.to_vec_f32().unwrap());
+            assert_eq!(a.v.to_vec_f32().unwrap(), b.v.to_vec_f32().unwrap());
+        }
+        for ((n, a), (_, b)) in ema.tensors().iter().zip(ema2.tensors()) {
+            assert_eq!(a.to_vec_f32().unwrap(), b.to_vec_f32().unwrap(), "{n}");
+        }
+        // An optimiser over a different model is a mismatch.
+        let other = model(1, 6);
+        let mut opt3 = AdamW::new(other.trainable(), AdamWConfig::default());
+        let msg = load_optimizer(&path, &mut opt3, None).unwrap_err().to_string();
+        assert!(msg.contains("adamw.m.blocks.0.fc.weight"), "{msg}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
