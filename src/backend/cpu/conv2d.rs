@@ -214,10 +214,10 @@ pub fn use_winograd(g: &Conv2dGeom) -> bool {
 
 /// Winograd F(2x2, 3x3): per 2x2 output tile, `Y = A^T [sum_c (G g G^T) .* (B^T d B)] A` over the
 /// 4x4 input patch `d`; the channel sum is 16 GEMMs `[o, c] x [c, tiles]`, one per patch position.
+/// Work items are runs of whole tile rows, so both transforms run along contiguous rows.
 fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom, y: &mut [f32]) {
     let (c, o) = (g.c, g.o);
     let (th, tw) = (g.ho.div_ceil(2), g.wo.div_ceil(2));
-    let tiles = th * tw;
     // u[xi][o][c] = (G f G^T)[xi] with G = [[1,0,0],[.5,.5,.5],[.5,-.5,.5],[0,0,1]].
     let mut u = vec![0f32; 16 * o * c];
     for oc in 0..o {
@@ -239,48 +239,66 @@ fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom,
             }
         }
     }
-    // Zero-padded copy big enough for every tile's 4x4 patch, so the transform needs no bounds.
-    let (hp, wp) = (2 * th + 2, 2 * tw + 2);
-    let mut xp = vec![0f32; g.b * c * hp * wp];
-    xp.par_chunks_mut(hp * wp).enumerate().for_each(|(pl, dst)| {
-        let src = &x[pl * g.h * g.w..][..g.h * g.w];
-        for iy in 0..g.h.min(hp - g.padding) {
-            let n = g.w.min(wp - g.padding);
-            dst[(iy + g.padding) * wp + g.padding..][..n].copy_from_slice(&src[iy * g.w..][..n]);
-        }
-    });
-    // Tiles per work item: V and M chunks (16 x (c + o) x tc floats) fit in about 2 MB of cache.
-    let tc = (32768 / (c + o)).clamp(16, 256).min(tiles);
-    let per_img = tiles.div_ceil(tc);
+    // Tile rows per work item: V and M chunks (16 x (c + o) x tc floats) fit in about 2 MB.
+    let rows = ((32768 / (c + o)).clamp(16, 256) / tw).clamp(1, th);
+    let tc = rows * tw;
+    let per_img = th.div_ceil(rows);
+    // Padded input row width: every tile's 4 columns lie inside it.
+    let wp = 2 * tw + 2;
     let out = OutPtr(y.as_mut_ptr());
     let npix = g.pixels();
     (0..g.b * per_img).into_par_iter().for_each_init(
-        || (vec![0f32; 16 * c * tc], vec![0f32; 16 * o * tc]),
-        |(v, m), item| {
-            let (bi, t0) = (item / per_img, (item % per_img) * tc);
-            let n = tc.min(tiles - t0);
-            // V[xi][c][t] = (B^T d B)[xi], B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]].
+        || (vec![0f32; 16 * c * tc], vec![0f32; 16 * o * tc], vec![0f32; 4 * wp], vec![0f32; 2 * (tw + 1)], vec![0f32; 10 * tw]),
+        |(v, m, prow, eo, sy), item| {
+            let (bi, ty0) = (item / per_img, (item % per_img) * rows);
+            let nrows = rows.min(th - ty0);
+            let n = nrows * tw;
+            // V[xi][c][t] = (B^T d B)[xi], B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]]:
+            // the row combination runs on whole padded rows, the column one on even/odd halves.
             for ci in 0..c {
-                let plane = &xp[(bi * c + ci) * hp * wp..][..hp * wp];
-                for j in 0..n {
-                    let t = t0 + j;
-                    let base = 2 * (t / tw) * wp + 2 * (t % tw);
-                    let r = |k: usize| -> [f32; 4] {
-                        let p = &plane[base + k * wp..][..4];
-                        [p[0], p[1], p[2], p[3]]
-                    };
-                    let (d0, d1, d2, d3) = (r(0), r(1), r(2), r(3));
-                    let mut tt = [[0f32; 4]; 4];
+                let plane = &x[(bi * c + ci) * g.h * g.w..][..g.h * g.w];
+                for r in 0..nrows {
+                    let ty = ty0 + r;
                     for k in 0..4 {
-                        tt[0][k] = d0[k] - d2[k];
-                        tt[1][k] = d1[k] + d2[k];
-                        tt[2][k] = d2[k] - d1[k];
-                        tt[3][k] = d1[k] - d3[k];
+                        let dst = &mut prow[k * wp..][..wp];
+                        let iy = (2 * ty + k) as isize - g.padding as isize;
+                        if iy < 0 || iy >= g.h as isize {
+                            dst.fill(0.0);
+                        } else {
+                            let len = g.w.min(wp - g.padding);
+                            dst[..g.padding].fill(0.0);
+                            dst[g.padding..g.padding + len].copy_from_slice(&plane[iy as usize * g.w..][..len]);
+                            dst[g.padding + len..].fill(0.0);
+                        }
                     }
-                    for (i, q) in tt.iter().enumerate() {
-                        let row = [q[0] - q[2], q[1] + q[2], q[2] - q[1], q[1] - q[3]];
-                        for (jj, val) in row.into_iter().enumerate() {
-                            v[((i * 4 + jj) * c + ci) * tc + j] = val;
+                    let (p0, rest) = prow.split_at(wp);
+                    let (p1, rest) = rest.split_at(wp);
+                    let (p2, p3) = rest.split_at(wp);
+                    for i in 0..4 {
+                        let (e, od) = eo.split_at_mut(tw + 1);
+                        let (e, od) = (&mut e[..tw + 1], &mut od[..tw + 1]);
+                        match i {
+                            0 => row_comb(p0, p2, e, od, |a, b| a - b),
+                            1 => row_comb(p1, p2, e, od, |a, b| a + b),
+                            2 => row_comb(p2, p1, e, od, |a, b| a - b),
+                            _ => row_comb(p1, p3, e, od, |a, b| a - b),
+                        }
+                        let at = |jj: usize| ((i * 4 + jj) * c + ci) * tc + r * tw;
+                        let v0 = &mut v[at(0)..][..tw];
+                        for (tx, d) in v0.iter_mut().enumerate() {
+                            *d = e[tx] - e[tx + 1];
+                        }
+                        let v1 = &mut v[at(1)..][..tw];
+                        for (tx, d) in v1.iter_mut().enumerate() {
+                            *d = od[tx] + e[tx + 1];
+                        }
+                        let v2 = &mut v[at(2)..][..tw];
+                        for (tx, d) in v2.iter_mut().enumerate() {
+                            *d = e[tx + 1] - od[tx];
+                        }
+                        let v3 = &mut v[at(3)..][..tw];
+                        for (tx, d) in v3.iter_mut().enumerate() {
+                            *d = od[tx] - od[tx + 1];
                         }
                     }
                 }
@@ -297,36 +315,56 @@ fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom,
                     );
                 }
             }
-            // Y = A^T M A, A^T = [[1,1,1,0],[0,1,-1,-1]]; tiles past the edge are clipped.
+            // Y = A^T M A, A^T = [[1,1,1,0],[0,1,-1,-1]], a tile row at a time into even / odd
+            // output columns, then interleaved; tiles past the edge are clipped.
             let out = out;
+            let (s, yr) = sy.split_at_mut(8 * tw);
             for oc in 0..o {
                 let bv = bias.map_or(0.0, |b| b[oc]);
-                // SAFETY: this item alone writes its tiles' pixels of image bi.
+                // SAFETY: this item alone writes the output rows of its tile rows in image bi.
                 let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((bi * o + oc) * npix), npix) };
-                for j in 0..n {
-                    let t = t0 + j;
-                    let mv = |xi: usize| m[(xi * o + oc) * tc + j];
-                    let mut s = [[0f32; 4]; 2];
+                for r in 0..nrows {
+                    let mr = |xi: usize| &m[(xi * o + oc) * tc + r * tw..][..tw];
                     for k in 0..4 {
-                        let (a, b, cc, d) = (mv(k), mv(4 + k), mv(8 + k), mv(12 + k));
-                        s[0][k] = a + b + cc;
-                        s[1][k] = b - cc - d;
-                    }
-                    let (oy, ox) = (2 * (t / tw), 2 * (t % tw));
-                    for (i, q) in s.iter().enumerate() {
-                        if oy + i >= g.ho {
-                            break;
+                        let (a, b, cc, d) = (mr(k), mr(4 + k), mr(8 + k), mr(12 + k));
+                        let (s0, s1) = s[2 * k * tw..(2 * k + 2) * tw].split_at_mut(tw);
+                        for tx in 0..tw {
+                            s0[tx] = a[tx] + b[tx] + cc[tx];
+                            s1[tx] = b[tx] - cc[tx] - d[tx];
                         }
-                        let row = &mut dst[(oy + i) * g.wo..][..g.wo];
-                        row[ox] = q[0] + q[1] + q[2] + bv;
-                        if ox + 1 < g.wo {
-                            row[ox + 1] = q[1] - q[2] - q[3] + bv;
+                    }
+                    let sk = |k: usize, half: usize| &s[(2 * k + half) * tw..][..tw];
+                    let oy = 2 * (ty0 + r);
+                    for half in 0..2.min(g.ho - oy) {
+                        let (q0, q1, q2, q3) = (sk(0, half), sk(1, half), sk(2, half), sk(3, half));
+                        let (ev, od) = yr[..2 * tw].split_at_mut(tw);
+                        for tx in 0..tw {
+                            ev[tx] = q0[tx] + q1[tx] + q2[tx] + bv;
+                            od[tx] = q1[tx] - q2[tx] - q3[tx] + bv;
+                        }
+                        let row = &mut dst[(oy + half) * g.wo..][..g.wo];
+                        for (pair, (&a, &b)) in row.chunks_exact_mut(2).zip(ev.iter().zip(od.iter())) {
+                            pair[0] = a;
+                            pair[1] = b;
+                        }
+                        if g.wo % 2 == 1 {
+                            row[g.wo - 1] = ev[tw - 1];
                         }
                     }
                 }
             }
         },
     );
+}
+
+/// One row of `B^T d`: `f(p, q)` over a pair of padded rows, split into even and odd columns
+/// (the column step of the transform then reads both halves contiguously).
+#[inline(always)]
+fn row_comb(p: &[f32], q: &[f32], e: &mut [f32], od: &mut [f32], f: impl Fn(f32, f32) -> f32) {
+    for (k, (pp, qq)) in p.chunks_exact(2).zip(q.chunks_exact(2)).enumerate().take(e.len()) {
+        e[k] = f(pp[0], qq[0]);
+        od[k] = f(pp[1], qq[1]);
+    }
 }
 
 /// The definition, loop by loop: the reference the fast path is tested against.
