@@ -7,7 +7,7 @@
 //! * A tiny random CLIP text tower (written by the test) against a naive f64 forward pass.
 //! * Errors that name the missing file or tensor; the cache (memory and disk).
 
-use fpvnet::text::{default_model_dir, TextEncoder, TextError};
+use fpvnet::text::{default_model_dir, TextEncoder, TextError, Tower};
 use fpvnet::Device;
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
@@ -106,7 +106,18 @@ fn gpu_available() -> bool {
 #[test]
 fn minilm_matches_the_numpy_reference() {
     let Some(dir) = minilm_dir() else { return };
+    let t0 = std::time::Instant::now();
     let enc = TextEncoder::load(&dir).unwrap();
+    let load = t0.elapsed();
+    let mut times: Vec<_> = (0..5)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            enc.encode_uncached("open the drawer").unwrap();
+            t.elapsed()
+        })
+        .collect();
+    times.sort();
+    eprintln!("MiniLM on the CPU: load {load:.2?}, one uncached encode (5 tokens) median {:.2?}", times[2]);
     assert_eq!(enc.dim(), 384);
     assert_eq!(enc.tokenize("open the drawer").unwrap(), OPEN_THE_DRAWER);
     let refs = reference();
@@ -278,13 +289,17 @@ fn clip_tensors() -> Vec<(String, Vec<usize>, Vec<f32>)> {
 }
 
 fn write_tiny_clip(dir: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)]) {
+    write_tiny_clip_eos(dir, tensors, 1)
+}
+
+fn write_tiny_clip_eos(dir: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)], eos: u32) {
     let cfg = serde_json::json!({
         "model_type": "clip",
         "projection_dim": PROJ,
         "text_config": {
             "vocab_size": VOCAB, "hidden_size": H, "intermediate_size": INTER, "num_hidden_layers": LAYERS,
             "num_attention_heads": HEADS, "max_position_embeddings": CTX, "hidden_act": "quick_gelu",
-            "layer_norm_eps": 1e-5, "eos_token_id": 1
+            "layer_norm_eps": 1e-5, "eos_token_id": eos
         }
     });
     std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
@@ -385,6 +400,22 @@ fn tiny_clip_text_tower_matches_a_naive_forward() {
         let max_diff = g.iter().zip(&a).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(max_diff < 1e-4, "tiny CLIP GPU vs CPU: max |diff| {max_diff}");
     }
+    std::fs::remove_dir_all(&tmp).unwrap();
+}
+
+#[test]
+fn clip_pools_at_the_first_eos_or_at_the_largest_id_for_legacy_configs() {
+    let tmp = temp_dir("clip-eos");
+    write_tiny_clip_eos(&tmp, &clip_tensors(), 1);
+    let enc = TextEncoder::load(&tmp).unwrap();
+    let Tower::Clip(c) = enc.tower() else { panic!("expected a CLIP tower") };
+    assert_eq!(c.eos_position(&[0, 5, 1, 7, 1]), 2);
+    // eos_token_id 2 is what old CLIP configs carry; Hugging Face then pools at argmax(ids)
+    // (OpenAI's end-of-text token has the largest id).
+    write_tiny_clip_eos(&tmp, &clip_tensors(), 2);
+    let enc = TextEncoder::load(&tmp).unwrap();
+    let Tower::Clip(c) = enc.tower() else { panic!("expected a CLIP tower") };
+    assert_eq!(c.eos_position(&[0, 5, 9, 7, 9]), 2);
     std::fs::remove_dir_all(&tmp).unwrap();
 }
 
