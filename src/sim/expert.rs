@@ -87,6 +87,8 @@ struct Lever {
     s: f64,
     /// Hand yaw at joint angle 0.
     yaw0: f64,
+    /// Whether the approach direction turns with the part (doors) or stays world -y.
+    turn_approach: bool,
 }
 
 impl Lever {
@@ -278,8 +280,21 @@ fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, 
             ([p[0], p[1], p[2] + 0.07], y)
         }) as TargetFn
     };
+    // Come in from the front (the part's outward side), level with the grip point plus a margin,
+    // so the fingers never rise into a handle bar from below.
+    let front = {
+        let lv = lv.clone();
+        Rc::new(move |e: &Env| {
+            let th = e.joint_qpos(&lv.joint);
+            let (p, y) = lv.at(th);
+            let a = if lv.turn_approach { lv.s * th } else { 0.0 };
+            let n = [0.1 * a.sin(), -0.1 * a.cos()];
+            ([p[0] + n[0], p[1] + n[1], p[2] + 0.07], y)
+        }) as TargetFn
+    };
     let at = Rc::new(cur.clone()) as TargetFn;
     let start = out.len();
+    out.push(mv(front, g_open, 0.03));
     out.push(mv(above.clone(), g_open, 0.015));
     out.push(mv(at.clone(), g_open, 0.006));
     out.push(wait(at, CLOSE, 8));
@@ -349,7 +364,7 @@ fn build(env: &Env) -> Vec<Stage> {
                 let v = [h[0] - d.hinge_xy[0], h[1] - d.hinge_xy[1]];
                 let (sn, c) = (-s * th).sin_cos();
                 let v0 = [c * v[0] - sn * v[1], sn * v[0] + c * v[1]];
-                let lv = Lever { joint: d.joint.clone(), axis_xy: d.hinge_xy, v0, z: h[2], s, yaw0: 0.0 };
+                let lv = Lever { joint: d.joint.clone(), axis_xy: d.hinge_xy, v0, z: h[2], s, yaw0: 0.0, turn_approach: true };
                 let goal = if open { 0.97 * d.range } else { -0.05 };
                 let (j, r) = (d.joint.clone(), d.range);
                 let done: CondFn = if open {
@@ -394,7 +409,7 @@ fn build(env: &Env) -> Vec<Stage> {
             let k = ep.part;
             let joint = format!("stove_knob{k}");
             let g = env.site_pos(&format!("stove_knob{k}_grip"));
-            let lv = Lever { joint: joint.clone(), axis_xy: [g[0], g[1]], v0: [0.0, 0.0], z: g[2] + 0.008, s: 1.0, yaw0: FRAC_PI_2 };
+            let lv = Lever { joint: joint.clone(), axis_xy: [g[0], g[1]], v0: [0.0, 0.0], z: g[2] + 0.008, s: 1.0, yaw0: FRAC_PI_2, turn_approach: false };
             let on = kind == TurnOnStove;
             let done: CondFn = if on {
                 Rc::new(move |e: &Env| e.joint_qpos(&joint) > 0.6)
@@ -411,7 +426,7 @@ fn build(env: &Env) -> Vec<Stage> {
                 ("sink_handle", lay.sink.handle_axis, 0.08)
             };
             let g = env.site_pos(&format!("{joint}_grip"));
-            let lv = Lever { joint: joint.into(), axis_xy: axis, v0: [0.0, -r], z: g[2], s: 1.0, yaw0: FRAC_PI_2 };
+            let lv = Lever { joint: joint.into(), axis_xy: axis, v0: [0.0, -r], z: g[2], s: 1.0, yaw0: FRAC_PI_2, turn_approach: false };
             let (goal, done): (f64, CondFn) = match kind {
                 TurnOnSinkFaucet => (0.75, Rc::new(|e: &Env| e.joint_qpos("sink_handle") > 0.6)),
                 TurnOffSinkFaucet => (-0.08, Rc::new(|e: &Env| e.joint_qpos("sink_handle") < 0.05)),
