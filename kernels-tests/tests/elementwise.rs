@@ -118,3 +118,26 @@ fn sum_to_shape_matches_cpu() {
         parity(&format!("sum_to {src:?} -> {dst:?}"), &[x], 1e-4, 1e-4, |t| Ok(vec![ew::sum_to_shape(&t[0], dst)?]));
     }
 }
+
+#[test]
+fn composite_graph_gradients_match_cpu_and_stay_on_device() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    // A graph with reuse (x three times), broadcasting (b over rows) and a reduction to a scalar.
+    let x = rand_tensor(&[4, 37], 60);
+    let b = rand_tensor(&[37], 61);
+    let f = |t: &[fpvnet::Tensor]| -> fpvnet::Result<fpvnet::Tensor> {
+        let h = ew::mul(&ew::silu(&ew::add(&t[0], &t[1])?)?, &t[0])?;
+        let h = ew::add(&ew::tanh(&h)?, &ew::square(&t[0])?)?;
+        ew::sum_to_shape(&h, &[1])
+    };
+    parity("composite grads", &[x, b], 1e-4, 1e-4, |t| {
+        let out = input_grads(f, t, 13)?;
+        for g in &out {
+            assert_eq!(g.device(), t[0].device(), "gradients stay on the inputs' device");
+        }
+        Ok(out)
+    });
+}
