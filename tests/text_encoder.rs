@@ -439,3 +439,10 @@ fn missing_and_misshapen_tensors_name_the_file_and_tensor() {
     assert!(msg.contains("final_layer_norm.weight") && msg.contains(&format!("[{}]", H + 1)), "{msg}");
     std::fs::remove_dir_all(&tmp).unwrap();
 }
+
+#[test]
+fn encoder_is_shareable_across_rollout_threads() {
+    // Compile-time: eval runs rollouts in parallel against one encoder and its cache.
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<TextEncoder>();
+}

@@ -196,6 +196,37 @@ mod tests {
     }
 
     #[test]
+    fn sampler_and_loss_on_the_gpu_match_the_cpu() {
+        // Skips without an adapter unless REQUIRE_GPU_ADAPTER=1 (as `make test` sets).
+        if let Err(e) = crate::backend::gpu::context() {
+            assert!(std::env::var("REQUIRE_GPU_ADAPTER").as_deref() != Ok("1"), "no wgpu adapter: {e}");
+            eprintln!("skipping the GPU case: {e}");
+            return;
+        }
+        let sigmas = exponential_schedule(4, 0.001, 80.0).unwrap();
+        let mut rng = StdRng::seed_from_u64(13);
+        let x = mul_scalar(&randn(&mut rng, &[512, 2], Device::Cpu).unwrap(), 80.0).unwrap();
+        let cpu = ddim_sample(x.clone(), &sigmas, exact_denoiser).unwrap().to_vec_f32().unwrap();
+        let gpu = ddim_sample(x.to_device(Device::Gpu).unwrap(), &sigmas, exact_denoiser).unwrap();
+        assert_eq!(gpu.device(), Device::Gpu);
+        let gpu = gpu.to_vec_f32().unwrap();
+        let max_err = cpu.iter().zip(&gpu).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(max_err < 1e-4, "DDIM GPU vs CPU: max |diff| {max_err}");
+        let edm = Edm::default();
+        let x0 = mul_scalar(&x, 1.0 / 80.0).unwrap();
+        let mut rng = StdRng::seed_from_u64(3);
+        let net = |a: &Tensor, _: &Tensor| mul_scalar(a, 0.5);
+        let lc = edm.loss(&x0, &mut rng, crate::diffusion::LossWeighting::Edm, net).unwrap().item().unwrap();
+        let mut rng = StdRng::seed_from_u64(3);
+        let lg = edm
+            .loss(&x0.to_device(Device::Gpu).unwrap(), &mut rng, crate::diffusion::LossWeighting::Edm, net)
+            .unwrap()
+            .item()
+            .unwrap();
+        assert!((lc - lg).abs() <= 1e-4 * lc.abs(), "EDM loss CPU {lc} vs GPU {lg}");
+    }
+
+    #[test]
     fn sample_through_the_preconditioned_network_matches_the_exact_denoiser() {
         // A "network" whose preconditioned output is the exact Gaussian denoiser: F = (D - c_skip x) / c_out
         // with sigma recovered from c_noise = ln(sigma) / 4.
