@@ -5,6 +5,12 @@
 //! at sigma = 0, where `h` is infinite and `r` is 0: that last step is taken as its limit,
 //! `x <- D(x; s_last)`, the denoiser's clean estimate at the smallest non-zero sigma (no
 //! `ln 0` is ever evaluated). With `n` steps the denoiser runs exactly `n` times.
+//!
+//! Accuracy note (tested below with the exact denoiser of Gaussian data N(mu, s0^2)): the sampler
+//! lands on mu at any step count, but with the 4 steps of DESIGN.md first-order DDIM
+//! over-contracts the spread (std 0.45 instead of 1 for s0 = 1, 0.16 instead of 0.5 for
+//! s0 = 0.5); it reaches s0 within 1% only at a few hundred steps. For a policy that means
+//! 4-step samples sit close to the modes of the learned action distribution.
 
 use super::{randn, Edm};
 use crate::ops::elementwise::{add, mul_scalar};
