@@ -1,6 +1,52 @@
-//! Benchmarks of the `attention` kernel family, CPU and GPU.
+//! Benchmarks of the `attention` kernel family, CPU and GPU, at the paper sizes
+//! (B = 1 and B = 256, H = 4, L = S = 267, D = 32).
 
 use criterion::Criterion;
+use fpvnet::ops::attention::attention;
+use fpvnet::{Device, Tensor};
+
+fn rand(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+/// Whether to time the GPU: a hardware adapter, or BENCH_GPU=1 (lavapipe is 50-75x slower).
+fn gpu_wanted() -> bool {
+    match fpvnet::backend::gpu::context() {
+        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
+        Err(_) => false,
+    }
+}
 
 /// Registers this family's benchmarks.
-pub fn bench(_c: &mut Criterion) {}
+pub fn bench(c: &mut Criterion) {
+    let (h, l, d) = (4, 267, 32);
+    let mut g = c.benchmark_group("attention");
+    let gpu = gpu_wanted();
+    for b in [1usize, 256] {
+        let n = b * h * l * d;
+        let t = |seed| Tensor::from_vec(rand(n, seed), &[b, h, l, d], Device::Cpu).unwrap();
+        let (q, k, v) = (t(1), t(2), t(3));
+        g.bench_function(format!("cpu_b{b}_h{h}_l{l}_d{d}"), |bch| bch.iter(|| attention(&q, &k, &v, None).unwrap()));
+        if gpu {
+            let ctx = fpvnet::backend::gpu::context().unwrap();
+            let dev = |x: &Tensor| x.to_device(Device::Gpu).unwrap();
+            let (gq, gk, gv) = (dev(&q), dev(&k), dev(&v));
+            g.bench_function(format!("gpu_b{b}_h{h}_l{l}_d{d}"), |bch| {
+                bch.iter(|| {
+                    let o = attention(&gq, &gk, &gv, None).unwrap();
+                    ctx.sync().unwrap();
+                    o
+                })
+            });
+        }
+    }
+    g.finish();
+}

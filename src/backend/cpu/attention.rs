@@ -37,6 +37,19 @@ pub fn attention(sh: &AttnShape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&
         return;
     }
     let scale = 1.0 / (d as f32).sqrt();
+    #[cfg(target_arch = "x86_64")]
+    {
+        if d % 8 == 0 && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            fused::attention(sh, scale, q, k, v, mask, out);
+            return;
+        }
+    }
+    attention_gemm(sh, scale, q, k, v, mask, out);
+}
+
+/// The portable path: per (b, h) scores = Q K^T by sgemm into an [L, S] buffer, softmax, P V.
+fn attention_gemm(sh: &AttnShape, scale: f32, q: &[f32], k: &[f32], v: &[f32], mask: Option<&[u32]>, out: &mut [f32]) {
+    let AttnShape { bh, l, s, d } = *sh;
     let head = |i: usize, o: &mut [f32], scores: &mut Vec<f32>, sums: &mut Vec<f32>| {
         scores.resize(l * s, 0.0);
         sums.resize(l, 0.0);
@@ -62,6 +75,156 @@ pub fn attention(sh: &AttnShape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&
     }
 }
 
+/// The x86-64 fast path for D % 8 == 0: per block of up to 6 query rows, scores against all keys
+/// (an L1-resident [6, S] strip, never the whole L x S matrix), softmax, then P V, each product an
+/// unpacked register-blocked AVX2 kernel. matrixmultiply packs both operands on every call, which
+/// for K = D = 32 and N = D = 32 costs as much as the arithmetic.
+#[cfg(target_arch = "x86_64")]
+mod fused {
+    use super::{softmax_row, AttnShape};
+    use rayon::prelude::*;
+    use std::arch::x86_64::*;
+
+    /// Query rows per register block (6 rows x 16 columns = 12 accumulators of the 16 ymm).
+    const R: usize = 6;
+    /// Query rows per rayon task when there are too few heads to keep every thread busy.
+    const ROW_CHUNK: usize = 48;
+
+    pub(super) fn attention(sh: &AttnShape, scale: f32, q: &[f32], k: &[f32], v: &[f32], mask: Option<&[u32]>, out: &mut [f32]) {
+        let AttnShape { bh, l, s, d } = *sh;
+        // Columns of K^T and of the score strip, padded so every block is whole 8-lane vectors.
+        let sp = s.next_multiple_of(8);
+        // Splitting heads into row chunks repeats the K transpose per chunk; only worth it when
+        // heads alone cannot occupy the threads.
+        let rows_per_task = if bh >= 4 * rayon::current_num_threads() { l } else { ROW_CHUNK.min(l) };
+        out.par_chunks_mut(l * d).enumerate().for_each(|(h, oh)| {
+            let (qh, kh, vh) = (&q[h * l * d..(h + 1) * l * d], &k[h * s * d..(h + 1) * s * d], &v[h * s * d..(h + 1) * s * d]);
+            oh.par_chunks_mut(rows_per_task * d).enumerate().for_each_init(
+                || (Vec::new(), Vec::new()),
+                |(kt, strip), (c, o)| {
+                    kt.clear();
+                    kt.resize(d * sp, 0.0);
+                    for (j, row) in kh.chunks_exact(d).enumerate() {
+                        for (cc, &x) in row.iter().enumerate() {
+                            kt[cc * sp + j] = x;
+                        }
+                    }
+                    strip.resize(R * sp, 0.0);
+                    let r0 = c * rows_per_task;
+                    let rows = o.len() / d;
+                    let mrows = mask.map(|m| &m[r0 * s..(r0 + rows) * s]);
+                    // SAFETY: avx2 and fma were detected by the caller; lengths are checked inside.
+                    unsafe { rows_avx2(rows, s, sp, d, scale, &qh[r0 * d..(r0 + rows) * d], kt, vh, mrows, strip, o) };
+                },
+            );
+        });
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn rows_avx2(
+        rows: usize,
+        s: usize,
+        sp: usize,
+        d: usize,
+        scale: f32,
+        q: &[f32],
+        kt: &[f32],
+        v: &[f32],
+        mask: Option<&[u32]>,
+        strip: &mut [f32],
+        out: &mut [f32],
+    ) {
+        assert!(q.len() == rows * d && out.len() == rows * d && kt.len() == d * sp && v.len() == s * d);
+        assert!(strip.len() >= R * sp && sp >= s && sp % 8 == 0 && d % 8 == 0);
+        let mut i = 0;
+        while i < rows {
+            let r = (rows - i).min(R);
+            match r {
+                6 => block::<6>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                5 => block::<5>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                4 => block::<4>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                3 => block::<3>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                2 => block::<2>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                _ => block::<1>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+            }
+            let mut sums = [0f32; R];
+            for (rr, sum) in sums.iter_mut().enumerate().take(r) {
+                // Masked and padding columns become -inf (exp gives 0), so the softmax runs over
+                // whole 8-lane vectors with no per-element mask test and no scalar tail.
+                let row = &mut strip[rr * sp..(rr + 1) * sp];
+                if let Some(m) = mask {
+                    for (x, &keep) in row[..s].iter_mut().zip(&m[(i + rr) * s..(i + rr + 1) * s]) {
+                        *x = if keep != 0 { *x } else { f32::NEG_INFINITY };
+                    }
+                }
+                row[s..].fill(f32::NEG_INFINITY);
+                *sum = softmax_row::<true>(row, None);
+            }
+            let o = &mut out[i * d..];
+            match r {
+                6 => block::<6>(s, d, 1.0, strip, sp, v, d, o, d),
+                5 => block::<5>(s, d, 1.0, strip, sp, v, d, o, d),
+                4 => block::<4>(s, d, 1.0, strip, sp, v, d, o, d),
+                3 => block::<3>(s, d, 1.0, strip, sp, v, d, o, d),
+                2 => block::<2>(s, d, 1.0, strip, sp, v, d, o, d),
+                _ => block::<1>(s, d, 1.0, strip, sp, v, d, o, d),
+            }
+            for (rr, &sum) in sums.iter().enumerate().take(r) {
+                let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+                o[rr * d..(rr + 1) * d].iter_mut().for_each(|x| *x *= inv);
+            }
+            i += r;
+        }
+    }
+
+    /// C[RR, n] = alpha * A[RR, k] B[k, n] for n % 8 == 0; rows of A, B, C at strides lda, ldb,
+    /// ldc. A's elements are broadcast, B is read 16 (then 8) columns at a time, unpacked.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    unsafe fn block<const RR: usize>(k: usize, n: usize, alpha: f32, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+        assert!(n % 8 == 0);
+        if k == 0 || n == 0 {
+            return;
+        }
+        assert!(a.len() >= (RR - 1) * lda + k && b.len() >= (k - 1) * ldb + n && c.len() >= (RR - 1) * ldc + n);
+        let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        let al = _mm256_set1_ps(alpha);
+        let mut j = 0;
+        // SAFETY (all pointer arithmetic below): indices stay within the lengths asserted above.
+        while j + 16 <= n {
+            let mut acc = [[_mm256_setzero_ps(); 2]; RR];
+            for p in 0..k {
+                let b0 = _mm256_loadu_ps(b.add(p * ldb + j));
+                let b1 = _mm256_loadu_ps(b.add(p * ldb + j + 8));
+                for (r, ac) in acc.iter_mut().enumerate() {
+                    let av = _mm256_broadcast_ss(&*a.add(r * lda + p));
+                    ac[0] = _mm256_fmadd_ps(av, b0, ac[0]);
+                    ac[1] = _mm256_fmadd_ps(av, b1, ac[1]);
+                }
+            }
+            for (r, ac) in acc.iter().enumerate() {
+                _mm256_storeu_ps(c.add(r * ldc + j), _mm256_mul_ps(ac[0], al));
+                _mm256_storeu_ps(c.add(r * ldc + j + 8), _mm256_mul_ps(ac[1], al));
+            }
+            j += 16;
+        }
+        if j < n {
+            let mut acc = [_mm256_setzero_ps(); RR];
+            for p in 0..k {
+                let b0 = _mm256_loadu_ps(b.add(p * ldb + j));
+                for (r, ac) in acc.iter_mut().enumerate() {
+                    *ac = _mm256_fmadd_ps(_mm256_broadcast_ss(&*a.add(r * lda + p)), b0, *ac);
+                }
+            }
+            for (r, ac) in acc.iter().enumerate() {
+                _mm256_storeu_ps(c.add(r * ldc + j), _mm256_mul_ps(*ac, al));
+            }
+        }
+    }
+}
+
 /// In place over each row of `scores` ([rows, s]): p = exp(x - max) for kept entries, 0 for masked
 /// ones; `sums[row]` receives the row's sum (0 when every entry is masked).
 fn softmax_rows(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
@@ -73,32 +236,33 @@ fn softmax_rows(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [
             return;
         }
     }
-    softmax_rows_generic(scores, s, mask, sums);
+    softmax_rows_generic::<false>(scores, s, mask, sums);
 }
 
-/// The same loop compiled with AVX2 + FMA so the exp polynomial and reductions vectorise 8-wide.
+/// The same loop compiled with AVX2 + FMA so the exp polynomial and reductions vectorise 8-wide
+/// and the polynomial's multiply-adds fuse.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn softmax_rows_avx2(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
-    softmax_rows_generic(scores, s, mask, sums)
+    softmax_rows_generic::<true>(scores, s, mask, sums)
 }
 
 #[inline(always)]
-fn softmax_rows_generic(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
+fn softmax_rows_generic<const FMA: bool>(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
     for (r, (row, sum)) in scores.chunks_exact_mut(s).zip(sums.iter_mut()).enumerate() {
         *sum = match mask {
-            None => softmax_row(row, None),
-            Some(m) => softmax_row(row, Some(&m[r * s..(r + 1) * s])),
+            None => softmax_row::<FMA>(row, None),
+            Some(m) => softmax_row::<FMA>(row, Some(&m[r * s..(r + 1) * s])),
         };
     }
 }
 
-/// Lanes of the manual reductions: independent accumulators let LLVM vectorise max and sum,
-/// which it will not do for a single serial float accumulator.
+/// Lanes of the manual reductions: independent accumulators let LLVM vectorise max and sum (it
+/// will not reorder a single serial float accumulator), two 8-wide vectors per step for overlap.
 const LANES: usize = 8;
 
 #[inline(always)]
-fn softmax_row(row: &mut [f32], keep: Option<&[u32]>) -> f32 {
+fn softmax_row<const FMA: bool>(row: &mut [f32], keep: Option<&[u32]>) -> f32 {
     let masked = |i: usize| keep.is_some_and(|k| k[i] == 0);
     // Row max over kept entries.
     let mut mx = [f32::NEG_INFINITY; LANES];
@@ -136,7 +300,7 @@ fn softmax_row(row: &mut [f32], keep: Option<&[u32]>) -> f32 {
         None => {
             for c in row[..n8].chunks_exact_mut(LANES) {
                 for j in 0..LANES {
-                    c[j] = exp_fast(c[j] - m);
+                    c[j] = exp_le0::<FMA>(c[j] - m);
                     acc[j] += c[j];
                 }
             }
@@ -144,7 +308,7 @@ fn softmax_row(row: &mut [f32], keep: Option<&[u32]>) -> f32 {
         Some(kp) => {
             for (c, kc) in row[..n8].chunks_exact_mut(LANES).zip(kp[..n8].chunks_exact(LANES)) {
                 for j in 0..LANES {
-                    let e = exp_fast(c[j] - m);
+                    let e = exp_le0::<FMA>(c[j] - m);
                     c[j] = if kc[j] != 0 { e } else { 0.0 };
                     acc[j] += c[j];
                 }
@@ -153,36 +317,41 @@ fn softmax_row(row: &mut [f32], keep: Option<&[u32]>) -> f32 {
     }
     let mut sum: f32 = acc.iter().sum();
     for i in n8..row.len() {
-        row[i] = if masked(i) { 0.0 } else { exp_fast(row[i] - m) };
+        row[i] = if masked(i) { 0.0 } else { exp_le0::<FMA>(row[i] - m) };
         sum += row[i];
     }
     sum
 }
 
-/// e^x for x <= 0 (softmax arguments; results under e^-87 ~ 1.6e-38 flush to 0), branch-free so it vectorises: x = n ln2 + r with
-/// |r| <= ln2/2, e^r by a degree-6 Taylor/Horner polynomial (relative error ~2e-7), 2^n by
-/// building the exponent bits. Arguments below -87 flush to 0.
+/// a * b + c, fused when the caller is compiled with FMA (a libm call otherwise, so not then).
 #[inline(always)]
-pub fn exp_fast(x: f32) -> f32 {
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
+/// e^x for x <= 0 (softmax arguments; results under e^-87 ~ 1.6e-38 flush to 0), branch-free so
+/// it vectorises: x = n ln2 + r with |r| <= ln2/2, e^r = 1 + r + r^2 P(r) with Cephes' degree-5
+/// minimax P (relative error ~1e-7), 2^n by building the exponent bits.
+#[inline(always)]
+fn exp_le0<const FMA: bool>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
     // 1.5 * 2^23: adding it rounds to the nearest integer and leaves n in the low mantissa bits.
     const MAGIC: f32 = 12_582_912.0;
     let x = if x < -87.0 { -87.0 } else { x };
     let x = if x > 88.0 { 88.0 } else { x };
-    let t = x * LOG2E + MAGIC;
+    let t = madd::<FMA>(x, LOG2E, MAGIC);
     let n = t - MAGIC;
     let ni = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
-    let r = x - n * LN2_HI - n * LN2_LO;
-    let p = 1.0 / 720.0;
-    let p = p * r + 1.0 / 120.0;
-    let p = p * r + 1.0 / 24.0;
-    let p = p * r + 1.0 / 6.0;
-    let p = p * r + 0.5;
-    let p = p * r + 1.0;
-    let p = p * r + 1.0;
-    let e = p * f32::from_bits(((ni + 127) as u32) << 23);
+    let r = madd::<FMA>(n, -LN2_LO, madd::<FMA>(n, -LN2_HI, x));
+    let p = madd::<FMA>(1.987_569_1e-4, r, 1.398_199_9e-3);
+    let p = madd::<FMA>(p, r, 8.333_452e-3);
+    let p = madd::<FMA>(p, r, 4.166_579_6e-2);
+    let p = madd::<FMA>(p, r, 1.666_666_5e-1);
+    let p = madd::<FMA>(p, r, 5.000_000_1e-1);
+    let e = madd::<FMA>(p, r * r, r) + 1.0;
+    let e = e * f32::from_bits(((ni + 127) as u32) << 23);
     // x == -87 (clamped) stands for "far below": softmax weights that small are 0 in f32 anyway.
     if x <= -87.0 { 0.0 } else { e }
 }
@@ -238,29 +407,42 @@ mod tests {
         let q: Vec<f32> = vals(sh.bh * sh.l * sh.d, 1).iter().map(|x| x * amp).collect();
         let k = vals(sh.bh * sh.s * sh.d, 2);
         let v = vals(sh.bh * sh.s * sh.d, 3);
-        let mut out = vec![f32::NAN; sh.bh * sh.l * sh.d];
-        attention(&sh, &q, &k, &v, mask.as_deref(), &mut out);
         let want = naive(&sh, &q, &k, &v, mask.as_deref());
-        for (i, (x, y)) in out.iter().zip(&want).enumerate() {
-            assert!((x - y).abs() <= 2e-5 + 1e-4 * y.abs(), "{sh:?}: [{i}] {x} vs {y}");
+        // The public entry (fused AVX2 path when D % 8 == 0 on x86-64) and the portable GEMM path.
+        for portable in [false, true] {
+            let mut out = vec![f32::NAN; sh.bh * sh.l * sh.d];
+            if portable {
+                if sh.l * sh.d == 0 || sh.s == 0 {
+                    continue;
+                }
+                attention_gemm(&sh, 1.0 / (sh.d as f32).sqrt(), &q, &k, &v, mask.as_deref(), &mut out);
+            } else {
+                attention(&sh, &q, &k, &v, mask.as_deref(), &mut out);
+            }
+            for (i, (x, y)) in out.iter().zip(&want).enumerate() {
+                assert!((x - y).abs() <= 2e-5 + 1e-4 * y.abs(), "{sh:?} portable {portable}: [{i}] {x} vs {y}");
+            }
         }
     }
 
     #[test]
     fn exp_fast_is_accurate() {
-        let mut x = -100.0f32;
-        while x <= 0.0 {
-            let (g, w) = (exp_fast(x), (x as f64).exp());
-            assert!((g as f64 - w).abs() <= 3e-7 * w + 2e-38, "exp({x}) = {g}, want {w}");
-            x += 0.0137;
+        for fused in [false, true] {
+            let e = |x: f32| if fused { exp_le0::<true>(x) } else { exp_le0::<false>(x) };
+            let mut x = -100.0f32;
+            while x <= 0.0 {
+                let (g, w) = (e(x), (x as f64).exp());
+                assert!((g as f64 - w).abs() <= 3e-7 * w + 2e-38, "exp({x}) = {g}, want {w} (fma {fused})");
+                x += 0.0137;
+            }
+            assert_eq!(e(0.0), 1.0);
+            assert_eq!(e(f32::NEG_INFINITY), 0.0);
         }
-        assert_eq!(exp_fast(0.0), 1.0);
-        assert_eq!(exp_fast(f32::NEG_INFINITY), 0.0);
     }
 
     #[test]
     fn matches_naive_unmasked() {
-        for &(bh, l, s, d) in &[(1, 1, 1, 1), (1, 5, 7, 8), (3, 17, 9, 32), (2, 9, 33, 64), (4, 267, 267, 32)] {
+        for &(bh, l, s, d) in &[(1, 1, 1, 1), (1, 5, 7, 8), (3, 17, 9, 32), (2, 9, 33, 64), (4, 267, 267, 32), (2, 7, 20, 12), (1, 70, 5, 16), (13, 3, 4, 8)] {
             check(AttnShape { bh, l, s, d }, None, 1.0);
         }
         // Large logits: the max subtraction must keep exp from overflowing.
@@ -275,7 +457,7 @@ mod tests {
         mask[5 * s..6 * s].fill(0);
         mask[7 * s + 20] = 1; // row 7 sees only the last key
         mask[7 * s..7 * s + 20].fill(0);
-        for d in [8, 32] {
+        for d in [8, 32, 5] {
             check(AttnShape { bh: 3, l, s, d }, Some(mask.clone()), 1.0);
         }
         let sh = AttnShape { bh: 1, l, s, d: 8 };
