@@ -1,6 +1,7 @@
 //! conv2d: GPU (implicit-GEMM WGSL) against the CPU (im2col + sgemm) path, and op errors.
-//! Tolerance: atol 1e-4, rtol 1e-4 — both sum at most C*kh*kw = 75 products of values in
-//! [-1, 1] in f32, in different orders (GPU: fma per tap; CPU: sgemm blocking).
+//! Tolerance: atol 1e-4, rtol 1e-4 — both sum at most C*kh*kw = 171 products of values in
+//! [-1, 1] in f32, in different orders and forms (GPU: direct, fma per tap; CPU: sgemm blocking,
+//! or Winograd F(2x2,3x3) for 3x3 stride-1 convs with >= 16 channels, as in the 19-channel case).
 
 use fpvnet::ops::conv2d::conv2d;
 use fpvnet::{Device, Tensor};

@@ -33,18 +33,37 @@ pub fn normalize(
     y
 }
 
-/// Per-channel mean and biased variance over the batch and spatial axes (two passes, f64
-/// accumulation), for `x` laid out `[b, c, s]`.
+/// `sum f(v)` over `x`: 8 f32 lanes (vectorisable) over blocks of 512, block sums added in f64,
+/// so the error stays that of a 64-term f32 sum however long `x` is.
+#[inline]
+pub fn blocked_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f64 {
+    let mut total = 0f64;
+    for block in x.chunks(512) {
+        let mut lanes = [0f32; 8];
+        let mut it = block.chunks_exact(8);
+        for c in &mut it {
+            for (l, &v) in lanes.iter_mut().zip(c) {
+                *l += f(v);
+            }
+        }
+        let tail: f32 = it.remainder().iter().map(|&v| f(v)).sum();
+        total += lanes.iter().map(|&l| l as f64).sum::<f64>() + tail as f64;
+    }
+    total
+}
+
+/// Per-channel mean and biased variance over the batch and spatial axes (two passes: mean, then
+/// mean squared deviation), for `x` laid out `[b, c, s]`.
 pub fn stats(x: &[f32], (b, c, s): (usize, usize, usize)) -> (Vec<f32>, Vec<f32>) {
     let n = (b * s) as f64;
     let per: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ch| {
             let planes = || (0..b).map(move |bi| &x[(bi * c + ch) * s..][..s]);
-            let sum: f64 = planes().map(|p| p.iter().map(|&v| v as f64).sum::<f64>()).sum();
-            let mean = sum / n;
-            let sq: f64 = planes().map(|p| p.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>()).sum();
-            (mean as f32, (sq / n) as f32)
+            let mean = planes().map(|p| blocked_sum(p, |v| v)).sum::<f64>() / n;
+            let m = mean as f32;
+            let sq: f64 = planes().map(|p| blocked_sum(p, |v| (v - m) * (v - m))).sum();
+            (m, (sq / n) as f32)
         })
         .collect();
     per.into_iter().unzip()

@@ -1,6 +1,7 @@
 //! Group normalisation on the CPU over `[b, c, s]` data (s = the product of the trailing axes).
 //! GPU twin: `shaders/group_norm.wgsl` (one reduction per (sample, group), then a normalise pass).
 
+use super::batch_norm::blocked_sum;
 use rayon::prelude::*;
 
 /// Per (sample, group): mean and variance (biased) over its `c / groups` channels and all of `s`,
@@ -23,8 +24,9 @@ pub fn group_norm(
     y.par_chunks_mut(len).zip(x.par_chunks(len)).enumerate().for_each(|(bg, (yo, xi))| {
         let g = bg % groups;
         let n = len as f64;
-        let mean = xi.iter().map(|&v| v as f64).sum::<f64>() / n;
-        let var = xi.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+        let mean = blocked_sum(xi, |v| v) / n;
+        let m = mean as f32;
+        let var = blocked_sum(xi, |v| (v - m) * (v - m)) / n;
         let rstd = 1.0 / (var + eps as f64).sqrt();
         for (cl, (yc, xc)) in yo.chunks_mut(s).zip(xi.chunks(s)).enumerate() {
             let ch = g * cpg + cl;

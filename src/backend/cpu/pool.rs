@@ -35,7 +35,8 @@ impl PoolGeom {
 }
 
 /// Window maximum and the flat index `iy * w + ix` of its first (row-major) maximal element
-/// within the input plane; padding never wins (PyTorch pads with -inf).
+/// within the input plane; padding never wins (PyTorch pads with -inf). Needs padding <= kernel / 2
+/// (checked by `ops::pool`), which keeps every window non-empty.
 pub fn max_pool2d(x: &[f32], g: &PoolGeom) -> (Vec<f32>, Vec<u32>) {
     let (hw, out) = (g.h * g.w, g.ho * g.wo);
     let mut y = vec![0f32; g.planes * out];
@@ -49,18 +50,18 @@ pub fn max_pool2d(x: &[f32], g: &PoolGeom) -> (Vec<f32>, Vec<u32>) {
             let (y0, y1) = g.span(oy, g.h);
             for ox in 0..g.wo {
                 let (x0, x1) = g.span(ox, g.w);
-                let (mut best, mut bi) = (f32::NEG_INFINITY, (y0 * g.w + x0) as u32);
-                let mut first = true;
+                // Windows are never empty (padding <= kernel / 2), so the first element seeds it.
+                let mut bi = y0 * g.w + x0;
+                let mut best = xp[bi];
                 for iy in y0..y1 {
-                    for ix in x0..x1 {
-                        let v = xp[iy * g.w + ix];
-                        if first || v > best {
+                    for (k, &v) in xp[iy * g.w + x0..iy * g.w + x1].iter().enumerate() {
+                        if v > best {
                             best = v;
-                            bi = (iy * g.w + ix) as u32;
-                            first = false;
+                            bi = iy * g.w + x0 + k;
                         }
                     }
                 }
+                let bi = bi as u32;
                 yp[oy * g.wo + ox] = best;
                 ip[oy * g.wo + ox] = bi;
             }
