@@ -32,6 +32,9 @@ struct Stage {
     max_steps: usize,
     /// When this predicate holds, jump back to the given stage (e.g. a lost grasp).
     retry: Option<(CondFn, usize)>,
+    /// Evaluate the target once on entering the stage and keep it (retreats must not follow a
+    /// part that the hand might nudge).
+    freeze: bool,
 }
 
 /// A scripted expert for one episode.
@@ -42,6 +45,7 @@ pub struct Expert {
     rng: Rng,
     noise: f64,
     retries: usize,
+    frozen: Option<([f64; 3], f64)>,
 }
 
 fn fixed(p: [f64; 3], yaw: f64) -> TargetFn {
@@ -49,15 +53,15 @@ fn fixed(p: [f64; 3], yaw: f64) -> TargetFn {
 }
 
 fn mv(target: TargetFn, grip: f64, tol: f64) -> Stage {
-    Stage { target, grip, until: Until::Reached(tol), max_steps: 120, retry: None }
+    Stage { target, grip, until: Until::Reached(tol), max_steps: 120, retry: None, freeze: false }
 }
 
 fn wait(target: TargetFn, grip: f64, n: usize) -> Stage {
-    Stage { target, grip, until: Until::Steps(n), max_steps: n + 1, retry: None }
+    Stage { target, grip, until: Until::Steps(n), max_steps: n + 1, retry: None, freeze: false }
 }
 
 fn until(target: TargetFn, grip: f64, cond: CondFn, max_steps: usize) -> Stage {
-    Stage { target, grip, until: Until::Cond(cond), max_steps, retry: None }
+    Stage { target, grip, until: Until::Cond(cond), max_steps, retry: None, freeze: false }
 }
 
 /// Grasp height above an object's bottom: low on tall objects, fingertips clear of the support.
@@ -108,7 +112,7 @@ impl Expert {
     /// The expert for `env`'s task, built from the episode's initial state; `seed` drives the noise.
     pub fn new(env: &Env, seed: u64) -> Expert {
         let stages = build(env);
-        Expert { stages, idx: 0, steps_in_stage: 0, rng: Rng::derive(seed, 0x6578_7074), noise: 0.04, retries: 0 }
+        Expert { stages, idx: 0, steps_in_stage: 0, rng: Rng::derive(seed, 0x6578_7074), noise: 0.04, retries: 0, frozen: None }
     }
 
     /// Set the action noise (std of the motion components, in action units; default 0.04).
@@ -143,10 +147,14 @@ impl Expert {
                     self.retries += 1;
                     self.idx = *back;
                     self.steps_in_stage = 0;
+                    self.frozen = None;
                     continue;
                 }
             }
-            let (tp, yaw) = (st.target)(env);
+            if st.freeze && self.frozen.is_none() {
+                self.frozen = Some((st.target)(env));
+            }
+            let (tp, yaw) = if st.freeze { self.frozen.unwrap_or_else(|| (st.target)(env)) } else { (st.target)(env) };
             let done = match &st.until {
                 Until::Reached(tol) => {
                     let er = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(&r)));
@@ -156,6 +164,9 @@ impl Expert {
                 Until::Cond(c) => c(env),
             };
             if done || self.steps_in_stage >= st.max_steps {
+                if self.idx + 1 < self.stages.len() {
+                    self.frozen = None;
+                }
                 self.idx += 1;
                 self.steps_in_stage = 0;
             } else {
@@ -167,7 +178,7 @@ impl Expert {
             None => return [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
         };
         self.steps_in_stage += 1;
-        let (tp, yaw) = (st.target)(env);
+        let (tp, yaw) = if st.freeze { self.frozen.unwrap_or_else(|| (st.target)(env)) } else { (st.target)(env) };
         let gain = 0.8;
         let dp = math::scale(math::sub(tp, p), gain / MAX_DPOS);
         let dr = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(&r)));
@@ -294,7 +305,7 @@ fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, 
     };
     let at = Rc::new(cur.clone()) as TargetFn;
     let start = out.len();
-    out.push(mv(front, g_open, 0.03));
+    out.push(mv(front.clone(), g_open, 0.03));
     out.push(mv(above.clone(), g_open, 0.015));
     out.push(mv(at.clone(), g_open, 0.006));
     out.push(wait(at, CLOSE, 8));
@@ -314,15 +325,19 @@ fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, 
             math::norm(math::sub(p, q)) > 0.045
         }) as CondFn
     };
-    let mut s = until(turn, CLOSE, done_at, 150);
+    let mut s = until(turn.clone(), CLOSE, done_at, 150);
     s.retry = Some((lost, start));
     out.push(s);
-    let hold = {
-        let cur = cur.clone();
-        Rc::new(move |e: &Env| cur(e)) as TargetFn
-    };
-    out.push(wait(hold, OPEN, 6));
-    out.push(mv(above, OPEN, 0.02));
+    // Keep leading the part while the fingers open: settling back onto the current pose would
+    // let the compliant arm drag the part back.
+    out.push(wait(turn, OPEN, 6));
+    // Lift straight off the handle first (the bar slides out between the open fingers), then back off.
+    let mut s = mv(above, OPEN, 0.02);
+    s.freeze = true;
+    out.push(s);
+    let mut s = mv(front, OPEN, 0.03);
+    s.freeze = true;
+    out.push(s);
 }
 
 fn build(env: &Env) -> Vec<Stage> {
@@ -373,6 +388,35 @@ fn build(env: &Env) -> Vec<Stage> {
                     Rc::new(move |e: &Env| e.joint_qpos(&j) < 0.02 * r)
                 };
                 lever_stages(lv, 0.028, goal, 0.12, done, &mut out);
+                // Go round the free edge of the (now open) door before heading to the next one,
+                // instead of sweeping through it.
+                let (hy, dwr) = (d.hinge_xy[1], math::norm([v0[0], v0[1], 0.0]) + 0.08);
+                let mut s = mv(
+                    Rc::new(move |e: &Env| {
+                        let (p, r) = e.eef_pose();
+                        ([p[0], p[1].min(hy - dwr - 0.08), p[2]], robot::hand_yaw(&r))
+                    }),
+                    OPEN,
+                    0.03,
+                );
+                s.freeze = true;
+                out.push(s);
+                // Then slide along in front of the cabinet to its centre line at that safe depth.
+                let cx = if matches!(kind, OpenSingleDoor | CloseSingleDoor) {
+                    lay.single_cab.interior.center()[0]
+                } else {
+                    lay.double_cab.interior.center()[0]
+                };
+                let mut s = mv(
+                    Rc::new(move |e: &Env| {
+                        let (p, _) = e.eef_pose();
+                        ([cx, p[1].min(hy - dwr - 0.08), p[2]], 0.0)
+                    }),
+                    OPEN,
+                    0.03,
+                );
+                s.freeze = true;
+                out.push(s);
             }
         }
         OpenDrawer | CloseDrawer => {
@@ -482,6 +526,10 @@ pub fn run_expert_episode(task: &str, seed: u64, split: Split) -> Result<ExpertO
                 env.t(), p[0], p[1], p[2], robot::hand_yaw(&r), tg.map(|(q, y)| ([(q[0] * 1000.0).round() / 1000.0, (q[1] * 1000.0).round() / 1000.0, (q[2] * 1000.0).round() / 1000.0], (y * 100.0).round() / 100.0)),
                 env.proprio().gripper_qpos[0], a
             );
+            if let Ok(js) = std::env::var("FPV_TRACE_JOINTS") {
+                let v: Vec<String> = js.split(',').map(|j| format!("{j}={:.3}", env.joint_qpos(j))).collect();
+                eprintln!("    {}", v.join(" "));
+            }
             if std::env::var_os("FPV_EXPERT_TRACE_CONTACTS").is_some() {
                 let m = env.model();
                 for g in ["gripper0_pad0", "gripper0_pad1", "gripper0_palm"] {

@@ -816,7 +816,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
             let _ = writeln!(x, r#"<body name="{jn}" pos="{:.4} {:.4} {:.4}">"#, hx, y0 - 0.002, (z0 + z1) / 2.0);
             // Opening rotates the free edge towards the robot (-y) for either hinge side.
             let axis = if side > 0.0 { "0 0 -1" } else { "0 0 1" };
-            let _ = writeln!(x, r#"<joint name="{jn}" type="hinge" axis="{axis}" range="0 1.6" damping="0.6" frictionloss="0.4"/>"#);
+            let _ = writeln!(x, r#"<joint name="{jn}" type="hinge" axis="{axis}" range="0 1.6" damping="0.6" frictionloss="1.0"/>"#);
             let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.01 0" size="{:.4} 0.01 0.175" rgba="{}"/>"#, side * dw / 2.0, dw / 2.0, rgba(cab_col));
             let hxl = side * (dw - 0.06);
             let _ = writeln!(x, r#"<geom type="capsule" fromto="{:.4} -0.07 -0.12 {:.4} -0.07 -0.12" size="0.009" rgba="{}"/>"#, hxl - 0.04, hxl + 0.04, rgba(metal));
