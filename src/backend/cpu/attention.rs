@@ -94,30 +94,48 @@ mod fused {
         let AttnShape { bh, l, s, d } = *sh;
         // Columns of K^T and of the score strip, padded so every block is whole 8-lane vectors.
         let sp = s.next_multiple_of(8);
-        // Splitting heads into row chunks repeats the K transpose per chunk; only worth it when
-        // heads alone cannot occupy the threads.
-        let rows_per_task = if bh >= 4 * rayon::current_num_threads() { l } else { ROW_CHUNK.min(l) };
-        out.par_chunks_mut(l * d).enumerate().for_each(|(h, oh)| {
-            let (qh, kh, vh) = (&q[h * l * d..(h + 1) * l * d], &k[h * s * d..(h + 1) * s * d], &v[h * s * d..(h + 1) * s * d]);
-            oh.par_chunks_mut(rows_per_task * d).enumerate().for_each_init(
+        let head = |h: usize| (&q[h * l * d..(h + 1) * l * d], &k[h * s * d..(h + 1) * s * d], &v[h * s * d..(h + 1) * s * d]);
+        // Rows [r0, r0 + rows) of head h against its transposed keys `kt`.
+        let run = |h: usize, r0: usize, kt: &[f32], strip: &mut Vec<f32>, o: &mut [f32]| {
+            let (qh, _, vh) = head(h);
+            strip.resize(R * sp, 0.0);
+            let rows = o.len() / d;
+            let mrows = mask.map(|m| &m[r0 * s..(r0 + rows) * s]);
+            // SAFETY: avx2 and fma were detected by the caller; lengths are checked inside.
+            unsafe { rows_avx2(rows, s, sp, d, scale, &qh[r0 * d..(r0 + rows) * d], kt, vh, mrows, strip, o) };
+        };
+        if bh >= 4 * rayon::current_num_threads() {
+            // Enough heads to occupy every thread: one task per head, K^T in per-thread scratch.
+            out.par_chunks_mut(l * d).enumerate().for_each_init(
                 || (Vec::new(), Vec::new()),
-                |(kt, strip), (c, o)| {
-                    kt.clear();
+                |(kt, strip), (h, o)| {
                     kt.resize(d * sp, 0.0);
-                    for (j, row) in kh.chunks_exact(d).enumerate() {
-                        for (cc, &x) in row.iter().enumerate() {
-                            kt[cc * sp + j] = x;
-                        }
-                    }
-                    strip.resize(R * sp, 0.0);
-                    let r0 = c * rows_per_task;
-                    let rows = o.len() / d;
-                    let mrows = mask.map(|m| &m[r0 * s..(r0 + rows) * s]);
-                    // SAFETY: avx2 and fma were detected by the caller; lengths are checked inside.
-                    unsafe { rows_avx2(rows, s, sp, d, scale, &qh[r0 * d..(r0 + rows) * d], kt, vh, mrows, strip, o) };
+                    transpose_keys(head(h).1, d, sp, kt);
+                    run(h, 0, kt, strip, o);
                 },
             );
-        });
+        } else {
+            // Few heads (B = 1): each K^T once, then rows split into chunks across the threads.
+            let mut kts = vec![0f32; bh * d * sp];
+            kts.par_chunks_mut(d * sp).enumerate().for_each(|(h, kt)| transpose_keys(head(h).1, d, sp, kt));
+            let rows_per_task = ROW_CHUNK.min(l);
+            out.par_chunks_mut(l * d).enumerate().for_each(|(h, oh)| {
+                let kt = &kts[h * d * sp..(h + 1) * d * sp];
+                oh.par_chunks_mut(rows_per_task * d)
+                    .enumerate()
+                    .for_each_init(Vec::new, |strip, (c, o)| run(h, c * rows_per_task, kt, strip, o));
+            });
+        }
+    }
+
+    /// kt[c, j] = k[j, c] for a [S, D] key matrix into [D, sp]; padding columns stay as they are
+    /// (their scores are overwritten with -inf before the softmax).
+    fn transpose_keys(k: &[f32], d: usize, sp: usize, kt: &mut [f32]) {
+        for (j, row) in k.chunks_exact(d).enumerate() {
+            for (c, &x) in row.iter().enumerate() {
+                kt[c * sp + j] = x;
+            }
+        }
     }
 
     #[target_feature(enable = "avx2,fma")]
