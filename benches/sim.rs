@@ -2,16 +2,19 @@
 //! depth fused into a base-frame point cloud and FPS-downsampled to 4096 points (issue 4 item 9,
 //! target >= 100 steps/s at 128x128 on one core).
 //!
-//! One core: MuJoCo and the fusion are single-threaded, and llvmpipe's rasteriser threads are
-//! limited with `LP_NUM_THREADS=1` unless the caller sets it. Besides criterion's own report, the
-//! bench prints a markdown table of medians over individually timed steps for BENCHMARKS.md.
+//! One core: MuJoCo and the fusion are single-threaded, and llvmpipe rasterises in the calling
+//! thread with `LP_NUM_THREADS=0` (set unless the caller sets it). Besides criterion's own
+//! (wall-clock) report, the bench prints a markdown table of per-stage medians over 200
+//! individually timed steps, both wall-clock and on-CPU time of the thread
+//! (`CLOCK_THREAD_CPUTIME_ID`): on a shared machine the CPU time is the number that does not
+//! depend on what else runs.
 //! `FPV_BENCH_TASK` picks the task (default OpenDrawer), `FPV_BENCH_SIZE` the image size.
 
 use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use fpvnet::sim::camera::{body_pose, CameraConfig};
-use fpvnet::sim::pointcloud::{downsample, fuse, Observer, PointCloudConfig};
+use fpvnet::sim::pointcloud::{downsample, fuse, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use fpvnet::sim::{Env, Expert, Split};
 
 fn task() -> String {
@@ -34,7 +37,7 @@ struct Rig {
 impl Rig {
     fn new() -> Rig {
         let env = Env::new(&task(), 0, Split::Train).expect("bench task");
-        let observer = Observer::new(env.model(), &CameraConfig::square(size()), &PointCloudConfig::default())
+        let observer = Observer::new(env.model(), &CameraConfig::square(size()), &PointCloudConfig { crop: Some(KITCHEN_WORKSPACE), ..Default::default() })
             .expect("headless renderer (needs libegl1, libegl-mesa0, libgl1-mesa-dri)");
         let expert = Expert::new(&env, 0);
         let start = env.state();
@@ -53,6 +56,43 @@ impl Rig {
     }
 }
 
+#[repr(C)]
+struct Timespec {
+    sec: i64,
+    nsec: i64,
+}
+
+extern "C" {
+    // From the C library every Rust binary on Linux links; no extra crate needed.
+    fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
+}
+
+/// Nanoseconds this thread has run on a CPU (`CLOCK_THREAD_CPUTIME_ID`); 0 where unavailable.
+fn cpu_ns() -> u64 {
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+    let mut ts = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec (two 64-bit fields on x86_64/aarch64 Linux).
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    ts.sec as u64 * 1_000_000_000 + ts.nsec as u64
+}
+
+/// A point in time on both clocks.
+#[derive(Clone, Copy)]
+struct Stamp(Instant, u64);
+
+impl Stamp {
+    fn now() -> Stamp {
+        Stamp(Instant::now(), cpu_ns())
+    }
+    /// (wall, cpu) seconds since `earlier`.
+    fn since(&self, earlier: &Stamp) -> (f64, f64) {
+        ((self.0 - earlier.0).as_secs_f64(), self.1.saturating_sub(earlier.1) as f64 * 1e-9)
+    }
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -60,48 +100,62 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Times each stage separately over `n` steps and prints medians as a markdown table.
 fn table(rig: &mut Rig, n: usize) {
-    let (mut t_render, mut t_fuse, mut t_fps, mut t_phys, mut t_total) = (vec![], vec![], vec![], vec![], vec![]);
+    // Per stage: (wall, cpu) samples.
+    let mut st: Vec<(Vec<f64>, Vec<f64>)> = vec![(vec![], vec![]); 5];
     let mut fused_pts = vec![];
     for _ in 0..n {
-        let t0 = Instant::now();
+        let t0 = Stamp::now();
         let views = rig.observer.cameras.render(rig.env.data_mut()).expect("render");
-        let t1 = Instant::now();
+        let t1 = Stamp::now();
         let base = body_pose(rig.env.data(), "robot0_base").expect("robot0_base");
-        let fused = fuse(&views, &base, None);
-        let t2 = Instant::now();
+        let fused = fuse(&views, &base, Some(&KITCHEN_WORKSPACE));
+        let t2 = Stamp::now();
         let pc = downsample(&fused, 4096);
-        let t3 = Instant::now();
+        let t3 = Stamp::now();
         let a = rig.expert.action(&rig.env);
         if rig.env.step(&a).done {
             rig.env.set_state(&rig.start).expect("reset");
             rig.expert = Expert::new(&rig.env, 0);
         }
-        let t4 = Instant::now();
+        let t4 = Stamp::now();
         std::hint::black_box(pc);
         fused_pts.push(fused.len() as f64);
-        t_render.push((t1 - t0).as_secs_f64());
-        t_fuse.push((t2 - t1).as_secs_f64());
-        t_fps.push((t3 - t2).as_secs_f64());
-        t_phys.push((t4 - t3).as_secs_f64());
-        t_total.push((t4 - t0).as_secs_f64());
+        for (k, (a, b)) in [(t0, t1), (t1, t2), (t2, t3), (t3, t4), (t0, t4)].iter().enumerate() {
+            let (w, c) = b.since(a);
+            st[k].0.push(w);
+            st[k].1.push(c);
+        }
     }
-    let ms = |v: &Vec<f64>| median(v.clone()) * 1e3;
-    let total = ms(&t_total);
+    let row = |k: usize| (median(st[k].0.clone()) * 1e3, median(st[k].1.clone()) * 1e3);
     println!();
-    println!("| sim stage ({} {}x{}, LP_NUM_THREADS={}) | median ms / step |", task(), size(), size(), std::env::var("LP_NUM_THREADS").unwrap_or_default());
-    println!("| --- | --- |");
-    println!("| render 3 cameras (RGB + depth) | {:.2} |", ms(&t_render));
-    println!("| fuse to base frame ({:.0} points) | {:.2} |", median(fused_pts), ms(&t_fuse));
-    println!("| FPS to 4096 | {:.2} |", ms(&t_fps));
-    println!("| expert + controller + 25 physics substeps | {:.2} |", ms(&t_phys));
-    println!("| **control step total** | **{total:.2}** ({:.0} steps/s) |", 1e3 / total);
+    println!(
+        "| sim stage ({} {}x{}, LP_NUM_THREADS={}, {} steps) | median wall ms | median CPU ms |",
+        task(),
+        size(),
+        size(),
+        std::env::var("LP_NUM_THREADS").unwrap_or_default(),
+        n
+    );
+    println!("| --- | --- | --- |");
+    let names = [
+        "render 3 cameras (RGB + depth)".to_string(),
+        format!("fuse to base frame + workspace crop ({:.0} points)", median(fused_pts)),
+        "FPS to 4096".to_string(),
+        "expert + controller + 25 physics substeps".to_string(),
+    ];
+    for (k, name) in names.iter().enumerate() {
+        let (w, c) = row(k);
+        println!("| {name} | {w:.2} | {c:.2} |");
+    }
+    let (w, c) = row(4);
+    println!("| **control step total** | **{w:.2}** ({:.0} steps/s) | **{c:.2}** ({:.0} steps/s) |", 1e3 / w, 1e3 / c);
     println!();
 }
 
 fn bench(c: &mut Criterion) {
     if std::env::var_os("LP_NUM_THREADS").is_none() {
         // Before the first GL context: llvmpipe reads it at start-up.
-        std::env::set_var("LP_NUM_THREADS", "1");
+        std::env::set_var("LP_NUM_THREADS", "0");
     }
     let mut rig = Rig::new();
     for _ in 0..10 {

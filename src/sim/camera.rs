@@ -52,11 +52,21 @@ pub struct CameraConfig {
     pub width: usize,
     /// Image height in pixels.
     pub height: usize,
+    /// Most slices around a rendered cylinder/sphere/capsule (MuJoCo's default is 28).
+    pub slices: i32,
+    /// Most stacks along a rendered sphere/capsule (MuJoCo's default is 16).
+    pub stacks: i32,
 }
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig { names: CAMERA_NAMES.iter().map(|s| s.to_string()).collect(), width: 128, height: 128 }
+        CameraConfig {
+            names: CAMERA_NAMES.iter().map(|s| s.to_string()).collect(),
+            width: 128,
+            height: 128,
+            slices: 12,
+            stacks: 6,
+        }
     }
 }
 
@@ -218,12 +228,23 @@ impl Cameras {
         }
         // The crate tries EGL devices in turn (Mesa's software device on a CPU machine); without
         // the winit fallback feature there is no display dependency at all.
+        // The GL context tessellates builtin shapes from `vis.quality` when it is created. The
+        // defaults (28 slices x 16 stacks per cylinder/sphere, 4x4 quads per box face) put
+        // ~100k triangles in a kitchen view, which costs llvmpipe ~15 ms per 128x128 frame; at
+        // this image size a coarser mesh looks the same. Only the context sees the copy.
+        let mut gl_model = model.clone();
+        {
+            let q = &mut gl_model.vis_mut().quality;
+            q.numslices = q.numslices.min(config.slices);
+            q.numstacks = q.numstacks.min(config.stacks);
+            q.numquads = 1;
+        }
         let renderer = MjRenderer::builder()
             .width(w as u32)
             .height(h as u32)
             .rgb(true)
             .depth(true)
-            .build(model)
+            .build(&gl_model)
             .map_err(|e| CameraError::Render(e.to_string()))?;
         let map = &model.vis().map;
         let extent = model.stat().extent as f32;
@@ -340,7 +361,7 @@ mod tests {
         let model = MjModel::from_xml_string(TEST_SCENE).unwrap();
         let mut data = MjData::new(&model);
         data.forward();
-        let cfg = CameraConfig { names: vec!["top".into(), "left_agentview".into()], width: 64, height: 48 };
+        let cfg = CameraConfig { names: vec!["top".into(), "left_agentview".into()], width: 64, height: 48, ..Default::default() };
         let mut cams = Cameras::new(&model, &cfg).unwrap();
         let views = cams.render(&mut data).unwrap();
         assert_eq!(views.len(), 2);
@@ -355,7 +376,7 @@ mod tests {
         let c = (24 * 64 + 32) * 3;
         assert!(top.rgb[c] as i32 > top.rgb[c + 1] as i32 + 100 && top.rgb[c + 1] == top.rgb[c + 2], "centre colour {:?}", &top.rgb[c..c + 3]);
         assert!((top.extrinsics.pos[2] - 2.0).abs() < 1e-9);
-        let bad = CameraConfig { names: vec!["nope".into()], width: 8, height: 8 };
+        let bad = CameraConfig { names: vec!["nope".into()], width: 8, height: 8, ..Default::default() };
         let err = Cameras::new(&model, &bad).unwrap_err().to_string();
         assert!(err.contains("nope") && err.contains("eye_in_hand"), "{err}");
         let big = CameraConfig { width: 512, height: 512, ..Default::default() };

@@ -175,7 +175,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     bar.finish();
     let n = writer.num_demos();
     let path = writer.finish()?;
-    println!("{task}: {n} demos in {attempts} attempts -> {}", path.display());
+    println!("{task}: {n} demos ({attempts} attempts in this run) -> {}", path.display());
     Ok(())
 }
 

@@ -55,7 +55,7 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
             demo.state_dim
         );
     }
-    let cfg = CameraConfig { names: vec![args.camera.clone()], width: args.size, height: args.size };
+    let cfg = CameraConfig { names: vec![args.camera.clone()], width: args.size, height: args.size, ..Default::default() };
     let mut cams = Cameras::new(&model, &cfg).context("opening the headless renderer")?;
     let t = demo.states.len() / demo.state_dim.max(1);
     let delay = Delay::from_numer_denom_ms((1000.0 * args.every as f64 / CONTROL_HZ) as u32, 1);
