@@ -387,10 +387,26 @@ fn build(env: &Env) -> Vec<Stage> {
                 } else {
                     Rc::new(move |e: &Env| e.joint_qpos(&j) < 0.02 * r)
                 };
+                let (hy, dwr) = (d.hinge_xy[1], math::norm([v0[0], v0[1], 0.0]) + 0.08);
+                if !open {
+                    // An open door stands between the robot and its handle's outer side: pass in
+                    // front of the free edge first.
+                    let lv2 = lv.clone();
+                    let mut s = mv(
+                        Rc::new(move |e: &Env| {
+                            let (p, y) = lv2.at(e.joint_qpos(&lv2.joint));
+                            let a = lv2.s * e.joint_qpos(&lv2.joint);
+                            ([p[0] + 0.1 * a.sin(), hy - dwr - 0.08, p[2] + 0.07], y)
+                        }),
+                        robot::grip_for_opening(0.028),
+                        0.04,
+                    );
+                    s.freeze = true;
+                    out.push(s);
+                }
                 lever_stages(lv, 0.028, goal, 0.12, done, &mut out);
                 // Go round the free edge of the (now open) door before heading to the next one,
                 // instead of sweeping through it.
-                let (hy, dwr) = (d.hinge_xy[1], math::norm([v0[0], v0[1], 0.0]) + 0.08);
                 let mut s = mv(
                     Rc::new(move |e: &Env| {
                         let (p, r) = e.eef_pose();
