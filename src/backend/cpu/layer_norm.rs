@@ -1,1 +1,350 @@
-//! The `layer_norm` kernel family (see DESIGN.md §2 for the pairing of files by name).
+//! CPU layer norm and RMS norm over rows of length `d`, rows in parallel, one pass for the
+//! statistics and one for the output.
+//!
+//! Statistics are sums of `x - c` and `(x - c)^2` with `c` the row's first element, in 8 f32 lanes:
+//! the shift removes the cancellation that plain sum / sum-of-squares suffers when the mean is
+//! large against the spread (the unit tests compare with a two-pass f64 reference on such rows).
+
+use rayon::prelude::*;
+
+/// Elements per rayon task.
+const TASK_ELEMS: usize = 1 << 14;
+
+/// `(c, m, var)` of a row: the shift `c` (its first element), the mean of `x - c`, and the biased
+/// variance, in one pass (see the module doc). The mean is `c + m`, but that sum is not formed:
+/// near a large `c` it would round away the digits that `(x - c) - m` keeps.
+#[inline(always)]
+pub fn row_stats(r: &[f32]) -> (f32, f32, f32) {
+    let d = r.len();
+    if d == 0 {
+        return (0.0, 0.0, 0.0);
+    }
+    let c = r[0];
+    let mut s1 = [0f32; 8];
+    let mut s2 = [0f32; 8];
+    let chunks = r.chunks_exact(8);
+    let rem = chunks.remainder();
+    for ch in chunks {
+        for l in 0..8 {
+            let v = ch[l] - c;
+            s1[l] += v;
+            s2[l] += v * v;
+        }
+    }
+    let (mut t1, mut t2) = (0f32, 0f32);
+    for &v in rem {
+        let v = v - c;
+        t1 += v;
+        t2 += v * v;
+    }
+    let sum1 = ((s1[0] + s1[4]) + (s1[1] + s1[5])) + ((s1[2] + s1[6]) + (s1[3] + s1[7])) + t1;
+    let sum2 = ((s2[0] + s2[4]) + (s2[1] + s2[5])) + ((s2[2] + s2[6]) + (s2[3] + s2[7])) + t2;
+    let inv_d = 1.0 / d as f32;
+    let m1 = sum1 * inv_d;
+    let var = (sum2 * inv_d - m1 * m1).max(0.0);
+    (c, m1, var)
+}
+
+/// Mean of squares of a row, in 8 f32 lanes.
+#[inline(always)]
+fn row_mean_sq(r: &[f32]) -> f32 {
+    let mut s = [0f32; 8];
+    let chunks = r.chunks_exact(8);
+    let rem = chunks.remainder();
+    for ch in chunks {
+        for l in 0..8 {
+            s[l] += ch[l] * ch[l];
+        }
+    }
+    let tail: f32 = rem.iter().map(|v| v * v).sum();
+    (s.iter().sum::<f32>() + tail) / r.len().max(1) as f32
+}
+
+/// Output pass of one row: `((x - c) - m) * rstd * w + b`, with w and b optional at compile time.
+#[inline(always)]
+fn write_row<const W: bool, const B: bool>(x: &[f32], y: &mut [f32], c: f32, m: f32, rstd: f32, w: &[f32], b: &[f32]) {
+    // zipped iterators: no bounds checks, so each variant vectorises
+    let pairs = y.iter_mut().zip(x);
+    match (W, B) {
+        (true, true) => pairs.zip(w).zip(b).for_each(|(((o, &v), &wv), &bv)| *o = ((v - c) - m) * rstd * wv + bv),
+        (true, false) => pairs.zip(w).for_each(|((o, &v), &wv)| *o = ((v - c) - m) * rstd * wv),
+        (false, true) => pairs.zip(b).for_each(|((o, &v), &bv)| *o = ((v - c) - m) * rstd + bv),
+        (false, false) => pairs.for_each(|(o, &v)| *o = ((v - c) - m) * rstd),
+    }
+}
+
+/// What to compute for each row (shared by every chunk of one call).
+#[derive(Clone, Copy)]
+struct Job<'a> {
+    d: usize,
+    w: Option<&'a [f32]>,
+    b: Option<&'a [f32]>,
+    eps: f32,
+    rms: bool,
+    /// Stream the output past the caches (outputs far larger than the caches; see [`nt_copy`]).
+    nt: bool,
+}
+
+/// Row segment staged in L1 before a streaming copy to the output.
+const SEG: usize = 1024;
+
+/// Copies `src` to `dst` with non-temporal stores where the target has them. Normal stores into
+/// an output much larger than the caches first read every line they write (read-for-ownership);
+/// streaming stores skip that, which made writing a 35 MB output about 3x faster here. The caller
+/// issues [`store_fence`] before handing the memory to another thread.
+#[inline(always)]
+pub fn nt_copy(src: &[f32], dst: &mut [f32]) {
+    let n = dst.len().min(src.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
+        let p = dst.as_mut_ptr();
+        let lead = ((16 - p as usize % 16) % 16 / 4).min(n);
+        dst[..lead].copy_from_slice(&src[..lead]);
+        let mut i = lead;
+        while i + 4 <= n {
+            // SAFETY: i + 4 <= n keeps both accesses in bounds; p + i is 16-byte aligned after the
+            // scalar lead-in (f32 pointers are 4-byte aligned, so the lead-in reaches 16).
+            unsafe { _mm_stream_ps(p.add(i), _mm_loadu_ps(src.as_ptr().add(i))) };
+            i += 4;
+        }
+        dst[i..n].copy_from_slice(&src[i..n]);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    dst[..n].copy_from_slice(&src[..n]);
+}
+
+/// Orders earlier [`nt_copy`] stores before later stores (and so before rayon's join).
+#[inline(always)]
+pub fn store_fence() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: sfence has no preconditions.
+    unsafe {
+        std::arch::x86_64::_mm_sfence()
+    };
+}
+
+/// Produces one output row through `f(offset, out)`, which fills `out` with the row's elements
+/// from `offset` on: directly into `y`, or when `nt` in L1-sized segments streamed out with
+/// [`nt_copy`] (the caller issues [`store_fence`] at the end of its chunk).
+#[inline(always)]
+pub fn emit_row(y: &mut [f32], nt: bool, mut f: impl FnMut(usize, &mut [f32])) {
+    if !nt {
+        f(0, y);
+        return;
+    }
+    let mut buf = [0f32; SEG];
+    for s in (0..y.len()).step_by(SEG) {
+        let e = (s + SEG).min(y.len());
+        f(s, &mut buf[..e - s]);
+        nt_copy(&buf[..e - s], &mut y[s..e]);
+    }
+}
+
+/// The per-chunk body, generic over which affine parts exist so each variant vectorises.
+#[inline(always)]
+fn chunk_generic<const W: bool, const B: bool>(x: &[f32], y: &mut [f32], job: Job, w: &[f32], b: &[f32]) {
+    let d = job.d;
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+        let (c, m, var) = if job.rms { (0.0, 0.0, row_mean_sq(xr)) } else { row_stats(xr) };
+        let rstd = 1.0 / (var + job.eps).sqrt();
+        emit_row(yr, job.nt, |s, out| {
+            let e = s + out.len();
+            let ws = if W { &w[s..e] } else { w };
+            let bs = if B { &b[s..e] } else { b };
+            write_row::<W, B>(&xr[s..e], out, c, m, rstd, ws, bs);
+        });
+    }
+    if job.nt {
+        store_fence();
+    }
+}
+
+#[inline(always)]
+fn chunk_dispatch(x: &[f32], y: &mut [f32], job: Job) {
+    match (job.w, job.b) {
+        (Some(w), Some(b)) => chunk_generic::<true, true>(x, y, job, w, b),
+        (Some(w), None) => chunk_generic::<true, false>(x, y, job, w, &[]),
+        (None, Some(b)) => chunk_generic::<false, true>(x, y, job, &[], b),
+        (None, None) => chunk_generic::<false, false>(x, y, job, &[], &[]),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn chunk_avx2(x: &[f32], y: &mut [f32], job: Job) {
+    chunk_dispatch(x, y, job)
+}
+
+fn chunk(x: &[f32], y: &mut [f32], job: Job) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the features the function is compiled for were detected at run time.
+        return unsafe { chunk_avx2(x, y, job) };
+    }
+    chunk_dispatch(x, y, job)
+}
+
+/// Outputs at least this many elements (16 MB) are streamed past the caches: they cannot stay
+/// cached for the next op anyway, while smaller ones should.
+pub const NT_MIN_ELEMS: usize = 4 << 20;
+
+/// A zeroed f32 buffer for a large op output. A fresh allocation of tens of MB comes straight from
+/// `mmap`, and faulting it in 4 KiB pages costs more than the op itself (about 10 ms for 35 MB
+/// here); asking for transparent huge pages before the first touch cuts that to a few faults.
+pub fn zeroed_output(n: usize) -> Vec<f32> {
+    let mut y = vec![0f32; n];
+    #[cfg(target_os = "linux")]
+    if n * 4 >= 4 << 20 {
+        extern "C" {
+            fn madvise(addr: *mut std::ffi::c_void, len: usize, advice: i32) -> i32;
+        }
+        const MADV_HUGEPAGE: i32 = 14;
+        const PAGE: usize = 4096;
+        let start = y.as_mut_ptr() as usize;
+        let aligned = start.next_multiple_of(PAGE);
+        let len = (start + n * 4 - aligned) / PAGE * PAGE;
+        // SAFETY: the range lies inside `y`'s allocation; the advice changes how pages are backed,
+        // never their contents (the memory is still zero when first read). Failure is harmless.
+        unsafe {
+            madvise(aligned as *mut std::ffi::c_void, len, MADV_HUGEPAGE);
+        }
+    }
+    y
+}
+
+/// Normalises each row of length `d`: layer norm `(x - mean) / sqrt(var + eps)` with the biased
+/// variance, or when `rms` RMS norm `x / sqrt(mean(x^2) + eps)`; then `* w + b` for the parts
+/// given (`w`, `b` of length `d`; RMS norm ignores `b`).
+pub fn normalize(x: &[f32], d: usize, w: Option<&[f32]>, b: Option<&[f32]>, eps: f32, rms: bool) -> Vec<f32> {
+    let mut y = zeroed_output(x.len());
+    normalize_into(x, &mut y, d, w, b, eps, rms);
+    y
+}
+
+/// [`normalize`] into a caller-provided output of the same length as `x`.
+pub fn normalize_into(x: &[f32], y: &mut [f32], d: usize, w: Option<&[f32]>, b: Option<&[f32]>, eps: f32, rms: bool) {
+    if d == 0 || x.is_empty() {
+        return;
+    }
+    let nt = match std::env::var("FPV_NT").as_deref() { Ok("0") => false, Ok("1") => true, _ => x.len() >= NT_MIN_ELEMS };
+    let job = Job { d, w, b: if rms { None } else { b }, eps, rms, nt };
+    let task = (TASK_ELEMS / d).max(1) * d;
+    y.par_chunks_mut(task).zip(x.par_chunks(task)).for_each(|(yc, xc)| chunk(xc, yc, job));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two-pass f64 reference.
+    fn reference(x: &[f32], d: usize, w: Option<&[f32]>, b: Option<&[f32]>, eps: f64, rms: bool) -> Vec<f64> {
+        let mut out = Vec::new();
+        for r in x.chunks(d) {
+            let mean = if rms { 0.0 } else { r.iter().map(|&v| v as f64).sum::<f64>() / d as f64 };
+            let var = r.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / d as f64;
+            let rstd = 1.0 / (var + eps).sqrt();
+            for (j, &v) in r.iter().enumerate() {
+                let mut o = (v as f64 - mean) * rstd;
+                if let Some(w) = w {
+                    o *= w[j] as f64;
+                }
+                if let (Some(b), false) = (b, rms) {
+                    o += b[j] as f64;
+                }
+                out.push(o);
+            }
+        }
+        out
+    }
+
+    fn pseudo(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    #[ignore = "timing breakdown, run by hand"]
+    fn timing_breakdown() {
+        let n = 256 * 267 * 128;
+        let x = pseudo(n, 1);
+        let w = pseudo(128, 2);
+        let t = |f: &mut dyn FnMut()| {
+            let mut v: Vec<f64> = (0..15).map(|_| { let s = std::time::Instant::now(); f(); s.elapsed().as_secs_f64() * 1e3 }).collect();
+            v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            v[7]
+        };
+        let mut y = vec![0f32; n];
+        eprintln!("into reused buffer: {:.2} ms", t(&mut || normalize_into(&x, &mut y, 128, Some(&w), Some(&w), 1e-5, false)));
+        eprintln!("fresh output:       {:.2} ms", t(&mut || { std::hint::black_box(normalize(&x, 128, Some(&w), Some(&w), 1e-5, false)); }));
+        eprintln!("calloc+fill:        {:.2} ms", t(&mut || { let mut v = vec![0f32; n]; v.par_chunks_mut(1<<14).for_each(|c| c.fill(1.0)); std::hint::black_box(v); }));
+        eprintln!("huge calloc+fill:   {:.2} ms", t(&mut || { let mut v = zeroed_output(n); v.par_chunks_mut(1<<14).for_each(|c| c.fill(1.0)); std::hint::black_box(v); }));
+        fn nt_fill(c: &mut [f32]) {
+            use std::arch::x86_64::*;
+            let p = c.as_mut_ptr();
+            let mut i = 0;
+            while i < c.len() && (p as usize + i * 4) % 16 != 0 { c[i] = 1.0; i += 1; }
+            unsafe {
+                let v = _mm_set1_ps(1.0);
+                while i + 4 <= c.len() { _mm_stream_ps(p.add(i), v); i += 4; }
+                _mm_sfence();
+            }
+            while i < c.len() { c[i] = 1.0; i += 1; }
+        }
+        eprintln!("huge calloc+NTfill: {:.2} ms", t(&mut || { let mut v = zeroed_output(n); v.par_chunks_mut(1<<14).for_each(nt_fill); std::hint::black_box(v); }));
+        eprintln!("NT fill reused:     {:.2} ms", t(&mut || { y.par_chunks_mut(1<<14).for_each(nt_fill); }));
+        eprintln!("fill reused:        {:.2} ms", t(&mut || { y.par_chunks_mut(1<<14).for_each(|c| c.fill(1.0)); }));
+        eprintln!("copy x->y:          {:.2} ms", t(&mut || y.par_chunks_mut(1<<14).zip(x.par_chunks(1<<14)).for_each(|(a, b)| a.copy_from_slice(b))));
+    }
+
+    #[test]
+    fn hand_computed() {
+        // [1, 2, 3, 4]: mean 2.5, biased var 1.25
+        let y = normalize(&[1., 2., 3., 4.], 4, None, None, 0.0, false);
+        let s = 1.25f32.sqrt();
+        for (g, w) in y.iter().zip([-1.5 / s, -0.5 / s, 0.5 / s, 1.5 / s]) {
+            assert!((g - w).abs() < 1e-6, "{g} vs {w}");
+        }
+        // affine: weight 2, bias 1 on [0, 2] -> [-1, 3] (eps 0)
+        assert_eq!(normalize(&[0., 2.], 2, Some(&[2., 2.]), Some(&[1., 1.]), 0.0, false), vec![-1., 3.]);
+        // rms of [3, 4]: sqrt(12.5)
+        let r = normalize(&[3., 4.], 2, None, None, 0.0, true);
+        assert!((r[0] - 3.0 / 12.5f32.sqrt()).abs() < 1e-6 && (r[1] - 4.0 / 12.5f32.sqrt()).abs() < 1e-6);
+        // a constant row normalises to 0, not NaN, thanks to eps
+        assert_eq!(normalize(&[5., 5., 5.], 3, None, None, 1e-5, false), vec![0., 0., 0.]);
+    }
+
+    #[test]
+    fn matches_two_pass_f64_reference() {
+        for &d in &[1usize, 7, 128, 300] {
+            let rows = 9;
+            let mut x = pseudo(rows * d, d as u64);
+            // rows with a large mean against a small spread: the case naive sum/sumsq gets wrong
+            for (r, row) in x.chunks_mut(d).enumerate() {
+                let (off, scale) = [(0.0, 1.0), (1000.0, 0.01), (-300.0, 3.0)][r % 3];
+                for v in row.iter_mut() {
+                    *v = off + *v * scale;
+                }
+            }
+            let w = pseudo(d, 7);
+            let b = pseudo(d, 8);
+            for rms in [false, true] {
+                for (wo, bo) in [(None, None), (Some(&w[..]), Some(&b[..])), (Some(&w[..]), None), (None, Some(&b[..]))] {
+                    let got = normalize(&x, d, wo, bo, 1e-5, rms);
+                    let want = reference(&x, d, wo, bo, 1e-5, rms);
+                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                        // f32 inputs near 1000 carry ~6e-5 absolute rounding; the outputs are O(1)
+                        assert!((*g as f64 - w).abs() < 2e-4, "d {d} rms {rms} elem {i}: {g} vs {w}");
+                    }
+                }
+            }
+        }
+    }
+}

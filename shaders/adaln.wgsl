@@ -1,0 +1,75 @@
+// AdaLN modulation and the gated residual (see ops::adaln).
+// adaln_rows: one workgroup per row of x [B, L, D]; y = LN(x) * (1 + scale[b]) + shift[b], the
+// layer norm without affine, statistics in two passes over (x - x[row, 0]) (shifted, as on the CPU,
+// so rows with a large mean keep their digits).
+// gated_residual: one invocation per element; out = x + gate[b] * y.
+
+struct Params {
+    rows: u32,
+    d: u32,
+    l: u32,
+    eps: f32,
+    numel: u32,
+}
+
+const WG: u32 = 128u;
+
+@group(0) @binding(0) var<storage, read> a: array<f32>;      // x
+@group(0) @binding(1) var<storage, read> bvec: array<f32>;   // shift | gate
+@group(0) @binding(2) var<storage, read> c: array<f32>;      // scale | y
+@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+@group(0) @binding(4) var<uniform> p: Params;
+
+var<workgroup> red: array<f32, WG>;
+
+fn reduce_sum(lid: u32, v: f32) -> f32 {
+    red[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) {
+            red[lid] += red[lid + s];
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+@compute @workgroup_size(128)
+fn adaln_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let row = wid.x + wid.y * nwg.x;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.d;
+    let bd = (row / p.l) * p.d;
+    let inv_d = 1.0 / f32(p.d);
+    let c0 = a[base];
+    var s = 0.0;
+    for (var j = lid; j < p.d; j += WG) {
+        s += a[base + j] - c0;
+    }
+    let m = reduce_sum(lid, s) * inv_d;
+    var s2 = 0.0;
+    for (var j = lid; j < p.d; j += WG) {
+        let v = (a[base + j] - c0) - m;
+        s2 += v * v;
+    }
+    let rstd = inverseSqrt(reduce_sum(lid, s2) * inv_d + p.eps);
+    for (var j = lid; j < p.d; j += WG) {
+        out[base + j] = ((a[base + j] - c0) - m) * rstd * (1.0 + c[bd + j]) + bvec[bd + j];
+    }
+}
+
+@compute @workgroup_size(256)
+fn gated_residual(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = gid.x + gid.y * nwg.x * 256u;
+    if (q >= p.numel) {
+        return;
+    }
+    let j = q % p.d;
+    let b = q / (p.l * p.d);
+    out[q] = a[q] + bvec[b * p.d + j] * c[q];
+}

@@ -1,0 +1,78 @@
+// Layer norm and RMS norm over the last axis (see ops::layer_norm): one workgroup per row of
+// length d. Statistics take two passes over the row (mean, then mean of squared deviations; the
+// row stays in cache), both over x shifted by its first element as on the CPU.
+// flags: bit 0 = weight given, bit 1 = bias given, bit 2 = RMS norm. An absent weight or bias is
+// bound to x so that every binding is used; the flags keep it from being read.
+
+struct Params {
+    rows: u32,
+    d: u32,
+    eps: f32,
+    flags: u32,
+}
+
+const WG: u32 = 128u;
+
+@group(0) @binding(0) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read> w: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+@group(0) @binding(4) var<uniform> p: Params;
+
+var<workgroup> red: array<f32, WG>;
+
+fn reduce_sum(lid: u32, v: f32) -> f32 {
+    red[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) {
+            red[lid] += red[lid + s];
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+@compute @workgroup_size(128)
+fn layer_norm_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let row = wid.x + wid.y * nwg.x;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.d;
+    let inv_d = 1.0 / f32(p.d);
+    let rms = (p.flags & 4u) != 0u;
+    // statistics of x - c0 (c0 = the row's first element; 0 for RMS norm), then
+    // y = ((x - c0) - m) * rstd: the mean c0 + m is never formed, so a large mean keeps its digits
+    var c0 = 0.0;
+    var m = 0.0;
+    if (!rms) {
+        c0 = x[base];
+        var s = 0.0;
+        for (var j = lid; j < p.d; j += WG) {
+            s += x[base + j] - c0;
+        }
+        m = reduce_sum(lid, s) * inv_d;
+    }
+    var s2 = 0.0;
+    for (var j = lid; j < p.d; j += WG) {
+        let v = (x[base + j] - c0) - m;
+        s2 += v * v;
+    }
+    let rstd = inverseSqrt(reduce_sum(lid, s2) * inv_d + p.eps);
+    let has_w = (p.flags & 1u) != 0u;
+    let has_b = (p.flags & 2u) != 0u && !rms;
+    for (var j = lid; j < p.d; j += WG) {
+        var v = ((x[base + j] - c0) - m) * rstd;
+        if (has_w) {
+            v *= w[j];
+        }
+        if (has_b) {
+            v += b[j];
+        }
+        y[base + j] = v;
+    }
+}
