@@ -699,18 +699,20 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     wbox(&mut x, "basin_wall_b", [sx - 0.16, 0.49, 0.75], [sx + 0.16, 0.5, COUNTER_Z], steel);
     wbox(&mut x, "basin_wall_l", [sx - 0.16, 0.2, 0.75], [sx - 0.15, 0.5, COUNTER_Z], steel);
     wbox(&mut x, "basin_wall_r", [sx + 0.15, 0.2, 0.75], [sx + 0.16, 0.5, COUNTER_Z], steel);
-    let spout_axis = [sx, 0.57];
-    let handle_axis = [sx + 0.11, 0.57];
-    let _ = writeln!(x, r#"<geom name="spout_base" type="cylinder" pos="{:.4} 0.57 0.93" size="0.025 0.03" rgba="{}"/>"#, sx, rgba(steel));
-    let _ = writeln!(x, r#"<body name="sink_spout" pos="{:.4} 0.57 0.96">"#, sx);
+    // The faucet handle sits on the side of the spout nearer the robot's centre line (reach).
+    let hx = sx - 0.11 * sx.signum();
+    let spout_axis = [sx, 0.53];
+    let handle_axis = [hx, 0.53];
+    let _ = writeln!(x, r#"<geom name="spout_base" type="cylinder" pos="{:.4} 0.53 0.93" size="0.025 0.03" rgba="{}"/>"#, sx, rgba(steel));
+    let _ = writeln!(x, r#"<body name="sink_spout" pos="{:.4} 0.53 0.96">"#, sx);
     let _ = writeln!(x, r#"<joint name="sink_spout" type="hinge" axis="0 0 1" range="-1.4 1.4" damping="0.5" frictionloss="0.3"/>"#);
     let _ = writeln!(x, r#"<geom type="cylinder" pos="0 0 0.08" size="0.015 0.08" rgba="{}"/>"#, rgba(steel));
     let _ = writeln!(x, r#"<geom type="capsule" fromto="0 0 0.16 0 -0.2 0.16" size="0.013" rgba="{}"/>"#, rgba(steel));
     let _ = writeln!(x, r#"<geom type="cylinder" pos="0 -0.2 0.14" size="0.013 0.02" rgba="{}"/>"#, rgba(steel));
     let _ = writeln!(x, r#"<site name="sink_spout_grip" pos="0 -0.16 0.16" size="0.01"/>"#);
     let _ = writeln!(x, "</body>");
-    let _ = writeln!(x, r#"<geom name="handle_base" type="cylinder" pos="{:.4} 0.57 0.925" size="0.02 0.025" rgba="{}"/>"#, sx + 0.11, rgba(steel));
-    let _ = writeln!(x, r#"<body name="sink_handle" pos="{:.4} 0.57 0.95">"#, sx + 0.11);
+    let _ = writeln!(x, r#"<geom name="handle_base" type="cylinder" pos="{:.4} 0.53 0.925" size="0.02 0.025" rgba="{}"/>"#, hx, rgba(steel));
+    let _ = writeln!(x, r#"<body name="sink_handle" pos="{:.4} 0.53 0.95">"#, hx);
     let _ = writeln!(x, r#"<joint name="sink_handle" type="hinge" axis="0 0 1" range="-0.1 1.2" damping="0.3" frictionloss="0.2"/>"#);
     let _ = writeln!(x, r#"<geom type="cylinder" pos="0 0 0.01" size="0.018 0.01" rgba="{}"/>"#, rgba(steel));
     let _ = writeln!(x, r#"<geom type="capsule" fromto="0 0 0.03 0 -0.1 0.03" size="0.009" rgba="{}"/>"#, rgba(metal));
