@@ -258,7 +258,11 @@ impl Env {
             self.set_joint(&lay.microwave.door.joint.clone(), rng.range(0.88, 0.95) * lay.microwave.door.range)?;
         }
         let cab_x = single.interior.center()[0];
-        let mw_x = lay.microwave.interior.lo[0] + 0.13;
+        let mw_x = lay.microwave.interior.center()[0];
+        // Keep counter objects clear of the swept area of an open microwave door.
+        if open_mw {
+            taken.push(lay.microwave.door.hinge_xy[0] - 0.05 * lay.microwave.door.side);
+        }
         let sink_c = lay.sink.basin.center();
         let instr;
         match kind {

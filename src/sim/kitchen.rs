@@ -745,24 +745,35 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
         top: Aabb { lo: [stx - 0.19, 0.27, stove_top - 0.01], hi: [stx + 0.19, 0.62, stove_top + 0.12] },
     };
 
-    // ---- Microwave: chamber on the left, control panel with start/stop buttons on the right.
+    // ---- Microwave: chamber on the outer side with the hinge at the outer edge, so the open door
+    // swings away from the robot's centre line; control panel with start/stop on the inner side.
     let mx = layout_x(&slots, SlotFixture::Microwave);
+    let m = if mx < 0.0 { 1.0 } else { -1.0 };
+    let ux = |u0: f64, u1: f64| -> (f64, f64) {
+        let (a, b) = (mx + m * u0, mx + m * u1);
+        (a.min(b), a.max(b))
+    };
     let mw = [0.25, 0.25, 0.27];
-    wbox(&mut x, "mw_floor", [mx - 0.2, 0.26, COUNTER_Z], [mx + 0.2, 0.6, COUNTER_Z + 0.02], mw);
-    wbox(&mut x, "mw_roof", [mx - 0.2, 0.26, 1.18], [mx + 0.2, 0.6, 1.2], mw);
-    wbox(&mut x, "mw_back", [mx - 0.2, 0.58, COUNTER_Z], [mx + 0.2, 0.6, 1.2], mw);
-    wbox(&mut x, "mw_left", [mx - 0.2, 0.26, COUNTER_Z], [mx - 0.19, 0.6, 1.2], mw);
-    wbox(&mut x, "mw_panel", [mx + 0.07, 0.26, COUNTER_Z], [mx + 0.2, 0.6, 1.2], [0.12, 0.12, 0.13]);
-    let _ = writeln!(x, r#"<body name="microwave_door" pos="{:.4} 0.26 1.05">"#, mx - 0.195);
-    let _ = writeln!(x, r#"<joint name="microwave_door" type="hinge" axis="0 0 -1" range="0 1.9" damping="0.5" frictionloss="0.3"/>"#);
-    let _ = writeln!(x, r#"<geom type="box" pos="0.1325 -0.011 0" size="0.1325 0.01 0.145" rgba="0.1 0.1 0.1 0.6"/>"#);
-    let _ = writeln!(x, r#"<geom type="capsule" fromto="0.24 -0.055 -0.1 0.24 -0.055 0.1" size="0.008" rgba="{}"/>"#, rgba(metal));
-    let _ = writeln!(x, r#"<geom type="box" pos="0.24 -0.035 0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, rgba(metal));
-    let _ = writeln!(x, r#"<geom type="box" pos="0.24 -0.035 -0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, rgba(metal));
-    let _ = writeln!(x, r#"<site name="microwave_door_handle" pos="0.24 -0.055 0" size="0.01"/>"#);
+    let (fx0, fx1) = ux(-0.2, 0.2);
+    wbox(&mut x, "mw_floor", [fx0, 0.26, COUNTER_Z], [fx1, 0.6, COUNTER_Z + 0.02], mw);
+    wbox(&mut x, "mw_roof", [fx0, 0.26, 1.18], [fx1, 0.6, 1.2], mw);
+    wbox(&mut x, "mw_back", [fx0, 0.58, COUNTER_Z], [fx1, 0.6, 1.2], mw);
+    let (a, b) = ux(-0.2, -0.19);
+    wbox(&mut x, "mw_outer", [a, 0.26, COUNTER_Z], [b, 0.6, 1.2], mw);
+    let (a, b) = ux(0.07, 0.2);
+    wbox(&mut x, "mw_panel", [a, 0.26, COUNTER_Z], [b, 0.6, 1.2], [0.12, 0.12, 0.13]);
+    let hinge_x = mx + m * -0.195;
+    let axis = if m > 0.0 { "0 0 -1" } else { "0 0 1" };
+    let _ = writeln!(x, r#"<body name="microwave_door" pos="{:.4} 0.26 1.05">"#, hinge_x);
+    let _ = writeln!(x, r#"<joint name="microwave_door" type="hinge" axis="{axis}" range="0 1.9" damping="0.5" frictionloss="1.0"/>"#);
+    let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.011 0" size="0.1325 0.01 0.145" rgba="0.1 0.1 0.1 0.6"/>"#, m * 0.1325);
+    let _ = writeln!(x, r#"<geom type="capsule" fromto="{hx:.4} -0.055 -0.1 {hx:.4} -0.055 0.1" size="0.008" rgba="{}"/>"#, rgba(metal), hx = m * 0.24);
+    let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.035 0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, m * 0.24, rgba(metal));
+    let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.035 -0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, m * 0.24, rgba(metal));
+    let _ = writeln!(x, r#"<site name="microwave_door_handle" pos="{:.4} -0.055 0" size="0.01"/>"#, m * 0.24);
     let _ = writeln!(x, "</body>");
     for (k, (nm, col)) in [("microwave_start", [0.1, 0.7, 0.2]), ("microwave_stop", [0.8, 0.1, 0.1])].iter().enumerate() {
-        let bx = mx + 0.12 + 0.05 * k as f64;
+        let bx = mx + m * (0.12 + 0.05 * k as f64);
         let _ = writeln!(x, r#"<body name="{nm}" pos="{:.4} 0.2525 1.08">"#, bx);
         // Spring-loaded push button: travel 1 cm into the panel.
         let _ = writeln!(x, r#"<joint name="{nm}" type="slide" axis="0 1 0" range="0 0.01" stiffness="300" springref="-0.005" damping="2"/>"#);
@@ -770,13 +781,14 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
         let _ = writeln!(x, r#"<site name="{nm}_btn" pos="0 -0.0075 0" size="0.005"/>"#);
         let _ = writeln!(x, "</body>");
     }
+    let (ix0, ix1) = ux(-0.19, 0.07);
     let microwave = Microwave {
-        interior: Aabb { lo: [mx - 0.19, 0.27, COUNTER_Z + 0.01], hi: [mx + 0.07, 0.58, 1.18] },
+        interior: Aabb { lo: [ix0, 0.27, COUNTER_Z + 0.01], hi: [ix1, 0.58, 1.18] },
         door: Door {
             joint: "microwave_door".into(),
             handle_site: "microwave_door_handle".into(),
-            hinge_xy: [mx - 0.195, 0.26],
-            side: 1.0,
+            hinge_xy: [hinge_x, 0.26],
+            side: m,
             range: 1.9,
         },
     };
