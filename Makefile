@@ -5,7 +5,7 @@ CARGO ?= cargo
 FEATURES := --features fpvnet/sim
 # Debian packages: lavapipe (software Vulkan) + loader for the GPU tests, HDF5 for the demo
 # files, Mesa EGL for headless MuJoCo rendering. Not vulkan-validationlayers: it rejects naga's SPIR-V.
-APT_PACKAGES := mesa-vulkan-drivers libvulkan1 libhdf5-dev pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri
+APT_PACKAGES := mesa-vulkan-drivers libvulkan1 libhdf5-dev pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core
 
 .PHONY: setup apt build test test-core demo bench clean-runs
 

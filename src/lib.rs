@@ -6,13 +6,16 @@
 pub mod autograd;
 pub mod backend;
 pub mod data;
+pub mod eval;
 pub mod nn;
 pub mod diffusion;
+pub mod model;
 pub mod ops;
 pub mod optim;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod tensor;
 pub mod text;
+pub mod train;
 
 pub use tensor::{DType, Device, Error, Result, Tensor};

@@ -7,6 +7,8 @@ use clap::{Parser, Subcommand};
 #[cfg(feature = "sim")]
 mod collect;
 #[cfg(feature = "sim")]
+mod learn;
+#[cfg(feature = "sim")]
 mod render;
 #[cfg(feature = "sim")]
 mod replay;
@@ -39,6 +41,12 @@ enum Command {
     /// Run the scripted expert and report its success rate.
     #[cfg(feature = "sim")]
     Expert(sim_cmds::ExpertArgs),
+    /// Train a policy (FPV-Net or a comparison model) on HDF5 demos.
+    #[cfg(feature = "sim")]
+    Train(learn::TrainCmd),
+    /// Evaluate a trained policy by rollouts and write the success table and chart.
+    #[cfg(feature = "sim")]
+    Eval(learn::EvalCmd),
 }
 
 fn main() {
@@ -64,6 +72,10 @@ fn main() {
         Command::Tasks => sim_cmds::tasks(),
         #[cfg(feature = "sim")]
         Command::Expert(a) => sim_cmds::expert(&a),
+        #[cfg(feature = "sim")]
+        Command::Train(a) => learn::run_train(&a),
+        #[cfg(feature = "sim")]
+        Command::Eval(a) => learn::run_eval(&a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

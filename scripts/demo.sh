@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# `make demo`: collect expert demos for one task group, train the tiny FPV-Net on the CPU for a few
+# minutes, evaluate it on unseen (eval-split) kitchens and print the success table.
+# Knobs (environment): DEMO_GROUP (Drawer), DEMO_DEMOS (demos per task), DEMO_STEPS (training
+# steps), DEMO_EPISODES (eval episodes per task), DEMO_DIR (where data and the run go).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+GROUP=${DEMO_GROUP:-Drawer}
+DEMOS=${DEMO_DEMOS:-30}
+STEPS=${DEMO_STEPS:-1500}
+EPISODES=${DEMO_EPISODES:-10}
+DIR=${DEMO_DIR:-runs/demo}
+FPV=target/release/fpv
+export FPV_DEVICE=cpu
+mkdir -p "$DIR"
+start=$(date +%s)
+echo "== 1/3 collect: $DEMOS expert demos per $GROUP task (train split)"
+if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
+  $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --out "$DIR/data"
+else
+  echo "   (reusing $DIR/data)"
+fi
+echo "== 2/3 train: tiny FPV-Net, $STEPS steps on the CPU"
+if [ -f "$DIR/run/model.safetensors" ]; then
+  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --resume
+else
+  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS"
+fi
+echo "== 3/3 eval: $EPISODES episodes per $GROUP task on unseen kitchens (eval split)"
+$FPV eval --run "$DIR/run" --tasks "$GROUP" --episodes "$EPISODES" --split eval --seed 1000000 --device cpu
+echo "demo finished in $(( $(date +%s) - start )) s; run directory: $DIR/run"

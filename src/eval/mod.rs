@@ -1,0 +1,178 @@
+//! Evaluation: rollouts of a trained policy in the kitchen (feature `sim`), success rates with
+//! 95% Wilson intervals per task and per group, as a table (stdout), Markdown, JSON and a bar
+//! chart PNG, plus a GIF of the first episode of each task.
+
+pub mod plot;
+#[cfg(feature = "sim")]
+pub mod rollout;
+
+use serde::{Deserialize, Serialize};
+
+/// The 95% Wilson score interval of `k` successes in `n` trials.
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let z = 1.959_963_984_540_054f64;
+    let (n, p) = (n as f64, k as f64 / n as f64);
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * ((p * (1.0 - p) / n) + z * z / (4.0 * n * n)).sqrt() / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// Outcome of one task's rollouts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TaskResult {
+    /// Task name.
+    pub task: String,
+    /// Training group.
+    pub group: String,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Episodes that met the success predicate.
+    pub successes: usize,
+    /// Mean control steps per episode.
+    pub mean_steps: f64,
+}
+
+impl TaskResult {
+    /// Success rate in [0, 1].
+    pub fn rate(&self) -> f64 {
+        self.successes as f64 / self.episodes.max(1) as f64
+    }
+}
+
+/// A whole evaluation: per-task results and their group aggregates.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Model name (config name).
+    pub model: String,
+    /// Evaluation split.
+    pub split: String,
+    /// First scene seed.
+    pub seed: u64,
+    /// Per task, in the order evaluated.
+    pub tasks: Vec<TaskResult>,
+}
+
+/// One row of the table: a task, a group or the total.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Row {
+    /// Task or group name.
+    pub name: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Successes.
+    pub successes: usize,
+    /// Rate.
+    pub rate: f64,
+    /// 95% Wilson interval.
+    pub ci95: (f64, f64),
+}
+
+fn row(name: &str, k: usize, n: usize) -> Row {
+    Row { name: name.into(), episodes: n, successes: k, rate: k as f64 / n.max(1) as f64, ci95: wilson(k, n) }
+}
+
+impl Report {
+    /// Rows: each task, then each group (in order of first appearance), then the average.
+    pub fn rows(&self) -> (Vec<Row>, Vec<Row>, Row) {
+        let tasks: Vec<Row> = self.tasks.iter().map(|t| row(&t.task, t.successes, t.episodes)).collect();
+        let mut groups: Vec<(String, usize, usize)> = Vec::new();
+        for t in &self.tasks {
+            match groups.iter_mut().find(|g| g.0 == t.group) {
+                Some(g) => {
+                    g.1 += t.successes;
+                    g.2 += t.episodes;
+                }
+                None => groups.push((t.group.clone(), t.successes, t.episodes)),
+            }
+        }
+        let groups = groups.iter().map(|(g, k, n)| row(g, *k, *n)).collect();
+        let (k, n) = self.tasks.iter().fold((0, 0), |(k, n), t| (k + t.successes, n + t.episodes));
+        (tasks, groups, row("average", k, n))
+    }
+
+    /// A Markdown table like the paper's Table 1 (rates in percent with the 95% interval).
+    pub fn markdown(&self) -> String {
+        let (tasks, groups, total) = self.rows();
+        let mut s = format!(
+            "Model `{}`, split `{}`, first scene seed {}.\n\n| task / group | success | 95% CI | episodes |\n| --- | ---: | :---: | ---: |\n",
+            self.model, self.split, self.seed
+        );
+        let line = |r: &Row, bold: bool| {
+            let name = if bold { format!("**{}**", r.name) } else { r.name.clone() };
+            format!("| {name} | {:.1}% | {:.1}–{:.1}% | {} |\n", 100.0 * r.rate, 100.0 * r.ci95.0, 100.0 * r.ci95.1, r.episodes)
+        };
+        for r in &tasks {
+            s += &line(r, false);
+        }
+        for r in &groups {
+            s += &line(r, true);
+        }
+        s += &line(&total, true);
+        s
+    }
+
+    /// A plain aligned table for the terminal.
+    pub fn table(&self) -> String {
+        let (tasks, groups, total) = self.rows();
+        let width = tasks.iter().chain(&groups).map(|r| r.name.len()).max().unwrap_or(4).max(12);
+        let mut s = format!("{:<width$}  {:>8}  {:>15}  {:>8}\n", "task", "success", "95% CI", "episodes");
+        let line = |r: &Row| {
+            format!(
+                "{:<width$}  {:>7.1}%  {:>6.1}% - {:>4.1}%  {:>8}\n",
+                r.name,
+                100.0 * r.rate,
+                100.0 * r.ci95.0,
+                100.0 * r.ci95.1,
+                r.episodes
+            )
+        };
+        for r in &tasks {
+            s += &line(r);
+        }
+        s += &"-".repeat(width + 38);
+        s.push('\n');
+        for r in groups.iter().chain(std::iter::once(&total)) {
+            s += &line(r);
+        }
+        s
+    }
+
+    /// JSON with the per-task results and the computed rows.
+    pub fn json(&self) -> serde_json::Value {
+        let (tasks, groups, total) = self.rows();
+        serde_json::json!({"model": self.model, "split": self.split, "seed": self.seed, "results": self.tasks, "tasks": tasks, "groups": groups, "average": total})
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_known_values() {
+        // 8/10: the Wilson 95% interval is [0.4902, 0.9433] (standard tables).
+        let (lo, hi) = wilson(8, 10);
+        assert!((lo - 0.4902).abs() < 1e-3 && (hi - 0.9433).abs() < 1e-3, "{lo} {hi}");
+        let (lo, hi) = wilson(0, 20);
+        assert!(lo == 0.0 && (hi - 0.1611).abs() < 1e-3, "{lo} {hi}");
+        assert_eq!(wilson(0, 0), (0.0, 1.0));
+    }
+
+    #[test]
+    fn report_aggregates_groups() {
+        let t = |task: &str, group: &str, k, n| TaskResult { task: task.into(), group: group.into(), episodes: n, successes: k, mean_steps: 10.0 };
+        let r = Report { model: "m".into(), split: "eval".into(), seed: 1000, tasks: vec![t("OpenDrawer", "Drawer", 3, 4), t("CloseDrawer", "Drawer", 4, 4), t("TurnOnStove", "Stove", 0, 4)] };
+        let (tasks, groups, total) = r.rows();
+        assert_eq!(tasks.len(), 3);
+        assert_eq!((groups[0].name.as_str(), groups[0].successes, groups[0].episodes), ("Drawer", 7, 8));
+        assert_eq!((total.successes, total.episodes), (7, 12));
+        let md = r.markdown();
+        assert!(md.contains("| OpenDrawer | 75.0% |") && md.contains("| **Drawer** | 87.5% |"), "{md}");
+        assert!(r.table().contains("average"));
+        assert_eq!(r.json()["average"]["successes"], 7);
+    }
+}

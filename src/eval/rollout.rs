@@ -1,0 +1,167 @@
+//! Closed-loop rollouts of a trained policy in the kitchen: every 10-step action chunk comes from
+//! 4 DDIM steps on the current observation (EMA weights), and all of it is executed (DESIGN.md §4).
+//! Episodes run in parallel on rayon's threads, each with its own scene and renderer.
+
+use super::{Report, TaskResult};
+use crate::data::dataset::{image_to_chw, Normalizer, PROPRIO_DIM};
+use crate::model::{FpvNet, Observation};
+use crate::sim::camera::CameraConfig;
+use crate::sim::env::Env;
+use crate::sim::pointcloud::{Observer, PointCloudConfig, KITCHEN_WORKSPACE};
+use crate::sim::tasks::TaskSpec;
+use crate::sim::Split;
+use crate::text::TextEncoder;
+use crate::{Device, Tensor};
+use anyhow::{Context, Result};
+use rand::SeedableRng;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// What to evaluate.
+#[derive(Clone, Debug)]
+pub struct EvalArgs {
+    /// Tasks to run.
+    pub tasks: Vec<&'static TaskSpec>,
+    /// Episodes per task.
+    pub episodes: usize,
+    /// Scene split (eval: kitchens and objects never seen in training).
+    pub split: Split,
+    /// Scene seed of the first episode; episode i of every task uses `seed + i`.
+    pub seed: u64,
+    /// Side of the rendered views (the demos' size; the model box-filters to its own).
+    pub render_size: usize,
+    /// Points per fused cloud before the model's own FPS.
+    pub num_points: usize,
+    /// Where GIFs of the first episode per task go (None: no GIFs).
+    pub gif_dir: Option<PathBuf>,
+    /// Device the policy runs on.
+    pub device: Device,
+}
+
+/// One finished episode.
+struct Outcome {
+    task: usize,
+    success: bool,
+    steps: usize,
+}
+
+/// Runs one episode; `frames` collects the left agent view when given.
+fn rollout(
+    model: &FpvNet,
+    norm: &Normalizer,
+    text: &TextEncoder,
+    spec: &TaskSpec,
+    seed: u64,
+    args: &EvalArgs,
+    mut frames: Option<&mut Vec<Vec<u8>>>,
+) -> Result<(bool, usize)> {
+    let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
+    let cams = CameraConfig::square(args.render_size);
+    let pc = PointCloudConfig { num_points: args.num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
+    let mut observer = Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")?;
+    let lang = text.encode(env.instruction())?;
+    let m = &model.cfg.model;
+    let s = m.image_size;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
+    loop {
+        let o = observer.observe(env.data_mut()).with_context(|| format!("{} seed {seed}: rendering", spec.name))?;
+        let mut images = Vec::with_capacity(o.views.len() * 3 * s * s);
+        for v in &o.views {
+            images.extend(image_to_chw(&v.rgb, v.height, v.width, s)?);
+        }
+        if let Some(f) = frames.as_deref_mut() {
+            f.push(o.views[0].rgb.clone());
+        }
+        let p = env.proprio();
+        let mut prop: Vec<f32> = p.eef_pos.iter().chain(&p.eef_quat).chain(&p.gripper_qpos).map(|&x| x as f32).collect();
+        norm.normalize_proprio(&mut prop);
+        let n = o.point_cloud.len() / 6;
+        let obs = Observation {
+            points: Some(Tensor::from_vec(o.point_cloud, &[1, n, 6], args.device)?),
+            images: Some(Tensor::from_vec(images, &[1, o.views.len(), 3, s, s], args.device)?),
+            lang: Tensor::from_vec(lang.clone(), &[1, lang.len()], args.device)?,
+            proprio: Tensor::from_vec(prop, &[1, PROPRIO_DIM], args.device)?,
+        };
+        let chunk = model.sample(&obs, &mut rng)?.to_vec_f32()?;
+        for a in chunk.chunks_exact(m.action_dim) {
+            let mut a = a.to_vec();
+            norm.denormalize_action(&mut a);
+            let mut act = [0f32; 7];
+            for (d, v) in act.iter_mut().zip(&a) {
+                *d = v.clamp(-1.0, 1.0);
+            }
+            let r = env.step(&act);
+            if r.done {
+                return Ok((r.success, env.t()));
+            }
+        }
+    }
+}
+
+/// Writes RGB frames (`size` x `size`) as a looping GIF at the control rate / 2.
+fn write_gif(frames: &[Vec<u8>], size: usize, path: &Path) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, Frame, RgbaImage};
+    let tmp = path.with_extension("gif.partial");
+    {
+        let f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(f), 10);
+        enc.set_repeat(Repeat::Infinite)?;
+        let delay = Delay::from_numer_denom_ms(100, 1);
+        let fr: Vec<Frame> = frames
+            .iter()
+            .step_by(2)
+            .filter_map(|rgb| {
+                let rgba: Vec<u8> = rgb.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
+                RgbaImage::from_raw(size as u32, size as u32, rgba).map(|img| Frame::from_parts(img, 0, 0, delay))
+            })
+            .collect();
+        enc.encode_frames(fr)?;
+    }
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// Runs every task's episodes (in parallel) and returns the report.
+pub fn evaluate(model: &FpvNet, norm: &Normalizer, text: &TextEncoder, args: &EvalArgs, progress: bool) -> Result<Report> {
+    let jobs: Vec<(usize, usize)> = (0..args.tasks.len()).flat_map(|t| (0..args.episodes).map(move |e| (t, e))).collect();
+    let bar = if progress { indicatif::ProgressBar::new(jobs.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} episodes  {msg}  [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    if let Some(d) = &args.gif_dir {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let outcomes: Vec<Result<Outcome>> = jobs
+        .par_iter()
+        .map(|&(t, e)| {
+            let spec = args.tasks[t];
+            let mut frames = (e == 0 && args.gif_dir.is_some()).then(Vec::new);
+            let (success, steps) = rollout(model, norm, text, spec, args.seed + e as u64, args, frames.as_mut())?;
+            if let (Some(f), Some(d)) = (frames, &args.gif_dir) {
+                write_gif(&f, args.render_size, &d.join(format!("{}.gif", spec.name)))?;
+            }
+            bar.inc(1);
+            bar.set_message(format!("{} seed {}: {}", spec.name, args.seed + e as u64, if success { "success" } else { "fail" }));
+            Ok(Outcome { task: t, success, steps })
+        })
+        .collect();
+    bar.finish_and_clear();
+    let mut tasks: Vec<TaskResult> = args
+        .tasks
+        .iter()
+        .map(|s| TaskResult { task: s.name.into(), group: s.group.into(), episodes: 0, successes: 0, mean_steps: 0.0 })
+        .collect();
+    for o in outcomes {
+        let o = o?;
+        let r = &mut tasks[o.task];
+        r.episodes += 1;
+        r.successes += o.success as usize;
+        r.mean_steps += o.steps as f64;
+    }
+    for r in &mut tasks {
+        r.mean_steps /= r.episodes.max(1) as f64;
+    }
+    Ok(Report { model: model.cfg.name.clone(), split: args.split.to_string(), seed: args.seed, tasks })
+}

@@ -1,0 +1,230 @@
+//! FPV-Net and the comparison models of the fusion study, as one network whose token and
+//! condition assignment follows `ModelConfig::variant` (DESIGN.md §4):
+//!
+//! | variant | context tokens | condition c (besides sigma) |
+//! | --- | --- | --- |
+//! | pc_only | point, language, proprio | none |
+//! | rgb_only | image, language, proprio | none |
+//! | concat | point, image, language, proprio | none |
+//! | cond_on_pc | image, language, proprio | point CLS |
+//! | cond_on_rgb (FPV-Net) | point, language, proprio | image CLS |
+//!
+//! The denoiser is a transformer of DiT blocks over [context tokens, noisy action tokens] with
+//! learned position embeddings; every block is AdaLN-conditioned on c = cond + sigma embedding.
+
+use super::config::{CondVector, Config, Variant};
+use super::image::ImageEncoder;
+use super::point::PointEncoder;
+use crate::diffusion::Edm;
+use crate::nn::{sinusoidal_embedding, Builder, DitBlock, Init, LayerNorm, Linear, Param, ParamStore, TransformerBlock};
+use crate::ops::{elementwise as ew, layout, reduce};
+use crate::{Device, Error, Result, Tensor};
+
+/// One batch of observations (time step k), already normalised.
+#[derive(Clone, Debug)]
+pub struct Observation {
+    /// Fused point cloud `[B, N, C]` (xyz in the robot base frame, then rgb), if the model uses it.
+    pub points: Option<Tensor>,
+    /// RGB views `[B, V, 3, S, S]`, if the model uses them.
+    pub images: Option<Tensor>,
+    /// Frozen text embedding of the instruction `[B, text_dim]`.
+    pub lang: Tensor,
+    /// Proprioception `[B, proprio_dim]`.
+    pub proprio: Tensor,
+}
+
+/// Makes the condition vector from a modality's tokens: a CLS token through a small transformer,
+/// or a max-pool over the tokens.
+#[derive(Clone, Debug)]
+pub struct CondHead {
+    kind: CondVector,
+    cls: Param,
+    blocks: Vec<TransformerBlock>,
+    dim: usize,
+}
+
+impl CondHead {
+    /// A head of `layers` transformer blocks (for `Cls`).
+    pub fn new(b: &Builder, kind: CondVector, dim: usize, heads: usize, mlp_ratio: usize, layers: usize) -> Result<CondHead> {
+        let cls = b.weight("cls_token", &[1, 1, dim], Init::Normal(0.02))?;
+        let mut blocks = Vec::new();
+        if kind == CondVector::Cls {
+            for i in 0..layers {
+                blocks.push(TransformerBlock::new(&b.pp(format!("blocks.{i}")), dim, heads, mlp_ratio)?);
+            }
+        }
+        Ok(CondHead { kind, cls, blocks, dim })
+    }
+
+    /// `tokens [B, T, D] -> [B, D]`.
+    pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
+        let bsz = tokens.shape()[0];
+        match self.kind {
+            CondVector::Maxpool => Ok(reduce::max(tokens, 1, false)?.0),
+            CondVector::Cls => {
+                let cls = layout::broadcast_to(&self.cls.value(), &[bsz, 1, self.dim])?;
+                let mut x = layout::concat(&[&cls, tokens], 1)?;
+                for blk in &self.blocks {
+                    x = blk.forward(&x)?;
+                }
+                layout::reshape(&layout::slice(&x, 1, 0, 1)?, &[bsz, self.dim])
+            }
+        }
+    }
+}
+
+/// The policy network: encoders, fusion and the DiT denoiser.
+pub struct FpvNet {
+    /// The configuration it was built from.
+    pub cfg: Config,
+    /// All parameters and buffers, named.
+    pub store: ParamStore,
+    points: Option<PointEncoder>,
+    images: Option<ImageEncoder>,
+    cond_head: Option<CondHead>,
+    lang_proj: Linear,
+    proprio_proj: Linear,
+    action_in: Linear,
+    sigma_mlp: (Linear, Linear),
+    pos_embed: Param,
+    blocks: Vec<DitBlock>,
+    final_norm: LayerNorm,
+    action_out: Linear,
+    context_len: usize,
+    edm: Edm,
+}
+
+impl FpvNet {
+    /// Builds the network for `cfg` on `device` with seeded initialisation.
+    pub fn new(cfg: &Config, device: Device) -> Result<FpvNet> {
+        cfg.validate("<model>").map_err(|e| Error::invalid("fpvnet", e.to_string()))?;
+        let m = &cfg.model;
+        let store = ParamStore::new();
+        let b = Builder::new(&store, device, cfg.train.seed);
+        let d = m.embed_dim;
+        let use_points = matches!(m.variant, Variant::PcOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
+        let use_images = matches!(m.variant, Variant::RgbOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
+        let points = use_points.then(|| PointEncoder::new(&b.pp("point_encoder"), m, d)).transpose()?;
+        let images = use_images.then(|| ImageEncoder::new(&b.pp("image_encoder"), m, d)).transpose()?;
+        let cond_head = matches!(m.variant, Variant::CondOnPc | Variant::CondOnRgb)
+            .then(|| CondHead::new(&b.pp("cond_head"), m.cond_vector, d, m.heads, m.mlp_ratio, m.cond_layers))
+            .transpose()?;
+        let n_point = m.num_groups;
+        let n_image = m.cameras * ImageEncoder::tokens_per_view(m);
+        let context_len = 2 + match m.variant {
+            Variant::PcOnly | Variant::CondOnRgb => n_point,
+            Variant::RgbOnly | Variant::CondOnPc => n_image,
+            Variant::Concat => n_point + n_image,
+        };
+        let total = context_len + m.horizon;
+        let mut blocks = Vec::new();
+        for i in 0..m.blocks {
+            blocks.push(DitBlock::new(&b.pp(format!("blocks.{i}")), d, m.heads, m.mlp_ratio)?);
+        }
+        Ok(FpvNet {
+            points,
+            images,
+            cond_head,
+            lang_proj: Linear::new(&b.pp("lang_proj"), m.text_dim, d, true)?,
+            proprio_proj: Linear::new(&b.pp("proprio_proj"), m.proprio_dim, d, true)?,
+            action_in: Linear::new(&b.pp("action_in"), m.action_dim, d, true)?,
+            sigma_mlp: (Linear::new(&b.pp("sigma_mlp.0"), d, d, true)?, Linear::new(&b.pp("sigma_mlp.2"), d, d, true)?),
+            pos_embed: b.weight("pos_embed", &[1, total, d], Init::Normal(0.02))?,
+            blocks,
+            final_norm: LayerNorm::new(&b.pp("final_norm"), d, 1e-6, true)?,
+            action_out: Linear::zeros(&b.pp("action_out"), d, m.action_dim, true)?,
+            context_len,
+            edm: Edm {
+                sigma_data: cfg.diffusion.sigma_data,
+                sigma_min: cfg.diffusion.sigma_min,
+                sigma_max: cfg.diffusion.sigma_max,
+                log_loc: cfg.diffusion.sigma_loc,
+                log_scale: cfg.diffusion.sigma_scale,
+            },
+            cfg: cfg.clone(),
+            store,
+        })
+    }
+
+    /// The EDM parameters the network was configured with.
+    pub fn edm(&self) -> &Edm {
+        &self.edm
+    }
+
+    /// Encodes an observation into context tokens `[B, T, D]` and the condition vector `[B, D]`
+    /// (zeros for variants without one). Run once per chunk; the denoiser reuses it every step.
+    pub fn encode(&self, obs: &Observation, train: bool) -> Result<(Tensor, Option<Tensor>)> {
+        let m = &self.cfg.model;
+        let bsz = obs.lang.shape()[0];
+        let d = m.embed_dim;
+        let need = |t: &Option<Tensor>, what: &str| -> Result<Tensor> {
+            t.clone().ok_or_else(|| Error::invalid("fpvnet", format!("variant {:?} needs {what} in the observation", m.variant)))
+        };
+        let lang_tok = layout::reshape(&self.lang_proj.forward(&obs.lang)?, &[bsz, 1, d])?;
+        let prop_tok = layout::reshape(&self.proprio_proj.forward(&obs.proprio)?, &[bsz, 1, d])?;
+        let pt = match &self.points {
+            Some(enc) => Some(enc.forward(&need(&obs.points, "points")?)?),
+            None => None,
+        };
+        let it = match &self.images {
+            Some(enc) => Some(enc.forward(&need(&obs.images, "images")?, &obs.lang, train)?),
+            None => None,
+        };
+        let (ctx_modal, cond) = match m.variant {
+            Variant::PcOnly => (vec![pt.unwrap()], None),
+            Variant::RgbOnly => (vec![it.unwrap()], None),
+            Variant::Concat => (vec![pt.unwrap(), it.unwrap()], None),
+            Variant::CondOnPc => {
+                let c = self.cond_head.as_ref().unwrap().forward(pt.as_ref().unwrap())?;
+                (vec![it.unwrap()], Some(c))
+            }
+            Variant::CondOnRgb => {
+                let c = self.cond_head.as_ref().unwrap().forward(it.as_ref().unwrap())?;
+                (vec![pt.unwrap()], Some(c))
+            }
+        };
+        let mut parts: Vec<&Tensor> = ctx_modal.iter().collect();
+        parts.push(&lang_tok);
+        parts.push(&prop_tok);
+        Ok((layout::concat(&parts, 1)?, cond))
+    }
+
+    /// The raw network F(c_in x, c_noise): `x_in [B, H, A]`, `c_noise [B]` -> `[B, H, A]`.
+    pub fn network(&self, ctx: &Tensor, cond: Option<&Tensor>, x_in: &Tensor, c_noise: &Tensor) -> Result<Tensor> {
+        let m = &self.cfg.model;
+        let (bsz, h) = (x_in.shape()[0], m.horizon);
+        if x_in.shape() != [bsz, h, m.action_dim] {
+            return Err(Error::shape("fpvnet", format!("expected actions [B, {h}, {}], found {:?}", m.action_dim, x_in.shape())));
+        }
+        let act = self.action_in.forward(x_in)?;
+        let mut x = ew::add(&layout::concat(&[ctx, &act], 1)?, &self.pos_embed.value())?;
+        let s = sinusoidal_embedding(c_noise, m.embed_dim, 10_000.0)?;
+        let mut c = self.sigma_mlp.1.forward(&ew::silu(&self.sigma_mlp.0.forward(&s)?)?)?;
+        if let Some(cond) = cond {
+            c = ew::add(&c, cond)?;
+        }
+        for blk in &self.blocks {
+            x = blk.forward(&x, &c)?;
+        }
+        let a = layout::slice(&x, 1, self.context_len, self.context_len + h)?;
+        self.action_out.forward(&self.final_norm.forward(&a)?)
+    }
+
+    /// The EDM training loss of clean normalised action chunks `actions [B, H, A]`.
+    pub fn loss<R: rand::Rng + ?Sized>(&self, obs: &Observation, actions: &Tensor, rng: &mut R) -> Result<Tensor> {
+        let (ctx, cond) = self.encode(obs, true)?;
+        self.edm.loss(actions, rng, crate::diffusion::LossWeighting::Edm, |x, cn| self.network(&ctx, cond.as_ref(), x, cn))
+    }
+
+    /// Samples normalised action chunks `[B, H, A]` with the configured DDIM steps (no autodiff).
+    pub fn sample<R: rand::Rng + ?Sized>(&self, obs: &Observation, rng: &mut R) -> Result<Tensor> {
+        crate::autograd::no_grad(|| {
+            let (ctx, cond) = self.encode(obs, false)?;
+            let m = &self.cfg.model;
+            let bsz = obs.lang.shape()[0];
+            crate::diffusion::sample(&self.edm, &[bsz, m.horizon, m.action_dim], self.cfg.diffusion.sampling_steps, ctx.device(), rng, |x, cn| {
+                self.network(&ctx, cond.as_ref(), x, cn)
+            })
+        })
+    }
+}
