@@ -45,10 +45,12 @@ fn matmul(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) w
     let a_base = z * p.a_bs;
     let b_base = z * p.b_bs;
 
-    var acc: array<f32, 16>;
-    for (var i = 0u; i < 16u; i++) {
-        acc[i] = 0.0;
-    }
+    // Row r of this thread's 4x4 block is acc[r]; plain vec4 variables, not an indexed array,
+    // so they stay in registers (an indexed private array spills, badly on llvmpipe).
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    var acc2 = vec4<f32>(0.0);
+    var acc3 = vec4<f32>(0.0);
 
     for (var k0 = 0u; k0 < p.k; k0 += TK) {
         // Each thread stages 4 elements of each tile; the element-to-thread map follows the
@@ -92,17 +94,13 @@ fn matmul(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) w
         workgroupBarrier();
 
         for (var kk = 0u; kk < TK; kk++) {
-            var av: array<f32, 4>;
-            var bv: array<f32, 4>;
-            for (var r = 0u; r < 4u; r++) {
-                av[r] = As[kk * TM + lid.y + 16u * r];
-                bv[r] = Bs[kk * TN + lid.x + 16u * r];
-            }
-            for (var r = 0u; r < 4u; r++) {
-                for (var s = 0u; s < 4u; s++) {
-                    acc[r * 4u + s] = fma(av[r], bv[s], acc[r * 4u + s]);
-                }
-            }
+            let ao = kk * TM + lid.y;
+            let bo = kk * TN + lid.x;
+            let bv = vec4<f32>(Bs[bo], Bs[bo + 16u], Bs[bo + 32u], Bs[bo + 48u]);
+            acc0 = fma(vec4<f32>(As[ao]), bv, acc0);
+            acc1 = fma(vec4<f32>(As[ao + 16u]), bv, acc1);
+            acc2 = fma(vec4<f32>(As[ao + 32u]), bv, acc2);
+            acc3 = fma(vec4<f32>(As[ao + 48u]), bv, acc3);
         }
         workgroupBarrier();
     }
@@ -116,7 +114,15 @@ fn matmul(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) w
         for (var s = 0u; s < 4u; s++) {
             let gj = col0 + lid.x + 16u * s;
             if (gj < p.n) {
-                var v = acc[r * 4u + s];
+                var row = acc0;
+                if (r == 1u) {
+                    row = acc1;
+                } else if (r == 2u) {
+                    row = acc2;
+                } else if (r == 3u) {
+                    row = acc3;
+                }
+                var v = row[s];
                 if (p.has_bias != 0u) {
                     v += bias[gj];
                 }
