@@ -6,9 +6,9 @@
 
 use super::weights::WeightFile;
 use super::TextError;
-use crate::ops::elementwise::{add, add_scalar, gelu, gelu_tanh, mul, mul_scalar, relu, sigmoid, sub, unary, Unary};
+use crate::ops::elementwise::{add, gelu, gelu_tanh, mul, mul_scalar, relu, sigmoid};
+use crate::ops::layer_norm::layer_norm;
 use crate::ops::matmul::matmul_ex;
-use crate::ops::reduce::mean;
 use crate::ops::softmax::softmax;
 use crate::{Device, Result, Tensor};
 
@@ -67,11 +67,7 @@ impl LayerNorm {
 
     /// (x - mean) / sqrt(var + eps) * w + b, biased variance as PyTorch.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let axis = x.rank() - 1;
-        let xc = sub(x, &mean(x, axis, true)?)?;
-        let var = mean(&mul(&xc, &xc)?, axis, true)?;
-        let inv = unary(&add_scalar(&var, self.eps)?, Unary::Rsqrt)?;
-        add(&mul(&mul(&xc, &inv)?, &self.w)?, &self.b)
+        layer_norm(x, Some(&self.w), Some(&self.b), self.eps)
     }
 }
 
