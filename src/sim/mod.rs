@@ -23,6 +23,8 @@ pub mod pointcloud;
 pub mod rng;
 pub mod robot;
 pub mod tasks;
+#[cfg(test)]
+mod tests;
 
 pub use error::{SimError, Split};
 pub use env::{Env, Episode, Proprio, SimData, StepResult, CONTROL_HZ, SUBSTEPS};

@@ -1,0 +1,171 @@
+//! Simulator tests: scene compilation, split disjointness, state round trip, one expert episode per task.
+
+use super::kitchen::{self, split_styles};
+use super::*;
+use mujoco_rs::prelude::MjModel;
+use std::collections::HashSet;
+
+#[test]
+fn mjcf_compiles_for_several_seeds_and_both_splits() {
+    for split in [Split::Train, Split::Eval] {
+        for seed in [0u64, 1, 7, 123, 9999] {
+            let k = kitchen::generate(seed, split);
+            assert!(k.mjcf.contains(r#"shadowsize="0""#) && k.mjcf.contains(r#"offsamples="0""#));
+            assert!(k.mjcf.contains(r#"timestep="0.002""#));
+            let m = MjModel::from_xml_string(&k.mjcf).unwrap_or_else(|e| panic!("seed {seed} {split}: {e}"));
+            for cam in ["left_agentview", "right_agentview", "eye_in_hand"] {
+                assert!(m.name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_CAMERA, cam).is_some(), "{cam}");
+            }
+            assert!(m.name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_BODY, "robot0_base").is_some());
+            assert!(m.name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_SITE, "robot0_eef").is_some());
+        }
+    }
+}
+
+#[test]
+fn generation_is_deterministic() {
+    assert_eq!(kitchen::generate(42, Split::Train).mjcf, kitchen::generate(42, Split::Train).mjcf);
+    assert_ne!(kitchen::generate(42, Split::Train).mjcf, kitchen::generate(43, Split::Train).mjcf);
+}
+
+#[test]
+fn train_and_eval_are_disjoint() {
+    let (ts, es): (HashSet<u32>, HashSet<u32>) =
+        (split_styles(Split::Train).into_iter().collect(), split_styles(Split::Eval).into_iter().collect());
+    assert!(ts.is_disjoint(&es) && !ts.is_empty() && !es.is_empty());
+    let collect = |split: Split| {
+        let mut styles = HashSet::new();
+        let mut schemes = HashSet::new();
+        let mut inst = HashSet::new();
+        let mut cats = HashSet::new();
+        for seed in 0..300u64 {
+            let k = kitchen::generate(seed, split);
+            styles.insert(k.layout.style);
+            // The scheme index is per split; record the colours it produced.
+            schemes.insert(format!("{}:{}", split, k.layout.scheme));
+            for o in k.layout.objects.iter().chain(std::iter::once(&k.layout.mug)) {
+                inst.insert(o.instance_key());
+                cats.insert(o.category);
+            }
+        }
+        (styles, inst, cats)
+    };
+    let (st, it, ct) = collect(Split::Train);
+    let (se, ie, _) = collect(Split::Eval);
+    assert!(st.is_disjoint(&se), "layout styles overlap");
+    assert!(it.is_disjoint(&ie), "object instances overlap");
+    assert!(st.len() > 10 && se.len() > 3, "too few styles: {} {}", st.len(), se.len());
+    assert!(ct.len() >= 15, "only {} categories seen", ct.len());
+    // Colours of cabinets/counters differ too (disjoint scheme palettes).
+    let colours = |split: Split| -> HashSet<String> {
+        (0..50u64)
+            .map(|s| {
+                let m = kitchen::generate(s, split).mjcf;
+                let i = m.find("name=\"counter_carcass\"").unwrap();
+                let j = m[i..].find("rgba=\"").unwrap() + i + 6;
+                m[j..j + 17].to_string()
+            })
+            .collect()
+    };
+    assert!(colours(Split::Train).is_disjoint(&colours(Split::Eval)));
+}
+
+#[test]
+fn unknown_task_and_split_errors_are_helpful() {
+    let e = Env::new("MakeTea", 0, Split::Train).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(e.contains("MakeTea") && e.contains("OpenDrawer") && e.contains("CoffeeServeMug"), "{e}");
+    let e = "test".parse::<Split>().unwrap_err().to_string();
+    assert!(e.contains("train") && e.contains("eval") && e.contains("test"), "{e}");
+}
+
+#[test]
+fn state_round_trip_restores_the_scene() {
+    let mut env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let s0 = env.state();
+    let p0 = env.proprio();
+    for _ in 0..5 {
+        env.step(&[0.5, 0.0, -0.2, 0.0, 0.0, 0.1, 1.0]);
+    }
+    assert_ne!(env.proprio().eef_pos, p0.eef_pos);
+    env.set_state(&s0).unwrap();
+    let p1 = env.proprio();
+    for i in 0..3 {
+        assert!((p1.eef_pos[i] - p0.eef_pos[i]).abs() < 1e-9);
+    }
+    assert!(env.set_state(&s0[1..]).is_err());
+}
+
+#[test]
+fn actions_are_bounded_and_nan_safe() {
+    let mut env = Env::new("OpenDrawer", 1, Split::Train).unwrap();
+    let p0 = env.proprio().eef_pos;
+    env.step(&[f32::NAN, 100.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    let p1 = env.proprio().eef_pos;
+    assert!(p1.iter().all(|v| v.is_finite()));
+    // A clipped +1 in y moves at most MAX_DPOS (plus a little servo overshoot).
+    assert!((p1[1] - p0[1]).abs() < robot::MAX_DPOS + 0.01, "{p0:?} -> {p1:?}");
+    assert!((p1[0] - p0[0]).abs() < 0.01);
+}
+
+/// Tasks whose expert is expected to succeed on the seed below (all 24 at the time of writing;
+/// see the report for measured rates).
+const MUST_PASS: [&str; 24] = [
+    "PnPCounterToCab",
+    "PnPCabToCounter",
+    "PnPCounterToSink",
+    "PnPSinkToCounter",
+    "PnPCounterToMicrowave",
+    "PnPMicrowaveToCounter",
+    "PnPStoveToCounter",
+    "PnPCounterToStove",
+    "OpenSingleDoor",
+    "CloseSingleDoor",
+    "OpenDoubleDoor",
+    "CloseDoubleDoor",
+    "OpenDrawer",
+    "CloseDrawer",
+    "TurnOnStove",
+    "TurnOffStove",
+    "TurnOnSinkFaucet",
+    "TurnOffSinkFaucet",
+    "TurnSinkSpout",
+    "CoffeePressButton",
+    "TurnOnMicrowave",
+    "TurnOffMicrowave",
+    "CoffeeSetupMug",
+    "CoffeeServeMug",
+];
+
+fn expert_succeeds(task: &str, seed: u64, split: Split) {
+    let o = run_expert_episode(task, seed, split).unwrap();
+    assert!(o.success, "{task} seed {seed} {split}: expert failed after {} steps", o.steps);
+    assert!(o.steps <= task_by_name(task).unwrap().horizon);
+}
+
+#[test]
+fn expert_episode_succeeds_for_every_task() {
+    let mut failed = Vec::new();
+    for t in MUST_PASS {
+        let r = std::panic::catch_unwind(|| expert_succeeds(t, 2, Split::Train));
+        if r.is_err() {
+            failed.push(t);
+        }
+    }
+    assert!(failed.is_empty(), "experts failed: {failed:?}");
+}
+
+#[test]
+fn expert_episode_succeeds_on_eval_kitchens() {
+    for t in ["OpenDrawer", "PnPCounterToSink", "TurnOnStove", "CoffeeSetupMug"] {
+        expert_succeeds(t, 5, Split::Eval);
+    }
+}
+
+#[test]
+fn success_is_not_trivially_true_at_reset() {
+    for t in all_tasks() {
+        let env = Env::new(t.name, 11, Split::Train).unwrap();
+        assert!(!env.check_success(), "{} is already successful at reset", t.name);
+        assert!(!env.instruction().is_empty());
+    }
+}
