@@ -96,7 +96,7 @@ fn train(device: Device, steps: usize, every: usize, verbose: bool) -> Result<Ve
         opt.step(&grads)?;
         let l = loss.item()?;
         if verbose && (step % every == 0) {
-            println!("step {step:5}  loss {l:.6}");
+            println!("step {step:5}  loss {l:.4e}");
         }
         curve.push(l);
     }
@@ -108,8 +108,8 @@ fn train(device: Device, steps: usize, every: usize, verbose: bool) -> Result<Ve
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let get = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
-    let steps: usize = get("--steps").map(|s| s.parse()).transpose().context("--steps")?.unwrap_or(600);
-    let every: usize = get("--every").map(|s| s.parse()).transpose().context("--every")?.unwrap_or(50).max(1);
+    let steps: usize = get("--steps").map(|s| s.parse()).transpose().context("--steps")?.unwrap_or(300);
+    let every: usize = get("--every").map(|s| s.parse()).transpose().context("--every")?.unwrap_or(25).max(1);
     if let Some(k) = get("--compare") {
         let k: usize = k.parse().context("--compare")?;
         Device::from_name("gpu").context("--compare needs a GPU adapter")?;
@@ -120,7 +120,7 @@ fn main() -> Result<()> {
         for (i, (a, b)) in cpu.iter().zip(&gpu).enumerate().take(k) {
             let rel = (a - b).abs() / a.abs().max(1e-12);
             worst = worst.max(rel);
-            println!("step {i:3}  cpu {a:.6}  gpu {b:.6}  rel diff {rel:.2e}");
+            println!("step {i:3}  cpu {a:.6e}  gpu {b:.6e}  rel diff {rel:.2e}");
         }
         if worst > tol {
             bail!("CPU and GPU loss curves differ by {worst:.2e} relative over the first {k} steps (tolerance {tol:.0e})");
@@ -135,7 +135,7 @@ fn main() -> Result<()> {
     let t0 = std::time::Instant::now();
     let curve = train(device, steps, every, true)?;
     let (first, last) = (curve[0], *curve.last().unwrap());
-    println!("final loss {last:.6} after {steps} steps (first {first:.6}, drop {:.1}x, {:.1} s)", first / last, t0.elapsed().as_secs_f64());
+    println!("final loss {last:.4e} after {steps} steps (first {first:.4e}, drop {:.3e}x, {:.1} s)", first / last, t0.elapsed().as_secs_f64());
     if !(first / last >= 100.0) {
         bail!("loss fell only {:.1}x (needs >= 100x)", first / last);
     }
