@@ -30,8 +30,9 @@ use ndarray::{ArrayViewD, IxDyn};
 
 use super::{DataError, EnvArgs, Episode, Result, ACTION_DIM, POINT_DIM};
 
-/// gzip level of every dataset: level 4 costs a few ms per step at 128x128 and halves the file.
-const GZIP_LEVEL: u8 = 4;
+/// gzip level of every dataset: level 1 compresses a 128x128 step in ~half the time of level 4
+/// for a file only ~3% larger (measured on collected PnP demos).
+const GZIP_LEVEL: u8 = 1;
 
 fn h5err(context: impl Into<String>) -> impl FnOnce(hdf5::Error) -> DataError {
     let context = context.into();

@@ -152,35 +152,83 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     bar.set_position(writer.num_demos() as u64);
     let start = Instant::now();
     let (mut attempts, mut steps) = (0usize, 0usize);
-    while writer.num_demos() < args.demos {
-        if attempts >= max_attempts {
-            bar.abandon();
-            bail!(
-                "{task}: only {} of {} demos succeeded in {attempts} attempts; the finished ones are in {}",
-                writer.num_demos(),
-                args.demos,
-                partial_path(out).display()
-            );
+    let mut kept = writer.num_demos();
+    // Compressing and writing a demo takes about as long as simulating it, so a second thread
+    // writes demo k while this one simulates k + 1 (HDF5 calls stay on that one thread). The
+    // channel holds one demo, bounding memory to three episodes.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Episode>(1);
+    let wbar = bar.clone();
+    let written: Result<DemoWriter> = std::thread::scope(|scope| {
+        let handle = scope.spawn(move || -> Result<DemoWriter> {
+            for ep in rx {
+                writer.write_demo(&ep)?;
+                wbar.inc(1);
+            }
+            Ok(writer)
+        });
+        let mut failure = None;
+        while kept < args.demos {
+            if attempts >= max_attempts {
+                failure = Some(anyhow::anyhow!(
+                    "{task}: only {kept} of {} demos succeeded in {attempts} attempts; the finished ones are in {}",
+                    args.demos,
+                    partial_path(out).display()
+                ));
+                break;
+            }
+            let seed = first_seed + attempts as u64;
+            attempts += 1;
+            let (ep, len) = match run_episode(task, seed, &args.split, &cams, &pc) {
+                Ok(r) => r,
+                Err(e) => {
+                    failure = Some(e);
+                    break;
+                }
+            };
+            steps += len;
+            if let Some(ep) = ep {
+                // A send fails only when the writer thread stopped on an error; join reports it.
+                if tx.send(ep).is_err() {
+                    break;
+                }
+                kept += 1;
+            }
+            bar.set_message(format!("{attempts} attempts, {:.0} steps/s", steps as f64 / start.elapsed().as_secs_f64()));
         }
-        let seed = first_seed + attempts as u64;
-        attempts += 1;
-        let ep = run_episode(task, seed, &args.split, &cams, &pc)?;
-        steps += ep.as_ref().map_or(0, |e| e.len());
-        if let Some(ep) = ep {
-            writer.write_demo(&ep)?;
-            bar.inc(1);
+        drop(tx);
+        let w = handle.join().map_err(|_| anyhow::anyhow!("{task}: the HDF5 writer thread panicked"))?;
+        match failure {
+            Some(e) => {
+                bar.abandon();
+                // The demos already written stay in the .partial file (flushed per demo).
+                drop(w);
+                Err(e)
+            }
+            None => w,
         }
-        bar.set_message(format!("{attempts} attempts, {:.0} steps/s", steps as f64 / start.elapsed().as_secs_f64()));
-    }
+    });
+    let writer = written?;
     bar.finish();
     let n = writer.num_demos();
     let path = writer.finish()?;
-    println!("{task}: {n} demos ({attempts} attempts in this run) -> {}", path.display());
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "{task}: {n} demos ({attempts} attempts, {steps} steps, {:.0} steps/s in this run) -> {}",
+        steps as f64 / secs.max(1e-9),
+        path.display()
+    );
     Ok(())
 }
 
-/// One expert episode with full observations; `None` when the expert failed (not kept).
-pub fn run_episode(task: &str, seed: u64, split: &str, cams: &CameraConfig, pc: &PointCloudConfig) -> Result<Option<Episode>> {
+/// One expert episode with full observations and its length; `None` when the expert failed (not
+/// kept).
+pub fn run_episode(
+    task: &str,
+    seed: u64,
+    split: &str,
+    cams: &CameraConfig,
+    pc: &PointCloudConfig,
+) -> Result<(Option<Episode>, usize)> {
     let mut env = make_env(task, seed, split)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
     let mut observer = Observer::new(env.model(), cams, pc).context("opening the headless renderer")?;
@@ -206,7 +254,8 @@ pub fn run_episode(task: &str, seed: u64, split: &str, cams: &CameraConfig, pc: 
         };
         ep.push(&step)?;
         if r.done {
-            return Ok(if r.success { Some(ep) } else { None });
+            let len = ep.len();
+            return Ok((if r.success { Some(ep) } else { None }, len));
         }
     }
 }
