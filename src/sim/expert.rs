@@ -64,9 +64,10 @@ fn until(target: TargetFn, grip: f64, cond: CondFn, max_steps: usize) -> Stage {
     Stage { target, grip, until: Until::Cond(cond), max_steps, retry: None, freeze: false }
 }
 
-/// Grasp height above an object's bottom: low on tall objects, fingertips clear of the support.
+/// Grasp height above an object's bottom: the palm (4 cm above the grasp point) must clear the
+/// object's top, and the fingertips (2 cm below) the support.
 fn grasp_h(o: &ObjectInfo) -> f64 {
-    (o.height - 0.025).clamp(0.024, 0.06)
+    (o.height - 0.032).max(0.024)
 }
 
 const OPEN: f64 = -1.0;

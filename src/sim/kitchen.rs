@@ -258,9 +258,6 @@ const EVAL_SCHEMES: [[[f64; 3]; 3]; 2] = [
     [[0.70, 0.30, 0.25], [0.95, 0.93, 0.88], [0.30, 0.30, 0.30]],
 ];
 
-/// Fixture orders (index into the 24 permutations of the four slot fixtures) reserved for eval.
-const EVAL_PERMS: [usize; 6] = [3, 8, 11, 14, 19, 22];
-
 /// A pick-and-place object (or the mug) in the scene.
 #[derive(Clone, Debug)]
 pub struct ObjectInfo {
@@ -372,10 +369,18 @@ fn permutation(idx: usize) -> [SlotFixture; 4] {
 }
 
 /// Style ids reserved for a split: (fixture permutation, mirrored wall cabinets) combinations.
+/// Only orders with the microwave in an inner slot are used (its chamber must stay in reach);
+/// every fourth of those, starting at the second, is held out for eval.
 pub fn split_styles(split: Split) -> Vec<u32> {
+    let valid: Vec<usize> = (0..24usize)
+        .filter(|&p| {
+            let slots = permutation(p);
+            matches!(slots.iter().position(|s| *s == SlotFixture::Microwave), Some(1) | Some(2))
+        })
+        .collect();
     let mut v = Vec::new();
-    for p in 0..24usize {
-        let is_eval = EVAL_PERMS.contains(&p);
+    for (i, p) in valid.into_iter().enumerate() {
+        let is_eval = i % 4 == 1;
         if is_eval == (split == Split::Eval) {
             v.push((p * 2) as u32);
             v.push((p * 2 + 1) as u32);
