@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 /// Points per block: four 8-lane vectors.
-const BLOCK: usize = 32;
+pub(crate) const BLOCK: usize = 32;
 /// Grid cells per axis for the Morton ordering (4 bits each, 12-bit keys).
 const GRID: usize = 16;
 
@@ -39,16 +39,21 @@ pub fn fps(points: &[f32], b: usize, n: usize, c: usize, m: usize, start: usize)
     out
 }
 
-/// A cloud in Morton-ordered SoA blocks.
-struct Blocks {
-    nb: usize,
-    x: Vec<f32>,
-    y: Vec<f32>,
-    z: Vec<f32>,
-    /// Running min-distance per (sorted) point.
+/// A cloud in Morton-ordered SoA blocks of [`BLOCK`] points with their bounding boxes (also the
+/// CPU KNN's search structure).
+pub(crate) struct Blocks {
+    /// Number of points.
+    pub(crate) n: usize,
+    /// Number of real blocks (the box arrays are padded to a multiple of 8 with empty boxes).
+    pub(crate) nb: usize,
+    /// Coordinates per sorted point (padding repeats its block's first point).
+    pub(crate) x: Vec<f32>,
+    pub(crate) y: Vec<f32>,
+    pub(crate) z: Vec<f32>,
+    /// FPS's running min-distance per sorted point.
     d: Vec<f32>,
     /// Original index per sorted point (`u32::MAX` for padding).
-    oi: Vec<u32>,
+    pub(crate) oi: Vec<u32>,
     /// Sorted position per original index.
     pos: Vec<u32>,
     /// Block bounding boxes, SoA.
@@ -74,7 +79,8 @@ fn fmax(a: f32, b: f32) -> f32 {
 }
 
 impl Blocks {
-    fn new(cloud: &[f32], n: usize, c: usize) -> Blocks {
+    /// The layout of `n` points with `c >= 3` channels (xyz first).
+    pub(crate) fn new(cloud: &[f32], n: usize, c: usize) -> Blocks {
         // SoA in the original order first, so the bounds and keys below are plain vector loops.
         let (mut x0, mut y0, mut z0) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
         for (i, p) in cloud.chunks_exact(c).take(n).enumerate() {
@@ -132,7 +138,7 @@ impl Blocks {
         }
         let [lx, ly, lz]: [Vec<f32>; 3] = lo.try_into().unwrap();
         let [hx, hy, hz]: [Vec<f32>; 3] = hi.try_into().unwrap();
-        Blocks { nb, x, y, z, d, oi, pos, lo: [lx, ly, lz], hi: [hx, hy, hz] }
+        Blocks { n, nb, x, y, z, d, oi, pos, lo: [lx, ly, lz], hi: [hx, hy, hz] }
     }
 }
 
@@ -199,15 +205,17 @@ fn run(
     }
 }
 
-/// Squared distance from (cx, cy, cz) to block `b`'s box: the same three-term f32 sum as the
-/// point distances over per-axis gaps that are <= the points' |dx|, so by monotonicity of
-/// rounding it is <= every computed point distance.
-#[inline(always)]
-fn box_bound(bl: &Blocks, b: usize, cx: f32, cy: f32, cz: f32) -> f32 {
-    let ex = fmax(fmax(bl.lo[0][b] - cx, cx - bl.hi[0][b]), 0.0);
-    let ey = fmax(fmax(bl.lo[1][b] - cy, cy - bl.hi[1][b]), 0.0);
-    let ez = fmax(fmax(bl.lo[2][b] - cz, cz - bl.hi[2][b]), 0.0);
-    ex * ex + ey * ey + ez * ez
+impl Blocks {
+    /// Squared distance from (cx, cy, cz) to block `b`'s box: the same three-term f32 sum as the
+    /// point distances over per-axis gaps that are <= the points' |dx|, so by monotonicity of
+    /// rounding it is <= every computed point distance `dx*dx + dy*dy + dz*dz` in the block.
+    #[inline(always)]
+    pub(crate) fn bound(&self, b: usize, cx: f32, cy: f32, cz: f32) -> f32 {
+        let ex = fmax(fmax(self.lo[0][b] - cx, cx - self.hi[0][b]), 0.0);
+        let ey = fmax(fmax(self.lo[1][b] - cy, cy - self.hi[1][b]), 0.0);
+        let ez = fmax(fmax(self.lo[2][b] - cz, cz - self.hi[2][b]), 0.0);
+        ex * ex + ey * ey + ez * ez
+    }
 }
 
 /// The portable scan (see [`run`]).
@@ -215,7 +223,7 @@ fn scan(bl: &mut Blocks, bmax: &mut [f32], barg: &mut [u32], forced: usize, cx: 
     let (mut bv, mut bi) = (f32::NEG_INFINITY, u32::MAX);
     for b in 0..bl.nb {
         // Skip iff bound >= max: then dist >= max >= d for every point and min() keeps d.
-        if b == forced || !(box_bound(bl, b, cx, cy, cz) >= bmax[b]) {
+        if b == forced || !(bl.bound(b, cx, cy, cz) >= bmax[b]) {
             (bmax[b], barg[b]) = update_block(bl, b, cx, cy, cz);
         }
         if bmax[b] > bv || (bmax[b] == bv && barg[b] < bi) {

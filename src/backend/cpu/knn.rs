@@ -1,14 +1,16 @@
 //! K-nearest-neighbour grouping on the CPU. GPU twin: `shaders/knn.wgsl` (same distances, same
 //! order).
 //!
-//! Points are copied to SoA (x, y, z) per cloud; for each centre one vectorised pass writes all N
-//! squared distances, then a bounded selection keeps a sorted list of the K best (distance, index)
-//! pairs, skipping whole chunks whose minimum cannot enter the list. Centres run in parallel.
+//! Each cloud is laid out once in Morton-ordered blocks of 32 points with bounding boxes (the
+//! layout the CPU FPS uses). Per centre: the box bound of every block (a lower bound of every
+//! point distance in it, exactly, by monotonicity of f32 rounding); the blocks whose box holds
+//! the centre are scanned first, then every block whose bound does not exceed the current K-th
+//! distance. Each scanned point goes through a sorted insertion buffer ordered by (distance,
+//! index). The result is the unique K smallest (distance, index) pairs, so it equals a brute
+//! force sort and the shader's index-order scan bit for bit. Centres run in parallel.
 
+use super::fps::{Blocks, BLOCK};
 use rayon::prelude::*;
-
-/// Chunk of distances tested against the current K-th best before any scalar work.
-const CHUNK: usize = 16;
 
 /// The K nearest points of every centre and their gathered neighbourhoods.
 pub struct Knn {
@@ -29,21 +31,30 @@ pub fn dist2(px: f32, py: f32, pz: f32, cx: f32, cy: f32, cz: f32) -> f32 {
     dx * dx + dy * dy + dz * dz
 }
 
-/// Inserts (d, i) into the sorted list `bd`/`bi` of `cnt` entries (capacity `bd.len()`), after
-/// entries of equal distance (they have lower indices, since points are visited in order).
-/// Returns the new count. The shader's insertion is the same loop.
+/// A candidate as one integer whose order is the neighbour order: distance bits, then index.
+/// Distances are sums of squares, so >= +0, where f32 bit patterns order like the values.
 #[inline(always)]
-fn insert(bd: &mut [f32], bi: &mut [u32], cnt: usize, d: f32, i: u32) -> usize {
-    let k = bd.len();
-    let mut pos = cnt.min(k - 1);
-    while pos > 0 && bd[pos - 1] > d {
-        bd[pos] = bd[pos - 1];
-        bi[pos] = bi[pos - 1];
-        pos -= 1;
-    }
-    bd[pos] = d;
-    bi[pos] = i;
-    (cnt + 1).min(k)
+fn key(d: f32, i: u32) -> u64 {
+    (d.to_bits() as u64) << 32 | i as u64
+}
+
+/// Keeps the `k` smallest candidates (unsorted) and returns the k-th; `cand.len() >= k`.
+#[inline(always)]
+fn cut(cand: &mut Vec<u64>, k: usize) -> u64 {
+    cand.select_nth_unstable(k - 1);
+    cand.truncate(k);
+    cand[k - 1]
+}
+
+/// Candidates (in units of K) that trigger a new cut and a tighter threshold.
+const RECUT: usize = 2;
+
+/// Per-thread scratch: block bounds and candidate keys.
+#[derive(Default)]
+struct Scratch {
+    lb: Vec<f32>,
+    bounds: Vec<(f32, u32)>,
+    cand: Vec<u64>,
 }
 
 /// For `b` clouds of `n` points with `c >= 3` channels and `m` centres each, the `k` nearest
@@ -56,18 +67,7 @@ pub fn knn_group(points: &[f32], centers: &[f32], b: usize, n: usize, c: usize, 
     if b * m == 0 {
         return Knn { indices, dist2: dist, groups };
     }
-    // SoA per cloud: [b][x | y | z][n].
-    let mut soa = vec![0f32; b * 3 * n];
-    soa.par_chunks_mut(3 * n).enumerate().for_each(|(bi, s)| {
-        let (x, yz) = s.split_at_mut(n);
-        let (y, z) = yz.split_at_mut(n);
-        let cloud = &points[bi * n * c..(bi + 1) * n * c];
-        for i in 0..n {
-            x[i] = cloud[i * c];
-            y[i] = cloud[i * c + 1];
-            z[i] = cloud[i * c + 2];
-        }
-    });
+    let blocks: Vec<Blocks> = (0..b).into_par_iter().map(|bi| Blocks::new(&points[bi * n * c..(bi + 1) * n * c], n, c)).collect();
     indices
         .par_chunks_mut(k)
         .zip(dist.par_chunks_mut(k))
@@ -75,12 +75,11 @@ pub fn knn_group(points: &[f32], centers: &[f32], b: usize, n: usize, c: usize, 
         .enumerate()
         .with_min_len(4)
         .for_each_init(
-            || vec![0f32; n],
-            |scratch, (q, ((bi, bd), g))| {
+            Scratch::default,
+            |sc, (q, ((bi, bd), g))| {
                 let cloud = q / m;
-                let s = &soa[cloud * 3 * n..(cloud + 1) * 3 * n];
                 let cen = &centers[q * 3..q * 3 + 3];
-                select(s, n, cen, scratch, bi, bd);
+                select(&blocks[cloud], cen, sc, bi, bd);
                 let pts = &points[cloud * n * c..(cloud + 1) * n * c];
                 for (j, &idx) in bi.iter().enumerate() {
                     let p = &pts[idx as usize * c..idx as usize * c + c];
@@ -95,63 +94,100 @@ pub fn knn_group(points: &[f32], centers: &[f32], b: usize, n: usize, c: usize, 
     Knn { indices, dist2: dist, groups }
 }
 
-/// Selects the `bi.len()` nearest points of `cen` from the SoA cloud `s` (x | y | z).
-fn select(s: &[f32], n: usize, cen: &[f32], scratch: &mut [f32], bi: &mut [u32], bd: &mut [f32]) {
+/// The `bi.len()` nearest points of `cen` into `bi` / `bd`.
+fn select(bl: &Blocks, cen: &[f32], sc: &mut Scratch, bi: &mut [u32], bd: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            unsafe { distances_avx2(s, n, cen, scratch) };
-            return select_from(scratch, bi, bd);
+            return unsafe { select_avx2(bl, cen, sc, bi, bd) };
         }
     }
-    distances(s, n, cen, scratch);
-    select_from(scratch, bi, bd)
+    select_in(bl, cen, sc, bi, bd)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn distances_avx2(s: &[f32], n: usize, cen: &[f32], out: &mut [f32]) {
-    distances(s, n, cen, out)
+unsafe fn select_avx2(bl: &Blocks, cen: &[f32], sc: &mut Scratch, bi: &mut [u32], bd: &mut [f32]) {
+    select_in(bl, cen, sc, bi, bd)
 }
 
+/// Candidates are gathered without ordering and cut to the K best with `select_nth` whenever
+/// there are many; a cut's K-th candidate `t` is an upper bound of the answer's K-th, so from
+/// then on only points at or before `t` are kept and only blocks whose bound is <= t.0 visited.
 #[inline(always)]
-fn distances(s: &[f32], n: usize, cen: &[f32], out: &mut [f32]) {
-    let (x, yz) = s.split_at(n);
-    let (y, z) = yz.split_at(n);
-    let (cx, cy, cz) = (cen[0], cen[1], cen[2]);
-    for (((o, &px), &py), &pz) in out.iter_mut().zip(x).zip(y).zip(z) {
-        *o = dist2(px, py, pz, cx, cy, cz);
-    }
-}
-
-/// The K smallest (distance, index) pairs of `d`, in order, into `bd` / `bi`.
-fn select_from(d: &[f32], bi: &mut [u32], bd: &mut [f32]) {
+fn select_in(bl: &Blocks, cen: &[f32], sc: &mut Scratch, bi: &mut [u32], bd: &mut [f32]) {
     let k = bd.len();
-    let mut cnt = 0;
-    for (i, &v) in d[..k].iter().enumerate() {
-        cnt = insert(bd, bi, cnt, v, i as u32);
-    }
-    let rest = &d[k..];
-    let mut chunks = rest.chunks_exact(CHUNK);
-    let mut base = k;
-    for ch in &mut chunks {
-        let worst = bd[k - 1];
-        // A chunk enters only if some distance is strictly below the K-th best (an equal one
-        // has a higher index, so it loses the tie).
-        let lo = ch.iter().fold(f32::INFINITY, |a, &v| if v < a { v } else { a });
-        if lo < worst {
-            for (j, &v) in ch.iter().enumerate() {
-                if v < bd[k - 1] {
-                    cnt = insert(bd, bi, cnt, v, (base + j) as u32);
-                }
+    let (cx, cy, cz) = (cen[0], cen[1], cen[2]);
+    let Scratch { lb, bounds, cand } = sc;
+    bounds.clear();
+    cand.clear();
+    // A separate pass so that it vectorises.
+    lb.clear();
+    lb.extend((0..bl.nb).map(|b| bl.bound(b, cx, cy, cz)));
+    // Boxes holding the centre first (bound 0): they hold its nearest points.
+    let mut t = None;
+    for (b, &l) in lb.iter().enumerate() {
+        if l == 0.0 {
+            visit(bl, b, cx, cy, cz, t, cand);
+            if t.is_none() && cand.len() >= k {
+                t = Some(cut(cand, k));
             }
         }
-        base += CHUNK;
     }
-    for (j, &v) in chunks.remainder().iter().enumerate() {
-        if v < bd[k - 1] {
-            cnt = insert(bd, bi, cnt, v, (base + j) as u32);
+    let td = t.map_or(f32::INFINITY, |t| f32::from_bits((t >> 32) as u32));
+    bounds.extend(lb.iter().enumerate().filter(|&(_, &l)| l != 0.0 && !(l > td)).map(|(b, &l)| (l, b as u32)));
+    bounds.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+    for &(l, b) in bounds.iter() {
+        // Ascending bounds: once one is past t, so are the rest (`<=` keeps equal-distance
+        // points, which can still win on index).
+        if t.is_some_and(|t| l > f32::from_bits((t >> 32) as u32)) {
+            break;
+        }
+        visit(bl, b as usize, cx, cy, cz, t, cand);
+        if cand.len() >= if t.is_none() { k } else { RECUT * k } {
+            t = Some(cut(cand, k));
+        }
+    }
+    cut(cand, k);
+    cand.sort_unstable();
+    for (j, &c) in cand.iter().enumerate() {
+        bd[j] = f32::from_bits((c >> 32) as u32);
+        bi[j] = c as u32;
+    }
+}
+
+/// Appends block `b`'s points at or before `t` (all of them without `t`) to `cand`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn visit(bl: &Blocks, b: usize, cx: f32, cy: f32, cz: f32, t: Option<u64>, cand: &mut Vec<u64>) {
+    let at = b * BLOCK;
+    let (x, y, z, oi) = (&bl.x[at..at + BLOCK], &bl.y[at..at + BLOCK], &bl.z[at..at + BLOCK], &bl.oi[at..at + BLOCK]);
+    let mut d = [0f32; BLOCK];
+    for l in 0..BLOCK {
+        d[l] = dist2(x[l], y[l], z[l], cx, cy, cz);
+    }
+    // Padding (u32::MAX) is not a point.
+    let real = if at + BLOCK <= bl.n { u32::MAX } else { (1u32 << (bl.n - at)) - 1 };
+    let mask = match t {
+        None => real,
+        Some(t) => {
+            let td = f32::from_bits((t >> 32) as u32);
+            let mut m = 0u32;
+            for (l, &v) in d.iter().enumerate() {
+                m |= ((v <= td) as u32) << l;
+            }
+            m & real
+        }
+    };
+    let mut m = mask;
+    while m != 0 {
+        let l = m.trailing_zeros() as usize;
+        m &= m - 1;
+        let c = key(d[l], oi[l]);
+        // At exactly the K-th distance only a lower index can still win.
+        if t.is_none_or(|t| c <= t) {
+            cand.push(c);
         }
     }
 }
@@ -221,6 +257,22 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn block_pruning_is_exact_at_paper_sizes() {
+        // 4096 points (uniform floats, then a small integer grid full of ties and duplicates),
+        // centres on points and off them, K = 32: pruning must not change a single index.
+        for (seed, int) in [(3u64, false), (4, true)] {
+            let (n, m, k) = (4096, 64, 32);
+            let points = rnd_vec(n * 3, seed, if int { 8.0 } else { 1.0 }, int);
+            let mut centers: Vec<f32> = (0..m / 2).flat_map(|j| points[j * 61 * 3..j * 61 * 3 + 3].to_vec()).collect();
+            centers.extend(rnd_vec(m / 2 * 3, seed + 10, if int { 8.0 } else { 1.5 }, int));
+            let got = knn_group(&points, &centers, 1, n, 3, m, k);
+            let (want_i, want_d) = brute(&points, &centers, 1, n, 3, m, k);
+            assert_eq!(got.indices, want_i, "int={int}");
+            assert_eq!(got.dist2, want_d, "int={int}");
         }
     }
 
