@@ -74,3 +74,14 @@ fn m_zero_and_errors() {
         assert!(fps(&g, 11, None).is_err());
     }
 }
+
+#[test]
+fn paper_size_cloud() {
+    if !gpu_available() {
+        return;
+    }
+    // 4096 -> 256 as in the model (the CPU path prunes by Morton blocks, the shader scans
+    // everything: the same indices are the check that pruning is exact).
+    check("b2 n4096 m256", cloud(2, 4096, 3, 21), 256, None);
+    check("b1 n4096 m256 grid", grid_cloud(1, 4096, 22), 256, Some(17));
+}

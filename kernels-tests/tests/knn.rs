@@ -106,3 +106,15 @@ fn errors_name_the_op_and_shapes() {
         assert!(knn_group(&pg, &c, 2).is_err(), "mixed devices");
     }
 }
+
+#[test]
+fn paper_size_groups() {
+    if !gpu_available() {
+        return;
+    }
+    // 256 centres x 4096 points, K = 32, with rgb: the CPU prunes by blocks, the shader scans all.
+    let p = rand_tensor(&[1, 4096, 6], 30);
+    check("b1 n4096 m256 k32 c6", p.clone(), centres_from(&p, 256), 32);
+    let g = grid(&[1, 4096, 3], 31);
+    check("grid b1 n4096 m256 k32", g.clone(), centres_from(&g, 256), 32);
+}
