@@ -37,6 +37,11 @@ const BK: u32 = 16u;
 // [BK][BM] weights and [BK][BN] patches of the current depth slice.
 var<workgroup> a_tile: array<f32, 1024>;
 var<workgroup> b_tile: array<f32, 1024>;
+// The slice's 16 depth indices decoded once per workgroup (integer division is the expensive
+// part of the gather): input channel offset c * h * w, and the tap's row and column.
+var<workgroup> k_off: array<u32, 16>;
+var<workgroup> k_ky: array<i32, 16>;
+var<workgroup> k_kx: array<i32, 16>;
 
 @compute @workgroup_size(16, 16, 1)
 fn conv2d(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(local_invocation_index) lid: u32,
@@ -60,19 +65,30 @@ fn conv2d(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(local_invocati
     let ak = lid % BK;
     let am0 = lid / BK;
 
-    var acc: array<array<f32, 4>, 4>;
+    // Channel row i of this thread's 4x4 block is acc_i (pixels in the lanes): named vec4s stay
+    // in registers, where an indexed private array would spill to memory.
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    var acc2 = vec4<f32>(0.0);
+    var acc3 = vec4<f32>(0.0);
     for (var k0 = 0u; k0 < p.k_total; k0 += BK) {
+        if (lid < BK) {
+            let k = k0 + lid;
+            let r = k % khw;
+            k_off[lid] = (k / khw) * p.h * p.w;
+            k_ky[lid] = i32(r / p.kw);
+            k_kx[lid] = i32(r % p.kw);
+        }
+        workgroupBarrier();
         for (var i = 0u; i < 4u; i++) {
             let kk = bk0 + 4u * i;
             let k = k0 + kk;
             var v = 0.0;
             if (n_ok && k < p.k_total) {
-                let ci = k / khw;
-                let r = k % khw;
-                let iy = iy0 + i32(r / p.kw);
-                let ix = ix0 + i32(r % p.kw);
+                let iy = iy0 + k_ky[kk];
+                let ix = ix0 + k_kx[kk];
                 if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
-                    v = x[xbase + (ci * p.h + u32(iy)) * p.w + u32(ix)];
+                    v = x[xbase + k_off[kk] + u32(iy) * p.w + u32(ix)];
                 }
             }
             b_tile[kk * BN + bn] = v;
@@ -88,17 +104,13 @@ fn conv2d(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(local_invocati
         }
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk++) {
-            var av: array<f32, 4>;
-            var bv: array<f32, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                av[i] = a_tile[kk * BM + lid3.y + 16u * i];
-                bv[i] = b_tile[kk * BN + lid3.x + 16u * i];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    acc[i][j] = fma(av[i], bv[j], acc[i][j]);
-                }
-            }
+            let ao = kk * BM + lid3.y;
+            let bo = kk * BN + lid3.x;
+            let bv = vec4<f32>(b_tile[bo], b_tile[bo + 16u], b_tile[bo + 32u], b_tile[bo + 48u]);
+            acc0 = fma(vec4<f32>(a_tile[ao]), bv, acc0);
+            acc1 = fma(vec4<f32>(a_tile[ao + 16u]), bv, acc1);
+            acc2 = fma(vec4<f32>(a_tile[ao + 32u]), bv, acc2);
+            acc3 = fma(vec4<f32>(a_tile[ao + 48u]), bv, acc3);
         }
         workgroupBarrier();
     }
@@ -108,14 +120,21 @@ fn conv2d(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(local_invocati
         if (m >= p.o) {
             continue;
         }
-        var bval = 0.0;
+        var row = acc0;
+        if (i == 1u) {
+            row = acc1;
+        } else if (i == 2u) {
+            row = acc2;
+        } else if (i == 3u) {
+            row = acc3;
+        }
         if (p.has_bias != 0u) {
-            bval = bias[m];
+            row += vec4<f32>(bias[m]);
         }
         for (var j = 0u; j < 4u; j++) {
             let nn = n0 + lid3.x + 16u * j;
             if (nn < p.n_total) {
-                y[((nn / npix) * p.o + m) * npix + nn % npix] = acc[i][j] + bval;
+                y[((nn / npix) * p.o + m) * npix + nn % npix] = row[j];
             }
         }
     }
