@@ -113,3 +113,34 @@ fn errors_on_gpu_inputs_too() {
     assert!(e.contains("matmul") && e.contains("[2, 3]") && e.contains("[4, 5]"), "{e}");
     assert!(matmul(&g(&[2, 3]), &rand_tensor(&[3, 5], 2)).is_err(), "mixed devices");
 }
+
+/// GPU-vs-CPU gradients of `matmul_ex` for every input (a, b, bias). Tolerance 1e-4 + 1e-4 |cpu|:
+/// each gradient is another GEMM over inputs in [-1, 1) with K' <= 3 * 2 * 9 (the batch folded
+/// in for a shared b), as in the forward check.
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    let mut seed = 300;
+    for ta in [false, true] {
+        for tb in [false, true] {
+            for (batch, b_2d) in [(vec![], true), (vec![3], false), (vec![3, 2], true)] {
+                let (m, k, n) = (9, 7, 5);
+                seed += 3;
+                let a = rand_tensor(&side(&batch, m, k, ta), seed);
+                let b = rand_tensor(&side(if b_2d { &[] } else { &batch }, k, n, tb), seed + 1);
+                let bias = rand_tensor(&[n], seed + 2);
+                let what = format!("d matmul batch {batch:?} ta {ta} tb {tb} b2d {b_2d}");
+                parity(&what, &[a, b, bias], ATOL, RTOL, |t| {
+                    let out = input_grads(|i| matmul_ex(&i[0], &i[1], ta, tb, Some(&i[2])), t, 21)?;
+                    for g in &out {
+                        assert_eq!(g.device(), t[0].device(), "gradients stay on the inputs' device");
+                    }
+                    Ok(out)
+                });
+            }
+        }
+    }
+}
