@@ -7,16 +7,6 @@
 use fpvnet::ops::attention::attention;
 use fpvnet::{Device, Tensor};
 use kernels_tests::*;
-use std::sync::{Mutex, MutexGuard};
-
-/// The tests of this file take turns on the GPU: run concurrently from the test harness's
-/// threads, the shared context occasionally handed one test's buffer contents to another
-/// (seen on lavapipe, ~1 run in 4; single-threaded runs were always clean).
-fn serial() -> MutexGuard<'static, ()> {
-    static LOCK: Mutex<()> = Mutex::new(());
-    LOCK.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 const ATOL: f32 = 2e-5;
 const RTOL: f32 = 1e-4;
 
@@ -38,7 +28,6 @@ fn check(b: usize, h: usize, l: usize, s: usize, d: usize, mask: Option<Tensor>,
 
 #[test]
 fn unmasked_odd_lengths() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -52,7 +41,6 @@ fn unmasked_odd_lengths() {
 
 #[test]
 fn masked_with_fully_masked_rows() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -79,7 +67,6 @@ fn masked_with_fully_masked_rows() {
 
 #[test]
 fn causal_mask_and_large_logits() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -94,7 +81,6 @@ fn causal_mask_and_large_logits() {
 
 #[test]
 fn head_dim_over_128_is_an_error_on_gpu() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }

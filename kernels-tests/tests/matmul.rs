@@ -7,16 +7,6 @@
 use fpvnet::ops::matmul::{matmul, matmul_ex};
 use fpvnet::Tensor;
 use kernels_tests::*;
-use std::sync::{Mutex, MutexGuard};
-
-/// The tests of this file take turns on the GPU: run concurrently from the test harness's
-/// threads, the shared context occasionally handed one test's buffer contents to another
-/// (seen on lavapipe, ~1 run in 4; single-threaded runs were always clean).
-fn serial() -> MutexGuard<'static, ()> {
-    static LOCK: Mutex<()> = Mutex::new(());
-    LOCK.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 const ATOL: f32 = 1e-4;
 const RTOL: f32 = 1e-4;
 
@@ -40,7 +30,6 @@ fn check(batch: &[usize], m: usize, k: usize, n: usize, ta: bool, tb: bool, b_2d
 
 #[test]
 fn odd_shapes_plain() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -55,7 +44,6 @@ fn odd_shapes_plain() {
 
 #[test]
 fn batched_all_transposes_with_and_without_bias() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -75,7 +63,6 @@ fn batched_all_transposes_with_and_without_bias() {
 
 #[test]
 fn broadcast_2d_b_and_linear_layout() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -92,7 +79,6 @@ fn broadcast_2d_b_and_linear_layout() {
 
 #[test]
 fn zero_k_is_bias() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }
@@ -104,7 +90,6 @@ fn zero_k_is_bias() {
 
 #[test]
 fn errors_on_gpu_inputs_too() {
-    let _turn = serial();
     if !gpu_available() {
         return;
     }

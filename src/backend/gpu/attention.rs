@@ -26,8 +26,8 @@ pub fn attention(
     if sh.bh * sh.l * sh.d == 0 {
         return Ok(out);
     }
-    // The mask binding needs a buffer even without a mask: a 4-byte one that is never read
-    // (binding q there as well gave all-zero output on lavapipe).
+    // The mask binding needs a buffer even without a mask: a 4-byte one that is never read (a
+    // separate buffer rather than q again, so no buffer is viewed as both f32 and u32).
     let dummy;
     let mask_buf = match mask {
         Some(m) => m,

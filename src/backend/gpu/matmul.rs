@@ -21,8 +21,7 @@ pub fn gemm(g: &Gemm, a: &GpuStorage, b: &GpuStorage, bias: Option<&GpuStorage>)
     }
     let (rsa, csa) = g.a_strides();
     let (rsb, csb) = g.b_strides();
-    // With no bias the binding still needs a buffer: a 4-byte one that is never read (binding A
-    // twice instead broke the unmasked attention kernel on lavapipe, so no aliasing here either).
+    // With no bias the binding still needs a buffer: a 4-byte one that is never read.
     let dummy;
     let bias_buf = match bias {
         Some(b) => b,
