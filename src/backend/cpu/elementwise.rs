@@ -503,25 +503,78 @@ fn offset_of(mut i: usize, axes: &[(usize, usize)]) -> usize {
 }
 
 /// Sums `src` over the plan's summed axes (f64 accumulation: this is the reference the GPU's
-/// f32 tree sums are compared against).
+/// f32 tree sums are compared against). Long sums walk the source once in memory order, a row
+/// at a time, into per-task f64 accumulators; short ones compute each output directly.
 pub fn sum_to(src: &[f32], plan: &SumToPlan) -> Vec<f32> {
     let n_out = plan.n_out();
     let n_sum = plan.n_sum();
-    let mut out = vec![0.0; n_out];
-    let work = |(j, o): (usize, &mut f32)| {
-        let base = offset_of(j, &plan.kept);
-        let mut acc = 0f64;
-        for r in 0..n_sum {
-            acc += src[base + offset_of(r, &plan.summed)] as f64;
+    if n_sum <= 64 {
+        let mut out = vec![0.0; n_out];
+        let work = |(j, o): (usize, &mut f32)| {
+            let base = offset_of(j, &plan.kept);
+            let mut acc = 0f64;
+            for r in 0..n_sum {
+                acc += src[base + offset_of(r, &plan.summed)] as f64;
+            }
+            *o = acc as f32;
+        };
+        if n_out * n_sum >= PAR_CHUNK && n_out > 1 {
+            out.par_iter_mut().enumerate().for_each(work);
+        } else {
+            out.iter_mut().enumerate().for_each(work);
         }
-        *o = acc as f32;
-    };
-    if n_out * n_sum >= PAR_CHUNK && n_out > 1 {
-        out.par_iter_mut().enumerate().for_each(work);
-    } else {
-        out.iter_mut().enumerate().for_each(work);
+        return out;
     }
-    out
+    // Every non-trivial source axis as (extent, source stride, output stride); output strides are
+    // row-major over the kept axes, 0 on summed ones. Sorted by source stride = memory order.
+    let mut out_strides = vec![0usize; plan.kept.len()];
+    let mut acc = 1;
+    for (i, &(e, _)) in plan.kept.iter().enumerate().rev() {
+        out_strides[i] = acc;
+        acc *= e;
+    }
+    let mut axes: Vec<(usize, usize, usize)> = plan.kept.iter().zip(&out_strides).map(|(&(e, s), &o)| (e, s, o)).collect();
+    axes.extend(plan.summed.iter().map(|&(e, s)| (e, s, 0)));
+    axes.sort_by(|a, b| b.1.cmp(&a.1));
+    let (inner, inner_stride, inner_out) = *axes.last().expect("n_sum > 64 implies an axis");
+    debug_assert_eq!(inner_stride, 1);
+    let outer = &axes[..axes.len() - 1];
+    let rows = src.len() / inner;
+    let row_out = |mut r: usize| {
+        let mut off = 0;
+        for &(e, _, o) in outer.iter().rev() {
+            off += (r % e) * o;
+            r /= e;
+        }
+        off
+    };
+    let rows_per_task = (PAR_CHUNK / inner).max(1);
+    let sums = (0..rows.div_ceil(rows_per_task))
+        .into_par_iter()
+        .fold(
+            || vec![0f64; n_out],
+            |mut accum, task| {
+                for r in task * rows_per_task..((task + 1) * rows_per_task).min(rows) {
+                    let row = &src[r * inner..(r + 1) * inner];
+                    let base = row_out(r);
+                    if inner_out == 0 {
+                        accum[base] += row.iter().map(|&v| v as f64).sum::<f64>();
+                    } else {
+                        for (a, &v) in accum[base..base + inner].iter_mut().zip(row) {
+                            *a += v as f64;
+                        }
+                    }
+                }
+                accum
+            },
+        )
+        .reduce(|| vec![0f64; n_out], |mut a, b| {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+            a
+        });
+    sums.into_iter().map(|v| v as f32).collect()
 }
 
 #[cfg(test)]
@@ -606,5 +659,16 @@ mod tests {
         assert!(SumToPlan::new(&[2, 3], &[2]).is_none());
         assert!(SumToPlan::new(&[3], &[2, 3]).is_none());
         assert_eq!(SumToPlan::new(&[3], &[1, 3]).unwrap().summed.len(), 0);
+        // Long sums (> 64 per output) take the row-walking path: compare with the direct formula.
+        let big: Vec<f32> = (0..5 * 70 * 6).map(|v| ((v * 37) % 11) as f32 - 5.0).collect();
+        for target in [&[6][..], &[5, 1, 1], &[1, 70, 1], &[5, 1, 6], &[]] {
+            let p = SumToPlan::new(&[5, 70, 6], target).unwrap();
+            let mut want = vec![0f32; p.n_out()];
+            for (j, w) in want.iter_mut().enumerate() {
+                let base = offset_of(j, &p.kept);
+                *w = (0..p.n_sum()).map(|r| big[base + offset_of(r, &p.summed)]).sum();
+            }
+            assert_eq!(sum_to(&big, &p), want, "target {target:?}");
+        }
     }
 }
