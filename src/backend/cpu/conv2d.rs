@@ -239,24 +239,33 @@ fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom,
             }
         }
     }
-    // Tile rows per work item: V and M chunks (16 x (c + o) x tc floats) fit in about 2 MB.
-    let rows = ((32768 / (c + o)).clamp(16, 256) / tw).clamp(1, th);
-    let tc = rows * tw;
+    // Tiles per work item: V and M chunks (16 x (c + o) x tc floats) fit in about 2 MB. An item
+    // is a run of tile rows of one image, or, for small maps, several whole images, so that the
+    // GEMMs stay wide (ResNet's late stages have only 4..16 tiles per image).
+    let target = (32768 / (c + o)).clamp(16, 256);
+    let tiles = th * tw;
+    let whole = tiles * 2 <= target;
+    let (rows, ipi) = if whole { (th, target / tiles) } else { ((target / tw).clamp(1, th), 1) };
+    let tc = ipi * rows * tw;
     let per_img = th.div_ceil(rows);
+    let items = if whole { g.b.div_ceil(ipi) } else { g.b * per_img };
     // Padded input row width: every tile's 4 columns lie inside it.
     let wp = 2 * tw + 2;
     let out = OutPtr(y.as_mut_ptr());
     let npix = g.pixels();
-    (0..g.b * per_img).into_par_iter().for_each_init(
+    (0..items).into_par_iter().for_each_init(
         || (vec![0f32; 16 * c * tc], vec![0f32; 16 * o * tc], vec![0f32; 4 * wp], vec![0f32; 2 * (tw + 1)], vec![0f32; 10 * tw]),
         |(v, m, prow, eo, sy), item| {
-            let (bi, ty0) = (item / per_img, (item % per_img) * rows);
+            let (b0, nimg, ty0) =
+                if whole { (item * ipi, ipi.min(g.b - item * ipi), 0) } else { (item / per_img, 1, (item % per_img) * rows) };
             let nrows = rows.min(th - ty0);
-            let n = nrows * tw;
+            let n = nimg * nrows * tw;
             // V[xi][c][t] = (B^T d B)[xi], B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]]:
             // the row combination runs on whole padded rows, the column one on even/odd halves.
-            for ci in 0..c {
-                let plane = &x[(bi * c + ci) * g.h * g.w..][..g.h * g.w];
+            // Column of tile (image im, row r, tx) in V and M: (im * nrows + r) * tw + tx.
+            for (im, ci) in (0..nimg).flat_map(|im| (0..c).map(move |ci| (im, ci))) {
+                let rb = im * nrows;
+                let plane = &x[((b0 + im) * c + ci) * g.h * g.w..][..g.h * g.w];
                 for r in 0..nrows {
                     let ty = ty0 + r;
                     for k in 0..4 {
@@ -283,7 +292,7 @@ fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom,
                             2 => row_comb(p2, p1, e, od, |a, b| a - b),
                             _ => row_comb(p1, p3, e, od, |a, b| a - b),
                         }
-                        let at = |jj: usize| ((i * 4 + jj) * c + ci) * tc + r * tw;
+                        let at = |jj: usize| ((i * 4 + jj) * c + ci) * tc + (rb + r) * tw;
                         let v0 = &mut v[at(0)..][..tw];
                         for (tx, d) in v0.iter_mut().enumerate() {
                             *d = e[tx] - e[tx + 1];
@@ -319,12 +328,13 @@ fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom,
             // output columns, then interleaved; tiles past the edge are clipped.
             let out = out;
             let (s, yr) = sy.split_at_mut(8 * tw);
-            for oc in 0..o {
+            for (im, oc) in (0..nimg).flat_map(|im| (0..o).map(move |oc| (im, oc))) {
+                let rb = im * nrows;
                 let bv = bias.map_or(0.0, |b| b[oc]);
-                // SAFETY: this item alone writes the output rows of its tile rows in image bi.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((bi * o + oc) * npix), npix) };
+                // SAFETY: this item alone writes the output rows of its tile rows in its images.
+                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(((b0 + im) * o + oc) * npix), npix) };
                 for r in 0..nrows {
-                    let mr = |xi: usize| &m[(xi * o + oc) * tc + r * tw..][..tw];
+                    let mr = |xi: usize| &m[(xi * o + oc) * tc + (rb + r) * tw..][..tw];
                     for k in 0..4 {
                         let (a, b, cc, d) = (mr(k), mr(4 + k), mr(8 + k), mr(12 + k));
                         let (s0, s1) = s[2 * k * tw..(2 * k + 2) * tw].split_at_mut(tw);
@@ -461,6 +471,10 @@ mod tests {
             ([1, 20, 9, 11], [17, 20, 3, 3], 0),
             ([3, 16, 7, 6], [24, 16, 3, 3], 2),
             ([1, 64, 40, 36], [32, 64, 3, 3], 1),
+            // Small maps: several whole images per work item, and a partial last item.
+            ([7, 16, 4, 4], [16, 16, 3, 3], 1),
+            ([5, 32, 3, 5], [16, 32, 3, 3], 1),
+            ([70, 16, 4, 4], [16, 16, 3, 3], 1),
         ] {
             assert!(use_winograd(&Conv2dGeom::new(x, w, 1, p).unwrap()));
             check(x, w, 1, p, true);
