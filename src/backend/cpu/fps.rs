@@ -223,7 +223,10 @@ fn scan(bl: &mut Blocks, bmax: &mut [f32], barg: &mut [u32], forced: usize, cx: 
     let (mut bv, mut bi) = (f32::NEG_INFINITY, u32::MAX);
     for b in 0..bl.nb {
         // Skip iff bound >= max: then dist >= max >= d for every point and min() keeps d.
-        if b == forced || !(bl.bound(b, cx, cy, cz) >= bmax[b]) {
+        // Negated so that a NaN bound updates rather than skips.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
+        let update = b == forced || !(bl.bound(b, cx, cy, cz) >= bmax[b]);
+        if update {
             (bmax[b], barg[b]) = update_block(bl, b, cx, cy, cz);
         }
         if bmax[b] > bv || (bmax[b] == bv && barg[b] < bi) {
@@ -243,7 +246,7 @@ fn scan(bl: &mut Blocks, bmax: &mut [f32], barg: &mut [u32], forced: usize, cx: 
 unsafe fn scan_avx2(bl: &mut Blocks, bmax: &mut [f32], barg: &mut [u32], forced: usize, cx: f32, cy: f32, cz: f32) -> u32 {
     use std::arch::x86_64::*;
     let nb8 = bmax.len();
-    assert!(nb8 % 8 == 0 && barg.len() == nb8 && bl.lo.iter().chain(&bl.hi).all(|v| v.len() == nb8));
+    assert!(nb8.is_multiple_of(8) && barg.len() == nb8 && bl.lo.iter().chain(&bl.hi).all(|v| v.len() == nb8));
     let (vcx, vcy, vcz) = (_mm256_set1_ps(cx), _mm256_set1_ps(cy), _mm256_set1_ps(cz));
     let zero = _mm256_setzero_ps();
     let gap = |lo: &[f32], hi: &[f32], g: usize, c: __m256| {

@@ -136,7 +136,7 @@ fn select_in(bl: &Blocks, cen: &[f32], sc: &mut Scratch, bi: &mut [u32], bd: &mu
         }
     }
     let td = t.map_or(f32::INFINITY, |t| f32::from_bits((t >> 32) as u32));
-    bounds.extend(lb.iter().enumerate().filter(|&(_, &l)| l != 0.0 && !(l > td)).map(|(b, &l)| (l, b as u32)));
+    bounds.extend(lb.iter().enumerate().filter(|&(_, &l)| l != 0.0 && l.partial_cmp(&td) != Some(std::cmp::Ordering::Greater)).map(|(b, &l)| (l, b as u32)));
     bounds.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
     for &(l, b) in bounds.iter() {
         // Ascending bounds: once one is past t, so are the rest (`<=` keeps equal-distance
