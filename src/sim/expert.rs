@@ -67,7 +67,7 @@ fn until(target: TargetFn, grip: f64, cond: CondFn, max_steps: usize) -> Stage {
 /// Grasp height above an object's bottom: the palm (4 cm above the grasp point) must clear the
 /// object's top, and the fingertips (2 cm below) the support.
 fn grasp_h(o: &ObjectInfo) -> f64 {
-    (o.height - 0.032).max(0.024)
+    (o.height - 0.022).max(0.024)
 }
 
 const OPEN: f64 = -1.0;
@@ -532,6 +532,9 @@ pub fn run_expert_episode(task: &str, seed: u64, split: Split) -> Result<ExpertO
     let mut ex = Expert::new(&env, seed);
     // FPV_EXPERT_TRACE=1 prints one line per control step (debugging the scripts).
     let trace = std::env::var_os("FPV_EXPERT_TRACE").is_some();
+    if trace {
+        eprintln!("{task} seed {seed} {split}: {} (style {})", env.instruction(), env.layout().style);
+    }
     loop {
         let a = ex.action(&env);
         if trace {
@@ -543,6 +546,10 @@ pub fn run_expert_episode(task: &str, seed: u64, split: Split) -> Result<ExpertO
                 env.t(), p[0], p[1], p[2], robot::hand_yaw(&r), tg.map(|(q, y)| ([(q[0] * 1000.0).round() / 1000.0, (q[1] * 1000.0).round() / 1000.0, (q[2] * 1000.0).round() / 1000.0], (y * 100.0).round() / 100.0)),
                 env.proprio().gripper_qpos[0], a
             );
+            if let Some(o) = env.target_object() {
+                let (p, y) = env.object_pose(&o.name);
+                eprintln!("    {} at ({:.3},{:.3},{:.3}) yaw {:.2} h {:.3}", o.name, p[0], p[1], p[2], y, o.height);
+            }
             if let Ok(js) = std::env::var("FPV_TRACE_JOINTS") {
                 let v: Vec<String> = js.split(',').map(|j| format!("{j}={:.3}", env.joint_qpos(j))).collect();
                 eprintln!("    {}", v.join(" "));

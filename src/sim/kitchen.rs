@@ -581,7 +581,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let _ = writeln!(x, r#"<mujoco model="fpv_kitchen">"#);
     let _ = writeln!(x, r#"<compiler angle="radian" autolimits="true"/>"#);
     // 500 Hz physics; elliptic cones with a high impratio make friction grasps hold without slip.
-    let _ = writeln!(x, r#"<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>"#);
+    let _ = writeln!(x, r#"<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"><flag multiccd="enable"/></option>"#);
     // userdata holds latched appliance states (coffee on, microwave on) so full-state replay restores them.
     let _ = writeln!(x, r#"<size nuserdata="4"/>"#);
     // Shadows and multisampling off: fast and exact RGB-D (DESIGN.md section 5).
