@@ -34,6 +34,12 @@ impl PoolGeom {
     }
 }
 
+/// Planes per rayon task for `work` element visits per plane: about 32k visits per task, since
+/// a task costs microseconds to schedule (more on a busy machine) and planes are often tiny.
+fn planes_per_task(work: usize) -> usize {
+    (32768 / work.max(1)).max(1)
+}
+
 /// Window maximum and the flat index `iy * w + ix` of its first (row-major) maximal element
 /// within the input plane; padding never wins (PyTorch pads with -inf). Needs padding <= kernel / 2
 /// (checked by `ops::pool`), which keeps every window non-empty.
@@ -44,7 +50,8 @@ pub fn max_pool2d(x: &[f32], g: &PoolGeom) -> (Vec<f32>, Vec<u32>) {
     if y.is_empty() {
         return (y, idx);
     }
-    y.par_chunks_mut(out).zip(idx.par_chunks_mut(out)).enumerate().for_each(|(pl, (yp, ip))| {
+    let min_len = planes_per_task(out * g.kernel * g.kernel);
+    y.par_chunks_mut(out).zip(idx.par_chunks_mut(out)).enumerate().with_min_len(min_len).for_each(|(pl, (yp, ip))| {
         let xp = &x[pl * hw..][..hw];
         for oy in 0..g.ho {
             let (y0, y1) = g.span(oy, g.h);
@@ -79,7 +86,8 @@ pub fn avg_pool2d(x: &[f32], g: &PoolGeom) -> Vec<f32> {
     if y.is_empty() {
         return y;
     }
-    y.par_chunks_mut(out).enumerate().for_each(|(pl, yp)| {
+    let min_len = planes_per_task(out * g.kernel * g.kernel);
+    y.par_chunks_mut(out).enumerate().with_min_len(min_len).for_each(|(pl, yp)| {
         let xp = &x[pl * hw..][..hw];
         for oy in 0..g.ho {
             let (y0, y1) = g.span(oy, g.h);
@@ -101,7 +109,7 @@ pub fn global_avg_pool(x: &[f32], planes: usize, hw: usize) -> Vec<f32> {
     if hw == 0 {
         return vec![f32::NAN; planes];
     }
-    x.par_chunks(hw).with_min_len(64).map(|p| p.iter().sum::<f32>() / hw as f32).collect()
+    x.par_chunks(hw).with_min_len(planes_per_task(hw)).map(|p| p.iter().sum::<f32>() / hw as f32).collect()
 }
 
 #[cfg(test)]
