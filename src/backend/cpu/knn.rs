@@ -53,7 +53,7 @@ const RECUT: usize = 2;
 #[derive(Default)]
 struct Scratch {
     lb: Vec<f32>,
-    bounds: Vec<(f32, u32)>,
+    bounds: Vec<u64>,
     cand: Vec<u64>,
 }
 
@@ -123,8 +123,10 @@ fn select_in(bl: &Blocks, cen: &[f32], sc: &mut Scratch, bi: &mut [u32], bd: &mu
     bounds.clear();
     cand.clear();
     // A separate pass so that it vectorises.
-    lb.clear();
-    lb.extend((0..bl.nb).map(|b| bl.bound(b, cx, cy, cz)));
+    lb.resize(bl.nb, 0.0);
+    for (b, l) in lb.iter_mut().enumerate() {
+        *l = bl.bound(b, cx, cy, cz);
+    }
     // Boxes holding the centre first (bound 0): they hold its nearest points.
     let mut t = None;
     for (b, &l) in lb.iter().enumerate() {
@@ -136,9 +138,11 @@ fn select_in(bl: &Blocks, cen: &[f32], sc: &mut Scratch, bi: &mut [u32], bd: &mu
         }
     }
     let td = t.map_or(f32::INFINITY, |t| f32::from_bits((t >> 32) as u32));
-    bounds.extend(lb.iter().enumerate().filter(|&(_, &l)| l != 0.0 && l.partial_cmp(&td) != Some(std::cmp::Ordering::Greater)).map(|(b, &l)| (l, b as u32)));
-    bounds.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-    for &(l, b) in bounds.iter() {
+    // Bounds are sums of squares too (>= +0), so (bound, block) sorts as one integer key.
+    bounds.extend(lb.iter().enumerate().filter(|&(_, &l)| l != 0.0 && l.partial_cmp(&td) != Some(std::cmp::Ordering::Greater)).map(|(b, &l)| key(l, b as u32)));
+    bounds.sort_unstable();
+    for &lk in bounds.iter() {
+        let (l, b) = (f32::from_bits((lk >> 32) as u32), lk as u32);
         // Ascending bounds: once one is past t, so are the rest (`<=` keeps equal-distance
         // points, which can still win on index).
         if t.is_some_and(|t| l > f32::from_bits((t >> 32) as u32)) {
