@@ -223,7 +223,7 @@ impl Episode {
                 return Err(bad(&format!("{} depth", self.cameras[c]), px, f.depth.len()));
             }
         }
-        if step.point_cloud.len() % POINT_DIM != 0 {
+        if !step.point_cloud.len().is_multiple_of(POINT_DIM) {
             return Err(DataError::Invalid(format!(
                 "step {}: point cloud has {} values, not a multiple of {POINT_DIM}",
                 self.len(),

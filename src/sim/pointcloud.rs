@@ -167,17 +167,20 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
     if n == 0 {
         return Vec::new();
     }
-    if xyz.iter().any(|p| !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite())) {
-        // The grid needs finite coordinates; the definition does not.
-        return farthest_point_sampling_naive(xyz, n);
-    }
+    // One pass for bounds and finiteness (f32::min/max skip NaN, so check separately).
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
+    let mut finite = true;
     for p in xyz {
         for k in 0..3 {
             lo[k] = lo[k].min(p[k]);
             hi[k] = hi[k].max(p[k]);
+            finite &= p[k].is_finite();
         }
+    }
+    if !finite {
+        // The grid needs finite coordinates; the definition does not.
+        return farthest_point_sampling_naive(xyz, n);
     }
     let ext: [f32; 3] = std::array::from_fn(|k| (hi[k] - lo[k]).max(1e-6));
     let target_cells = (m / 16).clamp(1, 1 << 15) as f32;
@@ -186,36 +189,30 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
     let ncell = g[0] * g[1] * g[2];
     let scale: [f32; 3] = std::array::from_fn(|k| g[k] as f32 / ext[k]);
     let axis = |k: usize, x: f32| -> usize { (((x - lo[k]) * scale[k]).max(0.0) as usize).min(g[k] - 1) };
-    let cell_of = |p: &[f32; 3]| (axis(2, p[2]) * g[1] + axis(1, p[1])) * g[0] + axis(0, p[0]);
+    let cell_of = |p: &[f32; 3]| ((axis(2, p[2]) * g[1] + axis(1, p[1])) * g[0] + axis(0, p[0])) as u32;
     // Counting sort into cells, structure of arrays; within a cell the original order is kept.
-    let cells: Vec<usize> = xyz.iter().map(cell_of).collect();
+    let cells: Vec<u32> = xyz.iter().map(cell_of).collect();
     let mut start = vec![0usize; ncell + 1];
     for &c in &cells {
-        start[c + 1] += 1;
+        start[c as usize + 1] += 1;
     }
     for c in 0..ncell {
         start[c + 1] += start[c];
     }
     let mut fill = start.clone();
     let mut order = vec![0u32; m];
-    for (i, &c) in cells.iter().enumerate() {
-        order[fill[c]] = i as u32;
-        fill[c] += 1;
-    }
     let (mut xs, mut ys, mut zs) = (vec![0f32; m], vec![0f32; m], vec![0f32; m]);
-    for (s, &i) in order.iter().enumerate() {
-        let p = xyz[i as usize];
-        (xs[s], ys[s], zs[s]) = (p[0], p[1], p[2]);
-    }
     let mut bmin = vec![[f32::INFINITY; 3]; ncell];
     let mut bmax = vec![[f32::NEG_INFINITY; 3]; ncell];
-    for c in 0..ncell {
-        for s in start[c]..start[c + 1] {
-            let p = [xs[s], ys[s], zs[s]];
-            for k in 0..3 {
-                bmin[c][k] = bmin[c][k].min(p[k]);
-                bmax[c][k] = bmax[c][k].max(p[k]);
-            }
+    for (i, (&c, p)) in cells.iter().zip(xyz).enumerate() {
+        let c = c as usize;
+        let s = fill[c];
+        fill[c] += 1;
+        order[s] = i as u32;
+        (xs[s], ys[s], zs[s]) = (p[0], p[1], p[2]);
+        for k in 0..3 {
+            bmin[c][k] = bmin[c][k].min(p[k]);
+            bmax[c][k] = bmax[c][k].max(p[k]);
         }
     }
     // Tournament tree over cells: leaf = (largest distance in the cell, its lowest original index).

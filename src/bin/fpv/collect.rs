@@ -104,6 +104,9 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     if args.demos == 0 {
         bail!("--demos must be at least 1");
     }
+    if args.image_size == 0 || args.points == 0 {
+        bail!("--image-size and --points must be at least 1 (got {} and {})", args.image_size, args.points);
+    }
     match (&args.task, &args.group) {
         (Some(task), None) => {
             task_by_name(task)?;
@@ -153,6 +156,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     let start = Instant::now();
     let (mut attempts, mut steps) = (0usize, 0usize);
     let mut kept = writer.num_demos();
+    let kept_before = kept;
     // Compressing and writing a demo takes about as long as simulating it, so a second thread
     // writes demo k while this one simulates k + 1 (HDF5 calls stay on that one thread). The
     // channel holds one demo, bounding memory to three episodes.
@@ -200,8 +204,12 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
         match failure {
             Some(e) => {
                 bar.abandon();
-                // The demos already written stay in the .partial file (flushed per demo).
+                // The demos already written stay in the .partial file (flushed per demo); a file
+                // with none is removed so that the next run need not --resume an empty file.
                 drop(w);
+                if kept_before == 0 && kept == 0 {
+                    let _ = std::fs::remove_file(partial_path(out));
+                }
                 Err(e)
             }
             None => w,
