@@ -27,8 +27,10 @@ const DMAX: u32 = 128u;
 // Below every real score; stands for -inf (WGSL has no infinity literal).
 const NEG_BIG: f32 = -3.0e38;
 
-var<workgroup> Ks: array<f32, 2048>; // [BC][d], d <= DMAX
-var<workgroup> Vs: array<f32, 2048>;
+// [BC][d4] vec4s: a tile of keys / values with D padded to whole vec4s. Workgroup memory starts
+// zeroed and the padding lanes are never written, so they stay 0 and drop out of the dots.
+var<workgroup> Ks: array<vec4<f32>, 512>;
+var<workgroup> Vs: array<vec4<f32>, 512>;
 
 @compute @workgroup_size(64, 1, 1)
 fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
@@ -36,17 +38,24 @@ fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id
     let row = wid.x * BR + lid.x;
     let valid = row < p.l;
     let d = p.d;
+    let d4 = (d + 3u) / 4u;
 
-    var qr: array<f32, 128>;
-    var o: array<f32, 128>;
+    // This thread's scaled query row and output accumulator, D padded with zeros to vec4s.
+    var qr: array<vec4<f32>, 32>;
+    var o: array<vec4<f32>, 32>;
     let q_base = (bh * p.l + row) * d;
-    for (var c = 0u; c < d; c++) {
-        var x = 0.0;
+    for (var c4 = 0u; c4 < d4; c4++) {
+        var x = vec4<f32>(0.0);
         if (valid) {
-            x = q[q_base + c] * p.scale;
+            for (var t = 0u; t < 4u; t++) {
+                let c = c4 * 4u + t;
+                if (c < d) {
+                    x[t] = q[q_base + c] * p.scale;
+                }
+            }
         }
-        qr[c] = x;
-        o[c] = 0.0;
+        qr[c4] = x;
+        o[c4] = vec4<f32>(0.0);
     }
     var m = NEG_BIG;
     var lsum = 0.0;
@@ -56,8 +65,11 @@ fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id
         let nk = min(BC, p.s - s0);
         for (var e = lid.x; e < nk * d; e += BR) {
             let g = kv_base + s0 * d + e;
-            Ks[e] = k[g];
-            Vs[e] = v[g];
+            let j = e / d;
+            let c = e - j * d;
+            let w = j * d4 + c / 4u;
+            Ks[w][c % 4u] = k[g];
+            Vs[w][c % 4u] = v[g];
         }
         workgroupBarrier();
 
@@ -70,15 +82,15 @@ fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id
             if (valid && p.has_mask != 0u) {
                 kept = mask[row * p.s + s0 + j] != 0u;
             }
-            var dot = 0.0;
+            var acc = 0.0;
             if (kept) {
-                for (var c = 0u; c < d; c++) {
-                    dot = fma(qr[c], Ks[j * d + c], dot);
+                for (var c4 = 0u; c4 < d4; c4++) {
+                    acc += dot(qr[c4], Ks[j * d4 + c4]);
                 }
                 keep |= 1u << j;
-                tmax = max(tmax, dot);
+                tmax = max(tmax, acc);
             }
-            sc[j] = dot;
+            sc[j] = acc;
         }
 
         if (keep != 0u) {
@@ -86,15 +98,15 @@ fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id
             // Rescale what was accumulated under the old max (nothing yet when m is NEG_BIG).
             let corr = select(exp(m - m_new), 0.0, m == NEG_BIG);
             lsum *= corr;
-            for (var c = 0u; c < d; c++) {
-                o[c] *= corr;
+            for (var c4 = 0u; c4 < d4; c4++) {
+                o[c4] *= corr;
             }
             for (var j = 0u; j < nk; j++) {
                 if ((keep & (1u << j)) != 0u) {
                     let pj = exp(sc[j] - m_new);
                     lsum += pj;
-                    for (var c = 0u; c < d; c++) {
-                        o[c] = fma(pj, Vs[j * d + c], o[c]);
+                    for (var c4 = 0u; c4 < d4; c4++) {
+                        o[c4] = fma(vec4<f32>(pj), Vs[j * d4 + c4], o[c4]);
                     }
                 }
             }
@@ -109,7 +121,7 @@ fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id
             inv = 1.0 / lsum;
         }
         for (var c = 0u; c < d; c++) {
-            out[q_base + c] = o[c] * inv;
+            out[q_base + c] = o[c / 4u][c % 4u] * inv;
         }
     }
 }

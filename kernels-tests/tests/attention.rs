@@ -37,6 +37,9 @@ fn unmasked_odd_lengths() {
     check(2, 3, 70, 19, 32, None, 3);
     check(1, 2, 33, 65, 64, None, 4);
     check(2, 1, 17, 16, 128, None, 5);
+    // D not a multiple of 4: the kernel pads D to vec4s with zeros.
+    check(1, 2, 9, 21, 6, None, 6);
+    check(2, 1, 3, 40, 13, Some(mask_tensor(3, 40, 1, &[1])), 7);
 }
 
 #[test]
