@@ -235,3 +235,50 @@ fn errors_name_the_op_and_shapes() {
     let e = layout::reshape(&x, &[5, 5]).unwrap_err().to_string();
     assert!(e.contains("reshape") && e.contains("[5, 5]"), "{e}");
 }
+
+/// GPU-vs-CPU gradients of every layout op. Tolerance: exact (0, 0) for the ops whose backward
+/// only moves data or adds in a fixed order (reshape, permute, slice, concat, gather, gather_rows:
+/// the scatter-add sums each row's contributions in index order on both devices);
+/// 1e-5 + 1e-5 |cpu| for broadcast_to, whose backward is a reduction summed in a different order.
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    type F = Box<dyn Fn(&[Tensor]) -> fpvnet::Result<Tensor>>;
+    let check = |what: &str, ins: Vec<Tensor>, tol: f32, f: F| {
+        parity(what, &ins, tol, tol, |t| {
+            let out = input_grads(&f, t, 31)?;
+            for g in &out {
+                assert_eq!(g.device(), t[0].device(), "{what}: gradients stay on the inputs' device");
+            }
+            Ok(out)
+        });
+    };
+    let x = rand_tensor(&[3, 5, 7], 70);
+    check("d reshape", vec![x.clone()], 0.0, Box::new(|t| layout::reshape(&t[0], &[15, 7])));
+    for dims in [[2usize, 0, 1], [1, 2, 0], [0, 2, 1]] {
+        check(&format!("d permute {dims:?}"), vec![x.clone()], 0.0, Box::new(move |t| layout::permute(&t[0], &dims)));
+    }
+    for axis in 0..3 {
+        let n = x.shape()[axis];
+        check(&format!("d slice axis {axis}"), vec![x.clone()], 0.0, Box::new(move |t| layout::slice(&t[0], axis, 1, n - 1)));
+        let mut s = x.shape().to_vec();
+        s[axis] = 2;
+        let y = rand_tensor(&s, 71 + axis as u64);
+        check(&format!("d concat axis {axis}"), vec![x.clone(), y], 0.0, Box::new(move |t| layout::concat(&[&t[0], &t[1], &t[0]], axis)));
+    }
+    // Repeats, a row never gathered, and an inner extent (7 * 5 = 35) past one 16-element chunk.
+    let idx = Tensor::from_u32(vec![4, 0, 4, 2, 4, 4, 1, 0], &[8], Device::Cpu).unwrap();
+    check("d gather axis 1", vec![x.clone(), idx.clone()], 0.0, Box::new(|t| layout::gather(&t[0], 1, &t[1])));
+    let i0 = Tensor::from_u32(vec![2, 2, 0, 2], &[4], Device::Cpu).unwrap();
+    check("d gather axis 0", vec![x.clone(), i0], 0.0, Box::new(|t| layout::gather(&t[0], 0, &t[1])));
+    let big = rand_tensor(&[300, 37], 72);
+    let ib = Tensor::from_u32((0..1000u32).map(|i| (i * 7919) % 290).collect(), &[1000], Device::Cpu).unwrap();
+    check("d gather 300 rows", vec![big, ib], 0.0, Box::new(|t| layout::gather(&t[0], 0, &t[1])));
+    let rows = Tensor::from_u32((0..3 * 11).map(|i| (i * 13 % 5) as u32).collect(), &[3, 11], Device::Cpu).unwrap();
+    check("d gather_rows", vec![x.clone(), rows], 0.0, Box::new(|t| layout::gather_rows(&t[0], &t[1])));
+    let v = rand_tensor(&[5, 1], 73);
+    check("d broadcast_to", vec![v], 1e-5, Box::new(|t| layout::broadcast_to(&t[0], &[3, 5, 9])));
+}

@@ -5,9 +5,10 @@
 //! contiguous tensor; all tensors are contiguous, so there is no `to_contiguous`.
 
 use super::same_device;
+use crate::autograd::record;
 use crate::backend::{cpu, gpu};
 use crate::tensor::{strides, CpuStorage, Storage};
-use crate::{DType, Error, Result, Tensor};
+use crate::{DType, Device, Error, Result, Tensor};
 
 /// Drops size-1 dims and merges neighbours that are adjacent in memory, so the kernels see the
 /// fewest dims and the longest contiguous runs (`[256,267,4,32] -> [256,4,267,32]` stays 4-D,
@@ -48,12 +49,16 @@ fn strided_as(x: &Tensor, it_shape: &[usize], st: &[usize], base: usize, out_sha
     Ok(Tensor::from_storage(storage, out_shape, x.dtype()))
 }
 
-/// The same data under `shape` (same element count), without a copy.
+/// The same data under `shape` (same element count), without a copy. Backward: the gradient
+/// viewed back in `x`'s shape.
 pub fn reshape(x: &Tensor, shape: &[usize]) -> Result<Tensor> {
-    x.reshape_view(shape)
+    let y = x.reshape_view(shape)?;
+    let src = x.shape().to_vec();
+    Ok(record(y, "reshape", &[x], move |dy| Ok(vec![Some(dy.reshape_view(&src)?)])))
 }
 
 /// Reorders the axes: output axis `i` is input axis `dims[i]` (rank <= 6), materialised contiguous.
+/// Backward: the inverse permutation of the gradient.
 pub fn permute(x: &Tensor, dims: &[usize]) -> Result<Tensor> {
     let r = x.rank();
     let mut seen = [false; 6];
@@ -67,7 +72,12 @@ pub fn permute(x: &Tensor, dims: &[usize]) -> Result<Tensor> {
     let st = strides(x.shape());
     let out_shape: Vec<usize> = dims.iter().map(|&d| x.shape()[d]).collect();
     let out_st: Vec<usize> = dims.iter().map(|&d| st[d]).collect();
-    strided(x, &out_shape, &out_st, 0)
+    let y = strided(x, &out_shape, &out_st, 0)?;
+    let mut inv = vec![0usize; r];
+    for (i, &d) in dims.iter().enumerate() {
+        inv[d] = i;
+    }
+    Ok(record(y, "permute", &[x], move |dy| Ok(vec![Some(permute(dy, &inv)?)])))
 }
 
 /// Swaps axes `a` and `b` (a [`permute`]).
@@ -81,7 +91,8 @@ pub fn transpose(x: &Tensor, a: usize, b: usize) -> Result<Tensor> {
     permute(x, &dims)
 }
 
-/// Elements `start..end` of `axis`, as a contiguous copy.
+/// Elements `start..end` of `axis`, as a contiguous copy. Backward: the gradient placed at
+/// `start..end` of zeros of `x`'s shape (one `slice_backward` kernel).
 pub fn slice(x: &Tensor, axis: usize, start: usize, end: usize) -> Result<Tensor> {
     let (outer, n, inner) = super::reduce::split_axis("slice", x.shape(), axis)?;
     if start > end || end > n {
@@ -92,10 +103,36 @@ pub fn slice(x: &Tensor, axis: usize, start: usize, end: usize) -> Result<Tensor
     }
     let mut out_shape = x.shape().to_vec();
     out_shape[axis] = end - start;
-    strided_as(x, &[outer, end - start, inner], &[n * inner, inner, 1], start * inner, &out_shape)
+    let y = strided_as(x, &[outer, end - start, inner], &[n * inner, inner, 1], start * inner, &out_shape)?;
+    let src = x.shape().to_vec();
+    Ok(record(y, "slice", &[x], move |dy| Ok(vec![Some(slice_backward(dy, &src, outer, n, inner, start, end - start)?)])))
 }
 
-/// Joins tensors along `axis`; every other dim, the dtype and the device must agree.
+/// `dy` `[outer, len, inner]` placed at rows `start..start + len` of zeros `[outer, n, inner]`,
+/// shaped `shape`, on `dy`'s device.
+fn slice_backward(dy: &Tensor, shape: &[usize], outer: usize, n: usize, inner: usize, start: usize, len: usize) -> Result<Tensor> {
+    let storage = match dy.device() {
+        Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::layout::slice_backward(dy.cpu_f32()?, outer, n, inner, start, len))),
+        Device::Gpu => Storage::Gpu(gpu::layout::slice_backward(dy.gpu_storage()?, outer, n, inner, start, len)?),
+    };
+    Ok(Tensor::from_storage(storage, shape, DType::F32))
+}
+
+/// Scatter-add backward of [`gather`] / [`gather_rows`] (see `cpu::layout::gather_backward`),
+/// shaped `shape`, on `dy`'s device.
+#[allow(clippy::too_many_arguments)]
+fn gather_backward(dy: &Tensor, idx: &Tensor, shape: &[usize], outer: usize, n: usize, inner: usize, m: usize, batched: bool) -> Result<Tensor> {
+    let storage = match dy.device() {
+        Device::Cpu => {
+            Storage::Cpu(CpuStorage::F32(cpu::layout::gather_backward(dy.cpu_f32()?, outer, n, inner, idx.cpu_u32()?, m, batched)))
+        }
+        Device::Gpu => Storage::Gpu(gpu::layout::gather_backward(dy.gpu_storage()?, outer, n, inner, idx.gpu_storage()?, m, batched)?),
+    };
+    Ok(Tensor::from_storage(storage, shape, DType::F32))
+}
+
+/// Joins tensors along `axis`; every other dim, the dtype and the device must agree. Backward:
+/// each input gets its slice of the gradient.
 pub fn concat(xs: &[&Tensor], axis: usize) -> Result<Tensor> {
     let first = *xs.first().ok_or_else(|| Error::invalid("concat", "no tensors given"))?;
     let (outer, _, inner) = super::reduce::split_axis("concat", first.shape(), axis)?;
@@ -129,7 +166,17 @@ pub fn concat(xs: &[&Tensor], axis: usize) -> Result<Tensor> {
             Storage::Gpu(gpu::layout::concat(&parts, outer, inner)?)
         }
     };
-    Ok(Tensor::from_storage(storage, &out_shape, first.dtype()))
+    let out = Tensor::from_storage(storage, &out_shape, first.dtype());
+    let parts: Vec<(bool, usize)> = xs.iter().map(|t| (t.requires_grad(), t.shape()[axis])).collect();
+    Ok(record(out, "concat", xs, move |dy| {
+        let mut at = 0;
+        let mut grads = Vec::with_capacity(parts.len());
+        for &(needs, len) in &parts {
+            grads.push(if needs { Some(slice(dy, axis, at, at + len)?) } else { None });
+            at += len;
+        }
+        Ok(grads)
+    }))
 }
 
 /// Checks CPU indices against `n`; GPU indices cannot be read without a read-back, so they are
@@ -152,6 +199,9 @@ fn check_indices(op: &'static str, x: &Tensor, axis: usize, idx: &Tensor, n: usi
 /// any length (repeats allowed). An index `>= x.shape()[axis]` is an error naming it on the CPU;
 /// on the GPU it is clamped to the last row (as XLA's gather does), because a kernel cannot
 /// report an error and ops never read back. Validate GPU indices beforehand if they may be bad.
+///
+/// Backward (x only; indices get none): scatter-add, computed as a deterministic gather over the
+/// indices (each source row sums, in index order, the gradient rows that read it; no atomics).
 pub fn gather(x: &Tensor, axis: usize, indices: &Tensor) -> Result<Tensor> {
     indices.expect_dtype("gather", DType::U32)?;
     if indices.rank() != 1 {
@@ -168,11 +218,16 @@ pub fn gather(x: &Tensor, axis: usize, indices: &Tensor) -> Result<Tensor> {
         Storage::Cpu(CpuStorage::U32(v)) => Storage::Cpu(CpuStorage::U32(cpu::layout::gather(v, outer, n, inner, indices.cpu_u32()?))),
         Storage::Gpu(g) => Storage::Gpu(gpu::layout::gather(g, outer, n, inner, indices.gpu_storage()?, m, false)?),
     };
-    Ok(Tensor::from_storage(storage, &out_shape, x.dtype()))
+    let out = Tensor::from_storage(storage, &out_shape, x.dtype());
+    let (idx, src) = (indices.clone(), x.shape().to_vec());
+    Ok(record(out, "gather", &[x, indices], move |dy| {
+        Ok(vec![Some(gather_backward(dy, &idx, &src, outer, n, inner, m, false)?), None])
+    }))
 }
 
 /// Batched gather: `x` `[B, N, C]`, U32 `idx` `[B, M]` -> `[B, M, C]` with
 /// `out[b, m] = x[b, idx[b, m]]` (the FPS / KNN path). Out-of-range indices as in [`gather`].
+/// Backward as [`gather`]'s, per batch item.
 pub fn gather_rows(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
     idx.expect_dtype("gather_rows", DType::U32)?;
     if x.rank() != 3 || idx.rank() != 2 || idx.shape()[0] != x.shape()[0] {
@@ -190,11 +245,16 @@ pub fn gather_rows(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
         Storage::Cpu(CpuStorage::U32(v)) => Storage::Cpu(CpuStorage::U32(cpu::layout::gather_rows(v, n, c, idx.cpu_u32()?, m))),
         Storage::Gpu(g) => Storage::Gpu(gpu::layout::gather(g, b, n, c, idx.gpu_storage()?, m, true)?),
     };
-    Ok(Tensor::from_storage(storage, &[b, m, c], x.dtype()))
+    let out = Tensor::from_storage(storage, &[b, m, c], x.dtype());
+    let (ic, src) = (idx.clone(), x.shape().to_vec());
+    Ok(record(out, "gather_rows", &[x, idx], move |dy| {
+        Ok(vec![Some(gather_backward(dy, &ic, &src, b, n, c, m, true)?), None])
+    }))
 }
 
 /// Materialises `x` broadcast to `shape` (NumPy rules: dims aligned from the right, each input
-/// dim equal to the target's or 1; new leading dims allowed).
+/// dim equal to the target's or 1; new leading dims allowed). Backward: the gradient summed over
+/// the broadcast axes (`sum_to_shape`).
 pub fn broadcast_to(x: &Tensor, shape: &[usize]) -> Result<Tensor> {
     let xs = x.shape();
     let bad = || Error::shape("broadcast_to", format!("cannot broadcast shape {xs:?} to {shape:?}"));
@@ -212,5 +272,82 @@ pub fn broadcast_to(x: &Tensor, shape: &[usize]) -> Result<Tensor> {
             return Err(bad());
         }
     }
-    strided(x, shape, &st, 0)
+    let y = strided(x, shape, &st, 0)?;
+    let src = xs.to_vec();
+    Ok(record(y, "broadcast_to", &[x], move |dy| Ok(vec![Some(super::elementwise::sum_to_shape(dy, &src)?)])))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::autograd::gradcheck;
+
+    fn rnd(shape: &[usize], seed: u64) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let v = (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect();
+        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+    }
+
+    // Every layout op is linear in x, so central differences are exact up to f32 rounding of the
+    // loss: eps 1e-2, atol 1e-3, rtol 1e-2.
+    const EPS: f32 = 1e-2;
+    const ATOL: f32 = 1e-3;
+    const RTOL: f32 = 1e-2;
+
+    #[test]
+    fn gradcheck_reshape_permute_transpose() {
+        let x = rnd(&[2, 3, 4], 1);
+        gradcheck(|t| reshape(&t[0], &[4, 6]), &[x.clone()], EPS, ATOL, RTOL).unwrap();
+        for dims in [[0, 1, 2], [2, 0, 1], [1, 2, 0], [2, 1, 0]] {
+            gradcheck(|t| permute(&t[0], &dims), &[x.clone()], EPS, ATOL, RTOL).unwrap();
+        }
+        gradcheck(|t| transpose(&t[0], 0, 2), &[x.clone()], EPS, ATOL, RTOL).unwrap();
+        // A permuted tensor reshaped: the two records chain.
+        gradcheck(|t| reshape(&permute(&t[0], &[1, 0, 2])?, &[3, 8]), &[x], EPS, ATOL, RTOL).unwrap();
+    }
+
+    #[test]
+    fn gradcheck_slice_and_concat_on_each_axis() {
+        let x = rnd(&[3, 4, 5], 2);
+        for axis in 0..3 {
+            let n = x.shape()[axis];
+            gradcheck(|t| slice(&t[0], axis, 1, n - 1), &[x.clone()], EPS, ATOL, RTOL).unwrap();
+            let mut s2 = x.shape().to_vec();
+            s2[axis] = 2;
+            let y = rnd(&s2, 3 + axis as u64);
+            let z = rnd(&s2, 9 + axis as u64);
+            gradcheck(|t| concat(&[&t[0], &t[1], &t[2]], axis), &[x.clone(), y, z], EPS, ATOL, RTOL).unwrap();
+        }
+        // The same tensor twice: its gradient is the sum of both slices.
+        gradcheck(|t| concat(&[&t[0], &t[0]], 1), &[x], EPS, ATOL, RTOL).unwrap();
+    }
+
+    #[test]
+    fn gradcheck_gather_with_repeats_and_gather_rows() {
+        let x = rnd(&[3, 5, 2], 4);
+        let idx = Tensor::from_u32(vec![4, 0, 4, 2, 4], &[5], Device::Cpu).unwrap();
+        for axis in 0..3 {
+            let n = x.shape()[axis] as u32;
+            let i = Tensor::from_u32(idx.to_vec_u32().unwrap().iter().map(|v| v % n).collect(), &[5], Device::Cpu).unwrap();
+            gradcheck(|t| gather(&t[0], axis, &t[1]), &[x.clone(), i], EPS, ATOL, RTOL).unwrap();
+        }
+        let rows = Tensor::from_u32(vec![1, 1, 4, 0, 3, 3, 3, 2, 0], &[3, 3], Device::Cpu).unwrap();
+        gradcheck(|t| gather_rows(&t[0], &t[1]), &[x, rows], EPS, ATOL, RTOL).unwrap();
+    }
+
+    #[test]
+    fn gradcheck_broadcast_to() {
+        let x = rnd(&[3, 1, 4], 5);
+        gradcheck(|t| broadcast_to(&t[0], &[2, 3, 5, 4]), &[x], EPS, ATOL, RTOL).unwrap();
+        let v = rnd(&[4], 6);
+        gradcheck(|t| broadcast_to(&t[0], &[3, 4]), &[v], EPS, ATOL, RTOL).unwrap();
+    }
 }

@@ -166,3 +166,56 @@ mod tests {
         assert_eq!(first_out_of_range(&[0, 2], 3), None);
     }
 }
+
+/// Backward of a slice of rows `start..start + len` of the middle axis: `dy`
+/// `[outer, len, inner]` placed into zeros `[outer, n, inner]` (twin of `slice_backward` in
+/// `shaders/layout_backward.wgsl`).
+pub fn slice_backward(dy: &[f32], outer: usize, n: usize, inner: usize, start: usize, len: usize) -> Vec<f32> {
+    let mut dx = vec![0f32; outer * n * inner];
+    if dx.is_empty() || len == 0 {
+        return dx;
+    }
+    for (o, dst) in dx.chunks_exact_mut(n * inner).enumerate() {
+        dst[start * inner..(start + len) * inner].copy_from_slice(&dy[o * len * inner..(o + 1) * len * inner]);
+    }
+    dx
+}
+
+/// Backward of [`gather`] / [`gather_rows`] (scatter-add): `dx [outer, n, inner]`,
+/// `dx[o, r, :] = sum_j dy[o, j, :]` over the `j` in `0..m`, ascending, whose index
+/// (`idx[j]`, or `idx[o * m + j]` when `batched`; clamped to `n - 1` as the GPU gather does)
+/// is `r`. The ascending order matches the GPU twin (`gather_backward`), so both add in the same
+/// order. Parallel over `o` when batched or over column blocks otherwise, so each task owns its
+/// outputs and the result does not depend on the thread count.
+pub fn gather_backward(dy: &[f32], outer: usize, n: usize, inner: usize, idx: &[u32], m: usize, batched: bool) -> Vec<f32> {
+    let mut dx = vec![0f32; outer * n * inner];
+    if dx.is_empty() || m == 0 {
+        return dx;
+    }
+    dx.par_chunks_mut(n * inner).enumerate().for_each(|(o, dst)| {
+        let ks = if batched { &idx[o * m..(o + 1) * m] } else { &idx[..m] };
+        for (j, &s) in ks.iter().enumerate() {
+            let r = (s as usize).min(n - 1);
+            let src = &dy[(o * m + j) * inner..(o * m + j + 1) * inner];
+            for (d, &g) in dst[r * inner..(r + 1) * inner].iter_mut().zip(src) {
+                *d += g;
+            }
+        }
+    });
+    dx
+}
+
+#[cfg(test)]
+mod backward_tests {
+    use super::*;
+
+    #[test]
+    fn gather_backward_sums_repeats_and_slice_backward_pads() {
+        // x [1, 3, 2]; idx [2, 0, 2]: row 2 collects dy rows 0 and 2, row 1 gets nothing.
+        let dy = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        assert_eq!(gather_backward(&dy, 1, 3, 2, &[2, 0, 2], 3, false), vec![3.0, 4.0, 0.0, 0.0, 6.0, 8.0]);
+        // batched: [2, 2, 1], idx [[1, 1], [0, 1]].
+        assert_eq!(gather_backward(&[1.0, 2.0, 3.0, 4.0], 2, 2, 1, &[1, 1, 0, 1], 2, true), vec![0.0, 3.0, 3.0, 4.0]);
+        assert_eq!(slice_backward(&[1.0, 2.0], 2, 3, 1, 1, 1), vec![0.0, 1.0, 0.0, 0.0, 2.0, 0.0]);
+    }
+}

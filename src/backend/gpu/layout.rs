@@ -57,3 +57,36 @@ pub fn gather(src: &GpuStorage, outer: usize, n: usize, inner: usize, idx: &GpuS
     ctx.dispatch(&kernel("gather"), &[src, idx, &out], &params, groups_1d(numel, WG));
     Ok(out)
 }
+
+fn bw_kernel(entry: &'static str) -> Kernel {
+    Kernel { family: "layout_backward", source: include_str!("../../../shaders/layout_backward.wgsl"), entry }
+}
+
+/// Backward of a slice: `dy` `[outer, len, inner]` into zeros `[outer, n, inner]` at row `start`.
+pub fn slice_backward(dy: &GpuStorage, outer: usize, n: usize, inner: usize, start: usize, len: usize) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let numel = outer * n * inner;
+    let out = ctx.alloc((numel * 4) as u64);
+    if numel > 0 {
+        let params = [outer as u32, n as u32, inner as u32, start as u32, len as u32];
+        ctx.dispatch(&bw_kernel("slice_backward"), &[dy, &out], &params, groups_1d(numel, WG));
+    }
+    Ok(out)
+}
+
+/// Inner elements one `gather_backward` invocation handles (the shader's `CH`).
+const GATHER_BW_CHUNK: usize = 16;
+
+/// Backward of [`gather`] (scatter-add as a deterministic gather over the indices): new
+/// `[outer, n, inner]` buffer, see the CPU twin for the semantics.
+pub fn gather_backward(dy: &GpuStorage, outer: usize, n: usize, inner: usize, idx: &GpuStorage, m: usize, batched: bool) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let numel = outer * n * inner;
+    let out = ctx.alloc((numel * 4) as u64);
+    if numel > 0 {
+        let chunks = inner.div_ceil(GATHER_BW_CHUNK);
+        let params = [outer as u32, n as u32, inner as u32, m as u32, batched as u32, chunks as u32];
+        ctx.dispatch(&bw_kernel("gather_backward"), &[dy, idx, &out], &params, groups_1d(outer * n * chunks, WG));
+    }
+    Ok(out)
+}
