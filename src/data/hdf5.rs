@@ -664,6 +664,40 @@ mod tests {
         std::fs::remove_dir_all(out.parent().unwrap()).ok();
     }
 
+    /// A file shaped like robomimic's (f64 actions and proprio, one `agentview` camera from
+    /// `env_kwargs`, no depth or point cloud, no `lang`) reads, with the optional parts empty.
+    #[test]
+    fn reads_robomimic_style_file() {
+        let out = tmp("robomimic");
+        {
+            let h = File::create(&out).unwrap();
+            let data = h.create_group("data").unwrap();
+            write_str_attr(&data, "env_args", r#"{"env_name": "Lift", "type": 1, "env_kwargs": {"camera_names": ["agentview"]}}"#, "t").unwrap();
+            let g = data.create_group("demo_0").unwrap();
+            let obs = g.create_group("obs").unwrap();
+            let t = 3;
+            put(&g, "actions", &vec![0.5f64; t * 7], &[t, 7], &[t, 7], "t").unwrap();
+            put(&g, "states", &vec![1.0f64; t * 9], &[t, 9], &[t, 9], "t").unwrap();
+            put(&g, "rewards", &vec![0.0f64; t], &[t], &[t], "t").unwrap();
+            put(&g, "dones", &vec![0i64; t], &[t], &[t], "t").unwrap();
+            put(&obs, "agentview_image", &vec![9u8; t * 6 * 6 * 3], &[t, 6, 6, 3], &[1, 6, 6, 3], "t").unwrap();
+            put(&obs, "robot0_eye_in_hand_image", &vec![1u8; t * 6 * 6 * 3], &[t, 6, 6, 3], &[1, 6, 6, 3], "t").unwrap();
+            put(&obs, "robot0_eef_pos", &vec![0.1f64; t * 3], &[t, 3], &[t, 3], "t").unwrap();
+            put(&obs, "robot0_eef_quat", &vec![0.0f64; t * 4], &[t, 4], &[t, 4], "t").unwrap();
+            put(&obs, "robot0_gripper_qpos", &vec![0.0f64; t * 2], &[t, 2], &[t, 2], "t").unwrap();
+            put(&obs, "robot0_joint_pos", &vec![0.0f64; t * 7], &[t, 7], &[t, 7], "t").unwrap();
+            write_str_attr(&g, "model_file", "<mujoco/>", "t").unwrap();
+            write_i64_attr(&g, "num_samples", t as i64, "t").unwrap();
+        }
+        let ep = DemoFile::open(&out).unwrap().read_demo(0).unwrap();
+        assert_eq!(ep.cameras, ["agentview"], "env_kwargs.camera_names picks the cameras");
+        assert_eq!((ep.len(), ep.height, ep.width, ep.num_points, ep.state_dim), (3, 6, 6, 0, 9));
+        assert!(ep.depths[0].is_empty() && ep.point_cloud.is_empty() && ep.lang.is_empty());
+        assert_eq!(ep.actions[0], 0.5);
+        assert!((ep.eef_pos[0] - 0.1).abs() < 1e-7);
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+
     #[test]
     fn reader_names_missing_keys_and_bad_shapes() {
         let out = tmp("bad");
