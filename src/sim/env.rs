@@ -271,7 +271,7 @@ impl Env {
                     PnPCounterToCab => (cab_x, single.interior, [cab_x + rng.range(-0.04, 0.04), 0.47, single.interior.lo[2]]),
                     PnPCounterToSink => {
                         let r = lay.sink.basin;
-                        (sink_c[0], r, [sink_c[0] + rng.range(-0.05, 0.05), 0.35, r.lo[2] + 0.01])
+                        (sink_c[0], r, [sink_c[0] + rng.range(-0.05, 0.05), 0.31, r.lo[2] + 0.01])
                     }
                     PnPCounterToMicrowave => {
                         let r = lay.microwave.interior;
@@ -282,6 +282,8 @@ impl Env {
                         (b[0], lay.stove.top, [b[0], b[1], b[2]])
                     }
                 };
+                // Keep distractors off the approach path to the destination as well.
+                taken.push(fx);
                 let ox = { let v = near(rng, fx); taken.push(v); v };
                 self.place_object(&obj.name, [ox, rng.range(0.09, 0.13), COUNTER_Z], yaw)?;
                 ep.object = Some(0);
@@ -300,7 +302,7 @@ impl Env {
             PnPCabToCounter | PnPSinkToCounter | PnPMicrowaveToCounter | PnPStoveToCounter => {
                 let (src, from) = match kind {
                     PnPCabToCounter => ([cab_x + rng.range(-0.04, 0.04), rng.range(0.44, 0.5), single.interior.lo[2]], "the cabinet"),
-                    PnPSinkToCounter => ([sink_c[0] + rng.range(-0.06, 0.06), rng.range(0.32, 0.38), lay.sink.basin.lo[2] + 0.01], "the sink"),
+                    PnPSinkToCounter => ([sink_c[0] + rng.range(-0.06, 0.06), rng.range(0.29, 0.33), lay.sink.basin.lo[2] + 0.01], "the sink"),
                     PnPMicrowaveToCounter => ([mw_x + rng.range(-0.03, 0.03), rng.range(0.4, 0.45), lay.microwave.interior.lo[2] + 0.01], "the microwave"),
                     _ => {
                         let b = lay.stove.burners[1 + rng.below(2)];

@@ -223,8 +223,8 @@ fn pnp_stages(
             })
         }
     };
-    // Height at which the object's bottom travels between supports.
-    let carry_bottom = place[2].max(o0[2]).max(COUNTER_Z) + 0.09;
+    // Height at which the object's bottom travels: above every counter object (tallest 0.19 m).
+    let carry_bottom = place[2].max(o0[2]).max(COUNTER_Z + 0.12) + 0.09;
     let bottom0 = o0[2];
     let lost = {
         let name = name.clone();
@@ -235,13 +235,25 @@ fn pnp_stages(
         }) as CondFn
     };
     let start = out.len();
+    let with_retry = |mut s: Stage| {
+        s.retry = Some((lost.clone(), start));
+        s
+    };
+    // Lateral moves happen in a lane in front of the fixtures (y = LANE) so the hand never cuts
+    // through a microwave or coffee machine on its way.
+    let cur: [f64; 3];
     match src {
         Access::Top => {
-            let z_hi = (bottom0 + obj.height + 0.07).max(COUNTER_Z + 0.15);
-            out.push(mv(fixed([o0[0], o0[1], z_hi], yaw), OPEN, 0.02));
+            let z_hi = (bottom0 + obj.height + 0.07).max(COUNTER_Z + 0.23);
+            out.push(mv(fixed([o0[0], o0[1].min(LANE), z_hi], yaw), OPEN, 0.03));
+            if o0[1] > LANE + 0.02 {
+                out.push(mv(fixed([o0[0], o0[1], z_hi], yaw), OPEN, 0.02));
+            }
             out.push(mv(follow(gh), OPEN, 0.006));
             out.push(wait(follow(gh), CLOSE, 10));
-            out.push(mv(fixed([o0[0], o0[1], carry_bottom.max(bottom0 + 0.09) + gh], yaw), CLOSE, 0.02));
+            let lift = carry_bottom.max(bottom0 + 0.09) + gh;
+            out.push(mv(fixed([o0[0], o0[1], lift], yaw), CLOSE, 0.02));
+            cur = [o0[0], o0[1], lift];
         }
         Access::Front { front_y } => {
             let ay = front_y - 0.12;
@@ -250,26 +262,32 @@ fn pnp_stages(
             out.push(wait(follow(gh), CLOSE, 10));
             out.push(mv(fixed([o0[0], o0[1], bottom0 + gh + 0.025], yaw), CLOSE, 0.01));
             out.push(mv(fixed([o0[0], ay, bottom0 + gh + 0.025], yaw), CLOSE, 0.02));
+            cur = [o0[0], ay, bottom0 + gh + 0.025];
         }
     }
-    let grasped_from = start + 1;
     match dst {
         Access::Top => {
-            let mut s = mv(fixed([place[0], place[1], carry_bottom + gh], yaw), CLOSE, 0.02);
-            s.retry = Some((lost.clone(), grasped_from - 1));
-            out.push(s);
-            let mut s = mv(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), CLOSE, 0.008);
-            s.retry = Some((lost, grasped_from - 1));
-            out.push(s);
+            let cz = carry_bottom + gh;
+            if cur[1] > LANE + 0.02 {
+                out.push(with_retry(mv(fixed([cur[0], LANE, cz], yaw), CLOSE, 0.03)));
+            }
+            out.push(with_retry(mv(fixed([place[0], place[1].min(LANE), cz], yaw), CLOSE, 0.03)));
+            if place[1] > LANE + 0.02 {
+                out.push(with_retry(mv(fixed([place[0], place[1], cz], yaw), CLOSE, 0.02)));
+            }
+            out.push(with_retry(mv(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), CLOSE, 0.008)));
             out.push(wait(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), OPEN, 8));
             out.push(mv(fixed([place[0], place[1], place[2] + gh + 0.12], yaw), OPEN, 0.02));
         }
         Access::Front { front_y } => {
             let ay = front_y - 0.12;
             let zin = place[2] + 0.03 + gh;
-            let mut s = mv(fixed([place[0], ay, zin], yaw), CLOSE, 0.02);
-            s.retry = Some((lost.clone(), grasped_from - 1));
-            out.push(s);
+            let zt = cur[2].max(zin);
+            if cur[1] > LANE + 0.02 {
+                out.push(with_retry(mv(fixed([cur[0], LANE, zt], yaw), CLOSE, 0.03)));
+            }
+            out.push(with_retry(mv(fixed([place[0], ay, zt], yaw), CLOSE, 0.02)));
+            out.push(with_retry(mv(fixed([place[0], ay, zin], yaw), CLOSE, 0.02)));
             out.push(mv(fixed([place[0], place[1], zin], yaw), CLOSE, 0.01));
             out.push(mv(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), CLOSE, 0.008));
             out.push(wait(fixed([place[0], place[1], place[2] + 0.012 + gh], yaw), OPEN, 8));
@@ -277,6 +295,9 @@ fn pnp_stages(
         }
     }
 }
+
+/// y of the travel lane in front of the counter fixtures.
+const LANE: f64 = 0.15;
 
 /// Grasp a lever at its grip point, rotate it to `goal` (joint angle), release and lift.
 fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, out: &mut Vec<Stage>) {
@@ -482,7 +503,7 @@ fn build(env: &Env) -> Vec<Stage> {
         }
         TurnOnSinkFaucet | TurnOffSinkFaucet | TurnSinkSpout => {
             let (joint, axis, r) = if kind == TurnSinkSpout {
-                ("sink_spout", lay.sink.spout_axis, 0.16)
+                ("sink_spout", lay.sink.spout_axis, 0.11)
             } else {
                 ("sink_handle", lay.sink.handle_axis, 0.08)
             };

@@ -712,9 +712,9 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let _ = writeln!(x, r#"<body name="sink_spout" pos="{:.4} 0.53 0.96">"#, sx);
     let _ = writeln!(x, r#"<joint name="sink_spout" type="hinge" axis="0 0 1" range="-1.4 1.4" damping="0.5" frictionloss="0.3"/>"#);
     let _ = writeln!(x, r#"<geom type="cylinder" pos="0 0 0.08" size="0.015 0.08" rgba="{}"/>"#, rgba(steel));
-    let _ = writeln!(x, r#"<geom type="capsule" fromto="0 0 0.16 0 -0.2 0.16" size="0.013" rgba="{}"/>"#, rgba(steel));
-    let _ = writeln!(x, r#"<geom type="cylinder" pos="0 -0.2 0.14" size="0.013 0.02" rgba="{}"/>"#, rgba(steel));
-    let _ = writeln!(x, r#"<site name="sink_spout_grip" pos="0 -0.16 0.16" size="0.01"/>"#);
+    let _ = writeln!(x, r#"<geom type="capsule" fromto="0 0 0.16 0 -0.14 0.16" size="0.013" rgba="{}"/>"#, rgba(steel));
+    let _ = writeln!(x, r#"<geom type="cylinder" pos="0 -0.14 0.14" size="0.013 0.02" rgba="{}"/>"#, rgba(steel));
+    let _ = writeln!(x, r#"<site name="sink_spout_grip" pos="0 -0.11 0.16" size="0.01"/>"#);
     let _ = writeln!(x, "</body>");
     let _ = writeln!(x, r#"<geom name="handle_base" type="cylinder" pos="{:.4} 0.53 0.925" size="0.02 0.025" rgba="{}"/>"#, hx, rgba(steel));
     let _ = writeln!(x, r#"<body name="sink_handle" pos="{:.4} 0.53 0.95">"#, hx);
