@@ -47,6 +47,20 @@ impl Gradients {
     pub fn is_empty(&self) -> bool {
         self.map.is_empty()
     }
+    /// Adds `other`'s gradients into these (gradient accumulation over micro-batches; both
+    /// passes must have used the same parameter tensors).
+    pub fn accumulate(&mut self, other: Gradients) -> Result<()> {
+        no_grad(|| {
+            for (id, g) in other.map {
+                let merged = match self.map.remove(&id) {
+                    Some(prev) => ew::add(&prev, &g)?,
+                    None => g,
+                };
+                self.map.insert(id, merged);
+            }
+            Ok(())
+        })
+    }
     /// (tensor id, gradient) pairs in no particular order.
     pub fn iter(&self) -> impl Iterator<Item = (u64, &Tensor)> {
         self.map.iter().map(|(k, v)| (*k, v))
@@ -191,6 +205,10 @@ mod tests {
         let g = backward_with(&y, &Tensor::full(&[3], 1.0, Device::Cpu).unwrap()).unwrap();
         assert_eq!(g.get(&x).unwrap().to_vec_f32().unwrap(), vec![3.0, -3.0, 7.0]);
         assert_eq!(g.len(), 1);
+        let mut acc = g;
+        let y2 = ew::mul_scalar(&x, 2.0).unwrap();
+        acc.accumulate(backward_with(&y2, &Tensor::full(&[3], 1.0, Device::Cpu).unwrap()).unwrap()).unwrap();
+        assert_eq!(acc.get(&x).unwrap().to_vec_f32().unwrap(), vec![5.0, -1.0, 9.0]);
     }
 
     #[test]
