@@ -523,6 +523,20 @@ mod tests {
     }
 
     #[test]
+    fn overflowing_and_nan_coordinates_do_not_panic() {
+        // Distances overflow to inf (they stay at FAR, so ties by index decide), and NaN gives
+        // an unspecified order, but always M distinct valid indices.
+        let mut pts: Vec<[f32; 3]> = (0..100).map(|i| [i as f32 * 1e19, (i % 7) as f32 * 3e19, 0.0]).collect();
+        let got = fps(&flat(&pts), 1, 100, 3, 50, 3);
+        assert_eq!(got, reference(&pts, 50, 3));
+        pts[10] = [f32::NAN, 0.0, 0.0];
+        pts[20] = [f32::INFINITY, f32::NEG_INFINITY, 1.0];
+        let mut got = fps(&flat(&pts), 1, 100, 3, 100, 0);
+        got.sort();
+        assert_eq!(got, (0..100).collect::<Vec<u32>>());
+    }
+
+    #[test]
     fn zero_samples() {
         assert!(fps(&[0.0; 6], 2, 1, 3, 0, 0).is_empty());
     }

@@ -281,6 +281,29 @@ mod tests {
     }
 
     #[test]
+    fn overflowing_and_nan_coordinates_do_not_panic() {
+        // Squared distances that overflow to inf still order by index; NaN gives an
+        // unspecified order but valid, distinct indices and no panic, even with K = N.
+        let mut points: Vec<f32> = (0..300).flat_map(|i| [(i % 17) as f32 * 1e19, (i / 17) as f32 * 1e19, 0.0]).collect();
+        let centers = [0.0, 0.0, 0.0, 5e19, 5e19, 0.0];
+        let got = knn_group(&points, &centers, 1, 300, 3, 2, 40);
+        let (want_i, _) = brute(&points, &centers, 1, 300, 3, 2, 40);
+        assert_eq!(got.indices, want_i);
+        points[5 * 3] = f32::NAN;
+        points[7 * 3 + 1] = f32::INFINITY;
+        for k in [10, 300] {
+            let got = knn_group(&points, &[f32::NAN, 0.0, 0.0, 1.0, 2.0, 3.0], 1, 300, 3, 2, k);
+            for q in 0..2 {
+                let mut idx = got.indices[q * k..(q + 1) * k].to_vec();
+                idx.sort();
+                idx.dedup();
+                assert_eq!(idx.len(), k);
+                assert!(idx.iter().all(|&i| i < 300));
+            }
+        }
+    }
+
+    #[test]
     fn centre_that_is_a_point_comes_first() {
         // Points on a line at x = 0..9; centre at x = 4 (point 4): itself, then 3 and 5 tie (1) -> 3 first.
         let points: Vec<f32> = (0..10).flat_map(|i| [i as f32, 0.0, 0.0, 0.5, 0.25, 1.0]).collect();
