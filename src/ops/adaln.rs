@@ -1,7 +1,7 @@
 //! AdaLN (DiT) conditioning: the fused modulation `LN(x) * (1 + scale) + shift` and the gated
 //! residual `x + gate * y`, with one conditioning vector per sample broadcast over its tokens.
 
-use super::{expect_f32, expect_rank, same_device};
+use super::{elementwise as ew, expect_f32, expect_rank, layer_norm, reduce, same_device};
 use crate::backend::{cpu, gpu};
 use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};
@@ -33,7 +33,19 @@ pub fn adaln(x: &Tensor, shift: &Tensor, scale: &Tensor, eps: f32) -> Result<Ten
         Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::adaln::adaln(x.cpu_f32()?, l, d, shift.cpu_f32()?, scale.cpu_f32()?, eps))),
         Device::Gpu => Storage::Gpu(gpu::adaln::adaln(x.gpu_storage()?, b * l, l, d, shift.gpu_storage()?, scale.gpu_storage()?, eps)?),
     };
-    Ok(Tensor::from_storage(storage, x.shape(), DType::F32))
+    let y = Tensor::from_storage(storage, x.shape(), DType::F32);
+    let (xs, sc) = (x.clone(), scale.clone());
+    Ok(crate::autograd::record(y, OP, &[x, shift, scale], move |gy| {
+        // y = xhat (1 + scale) + shift: dshift = sum_L gy, dscale = sum_L gy xhat,
+        // dx = LN backward of g = gy (1 + scale).
+        let one_plus = ew::add_scalar(&sc, 1.0)?.reshape_view(&[b, 1, d])?;
+        let g = ew::mul(gy, &one_plus)?;
+        let dx = layer_norm::normalize_backward(&xs, &g, b * l, d, eps, false)?;
+        let xhat = layer_norm::layer_norm(&xs, None, None, eps)?;
+        let dscale = reduce::sum(&ew::mul(gy, &xhat)?, 1, false)?;
+        let dshift = reduce::sum(gy, 1, false)?;
+        Ok(vec![Some(dx), Some(dshift), Some(dscale)])
+    }))
 }
 
 /// `x + gate * y` for `x`, `y` `[B, L, D]` and `gate` `[B, D]` broadcast over the tokens.
@@ -51,5 +63,43 @@ pub fn gated_residual(x: &Tensor, gate: &Tensor, y: &Tensor) -> Result<Tensor> {
         Device::Cpu => Storage::Cpu(CpuStorage::F32(cpu::adaln::gated_residual(x.cpu_f32()?, y.cpu_f32()?, l, d, gate.cpu_f32()?))),
         Device::Gpu => Storage::Gpu(gpu::adaln::gated_residual(x.gpu_storage()?, gate.gpu_storage()?, y.gpu_storage()?, x.numel(), l, d)?),
     };
-    Ok(Tensor::from_storage(storage, x.shape(), DType::F32))
+    let out = Tensor::from_storage(storage, x.shape(), DType::F32);
+    let (gs, ys, b) = (gate.clone(), y.clone(), x.shape()[0]);
+    Ok(crate::autograd::record(out, OP, &[x, gate, y], move |go| {
+        // out = x + gate y: dx = go, dgate = sum_L go y, dy = go gate.
+        let dgate = reduce::sum(&ew::mul(go, &ys)?, 1, false)?;
+        let dy = ew::mul(go, &gs.reshape_view(&[b, 1, d])?)?;
+        Ok(vec![Some(go.clone()), Some(dgate), Some(dy)])
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::autograd::gradcheck;
+
+    fn t(shape: &[usize], seed: u64, scale: f32) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut st = seed * 2654435761 + 7;
+        let v = (0..n)
+            .map(|_| {
+                st = st.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                scale * (((st >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0)
+            })
+            .collect();
+        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+    }
+
+    // Central differences in f32 with eps 1e-2 on O(1) inputs: atol 2e-2, rtol 2e-2.
+    #[test]
+    fn adaln_gradients_match_finite_differences() {
+        let (x, shift, scale) = (t(&[2, 3, 6], 1, 1.5), t(&[2, 6], 2, 0.5), t(&[2, 6], 3, 0.5));
+        gradcheck(|i| adaln(&i[0], &i[1], &i[2], 1e-6), &[x, shift, scale], 1e-2, 2e-2, 2e-2).unwrap();
+    }
+
+    #[test]
+    fn gated_residual_gradients_match_finite_differences() {
+        let (x, gate, y) = (t(&[2, 4, 5], 4, 1.0), t(&[2, 5], 5, 1.0), t(&[2, 4, 5], 6, 1.0));
+        gradcheck(|i| gated_residual(&i[0], &i[1], &i[2]), &[x, gate, y], 1e-2, 2e-2, 2e-2).unwrap();
+    }
 }

@@ -85,12 +85,11 @@ struct Job<'a> {
     nt: bool,
 }
 
-/// Row segment staged in L1 before a streaming copy to the output.
-const SEG: usize = 1024;
-
 /// Copies `src` to `dst` with non-temporal stores where the target has them. Normal stores into
 /// an output much larger than the caches first read every line they write (read-for-ownership);
-/// streaming stores skip that, which made writing a 35 MB output about 3x faster here. The caller
+/// streaming stores skip that, which made writing a 35 MB output about 3x faster here. Only whole
+/// 64-byte lines are streamed: a line left half-written in the write-combining buffer is flushed
+/// as a slow partial write, so the unaligned head and tail go through the cache. The caller
 /// issues [`store_fence`] before handing the memory to another thread.
 #[inline(always)]
 pub fn nt_copy(src: &[f32], dst: &mut [f32]) {
@@ -99,16 +98,26 @@ pub fn nt_copy(src: &[f32], dst: &mut [f32]) {
     {
         use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
         let p = dst.as_mut_ptr();
-        let lead = ((16 - p as usize % 16) % 16 / 4).min(n);
-        dst[..lead].copy_from_slice(&src[..lead]);
-        let mut i = lead;
-        while i + 4 <= n {
-            // SAFETY: i + 4 <= n keeps both accesses in bounds; p + i is 16-byte aligned after the
-            // scalar lead-in (f32 pointers are 4-byte aligned, so the lead-in reaches 16).
-            unsafe { _mm_stream_ps(p.add(i), _mm_loadu_ps(src.as_ptr().add(i))) };
-            i += 4;
+        let lead = ((64 - p as usize % 64) % 64 / 4).min(n);
+        let lines = (n - lead) / 16;
+        for i in 0..lead {
+            dst[i] = src[i];
         }
-        dst[i..n].copy_from_slice(&src[i..n]);
+        for k in 0..lines {
+            let i = lead + 16 * k;
+            // SAFETY: i + 16 <= n keeps every access in bounds; p + i is 64-byte aligned after the
+            // lead-in (f32 pointers are 4-byte aligned, so the lead-in reaches 64).
+            unsafe {
+                let s = src.as_ptr().add(i);
+                _mm_stream_ps(p.add(i), _mm_loadu_ps(s));
+                _mm_stream_ps(p.add(i + 4), _mm_loadu_ps(s.add(4)));
+                _mm_stream_ps(p.add(i + 8), _mm_loadu_ps(s.add(8)));
+                _mm_stream_ps(p.add(i + 12), _mm_loadu_ps(s.add(12)));
+            }
+        }
+        for i in lead + 16 * lines..n {
+            dst[i] = src[i];
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     dst[..n].copy_from_slice(&src[..n]);
@@ -124,39 +133,46 @@ pub fn store_fence() {
     };
 }
 
-/// Produces one output row through `f(offset, out)`, which fills `out` with the row's elements
-/// from `offset` on: directly into `y`, or when `nt` in L1-sized segments streamed out with
-/// [`nt_copy`] (the caller issues [`store_fence`] at the end of its chunk).
+/// Runs `f` on the output chunk `y` directly, or when `nt` on a thread-local scratch buffer of the
+/// same length (it stays in L2) that is then streamed into `y` with [`nt_copy`] in one go: one
+/// aligned run per chunk rather than one per row, whose unaligned ends cost more than they saved.
 #[inline(always)]
-pub fn emit_row(y: &mut [f32], nt: bool, mut f: impl FnMut(usize, &mut [f32])) {
+pub fn staged(y: &mut [f32], nt: bool, f: impl FnOnce(&mut [f32])) {
     if !nt {
-        f(0, y);
+        f(y);
         return;
     }
-    let mut buf = [0f32; SEG];
-    for s in (0..y.len()).step_by(SEG) {
-        let e = (s + SEG).min(y.len());
-        f(s, &mut buf[..e - s]);
-        nt_copy(&buf[..e - s], &mut y[s..e]);
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
+    SCRATCH.with(|cell| {
+        let mut buf = cell.borrow_mut();
+        if buf.len() < y.len() {
+            buf.resize(y.len(), 0.0);
+        }
+        let buf = &mut buf[..y.len()];
+        f(buf);
+        nt_copy(buf, y);
+        store_fence();
+    });
 }
 
 /// The per-chunk body, generic over which affine parts exist so each variant vectorises.
 #[inline(always)]
 fn chunk_generic<const W: bool, const B: bool>(x: &[f32], y: &mut [f32], job: Job, w: &[f32], b: &[f32]) {
-    let d = job.d;
-    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-        let (c, m, var) = if job.rms { (0.0, 0.0, row_mean_sq(xr)) } else { row_stats(xr) };
-        let rstd = 1.0 / (var + job.eps).sqrt();
-        emit_row(yr, job.nt, |s, out| {
-            let e = s + out.len();
-            let ws = if W { &w[s..e] } else { w };
-            let bs = if B { &b[s..e] } else { b };
-            write_row::<W, B>(&xr[s..e], out, c, m, rstd, ws, bs);
-        });
+    if job.rms {
+        staged(y, job.nt, |y| rows_loop::<W, B, true>(x, y, job.d, job.eps, w, b));
+    } else {
+        staged(y, job.nt, |y| rows_loop::<W, B, false>(x, y, job.d, job.eps, w, b));
     }
-    if job.nt {
-        store_fence();
+}
+
+#[inline(always)]
+fn rows_loop<const W: bool, const B: bool, const RMS: bool>(x: &[f32], y: &mut [f32], d: usize, eps: f32, w: &[f32], b: &[f32]) {
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+        let (c, m, var) = if RMS { (0.0, 0.0, row_mean_sq(xr)) } else { row_stats(xr) };
+        let rstd = 1.0 / (var + eps).sqrt();
+        write_row::<W, B>(xr, yr, c, m, rstd, w, b);
     }
 }
 
@@ -227,8 +243,7 @@ pub fn normalize_into(x: &[f32], y: &mut [f32], d: usize, w: Option<&[f32]>, b: 
     if d == 0 || x.is_empty() {
         return;
     }
-    let nt = match std::env::var("FPV_NT").as_deref() { Ok("0") => false, Ok("1") => true, _ => x.len() >= NT_MIN_ELEMS };
-    let job = Job { d, w, b: if rms { None } else { b }, eps, rms, nt };
+    let job = Job { d, w, b: if rms { None } else { b }, eps, rms, nt: x.len() >= NT_MIN_ELEMS };
     let task = (TASK_ELEMS / d).max(1) * d;
     y.par_chunks_mut(task).zip(x.par_chunks(task)).for_each(|(yc, xc)| chunk(xc, yc, job));
 }
@@ -268,40 +283,6 @@ mod tests {
                 (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
             })
             .collect()
-    }
-
-    #[test]
-    #[ignore = "timing breakdown, run by hand"]
-    fn timing_breakdown() {
-        let n = 256 * 267 * 128;
-        let x = pseudo(n, 1);
-        let w = pseudo(128, 2);
-        let t = |f: &mut dyn FnMut()| {
-            let mut v: Vec<f64> = (0..15).map(|_| { let s = std::time::Instant::now(); f(); s.elapsed().as_secs_f64() * 1e3 }).collect();
-            v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-            v[7]
-        };
-        let mut y = vec![0f32; n];
-        eprintln!("into reused buffer: {:.2} ms", t(&mut || normalize_into(&x, &mut y, 128, Some(&w), Some(&w), 1e-5, false)));
-        eprintln!("fresh output:       {:.2} ms", t(&mut || { std::hint::black_box(normalize(&x, 128, Some(&w), Some(&w), 1e-5, false)); }));
-        eprintln!("calloc+fill:        {:.2} ms", t(&mut || { let mut v = vec![0f32; n]; v.par_chunks_mut(1<<14).for_each(|c| c.fill(1.0)); std::hint::black_box(v); }));
-        eprintln!("huge calloc+fill:   {:.2} ms", t(&mut || { let mut v = zeroed_output(n); v.par_chunks_mut(1<<14).for_each(|c| c.fill(1.0)); std::hint::black_box(v); }));
-        fn nt_fill(c: &mut [f32]) {
-            use std::arch::x86_64::*;
-            let p = c.as_mut_ptr();
-            let mut i = 0;
-            while i < c.len() && (p as usize + i * 4) % 16 != 0 { c[i] = 1.0; i += 1; }
-            unsafe {
-                let v = _mm_set1_ps(1.0);
-                while i + 4 <= c.len() { _mm_stream_ps(p.add(i), v); i += 4; }
-                _mm_sfence();
-            }
-            while i < c.len() { c[i] = 1.0; i += 1; }
-        }
-        eprintln!("huge calloc+NTfill: {:.2} ms", t(&mut || { let mut v = zeroed_output(n); v.par_chunks_mut(1<<14).for_each(nt_fill); std::hint::black_box(v); }));
-        eprintln!("NT fill reused:     {:.2} ms", t(&mut || { y.par_chunks_mut(1<<14).for_each(nt_fill); }));
-        eprintln!("fill reused:        {:.2} ms", t(&mut || { y.par_chunks_mut(1<<14).for_each(|c| c.fill(1.0)); }));
-        eprintln!("copy x->y:          {:.2} ms", t(&mut || y.par_chunks_mut(1<<14).zip(x.par_chunks(1<<14)).for_each(|(a, b)| a.copy_from_slice(b))));
     }
 
     #[test]
@@ -347,4 +328,36 @@ mod tests {
             }
         }
     }
+}
+
+/// Backward of the normalisation (no affine): given `x` and `g = dL/dxhat` (rows of length
+/// `d`), `dx = rstd (g - mean(g) - xhat mean(g xhat))`; for RMS norm the `mean(g)` term is absent
+/// and xhat = x rstd. Statistics as in [`normalize`]. GPU twin: `layer_norm_backward.wgsl`.
+pub fn normalize_backward(x: &[f32], g: &[f32], d: usize, eps: f32, rms: bool) -> Vec<f32> {
+    let mut dx = vec![0f32; x.len()];
+    if d == 0 {
+        return dx;
+    }
+    let rows_per_task = (TASK_ELEMS / d).max(1);
+    dx.par_chunks_mut(rows_per_task * d)
+        .zip(x.par_chunks(rows_per_task * d).zip(g.par_chunks(rows_per_task * d)))
+        .for_each(|(dxc, (xc, gc))| {
+            for ((o, r), gr) in dxc.chunks_exact_mut(d).zip(xc.chunks_exact(d)).zip(gc.chunks_exact(d)) {
+                let (c, m, var) = if rms { (0.0, 0.0, row_mean_sq(r)) } else { row_stats(r) };
+                let rstd = 1.0 / (var + eps).sqrt();
+                let (mut sg, mut sgx) = (0f32, 0f32);
+                for (&xv, &gv) in r.iter().zip(gr) {
+                    let xh = ((xv - c) - m) * rstd;
+                    sg += gv;
+                    sgx += gv * xh;
+                }
+                let mg = if rms { 0.0 } else { sg / d as f32 };
+                let mgx = sgx / d as f32;
+                for ((o, &xv), &gv) in o.iter_mut().zip(r).zip(gr) {
+                    let xh = ((xv - c) - m) * rstd;
+                    *o = rstd * (gv - mg - xh * mgx);
+                }
+            }
+        });
+    dx
 }

@@ -31,3 +31,19 @@ pub fn normalize(
     );
     Ok(y)
 }
+
+/// `dx` from `x` and `g = dL/dxhat` (see `cpu::layer_norm::normalize_backward`).
+pub fn normalize_backward(x: &GpuStorage, g: &GpuStorage, rows: usize, d: usize, eps: f32, rms: bool) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let dx = ctx.alloc((rows * d * 4) as u64);
+    if rows * d == 0 {
+        return Ok(dx);
+    }
+    let k = Kernel {
+        family: "layer_norm_backward",
+        source: include_str!("../../../shaders/layer_norm_backward.wgsl"),
+        entry: "layer_norm_backward_rows",
+    };
+    ctx.dispatch(&k, &[x, g, &dx], &[rows as u32, d as u32, f32_word(eps), (rms as u32) << 2], groups_1d(rows * WG as usize, WG));
+    Ok(dx)
+}
