@@ -96,7 +96,7 @@ pub struct EnvArgs {
     pub control_freq: f64,
 }
 
-/// Proprioception at one step, in the robot base frame.
+/// Proprioception at one step as the simulator reports it (world frame; MuJoCo's w-x-y-z quaternion).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Proprio {
     /// End-effector position (metres).
