@@ -59,3 +59,24 @@ fn errors_name_the_op_and_shapes() {
     let e = gated_residual(&x, &bad, &x).unwrap_err().to_string();
     assert!(e.contains("gated_residual") && e.contains("gate") && e.contains("[5, 8]"), "{e}");
 }
+
+/// Gradients of every input of adaln and gated_residual on the GPU against the CPU.
+/// Tolerance: atol 2e-4, rtol 1e-3 (sums over tokens in f32).
+#[test]
+fn gradients_match_cpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    for (b, l, d) in [(1usize, 3usize, 5usize), (3, 17, 130)] {
+        let x = rand_tensor(&[b, l, d], 70);
+        let (c1, c2) = (rand_tensor(&[b, d], 71), rand_tensor(&[b, d], 72));
+        let y = rand_tensor(&[b, l, d], 73);
+        parity(&format!("adaln grads {b}x{l}x{d}"), &[x.clone(), c1.clone(), c2], 2e-4, 1e-3, |t| {
+            input_grads(|v| adaln(&v[0], &v[1], &v[2], 1e-6), t, 3)
+        });
+        parity(&format!("gated_residual grads {b}x{l}x{d}"), &[x, c1, y], 2e-4, 1e-3, |t| {
+            input_grads(|v| gated_residual(&v[0], &v[1], &v[2]), t, 4)
+        });
+    }
+}

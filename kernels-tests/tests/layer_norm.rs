@@ -63,3 +63,23 @@ fn errors_name_the_op_and_shapes() {
         assert!(e.contains("layer_norm") && e.contains("device"), "{e}");
     }
 }
+
+/// Gradients of x, weight and bias on the GPU against the CPU (layer_norm_backward.wgsl for x,
+/// reductions for the affine parts). Tolerance: atol 2e-4, rtol 1e-3 (sums over rows in f32).
+#[test]
+fn gradients_match_cpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    for (i, &d) in [1usize, 7, 130].iter().enumerate() {
+        let x = rand_tensor(&[3, 5, d], 40 + i as u64);
+        let w = rand_tensor(&[d], 50 + i as u64);
+        let b = rand_tensor(&[d], 60 + i as u64);
+        parity(&format!("layer_norm grads d={d}"), &[x.clone(), w.clone(), b], 2e-4, 1e-3, |t| {
+            input_grads(|v| layer_norm(&v[0], Some(&v[1]), Some(&v[2]), 1e-5), t, 9)
+        });
+        parity(&format!("layer_norm grads no affine d={d}"), &[x.clone()], 2e-4, 1e-3, |t| input_grads(|v| layer_norm(&v[0], None, None, 1e-5), t, 9));
+        parity(&format!("rms_norm grads d={d}"), &[x, w], 2e-4, 1e-3, |t| input_grads(|v| rms_norm(&v[0], Some(&v[1]), 1e-6), t, 9));
+    }
+}
