@@ -100,3 +100,33 @@ fn errors_name_the_op_and_shape() {
     let u = Tensor::from_u32(vec![1, 2], &[2], Device::Cpu).unwrap();
     assert!(reduce::mean(&u, 0, false).unwrap_err().to_string().contains("mean"));
 }
+
+/// GPU-vs-CPU gradients of sum, mean, max and sum_all. Tolerance: exact for max (the gradient is
+/// copied to the argmax, which both devices pick identically for distinct values); 2e-5 + 2e-5
+/// |cpu| for sum / mean / sum_all, set by their forward outputs (summed in different orders; the
+/// gradients themselves are broadcasts, exact up to the mean's scaling).
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    let check = |what: &str, x: &Tensor, tol: f32, f: &dyn Fn(&[Tensor]) -> fpvnet::Result<Tensor>| {
+        parity(what, &[x.clone()], tol, tol, |t| {
+            let out = input_grads(f, t, 41)?;
+            for g in &out {
+                assert_eq!(g.device(), t[0].device(), "{what}: gradients stay on the inputs' device");
+            }
+            Ok(out)
+        });
+    };
+    for (s, shape) in [&[7usize, 129][..], &[3, 5, 70], &[2, 3, 1, 9]].iter().enumerate() {
+        let x = rand_tensor(shape, 90 + s as u64);
+        for axis in 0..shape.len() {
+            check(&format!("d sum {shape:?} axis {axis}"), &x, 2e-5, &|t| reduce::sum(&t[0], axis, false));
+            check(&format!("d mean {shape:?} axis {axis}"), &x, 2e-5, &|t| reduce::mean(&t[0], axis, true));
+            check(&format!("d max {shape:?} axis {axis}"), &x, 0.0, &|t| Ok(reduce::max(&t[0], axis, false)?.0));
+        }
+        check(&format!("d sum_all {shape:?}"), &x, 2e-5, &|t| reduce::sum_all(&t[0]));
+    }
+}

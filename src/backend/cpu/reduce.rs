@@ -217,3 +217,19 @@ mod tests {
         }
     }
 }
+
+/// Backward of [`max`]: `dx [outer, n, inner]` is zero except `dx[o, argmax[o, i], i] = dy[o, i]`
+/// (twin of `max_backward` in `shaders/reduce_backward.wgsl`).
+pub fn max_backward(dy: &[f32], argmax: &[u32], outer: usize, n: usize, inner: usize) -> Vec<f32> {
+    let mut dx = vec![0f32; outer * n * inner];
+    for o in 0..outer {
+        for i in 0..inner {
+            let j = o * inner + i;
+            let k = argmax[j] as usize;
+            if k < n {
+                dx[(o * n + k) * inner + i] = dy[j];
+            }
+        }
+    }
+    dx
+}

@@ -67,3 +67,16 @@ pub fn max(x: &GpuStorage, outer: usize, n: usize, inner: usize) -> Result<(GpuS
     );
     Ok((vals, idx))
 }
+
+/// Backward of [`max`]: `dy` and `argmax` `[outer * inner]` into a new `[outer, n, inner]` buffer
+/// holding `dy` at each argmax, zeros elsewhere.
+pub fn max_backward(dy: &GpuStorage, argmax: &GpuStorage, outer: usize, n: usize, inner: usize) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let numel = outer * n * inner;
+    let dx = ctx.alloc((numel * 4) as u64);
+    if numel > 0 {
+        let k = Kernel { family: "reduce_backward", source: include_str!("../../../shaders/reduce_backward.wgsl"), entry: "max_backward" };
+        ctx.dispatch(&k, &[dy, argmax, &dx], &[outer as u32, n as u32, inner as u32], groups_1d(numel, 256));
+    }
+    Ok(dx)
+}
