@@ -1,7 +1,7 @@
 //! CPU AdaLN modulation and the gated residual, rows in parallel (the DiT block's two fused
 //! elementwise stages; semantics on `ops::adaln`).
 
-use super::layer_norm::{emit_row, row_stats, store_fence, zeroed_output, NT_MIN_ELEMS};
+use super::layer_norm::{row_stats, staged, zeroed_output, NT_MIN_ELEMS};
 use rayon::prelude::*;
 
 /// Elements per rayon task.
@@ -9,34 +9,26 @@ const TASK_ELEMS: usize = 1 << 14;
 
 #[inline(always)]
 fn adaln_chunk(x: &[f32], y: &mut [f32], first_row: usize, l: usize, d: usize, shift: &[f32], scale: &[f32], eps: f32, nt: bool) {
-    for (k, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)).enumerate() {
-        let bd = ((first_row + k) / l) * d;
-        let (c, m, var) = row_stats(xr);
-        let rstd = 1.0 / (var + eps).sqrt();
-        emit_row(yr, nt, |s, out| {
-            let e = s + out.len();
-            let it = out.iter_mut().zip(&xr[s..e]).zip(&scale[bd + s..bd + e]).zip(&shift[bd + s..bd + e]);
+    staged(y, nt, |y| {
+        for (k, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)).enumerate() {
+            let bd = ((first_row + k) / l) * d;
+            let (c, m, var) = row_stats(xr);
+            let rstd = 1.0 / (var + eps).sqrt();
+            let it = yr.iter_mut().zip(xr).zip(&scale[bd..bd + d]).zip(&shift[bd..bd + d]);
             it.for_each(|(((o, &v), &sc), &sh)| *o = ((v - c) - m) * rstd * (1.0 + sc) + sh);
-        });
-    }
-    if nt {
-        store_fence();
-    }
+        }
+    });
 }
 
 #[inline(always)]
 fn gated_chunk(x: &[f32], y: &[f32], out: &mut [f32], first_row: usize, l: usize, d: usize, gate: &[f32], nt: bool) {
-    for (k, ((xr, yr), or)) in x.chunks_exact(d).zip(y.chunks_exact(d)).zip(out.chunks_exact_mut(d)).enumerate() {
-        let bd = ((first_row + k) / l) * d;
-        emit_row(or, nt, |s, o| {
-            let e = s + o.len();
-            let it = o.iter_mut().zip(&xr[s..e]).zip(&yr[s..e]).zip(&gate[bd + s..bd + e]);
+    staged(out, nt, |out| {
+        for (k, ((xr, yr), or)) in x.chunks_exact(d).zip(y.chunks_exact(d)).zip(out.chunks_exact_mut(d)).enumerate() {
+            let bd = ((first_row + k) / l) * d;
+            let it = or.iter_mut().zip(xr).zip(yr).zip(&gate[bd..bd + d]);
             it.for_each(|(((o, &xv), &yv), &g)| *o = xv + g * yv);
-        });
-    }
-    if nt {
-        store_fence();
-    }
+        }
+    });
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -3,6 +3,7 @@
 //! `exp` is a branch-free polynomial ([`exp_fast`], relative error about 2e-7) so that the row
 //! loops vectorise; libm's scalar `expf` would dominate the time otherwise.
 
+use super::layer_norm::{staged, zeroed_output, NT_MIN_ELEMS};
 use rayon::prelude::*;
 
 /// Elements per rayon task.
@@ -139,14 +140,15 @@ fn rows(x: &[f32], y: &mut [f32], d: usize, log: bool) {
 /// `x - max - ln(sum)`. A row of all `-inf` gives NaN (as PyTorch does); NaN in a row spreads
 /// over that row.
 pub fn softmax(x: &[f32], d: usize, log: bool) -> Vec<f32> {
-    let mut y = vec![0f32; x.len()];
+    let mut y = zeroed_output(x.len());
     if d == 0 || x.is_empty() {
         return y;
     }
+    let nt = x.len() >= NT_MIN_ELEMS;
     let rows_per_task = (TASK_ELEMS / d).max(1);
     y.par_chunks_mut(rows_per_task * d)
         .zip(x.par_chunks(rows_per_task * d))
-        .for_each(|(yc, xc)| rows(xc, yc, d, log));
+        .for_each(|(yc, xc)| staged(yc, nt, |yc| rows(xc, yc, d, log)));
     y
 }
 
