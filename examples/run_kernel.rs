@@ -8,6 +8,9 @@
 //! Ops: matmul, softmax, layer_norm, adaln, attention, conv2d, fps, knn_group (tensor names in
 //! README.md). `--repeat N` runs the op N more times and prints `median_us=<...>` last (GPU:
 //! including the wait for completion, excluding upload and read-back). Bad input exits with 2.
+//! `--backward` (matmul, softmax, layer_norm, adaln, attention, conv2d): the inputs file also holds
+//! `grad_<output>`; the outputs are `grad_<input>` for every differentiable input (and `--repeat`
+//! times forward + backward).
 
 use fpvnet::backend::gpu;
 use fpvnet::ops;
@@ -44,6 +47,7 @@ struct Args {
     device: Device,
     params: HashMap<String, String>,
     repeat: usize,
+    backward: bool,
 }
 
 fn parse_args() -> Result<Args, Failure> {
@@ -52,6 +56,7 @@ fn parse_args() -> Result<Args, Failure> {
     let mut device = Device::Cpu;
     let mut params = HashMap::new();
     let mut repeat = 0;
+    let mut backward = false;
     let mut i = 0;
     while i < argv.len() {
         let a = &argv[i];
@@ -80,8 +85,9 @@ fn parse_args() -> Result<Args, Failure> {
                 let v = value("--repeat")?;
                 repeat = v.parse().map_err(|_| bad(format!("--repeat: expected a count, found {v:?}")))?;
             }
+            "--backward" => backward = true,
             "-h" | "--help" => {
-                println!("usage: run_kernel <op> <inputs.safetensors> <outputs.safetensors> [--device cpu|gpu] [--param key=value ...] [--repeat N]\nops: {}", OPS.join(", "));
+                println!("usage: run_kernel <op> <inputs.safetensors> <outputs.safetensors> [--device cpu|gpu] [--param key=value ...] [--repeat N] [--backward]\nops: {}", OPS.join(", "));
                 std::process::exit(0);
             }
             _ if a.starts_with("--") => return Err(bad(format!("unknown flag {a:?}"))),
@@ -95,7 +101,10 @@ fn parse_args() -> Result<Args, Failure> {
     if !OPS.contains(&pos[0].as_str()) {
         return Err(bad(format!("unknown op {:?}; expected one of {}", pos[0], OPS.join(", "))));
     }
-    Ok(Args { op: pos[0].clone(), input: pos[1].clone(), output: pos[2].clone(), device, params, repeat })
+    if backward && matches!(pos[0].as_str(), "fps" | "knn_group") {
+        return Err(bad(format!("--backward: {} has no gradient (its indices are not differentiable)", pos[0])));
+    }
+    Ok(Args { op: pos[0].clone(), input: pos[1].clone(), output: pos[2].clone(), device, params, repeat, backward })
 }
 
 /// The named inputs, converted to tensors on `device`.
@@ -142,36 +151,42 @@ fn param<T: std::str::FromStr>(params: &HashMap<String, String>, op: &str, key: 
 /// An op ready to run repeatedly on fixed inputs.
 type Runner = Box<dyn Fn() -> fpvnet::Result<Vec<(String, Tensor)>>>;
 
-fn build(args: &Args, inp: &Inputs) -> Result<Runner, Failure> {
+/// The op's runner and its differentiable inputs by name.
+fn build(args: &Args, inp: &Inputs) -> Result<(Runner, Vec<(String, Tensor)>), Failure> {
     let p = &args.params;
     let op = args.op.as_str();
-    Ok(match op {
+    let mut diff: Vec<(String, Tensor)> = Vec::new();
+    let mut named = |name: &str, t: Tensor| -> Tensor {
+        diff.push((name.to_string(), t.clone()));
+        t
+    };
+    let runner: Runner = match op {
         "matmul" => {
-            let (a, b) = (inp.f32("a")?, inp.f32("b")?);
+            let (a, b) = (named("a", inp.f32("a")?), named("b", inp.f32("b")?));
             Box::new(move || Ok(vec![("c".into(), ops::matmul::matmul(&a, &b)?)]))
         }
         "softmax" => {
-            let x = inp.f32("x")?;
+            let x = named("x", inp.f32("x")?);
             Box::new(move || Ok(vec![("y".into(), ops::softmax::softmax(&x)?)]))
         }
         "layer_norm" => {
-            let (x, w, b) = (inp.f32("x")?, inp.f32("weight")?, inp.f32("bias")?);
+            let (x, w, b) = (named("x", inp.f32("x")?), named("weight", inp.f32("weight")?), named("bias", inp.f32("bias")?));
             let eps: f32 = param(p, op, "eps", Some(1e-5))?;
             Box::new(move || Ok(vec![("y".into(), ops::layer_norm::layer_norm(&x, Some(&w), Some(&b), eps)?)]))
         }
         "adaln" => {
-            let (x, shift, scale) = (inp.f32("x")?, inp.f32("shift")?, inp.f32("scale")?);
+            let (x, shift, scale) = (named("x", inp.f32("x")?), named("shift", inp.f32("shift")?), named("scale", inp.f32("scale")?));
             let eps: f32 = param(p, op, "eps", Some(1e-6))?;
             Box::new(move || Ok(vec![("y".into(), ops::adaln::adaln(&x, &shift, &scale, eps)?)]))
         }
         "attention" => {
-            let (q, k, v) = (inp.f32("q")?, inp.f32("k")?, inp.f32("v")?);
+            let (q, k, v) = (named("q", inp.f32("q")?), named("k", inp.f32("k")?), named("v", inp.f32("v")?));
             let mask = inp.mask("mask")?;
             Box::new(move || Ok(vec![("out".into(), ops::attention::attention(&q, &k, &v, mask.as_ref())?)]))
         }
         "conv2d" => {
-            let (x, w) = (inp.f32("x")?, inp.f32("weight")?);
-            let bias = if inp.st.tensor("bias").is_ok() { Some(inp.f32("bias")?) } else { None };
+            let (x, w) = (named("x", inp.f32("x")?), named("weight", inp.f32("weight")?));
+            let bias = if inp.st.tensor("bias").is_ok() { Some(named("bias", inp.f32("bias")?)) } else { None };
             let stride: usize = param(p, op, "stride", Some(1))?;
             let padding: usize = param(p, op, "padding", Some(0))?;
             Box::new(move || Ok(vec![("y".into(), ops::conv2d::conv2d(&x, &w, bias.as_ref(), stride, padding)?)]))
@@ -192,7 +207,36 @@ fn build(args: &Args, inp: &Inputs) -> Result<Runner, Failure> {
             })
         }
         _ => unreachable!("op names are checked in parse_args"),
-    })
+    };
+    Ok((runner, diff))
+}
+
+/// Wraps `runner` so that it returns the gradients of sum(output * grad_output) with respect to
+/// every differentiable input, named `grad_<input>`.
+fn backward_runner(runner: Runner, diff: Vec<(String, Tensor)>, inp: &Inputs, args: &Args) -> Result<Runner, Failure> {
+    let probe = fpvnet::autograd::no_grad(|| runner())?;
+    let (out_name, out) = &probe[0];
+    let gname = format!("grad_{out_name}");
+    let g = inp.f32(&gname)?;
+    if g.shape() != out.shape() {
+        return Err(bad(format!("{}: {gname} must have the output's shape {:?}, found {:?}", args.op, out.shape(), g.shape())));
+    }
+    for (_, t) in &diff {
+        t.set_requires_grad(true);
+    }
+    Ok(Box::new(move || {
+        let outs = runner()?;
+        let grads = fpvnet::autograd::backward_with(&outs[0].1, &g)?;
+        diff.iter()
+            .map(|(name, t)| {
+                let gt = match grads.get(t) {
+                    Some(x) => x.clone(),
+                    None => Tensor::zeros(t.shape(), t.device())?,
+                };
+                Ok((format!("grad_{name}"), gt))
+            })
+            .collect()
+    }))
 }
 
 fn write_outputs(path: &str, outs: &[(String, Tensor)]) -> Result<(), Failure> {
@@ -222,7 +266,8 @@ fn run() -> Result<(), Failure> {
     let bytes = std::fs::read(&args.input).map_err(|e| bad(format!("reading {}: {e}", args.input)))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("{}: not a valid safetensors file: {e}", args.input)))?;
     let inputs = Inputs { st, device: args.device, op: args.op.clone() };
-    let runner = build(&args, &inputs)?;
+    let (runner, diff) = build(&args, &inputs)?;
+    let runner = if args.backward { backward_runner(runner, diff, &inputs, &args)? } else { runner };
     let outs = runner()?;
     if args.repeat > 0 {
         let sync = || -> fpvnet::Result<()> {

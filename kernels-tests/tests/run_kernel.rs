@@ -172,3 +172,88 @@ fn bad_input_exits_with_code_2_and_says_why() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("points"), "{err}");
 }
+
+/// `--backward`: gradients for every listed op on both devices agree, and matmul's equal the
+/// closed form grad_a = grad_c b^T, grad_b = a^T grad_c.
+#[test]
+fn backward_runs_on_both_devices_and_matches_closed_form() {
+    let gpu = gpu_available();
+    let with_grad = |op: &str, mut t: Vec<(&'static str, Vec<usize>, Vec<f32>)>, out: (&'static str, Vec<usize>)| {
+        let n: usize = out.1.iter().product();
+        let name: &'static str = Box::leak(format!("grad_{}", out.0).into_boxed_str());
+        t.push((name, out.1.clone(), r(n, 99)));
+        (op.to_string(), t)
+    };
+    let cases = vec![
+        (with_grad("matmul", vec![("a", vec![2, 3, 4], r(24, 1)), ("b", vec![2, 4, 5], r(40, 2))], ("c", vec![2, 3, 5])), vec!["a", "b"], vec![]),
+        (with_grad("softmax", vec![("x", vec![3, 7], r(21, 3))], ("y", vec![3, 7])), vec!["x"], vec![]),
+        (
+            with_grad("layer_norm", vec![("x", vec![4, 6], r(24, 4)), ("weight", vec![6], r(6, 5)), ("bias", vec![6], r(6, 6))], ("y", vec![4, 6])),
+            vec!["x", "weight", "bias"],
+            vec![],
+        ),
+        (
+            with_grad("adaln", vec![("x", vec![2, 3, 6], r(36, 7)), ("shift", vec![2, 6], r(12, 8)), ("scale", vec![2, 6], r(12, 9))], ("y", vec![2, 3, 6])),
+            vec!["x", "shift", "scale"],
+            vec![],
+        ),
+        (
+            with_grad("attention", vec![("q", vec![1, 2, 5, 8], r(80, 10)), ("k", vec![1, 2, 6, 8], r(96, 11)), ("v", vec![1, 2, 6, 8], r(96, 12))], ("out", vec![1, 2, 5, 8])),
+            vec!["q", "k", "v"],
+            vec![],
+        ),
+        (
+            with_grad("conv2d", vec![("x", vec![1, 2, 6, 5], r(60, 13)), ("weight", vec![3, 2, 3, 3], r(54, 14)), ("bias", vec![3], r(3, 15))], ("y", vec![1, 3, 3, 3])),
+            vec!["x", "weight", "bias"],
+            vec!["stride=2", "padding=1"],
+        ),
+    ];
+    for ((op, tensors), grads, params) in cases {
+        let input = scratch(&format!("{op}-bw-in.safetensors"));
+        write_inputs(&input, &tensors, None);
+        let mut per_device = Vec::new();
+        for device in if gpu { vec!["cpu", "gpu"] } else { vec!["cpu"] } {
+            let out = scratch(&format!("{op}-bw-{device}.safetensors"));
+            let mut args = vec![op.as_str(), input.to_str().unwrap(), out.to_str().unwrap(), "--device", device, "--backward"];
+            for p in &params {
+                args.push("--param");
+                args.push(p);
+            }
+            let (code, _, stderr) = run(&args);
+            assert_eq!(code, 0, "{op} --backward on {device}: exit {code}\n{stderr}");
+            let got: Vec<Vec<f32>> = grads
+                .iter()
+                .map(|g| {
+                    let (s, v) = read_f32(&out, &format!("grad_{g}"));
+                    let want = &tensors.iter().find(|t| t.0 == *g).unwrap().1;
+                    assert_eq!(&s, want, "{op} grad_{g} shape");
+                    v
+                })
+                .collect();
+            per_device.push(got);
+        }
+        if op == "matmul" {
+            // grad_a[b,i,k] = sum_j gc[b,i,j] * bm[b,k,j]
+            let (a, bm, gc) = (&tensors[0].2, &tensors[1].2, &tensors[2].2);
+            let mut ga = vec![0f32; 24];
+            let mut gb = vec![0f32; 40];
+            for bb in 0..2 {
+                for i in 0..3 {
+                    for k in 0..4 {
+                        for j in 0..5 {
+                            ga[bb * 12 + i * 4 + k] += gc[bb * 15 + i * 5 + j] * bm[bb * 20 + k * 5 + j];
+                            gb[bb * 20 + k * 5 + j] += a[bb * 12 + i * 4 + k] * gc[bb * 15 + i * 5 + j];
+                        }
+                    }
+                }
+            }
+            assert_close(&per_device[0][0], &ga, 1e-5, 1e-5, "matmul grad_a closed form");
+            assert_close(&per_device[0][1], &gb, 1e-5, 1e-5, "matmul grad_b closed form");
+        }
+        if per_device.len() == 2 {
+            for (i, (c, g)) in per_device[0].iter().zip(&per_device[1]).enumerate() {
+                assert_close(g, c, 2e-4, 1e-3, &format!("run_kernel {op} --backward grad {i} gpu vs cpu"));
+            }
+        }
+    }
+}
