@@ -299,6 +299,17 @@ fn pnp_stages(
 /// y of the travel lane in front of the counter fixtures.
 const LANE: f64 = 0.15;
 
+/// Hand yaw at joint angle 0 for a part grasped across a bar pointing along -y: +-pi/2 are
+/// equivalent grasps; take the one whose turn from `from` to `to` stays nearest the neutral yaw.
+fn sym_yaw(from: f64, to: f64) -> f64 {
+    let mid = 0.5 * (from + to);
+    if (FRAC_PI_2 + mid).abs() <= (-FRAC_PI_2 + mid).abs() {
+        FRAC_PI_2
+    } else {
+        -FRAC_PI_2
+    }
+}
+
 /// Grasp a lever at its grip point, rotate it to `goal` (joint angle), release and lift.
 fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, out: &mut Vec<Stage>) {
     let g_open = robot::grip_for_opening(opening);
@@ -491,15 +502,17 @@ fn build(env: &Env) -> Vec<Stage> {
             let k = ep.part;
             let joint = format!("stove_knob{k}");
             let g = env.site_pos(&format!("stove_knob{k}_grip"));
-            let lv = Lever { joint: joint.clone(), axis_xy: [g[0], g[1]], v0: [0.0, 0.0], z: g[2] + 0.008, s: 1.0, yaw0: FRAC_PI_2, turn_approach: false };
             let on = kind == TurnOnStove;
+            let goal = if on { 0.8 } else { -0.1 };
+            let yaw0 = sym_yaw(env.joint_qpos(&joint), goal);
+            let lv = Lever { joint: joint.clone(), axis_xy: [g[0], g[1]], v0: [0.0, 0.0], z: g[2] + 0.008, s: 1.0, yaw0, turn_approach: false };
             let done: CondFn = if on {
                 Rc::new(move |e: &Env| e.joint_qpos(&joint) > 0.6)
             } else {
                 Rc::new(move |e: &Env| e.joint_qpos(&joint) < 0.1)
             };
             out.push(rise(env, COUNTER_Z + 0.15, 0.0, OPEN));
-            lever_stages(lv, 0.022, if on { 0.8 } else { -0.1 }, 0.25, done, &mut out);
+            lever_stages(lv, 0.022, goal, 0.25, done, &mut out);
         }
         TurnOnSinkFaucet | TurnOffSinkFaucet | TurnSinkSpout => {
             let (joint, axis, r) = if kind == TurnSinkSpout {
@@ -508,7 +521,6 @@ fn build(env: &Env) -> Vec<Stage> {
                 ("sink_handle", lay.sink.handle_axis, 0.08)
             };
             let g = env.site_pos(&format!("{joint}_grip"));
-            let lv = Lever { joint: joint.into(), axis_xy: axis, v0: [0.0, -r], z: g[2], s: 1.0, yaw0: FRAC_PI_2, turn_approach: false };
             let (goal, done): (f64, CondFn) = match kind {
                 TurnOnSinkFaucet => (0.75, Rc::new(|e: &Env| e.joint_qpos("sink_handle") > 0.6)),
                 TurnOffSinkFaucet => (-0.08, Rc::new(|e: &Env| e.joint_qpos("sink_handle") < 0.05)),
@@ -517,7 +529,9 @@ fn build(env: &Env) -> Vec<Stage> {
                     (0.75 * d, Rc::new(move |e: &Env| e.joint_qpos("sink_spout") * d > 0.65))
                 }
             };
-            out.push(rise(env, g[2] + 0.08, FRAC_PI_2, OPEN));
+            let yaw0 = sym_yaw(env.joint_qpos(joint), goal);
+            let lv = Lever { joint: joint.into(), axis_xy: axis, v0: [0.0, -r], z: g[2], s: 1.0, yaw0, turn_approach: false };
+            out.push(rise(env, g[2] + 0.08, yaw0, OPEN));
             lever_stages(lv, 0.025, goal, 0.15, done, &mut out);
         }
         TurnOnMicrowave | TurnOffMicrowave | CoffeePressButton => {
