@@ -32,6 +32,7 @@ impl From<fpvnet::Error> for Failure {
         // Shape, dtype and argument errors come from the inputs the user gave.
         let code = match e {
             fpvnet::Error::Gpu(_) => 1,
+            fpvnet::Error::Invalid { op: "backward", .. } => 1,
             _ => 2,
         };
         Failure(e.to_string(), code)
@@ -229,10 +230,10 @@ fn backward_runner(runner: Runner, diff: Vec<(String, Tensor)>, inp: &Inputs, ar
         let grads = fpvnet::autograd::backward_with(&outs[0].1, &g)?;
         diff.iter()
             .map(|(name, t)| {
-                let gt = match grads.get(t) {
-                    Some(x) => x.clone(),
-                    None => Tensor::zeros(t.shape(), t.device())?,
-                };
+                // Every listed input feeds the output, so a missing gradient is a missing backward.
+                let gt = grads.get(t).cloned().ok_or_else(|| {
+                    fpvnet::Error::invalid("backward", format!("no gradient reached input {name:?}: the op's backward is not recorded"))
+                })?;
                 Ok((format!("grad_{name}"), gt))
             })
             .collect()

@@ -227,6 +227,7 @@ fn backward_runs_on_both_devices_and_matches_closed_form() {
                     let (s, v) = read_f32(&out, &format!("grad_{g}"));
                     let want = &tensors.iter().find(|t| t.0 == *g).unwrap().1;
                     assert_eq!(&s, want, "{op} grad_{g} shape");
+                    assert!(v.iter().any(|x| *x != 0.0) && v.iter().all(|x| x.is_finite()), "{op} grad_{g}: all zero or non-finite");
                     v
                 })
                 .collect();
