@@ -62,3 +62,36 @@ fn errors_name_the_op() {
     let u = Tensor::from_u32(vec![1, 2], &[2], Device::Cpu).unwrap();
     assert!(log_softmax(&u).unwrap_err().to_string().contains("log_softmax"));
 }
+
+/// GPU-vs-CPU gradients of softmax and log_softmax, row lengths 1, 7, 300 (more than one element
+/// per invocation) and a masked `-inf` entry (softmax only). Tolerance 1e-5 + 1e-4 |cpu|: the forward outputs
+/// differ by the exp implementations (see the top), the row sum is f32 tree order on the GPU and
+/// f64 on the CPU, and log_softmax's backward takes another exp of y.
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    let mut cases: Vec<Tensor> = [vec![4usize, 1], vec![3, 7], vec![2, 3, 300]]
+        .iter()
+        .enumerate()
+        .map(|(i, s)| Tensor::from_vec(rand_vec(s.iter().product(), 80 + i as u64, -4.0, 4.0), s, Device::Cpu).unwrap())
+        .collect();
+    let mut masked = rand_vec(2 * 9, 85, -2.0, 2.0);
+    masked[3] = f32::NEG_INFINITY;
+    cases.push(Tensor::from_vec(masked, &[2, 9], Device::Cpu).unwrap());
+    for (c, x) in cases.iter().enumerate() {
+        // log_softmax of the masked row is -inf there, which assert_close cannot compare.
+        for log in [false, true].into_iter().filter(|&l| !(l && c == 3)) {
+            let what = format!("d {} {:?}", if log { "log_softmax" } else { "softmax" }, x.shape());
+            parity(&what, &[x.clone()], 1e-5, 1e-4, |t| {
+                let out = input_grads(|i| if log { log_softmax(&i[0]) } else { softmax(&i[0]) }, t, 51)?;
+                for g in &out {
+                    assert_eq!(g.device(), t[0].device(), "{what}: gradients stay on the inputs' device");
+                }
+                Ok(out)
+            });
+        }
+    }
+}

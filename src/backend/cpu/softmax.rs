@@ -220,3 +220,30 @@ mod tests {
         assert!(y[2].is_nan() && y[3].is_nan());
     }
 }
+
+/// Backward of [`softmax`] over rows of length `d`, from the forward output `y` and the upstream
+/// gradient `dy`: `y * (dy - sum(dy * y))`, or for log-softmax `dy - exp(y) * sum(dy)` (twin of
+/// `softmax_backward_rows` in `shaders/softmax_backward.wgsl`). Row sums accumulate in f64.
+pub fn softmax_backward(y: &[f32], dy: &[f32], d: usize, log: bool) -> Vec<f32> {
+    let mut dx = vec![0f32; y.len()];
+    if d == 0 || y.is_empty() {
+        return dx;
+    }
+    let chunk = (TASK_ELEMS / d).max(1) * d;
+    dx.par_chunks_mut(chunk).zip(y.par_chunks(chunk)).zip(dy.par_chunks(chunk)).for_each(|((dxc, yc), gc)| {
+        for ((dxr, yr), gr) in dxc.chunks_exact_mut(d).zip(yc.chunks_exact(d)).zip(gc.chunks_exact(d)) {
+            if log {
+                let s = gr.iter().map(|&g| g as f64).sum::<f64>() as f32;
+                for ((o, &yj), &gj) in dxr.iter_mut().zip(yr).zip(gr) {
+                    *o = gj - yj.exp() * s;
+                }
+            } else {
+                let s = gr.iter().zip(yr).map(|(&g, &y)| g as f64 * y as f64).sum::<f64>() as f32;
+                for ((o, &yj), &gj) in dxr.iter_mut().zip(yr).zip(gr) {
+                    *o = yj * (gj - s);
+                }
+            }
+        }
+    });
+    dx
+}

@@ -15,3 +15,19 @@ pub fn softmax(x: &GpuStorage, rows: usize, d: usize, log: bool) -> Result<GpuSt
     }
     Ok(y)
 }
+
+/// Backward of [`softmax`] from the forward output `y` and the upstream gradient `g` (`rows` rows
+/// of length `d`) into a new buffer.
+pub fn softmax_backward(y: &GpuStorage, g: &GpuStorage, rows: usize, d: usize, log: bool) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let dx = ctx.alloc((rows * d * 4) as u64);
+    if rows * d > 0 {
+        let k = Kernel {
+            family: "softmax_backward",
+            source: include_str!("../../../shaders/softmax_backward.wgsl"),
+            entry: "softmax_backward_rows",
+        };
+        ctx.dispatch(&k, &[y, g, &dx], &[rows as u32, d as u32, log as u32], groups_1d(rows * WG as usize, WG));
+    }
+    Ok(dx)
+}
