@@ -337,6 +337,18 @@ fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, 
         }) as TargetFn
     };
     let at = Rc::new(cur.clone()) as TargetFn;
+    if !lv.turn_approach {
+        // Reach the part's x in the travel lane first (never cut through a neighbouring fixture).
+        let f = front.clone();
+        out.push(mv(
+            Rc::new(move |e: &Env| {
+                let (p, y) = f(e);
+                ([p[0], p[1].min(LANE), p[2].max(COUNTER_Z + 0.15)], y)
+            }),
+            g_open,
+            0.04,
+        ));
+    }
     let start = out.len();
     out.push(mv(front.clone(), g_open, 0.03));
     out.push(mv(above.clone(), g_open, 0.015));
