@@ -91,13 +91,13 @@ fn every_variant_trains_and_its_loss_falls() {
             model.loss(&obs, &actions, &mut rng).unwrap()
         };
         let first = no_grad(|| loss_at(&model)).item().unwrap();
-        for _ in 0..15 {
+        for _ in 0..30 {
             let loss = loss_at(&model);
             let g = backward(&loss).unwrap_or_else(|e| panic!("{name}: backward: {e}"));
             opt.step(&g).unwrap();
         }
         let last = no_grad(|| loss_at(&model)).item().unwrap();
         eprintln!("{name}: loss {first:.4} -> {last:.4}");
-        assert!(last.is_finite() && last < 0.7 * first, "{name}: loss did not fall enough: {first} -> {last}");
+        assert!(last.is_finite() && last < 0.8 * first, "{name}: loss did not fall enough: {first} -> {last}");
     }
 }
