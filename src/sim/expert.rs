@@ -425,10 +425,11 @@ fn build(env: &Env) -> Vec<Stage> {
                 let (sn, c) = (-s * th).sin_cos();
                 let v0 = [c * v[0] - sn * v[1], sn * v[0] + c * v[1]];
                 let lv = Lever { joint: d.joint.clone(), axis_xy: d.hinge_xy, v0, z: h[2], s, yaw0: 0.0, turn_approach: true };
-                let goal = if open { 0.97 * d.range } else { -0.05 };
+                // Overshoot the 90% threshold: a released door settles back a few degrees.
+                let goal = if open { 1.0 * d.range } else { -0.05 };
                 let (j, r) = (d.joint.clone(), d.range);
                 let done: CondFn = if open {
-                    Rc::new(move |e: &Env| e.joint_qpos(&j) > 0.94 * r)
+                    Rc::new(move |e: &Env| e.joint_qpos(&j) > 0.965 * r)
                 } else {
                     Rc::new(move |e: &Env| e.joint_qpos(&j) < 0.02 * r)
                 };
