@@ -74,3 +74,37 @@ fn errors_name_op_and_shapes() {
     let empty = Tensor::zeros(&[1, 2, 0, 4], Device::Cpu).unwrap();
     assert!(global_avg_pool(&empty).is_err());
 }
+
+/// GPU-vs-CPU input gradients of max, average and global average pooling (seeded upstream
+/// weights), gradients kept on the GPU. Tolerance atol 1e-6, rtol 1e-5: each input gathers at
+/// most kernel^2 upstream values in the same order on both devices (max: exact selections).
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    let on_device = |out: Vec<Tensor>, t: &[Tensor]| {
+        for g in &out {
+            assert_eq!(g.device(), t[0].device(), "gradients stay on the inputs' device");
+        }
+        Ok(out)
+    };
+    for (shape, k, s, p, seed) in [
+        ([2usize, 3, 17, 13], 3usize, 2usize, 1usize, 11u64),
+        ([1, 5, 9, 11], 2, 2, 0, 12),
+        ([2, 2, 7, 9], 5, 1, 2, 13),
+        ([3, 2, 9, 7], 3, 3, 0, 14),
+    ] {
+        let x = rand_tensor(&shape, seed);
+        parity(&format!("d max_pool2d {shape:?} k{k} s{s} p{p}"), &[x.clone()], 1e-6, 1e-5, |t| {
+            on_device(input_grads(|i| Ok(max_pool2d(&i[0], k, s, p)?.0), t, 5)?, t)
+        });
+        parity(&format!("d avg_pool2d {shape:?} k{k} s{s} p{p}"), &[x.clone()], 1e-6, 1e-5, |t| {
+            on_device(input_grads(|i| avg_pool2d(&i[0], k, s, p), t, 6)?, t)
+        });
+        parity(&format!("d global_avg_pool {shape:?}"), &[x], 1e-6, 1e-5, |t| {
+            on_device(input_grads(|i| global_avg_pool(&i[0]), t, 7)?, t)
+        });
+    }
+}

@@ -112,6 +112,75 @@ pub fn global_avg_pool(x: &[f32], planes: usize, hw: usize) -> Vec<f32> {
     x.par_chunks(hw).with_min_len(planes_per_task(hw)).map(|p| p.iter().sum::<f32>() / hw as f32).collect()
 }
 
+/// The output positions `[lo, hi)` along one axis whose windows contain input coordinate `i`
+/// (windows start at `o * stride - padding` and span `kernel`), clipped to `0..n_out`.
+pub fn windows_containing(i: usize, kernel: usize, stride: usize, padding: usize, n_out: usize) -> (usize, usize) {
+    let top = i + padding;
+    let lo = if top + 1 > kernel { (top + 1 - kernel).div_ceil(stride) } else { 0 };
+    let hi = (top / stride + 1).min(n_out);
+    (lo.min(hi), hi)
+}
+
+/// Input gradient of `max_pool2d`: each input element gathers `dy` of the windows whose saved
+/// argmax (`idx`, flat in-plane index) is that element, in row-major window order — the same
+/// deterministic order as the GPU twin `max_pool2d_backward` in `shaders/pool_backward.wgsl`.
+pub fn max_pool2d_backward(dy: &[f32], idx: &[u32], g: &PoolGeom) -> Vec<f32> {
+    let (hw, out) = (g.h * g.w, g.ho * g.wo);
+    let mut dx = vec![0f32; g.planes * hw];
+    if dx.is_empty() || out == 0 {
+        return dx;
+    }
+    let min_len = planes_per_task(hw * 4);
+    dx.par_chunks_mut(hw).enumerate().with_min_len(min_len).for_each(|(pl, dxp)| {
+        let (dyp, ip) = (&dy[pl * out..][..out], &idx[pl * out..][..out]);
+        for iy in 0..g.h {
+            let (oy0, oy1) = windows_containing(iy, g.kernel, g.stride, g.padding, g.ho);
+            for ix in 0..g.w {
+                let (ox0, ox1) = windows_containing(ix, g.kernel, g.stride, g.padding, g.wo);
+                let me = (iy * g.w + ix) as u32;
+                let mut acc = 0f32;
+                for oy in oy0..oy1 {
+                    for ox in ox0..ox1 {
+                        let o = oy * g.wo + ox;
+                        if ip[o] == me {
+                            acc += dyp[o];
+                        }
+                    }
+                }
+                dxp[iy * g.w + ix] = acc;
+            }
+        }
+    });
+    dx
+}
+
+/// Input gradient of `avg_pool2d` (count_include_pad): each input element gathers `dy / kernel^2`
+/// of every window containing it. GPU twin: `avg_pool2d_backward` in `shaders/pool_backward.wgsl`.
+pub fn avg_pool2d_backward(dy: &[f32], g: &PoolGeom) -> Vec<f32> {
+    let (hw, out) = (g.h * g.w, g.ho * g.wo);
+    let inv = 1.0 / (g.kernel * g.kernel) as f32;
+    let mut dx = vec![0f32; g.planes * hw];
+    if dx.is_empty() || out == 0 {
+        return dx;
+    }
+    let min_len = planes_per_task(hw * 4);
+    dx.par_chunks_mut(hw).enumerate().with_min_len(min_len).for_each(|(pl, dxp)| {
+        let dyp = &dy[pl * out..][..out];
+        for iy in 0..g.h {
+            let (oy0, oy1) = windows_containing(iy, g.kernel, g.stride, g.padding, g.ho);
+            for ix in 0..g.w {
+                let (ox0, ox1) = windows_containing(ix, g.kernel, g.stride, g.padding, g.wo);
+                let mut acc = 0f32;
+                for oy in oy0..oy1 {
+                    acc += dyp[oy * g.wo + ox0..oy * g.wo + ox1].iter().sum::<f32>();
+                }
+                dxp[iy * g.w + ix] = acc * inv;
+            }
+        }
+    });
+    dx
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -39,3 +39,25 @@ pub fn global_avg_pool(x: &GpuStorage, planes: usize, hw: usize) -> Result<GpuSt
     ctx.dispatch(&GLOBAL, &[x, &y], &[planes as u32, hw as u32, 0, 0], groups_1d(planes, 256));
     Ok(y)
 }
+
+const BACKWARD_SRC: &str = include_str!("../../../shaders/pool_backward.wgsl");
+const MAX_BACKWARD: Kernel = Kernel { family: "pool_backward", source: BACKWARD_SRC, entry: "max_pool2d_backward" };
+const AVG_BACKWARD: Kernel = Kernel { family: "pool_backward", source: BACKWARD_SRC, entry: "avg_pool2d_backward" };
+
+/// Input gradient `[planes, h, w]` of max pooling from `dy` and the saved argmax.
+pub fn max_pool2d_backward(dy: &GpuStorage, idx: &GpuStorage, g: &PoolGeom) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let n = g.planes * g.h * g.w;
+    let dx = ctx.alloc((n * 4) as u64);
+    ctx.dispatch(&MAX_BACKWARD, &[dy, idx, &dx], &params(g), groups_1d(n, 256));
+    Ok(dx)
+}
+
+/// Input gradient `[planes, h, w]` of average pooling (count_include_pad).
+pub fn avg_pool2d_backward(dy: &GpuStorage, g: &PoolGeom) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let n = g.planes * g.h * g.w;
+    let dx = ctx.alloc((n * 4) as u64);
+    ctx.dispatch(&AVG_BACKWARD, &[dy, &dx], &params(g), groups_1d(n, 256));
+    Ok(dx)
+}
