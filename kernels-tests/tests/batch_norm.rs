@@ -92,3 +92,30 @@ fn errors_name_op_and_shapes() {
     let flat = Tensor::zeros(&[3], Device::Cpu).unwrap();
     assert!(batch_norm(&flat, &c3, &c3, None, None, 1e-5).is_err());
 }
+
+/// GPU-vs-CPU gradients (x, weight, bias) of training- and inference-mode batch norm, kept on
+/// the GPU. Tolerance atol 1e-4, rtol 1e-3: dx combines per-channel sums of up to 442 products
+/// (workgroup tree order on the GPU vs sequential on the CPU) scaled by rstd ~ 2.
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    for (shape, seed) in [(vec![7usize, 5], 20u64), (vec![3, 4, 13], 21), (vec![2, 3, 17, 13], 22), (vec![1, 2, 3, 5], 23)] {
+        let c = shape[1];
+        let (x, w, b) = (rand_tensor(&shape, seed), rand_tensor(&[c], seed + 1), rand_tensor(&[c], seed + 2));
+        let (rm, rv) = (rand_tensor(&[c], seed + 3), Tensor::full(&[c], 0.7, Device::Cpu).unwrap());
+        parity(&format!("d batch_norm_train {shape:?}"), &[x.clone(), w.clone(), b.clone()], 1e-4, 1e-3, |t| {
+            let out = input_grads(|i| Ok(batch_norm_train(&i[0], Some(&i[1]), Some(&i[2]), 1e-5)?.0), t, 8)?;
+            assert!(out.iter().all(|g| g.device() == t[0].device()), "gradients stay on the inputs' device");
+            Ok(out)
+        });
+        parity(&format!("d batch_norm {shape:?}"), &[x, w, b, rm, rv], 1e-4, 1e-3, |t| {
+            let (rm, rv) = (t[3].clone(), t[4].clone());
+            let out = input_grads(|i| batch_norm(&i[0], &rm, &rv, Some(&i[1]), Some(&i[2]), 1e-5), &t[..3], 9)?;
+            assert!(out.iter().all(|g| g.device() == t[0].device()), "gradients stay on the inputs' device");
+            Ok(out)
+        });
+    }
+}

@@ -60,3 +60,22 @@ fn errors_name_channels_and_groups() {
     let e = group_norm(&x, 3, Some(&w), None, 1e-5).unwrap_err().to_string();
     assert!(e.contains("weight") && e.contains("[6]"), "{e}");
 }
+
+/// GPU-vs-CPU gradients (x, weight, bias) of group norm, kept on the GPU. Tolerance atol 1e-4,
+/// rtol 1e-3: dx combines per-group sums of up to 663 products (different summation order).
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    for (shape, groups, seed) in [(vec![2usize, 6, 17, 13], 3usize, 30u64), (vec![3, 4, 11], 2, 31), (vec![1, 5, 3, 3], 5, 32), (vec![2, 4, 7], 1, 33)] {
+        let c = shape[1];
+        let ins = [rand_tensor(&shape, seed), rand_tensor(&[c], seed + 1), rand_tensor(&[c], seed + 2)];
+        parity(&format!("d group_norm {shape:?} g{groups}"), &ins, 1e-4, 1e-3, |t| {
+            let out = input_grads(|i| group_norm(&i[0], groups, Some(&i[1]), Some(&i[2]), 1e-5), t, 10)?;
+            assert!(out.iter().all(|g| g.device() == t[0].device()), "gradients stay on the inputs' device");
+            Ok(out)
+        });
+    }
+}

@@ -1,6 +1,8 @@
 //! Batch normalisation over the channel axis (axis 1) of `[B, C]`, `[B, C, L]` or `[B, C, H, W]`.
 
 use super::{expect_f32, same_device};
+use crate::autograd::record;
+use crate::ops::elementwise as ew;
 use crate::backend::cpu::batch_norm as cpu;
 use crate::backend::gpu::batch_norm as gpu;
 use crate::tensor::{CpuStorage, Storage};
@@ -41,6 +43,8 @@ fn cpu_opt(t: Option<&Tensor>) -> Result<Option<&[f32]>> {
 /// Inference-mode batch norm with running statistics, as PyTorch's `batch_norm(training=False)`:
 /// `y = (x - running_mean[c]) / sqrt(running_var[c] + eps) * weight[c] + bias[c]`
 /// (weight 1 and bias 0 when absent); every per-channel tensor is `[C]`.
+/// Backward (x, weight, bias; the running statistics are constants and get none):
+/// `dx = dy * weight * rstd`, `dweight = sum(dy * xhat)`, `dbias = sum(dy)` over all axes but 1.
 pub fn batch_norm(
     x: &Tensor,
     running_mean: &Tensor,
@@ -82,7 +86,70 @@ pub fn batch_norm(
             eps,
         )?),
     };
-    Ok(Tensor::from_storage(storage, x.shape(), DType::F32))
+    let y = Tensor::from_storage(storage, x.shape(), DType::F32);
+    let (xc, rm, rv, wc) = (x.clone(), running_mean.clone(), running_var.clone(), weight.cloned());
+    let (has_w, has_b) = (weight.is_some(), bias.is_some());
+    Ok(record(y, OP, &inputs, move |dy| {
+        let (dx, dw, db) = backward(&xc, dy, &rm, &rv, wc.as_ref(), eps, false)?;
+        let mut out = vec![dx, None, None];
+        if has_w {
+            out.push(dw);
+        }
+        if has_b {
+            out.push(db);
+        }
+        Ok(out)
+    }))
+}
+
+/// `[C, 1, ...]`: a per-channel tensor shaped to broadcast against `x` of rank `rank`.
+fn per_channel_shape(rank: usize, c: usize) -> Vec<usize> {
+    let mut s = vec![1; rank - 1];
+    s[0] = c;
+    s
+}
+
+/// Gradients `(dx, dweight, dbias)` of batch norm with statistics `mean`, `var` `[C]`, composed
+/// from elementwise ops and `sum_to_shape` (so it runs on `dy`'s device). With `train` the
+/// statistics are this batch's, and dx carries their dependence on x:
+/// `dx = weight * rstd * (dy - mean(dy) - xhat * mean(dy * xhat))`, means over all axes but 1.
+/// Each gradient is computed only when its input requires one.
+fn backward(
+    x: &Tensor,
+    dy: &Tensor,
+    mean: &Tensor,
+    var: &Tensor,
+    weight: Option<&Tensor>,
+    eps: f32,
+    train: bool,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let s = x.shape();
+    let c = s[1];
+    let n = (s.iter().product::<usize>() / c.max(1)) as f32;
+    let pc = per_channel_shape(s.len(), c);
+    let rstd = ew::pow_scalar(&ew::add_scalar(var, eps)?, -0.5)?.reshape_view(&pc)?;
+    let xhat = ew::mul(&ew::sub(x, &mean.reshape_view(&pc)?)?, &rstd)?;
+    let need_w = weight.is_some_and(|w| w.requires_grad());
+    let sum_dy = ew::sum_to_shape(dy, &pc)?;
+    let sum_dyx = if need_w || train { Some(ew::sum_to_shape(&ew::mul(dy, &xhat)?, &pc)?) } else { None };
+    let dx = if x.requires_grad() {
+        let scale = match weight {
+            Some(w) => ew::mul(&rstd, &w.reshape_view(&pc)?)?,
+            None => rstd.clone(),
+        };
+        let centred = if train {
+            let sdyx = sum_dyx.as_ref().expect("computed when training");
+            let t = ew::sub(dy, &ew::mul_scalar(&sum_dy, 1.0 / n)?)?;
+            ew::sub(&t, &ew::mul(&xhat, &ew::mul_scalar(sdyx, 1.0 / n)?)?)?
+        } else {
+            dy.clone()
+        };
+        Some(ew::mul(&centred, &scale)?)
+    } else {
+        None
+    };
+    let dw = if need_w { Some(sum_dyx.expect("computed for dweight").reshape_view(&[c])?) } else { None };
+    Ok((dx, dw, Some(sum_dy.reshape_view(&[c])?)))
 }
 
 /// Training-mode batch norm: statistics of this batch over every axis but the channel axis.
@@ -91,6 +158,8 @@ pub fn batch_norm(
 /// PyTorch does: `running_mean = (1 - momentum) * running_mean + momentum * mean` and
 /// `running_var = (1 - momentum) * running_var + momentum * var * n / (n - 1)` (the unbiased
 /// variance). Like PyTorch it is an error when a channel has a single value (`n = 1`).
+/// Backward (through `y`; the returned statistics are not differentiable): gradients for x,
+/// weight and bias through the batch statistics, see [`backward`].
 pub fn batch_norm_train(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f32) -> Result<(Tensor, Tensor, Tensor)> {
     const OP: &str = "batch_norm_train";
     let mut inputs = vec![x];
@@ -120,9 +189,63 @@ pub fn batch_norm_train(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tenso
             (Storage::Gpu(y), Storage::Gpu(mean), Storage::Gpu(var))
         }
     };
-    Ok((
-        Tensor::from_storage(y, x.shape(), DType::F32),
-        Tensor::from_storage(mean, &[c], DType::F32),
-        Tensor::from_storage(var, &[c], DType::F32),
-    ))
+    let (mean, var) = (Tensor::from_storage(mean, &[c], DType::F32), Tensor::from_storage(var, &[c], DType::F32));
+    let y = Tensor::from_storage(y, x.shape(), DType::F32);
+    let (xc, mc, vc, wc) = (x.clone(), mean.clone(), var.clone(), weight.cloned());
+    let (has_w, has_b) = (weight.is_some(), bias.is_some());
+    let y = record(y, OP, &inputs, move |dy| {
+        let (dx, dw, db) = backward(&xc, dy, &mc, &vc, wc.as_ref(), eps, true)?;
+        let mut out = vec![dx];
+        if has_w {
+            out.push(dw);
+        }
+        if has_b {
+            out.push(db);
+        }
+        Ok(out)
+    });
+    Ok((y, mean, var))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::autograd::gradcheck;
+
+    fn rnd(shape: &[usize], seed: u64, lo: f32, hi: f32) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let v = (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                lo + (hi - lo) * ((s >> 40) as f32 / (1u64 << 24) as f32)
+            })
+            .collect();
+        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+    }
+
+    // Normalisation is smooth; eps 1e-2 on inputs in [-1, 2) with per-channel spread of order 1
+    // (rstd ~ 1.5), atol 5e-3, rtol 1e-2 (truncation eps^2 f''' ~ 1e-3 at these shapes).
+    #[test]
+    fn gradcheck_batch_norm_train_all_ranks() {
+        for shape in [vec![5, 3], vec![3, 2, 5], vec![2, 3, 3, 4]] {
+            let c = shape[1];
+            let (x, w, b) = (rnd(&shape, 1, -1.0, 2.0), rnd(&[c], 2, 0.5, 1.5), rnd(&[c], 3, -1.0, 1.0));
+            gradcheck(|t| Ok(batch_norm_train(&t[0], Some(&t[1]), Some(&t[2]), 1e-5)?.0), &[x.clone(), w, b], 1e-2, 5e-3, 1e-2)
+                .unwrap_or_else(|e| panic!("batch_norm_train {shape:?}: {e}"));
+            gradcheck(|t| Ok(batch_norm_train(&t[0], None, None, 1e-5)?.0), &[x], 1e-2, 5e-3, 1e-2)
+                .unwrap_or_else(|e| panic!("batch_norm_train {shape:?} (no affine): {e}"));
+        }
+    }
+
+    #[test]
+    fn gradcheck_batch_norm_inference() {
+        let shape = [2, 3, 3, 4];
+        let (x, w, b) = (rnd(&shape, 4, -1.0, 2.0), rnd(&[3], 5, 0.5, 1.5), rnd(&[3], 6, -1.0, 1.0));
+        let (rm, rv) = (rnd(&[3], 7, -0.5, 0.5), rnd(&[3], 8, 0.5, 2.0));
+        let f = |t: &[Tensor]| batch_norm(&t[0], &rm, &rv, Some(&t[1]), Some(&t[2]), 1e-5);
+        gradcheck(f, &[x, w, b], 1e-2, 2e-3, 1e-2).unwrap();
+    }
 }
