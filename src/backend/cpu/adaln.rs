@@ -7,40 +7,39 @@ use rayon::prelude::*;
 /// Elements per rayon task.
 const TASK_ELEMS: usize = 1 << 14;
 
+// Row loops are plain `for` loops: closures would not inherit the AVX2 of the wrappers below.
 #[inline(always)]
-fn adaln_chunk(x: &[f32], y: &mut [f32], first_row: usize, l: usize, d: usize, shift: &[f32], scale: &[f32], eps: f32, nt: bool) {
-    staged(y, nt, |y| {
-        for (k, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)).enumerate() {
-            let bd = ((first_row + k) / l) * d;
-            let (c, m, var) = row_stats(xr);
-            let rstd = 1.0 / (var + eps).sqrt();
-            let it = yr.iter_mut().zip(xr).zip(&scale[bd..bd + d]).zip(&shift[bd..bd + d]);
-            it.for_each(|(((o, &v), &sc), &sh)| *o = ((v - c) - m) * rstd * (1.0 + sc) + sh);
+fn adaln_chunk(x: &[f32], y: &mut [f32], first_row: usize, l: usize, d: usize, shift: &[f32], scale: &[f32], eps: f32) {
+    for (k, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)).enumerate() {
+        let bd = ((first_row + k) / l) * d;
+        let (c, m, var) = row_stats(xr);
+        let rstd = 1.0 / (var + eps).sqrt();
+        for (((o, &v), &sc), &sh) in yr.iter_mut().zip(xr).zip(&scale[bd..bd + d]).zip(&shift[bd..bd + d]) {
+            *o = ((v - c) - m) * rstd * (1.0 + sc) + sh;
         }
-    });
+    }
 }
 
 #[inline(always)]
-fn gated_chunk(x: &[f32], y: &[f32], out: &mut [f32], first_row: usize, l: usize, d: usize, gate: &[f32], nt: bool) {
-    staged(out, nt, |out| {
-        for (k, ((xr, yr), or)) in x.chunks_exact(d).zip(y.chunks_exact(d)).zip(out.chunks_exact_mut(d)).enumerate() {
-            let bd = ((first_row + k) / l) * d;
-            let it = or.iter_mut().zip(xr).zip(yr).zip(&gate[bd..bd + d]);
-            it.for_each(|(((o, &xv), &yv), &g)| *o = xv + g * yv);
+fn gated_chunk(x: &[f32], y: &[f32], out: &mut [f32], first_row: usize, l: usize, d: usize, gate: &[f32]) {
+    for (k, ((xr, yr), or)) in x.chunks_exact(d).zip(y.chunks_exact(d)).zip(out.chunks_exact_mut(d)).enumerate() {
+        let bd = ((first_row + k) / l) * d;
+        for (((o, &xv), &yv), &g) in or.iter_mut().zip(xr).zip(yr).zip(&gate[bd..bd + d]) {
+            *o = xv + g * yv;
         }
-    });
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn adaln_chunk_avx2(x: &[f32], y: &mut [f32], r0: usize, l: usize, d: usize, sh: &[f32], sc: &[f32], eps: f32, nt: bool) {
-    adaln_chunk(x, y, r0, l, d, sh, sc, eps, nt)
+unsafe fn adaln_chunk_avx2(x: &[f32], y: &mut [f32], r0: usize, l: usize, d: usize, sh: &[f32], sc: &[f32], eps: f32) {
+    adaln_chunk(x, y, r0, l, d, sh, sc, eps)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn gated_chunk_avx2(x: &[f32], y: &[f32], out: &mut [f32], r0: usize, l: usize, d: usize, gate: &[f32], nt: bool) {
-    gated_chunk(x, y, out, r0, l, d, gate, nt)
+unsafe fn gated_chunk_avx2(x: &[f32], y: &[f32], out: &mut [f32], r0: usize, l: usize, d: usize, gate: &[f32]) {
+    gated_chunk(x, y, out, r0, l, d, gate)
 }
 
 fn has_avx2() -> bool {
@@ -62,13 +61,15 @@ pub fn adaln(x: &[f32], l: usize, d: usize, shift: &[f32], scale: &[f32], eps: f
     let avx2 = has_avx2();
     y.par_chunks_mut(rows_per_task * d).zip(x.par_chunks(rows_per_task * d)).enumerate().for_each(|(t, (yc, xc))| {
         let r0 = t * rows_per_task;
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: the features the function is compiled for were detected at run time.
-            return unsafe { adaln_chunk_avx2(xc, yc, r0, l, d, shift, scale, eps, nt) };
-        }
-        let _ = avx2;
-        adaln_chunk(xc, yc, r0, l, d, shift, scale, eps, nt)
+        staged(yc, nt, |yc| {
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the features the function is compiled for were detected at run time.
+                return unsafe { adaln_chunk_avx2(xc, yc, r0, l, d, shift, scale, eps) };
+            }
+            let _ = avx2;
+            adaln_chunk(xc, yc, r0, l, d, shift, scale, eps)
+        })
     });
     y
 }
@@ -85,13 +86,15 @@ pub fn gated_residual(x: &[f32], y: &[f32], l: usize, d: usize, gate: &[f32]) ->
     let n = rows_per_task * d;
     out.par_chunks_mut(n).zip(x.par_chunks(n).zip(y.par_chunks(n))).enumerate().for_each(|(t, (oc, (xc, yc)))| {
         let r0 = t * rows_per_task;
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: the features the function is compiled for were detected at run time.
-            return unsafe { gated_chunk_avx2(xc, yc, oc, r0, l, d, gate, nt) };
-        }
-        let _ = avx2;
-        gated_chunk(xc, yc, oc, r0, l, d, gate, nt)
+        staged(oc, nt, |oc| {
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the features the function is compiled for were detected at run time.
+                return unsafe { gated_chunk_avx2(xc, yc, oc, r0, l, d, gate) };
+            }
+            let _ = avx2;
+            gated_chunk(xc, yc, oc, r0, l, d, gate)
+        })
     });
     out
 }

@@ -64,12 +64,29 @@ fn row_mean_sq(r: &[f32]) -> f32 {
 #[inline(always)]
 fn write_row<const W: bool, const B: bool>(x: &[f32], y: &mut [f32], c: f32, m: f32, rstd: f32, w: &[f32], b: &[f32]) {
     // zipped iterators: no bounds checks, so each variant vectorises
+    // (`for` loops, not `for_each` closures, which would not inherit the caller's AVX2)
     let pairs = y.iter_mut().zip(x);
     match (W, B) {
-        (true, true) => pairs.zip(w).zip(b).for_each(|(((o, &v), &wv), &bv)| *o = ((v - c) - m) * rstd * wv + bv),
-        (true, false) => pairs.zip(w).for_each(|((o, &v), &wv)| *o = ((v - c) - m) * rstd * wv),
-        (false, true) => pairs.zip(b).for_each(|((o, &v), &bv)| *o = ((v - c) - m) * rstd + bv),
-        (false, false) => pairs.for_each(|(o, &v)| *o = ((v - c) - m) * rstd),
+        (true, true) => {
+            for (((o, &v), &wv), &bv) in pairs.zip(w).zip(b) {
+                *o = ((v - c) - m) * rstd * wv + bv;
+            }
+        }
+        (true, false) => {
+            for ((o, &v), &wv) in pairs.zip(w) {
+                *o = ((v - c) - m) * rstd * wv;
+            }
+        }
+        (false, true) => {
+            for ((o, &v), &bv) in pairs.zip(b) {
+                *o = ((v - c) - m) * rstd + bv;
+            }
+        }
+        (false, false) => {
+            for (o, &v) in pairs {
+                *o = ((v - c) - m) * rstd;
+            }
+        }
     }
 }
 
@@ -161,9 +178,9 @@ pub fn staged(y: &mut [f32], nt: bool, f: impl FnOnce(&mut [f32])) {
 #[inline(always)]
 fn chunk_generic<const W: bool, const B: bool>(x: &[f32], y: &mut [f32], job: Job, w: &[f32], b: &[f32]) {
     if job.rms {
-        staged(y, job.nt, |y| rows_loop::<W, B, true>(x, y, job.d, job.eps, w, b));
+        rows_loop::<W, B, true>(x, y, job.d, job.eps, w, b)
     } else {
-        staged(y, job.nt, |y| rows_loop::<W, B, false>(x, y, job.d, job.eps, w, b));
+        rows_loop::<W, B, false>(x, y, job.d, job.eps, w, b)
     }
 }
 
@@ -193,12 +210,16 @@ unsafe fn chunk_avx2(x: &[f32], y: &mut [f32], job: Job) {
 }
 
 fn chunk(x: &[f32], y: &mut [f32], job: Job) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the features the function is compiled for were detected at run time.
-        return unsafe { chunk_avx2(x, y, job) };
-    }
-    chunk_dispatch(x, y, job)
+    // staging stays outside the AVX2 function: closures and thread-locals are not inlined into
+    // a `target_feature` function, and would run the row loops without AVX2
+    staged(y, job.nt, |y| {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the features the function is compiled for were detected at run time.
+            return unsafe { chunk_avx2(x, y, job) };
+        }
+        chunk_dispatch(x, y, job)
+    })
 }
 
 /// Outputs at least this many elements (16 MB) are streamed past the caches: they cannot stay

@@ -67,53 +67,36 @@ fn row_max(r: &[f32]) -> f32 {
     m
 }
 
-/// Writes `exp(x - m)` into `y` and returns the sum, with 8 lanes of partial sums.
+/// Sum of a row in 8 f32 lanes.
 #[inline(always)]
-fn exp_shift_sum(x: &[f32], m: f32, y: Option<&mut [f32]>) -> f32 {
+fn row_sum(r: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
-    let mut tail = 0f32;
-    match y {
-        Some(y) => {
-            let mut yc = y.chunks_exact_mut(8);
-            let mut xc = x.chunks_exact(8);
-            for (yo, xi) in (&mut yc).zip(&mut xc) {
-                for l in 0..8 {
-                    let e = exp_fast(xi[l] - m);
-                    yo[l] = e;
-                    acc[l] += e;
-                }
-            }
-            for (yo, xi) in yc.into_remainder().iter_mut().zip(xc.remainder()) {
-                *yo = exp_fast(xi - m);
-                tail += *yo;
-            }
-        }
-        None => {
-            let mut xc = x.chunks_exact(8);
-            for xi in &mut xc {
-                for l in 0..8 {
-                    acc[l] += exp_fast(xi[l] - m);
-                }
-            }
-            for xi in xc.remainder() {
-                tail += exp_fast(xi - m);
-            }
+    let chunks = r.chunks_exact(8);
+    let rem = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] += c[l];
         }
     }
-    acc.iter().sum::<f32>() + tail
+    acc.iter().sum::<f32>() + rem.iter().sum::<f32>()
 }
 
 #[inline(always)]
 fn rows_generic(x: &[f32], y: &mut [f32], d: usize, log: bool) {
     for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
         let m = row_max(xr);
+        // a plain element loop, so the loop vectoriser takes exp_fast whole
+        for (o, &v) in yr.iter_mut().zip(xr) {
+            *o = exp_fast(v - m);
+        }
+        let s = row_sum(yr);
         if log {
-            let lse = m + exp_shift_sum(xr, m, None).ln();
+            let lse = m + s.ln();
             for (o, &v) in yr.iter_mut().zip(xr) {
                 *o = v - lse;
             }
         } else {
-            let inv = 1.0 / exp_shift_sum(xr, m, Some(yr));
+            let inv = 1.0 / s;
             for o in yr.iter_mut() {
                 *o *= inv;
             }
