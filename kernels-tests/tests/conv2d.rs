@@ -90,3 +90,30 @@ fn output_shape_follows_floor_rule() {
     // (17 + 4 - 5) / 2 + 1 = 9, (13 + 4 - 5) / 2 + 1 = 7
     assert_eq!(y.shape(), &[2, 4, 9, 7]);
 }
+
+/// GPU-vs-CPU gradients (x, weight, bias) of conv2d on the ResNet cases (7x7/2 stem, 3x3/1
+/// with and without Winograd on the CPU, 3x3/2, 1x1/2 downsample) and odd shapes, kept on the
+/// GPU. Tolerance atol 1e-4, rtol 1e-3: sums of up to 2*9*9 (dw) or O*kh*kw (dx) products of
+/// values in [-1, 1) in different orders (CPU GEMM / Winograd vs direct gathers on the GPU).
+#[test]
+fn gradients_match_cpu_and_stay_on_gpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::input_grads;
+    for (xs, ws, s, p, seed) in [
+        ([2usize, 3, 17, 13], [5usize, 3, 7, 7], 2usize, 3usize, 40u64),
+        ([2, 16, 9, 7], [17, 16, 3, 3], 1, 1, 41),
+        ([3, 5, 9, 11], [6, 5, 3, 3], 1, 1, 42),
+        ([2, 6, 9, 8], [7, 6, 3, 3], 2, 1, 43),
+        ([2, 6, 9, 7], [5, 6, 1, 1], 2, 0, 44),
+        ([1, 3, 6, 5], [2, 3, 2, 3], 1, 0, 45),
+    ] {
+        let ins = [rand_tensor(&xs, seed), rand_tensor(&ws, seed + 1), rand_tensor(&[ws[0]], seed + 2)];
+        parity(&format!("d conv2d x {xs:?} w {ws:?} s{s} p{p}"), &ins, 1e-4, 1e-3, |t| {
+            let out = input_grads(|i| conv2d(&i[0], &i[1], Some(&i[2]), s, p), t, 12)?;
+            assert!(out.iter().all(|g| g.device() == t[0].device()), "gradients stay on the inputs' device");
+            Ok(out)
+        });
+    }
+}

@@ -36,3 +36,29 @@ pub fn conv2d(x: &GpuStorage, weight: &GpuStorage, bias: Option<&GpuStorage>, g:
     }
     Ok(out)
 }
+
+const BACKWARD_SRC: &str = include_str!("../../../shaders/conv2d_backward.wgsl");
+const BACKWARD_INPUT: Kernel = Kernel { family: "conv2d_backward", source: BACKWARD_SRC, entry: "conv2d_backward_input" };
+const BACKWARD_WEIGHT: Kernel = Kernel { family: "conv2d_backward", source: BACKWARD_SRC, entry: "conv2d_backward_weight" };
+
+fn backward_params(g: &Conv2dGeom) -> [u32; 12] {
+    [g.b, g.c, g.h, g.w, g.o, g.kh, g.kw, g.stride, g.padding, g.ho, g.wo, 0].map(|v| v as u32)
+}
+
+/// Input gradient `[b, c, h, w]` from `dy` `[b, o, ho, wo]` and `weight`.
+pub fn conv2d_backward_input(dy: &GpuStorage, weight: &GpuStorage, g: &Conv2dGeom) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let n = g.b * g.c * g.h * g.w;
+    let dx = ctx.alloc((n.max(1) * 4) as u64);
+    ctx.dispatch(&BACKWARD_INPUT, &[dy, weight, &dx], &backward_params(g), super::groups_1d(n, 256));
+    Ok(dx)
+}
+
+/// Weight gradient `[o, c, kh, kw]` from `x` and `dy` (one workgroup per weight element).
+pub fn conv2d_backward_weight(x: &GpuStorage, dy: &GpuStorage, g: &Conv2dGeom) -> Result<GpuStorage> {
+    let ctx = context()?;
+    let n = g.o * g.depth();
+    let dw = ctx.alloc((n.max(1) * 4) as u64);
+    ctx.dispatch(&BACKWARD_WEIGHT, &[x, dy, &dw], &backward_params(g), super::groups_1d(n, 1));
+    Ok(dw)
+}
