@@ -768,10 +768,11 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let (a, b) = ux(0.07, 0.2);
     wbox(&mut x, "mw_panel", [a, 0.26, COUNTER_Z], [b, 0.6, 1.2], [0.12, 0.12, 0.13]);
     let hinge_x = mx + m * -0.195;
+    // The door's bottom edge stays above a neighbouring stove top when it swings open.
     let axis = if m > 0.0 { "0 0 -1" } else { "0 0 1" };
     let _ = writeln!(x, r#"<body name="microwave_door" pos="{:.4} 0.26 1.05">"#, hinge_x);
     let _ = writeln!(x, r#"<joint name="microwave_door" type="hinge" axis="{axis}" range="0 1.9" damping="0.5" frictionloss="1.0"/>"#);
-    let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.011 0" size="0.1325 0.01 0.145" rgba="0.1 0.1 0.1 0.6"/>"#, m * 0.1325);
+    let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.011 0.01" size="0.1325 0.01 0.135" rgba="0.1 0.1 0.1 0.6"/>"#, m * 0.1325);
     let _ = writeln!(x, r#"<geom type="capsule" fromto="{hx:.4} -0.055 -0.1 {hx:.4} -0.055 0.1" size="0.008" rgba="{}"/>"#, rgba(metal), hx = m * 0.24);
     let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.035 0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, m * 0.24, rgba(metal));
     let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.035 -0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, m * 0.24, rgba(metal));
