@@ -11,6 +11,8 @@ STEPS=${DEMO_STEPS:-1500}
 EPISODES=${DEMO_EPISODES:-10}
 DIR=${DEMO_DIR:-runs/demo}
 FPV=target/release/fpv
+# A plain `cargo build` elsewhere rebuilds the binary without the simulator; make sure it has it.
+cargo build --release --features sim --bin fpv --quiet
 export FPV_DEVICE=cpu
 mkdir -p "$DIR"
 start=$(date +%s)

@@ -1,0 +1,96 @@
+//! Policy benchmarks (criterion): inference latency for one observation (encoders + 4 DDIM
+//! steps) for the `tiny` and paper-size `fpv_mlp` configs, and the training step (forward,
+//! backward, AdamW) of `tiny` at batch 32, on the CPU (and a hardware GPU when one exists, or
+//! BENCH_GPU=1 for a software adapter). The point-only variant of `tiny` is timed too, to show
+//! what the image encoder costs.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use fpvnet::autograd::backward;
+use fpvnet::model::{Config, FpvNet, Observation, Variant};
+use fpvnet::optim::{AdamW, AdamWConfig};
+use fpvnet::{Device, Tensor};
+use rand::SeedableRng;
+use std::time::Duration;
+
+fn load(name: &str) -> Config {
+    Config::load(std::path::Path::new(&format!("{}/configs/{name}.toml", env!("CARGO_MANIFEST_DIR")))).unwrap()
+}
+
+fn obs(c: &Config, b: usize, dev: Device) -> (Observation, Tensor) {
+    let m = &c.model;
+    let n = 4096; // what the demos store; the model FPS-samples its own num_points
+    let f = |len: usize, s: f32| -> Vec<f32> { (0..len).map(|i| ((i as f32 * 0.618).fract() - 0.5) * s).collect() };
+    (
+        Observation {
+            points: Some(Tensor::from_vec(f(b * n * 6, 1.0), &[b, n, 6], dev).unwrap()),
+            images: Some(Tensor::from_vec(f(b * m.cameras * 3 * m.image_size * m.image_size, 2.0), &[b, m.cameras, 3, m.image_size, m.image_size], dev).unwrap()),
+            lang: Tensor::from_vec(f(b * m.text_dim, 0.1), &[b, m.text_dim], dev).unwrap(),
+            proprio: Tensor::from_vec(f(b * m.proprio_dim, 1.0), &[b, m.proprio_dim], dev).unwrap(),
+        },
+        Tensor::from_vec(f(b * m.horizon * m.action_dim, 1.0), &[b, m.horizon, m.action_dim], dev).unwrap(),
+    )
+}
+
+fn devices() -> Vec<Device> {
+    let mut v = vec![Device::Cpu];
+    if let Ok(ctx) = fpvnet::backend::gpu::context() {
+        if !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1") {
+            v.push(Device::Gpu);
+        }
+    }
+    v
+}
+
+fn sync(dev: Device) {
+    if dev == Device::Gpu {
+        fpvnet::backend::gpu::context().unwrap().sync().unwrap();
+    }
+}
+
+fn inference(c: &mut Criterion) {
+    let mut g = c.benchmark_group("policy_inference");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+    for dev in devices() {
+        for name in ["tiny", "fpv_mlp"] {
+            let cfg = load(name);
+            let model = FpvNet::new(&cfg, dev).unwrap();
+            let (o, _) = obs(&cfg, 1, dev);
+            let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+            g.bench_function(format!("{name}/{dev:?}/b1_4ddim"), |bch| {
+                bch.iter(|| {
+                    let a = model.sample(&o, &mut rng).unwrap();
+                    sync(dev);
+                    a
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+fn train_step(c: &mut Criterion) {
+    let mut g = c.benchmark_group("policy_train_step");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(5));
+    for dev in devices() {
+        for (label, variant) in [("tiny", Variant::CondOnRgb), ("tiny_pc_only", Variant::PcOnly)] {
+            let mut cfg = load("tiny");
+            cfg.model.variant = variant;
+            let model = FpvNet::new(&cfg, dev).unwrap();
+            let (o, a) = obs(&cfg, 32, dev);
+            let mut opt = AdamW::new(model.store.trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });
+            let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+            g.bench_function(format!("{label}/{dev:?}/b32"), |bch| {
+                bch.iter(|| {
+                    let loss = model.loss(&o, &a, &mut rng).unwrap();
+                    let grads = backward(&loss).unwrap();
+                    opt.step(&grads).unwrap();
+                    sync(dev);
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, inference, train_step);
+criterion_main!(benches);
