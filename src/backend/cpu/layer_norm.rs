@@ -230,9 +230,16 @@ pub const NT_MIN_ELEMS: usize = 4 << 20;
 /// `mmap`, and faulting it in 4 KiB pages costs more than the op itself (about 10 ms for 35 MB
 /// here); asking for transparent huge pages before the first touch cuts that to a few faults.
 pub fn zeroed_output(n: usize) -> Vec<f32> {
-    let mut y = vec![0f32; n];
+    zeroed(n)
+}
+
+/// [`zeroed_output`] for any plain element type (`T::default()` must be all-zero bits, as for
+/// f32 and u32, so the allocation comes zeroed from the system).
+pub fn zeroed<T: Clone + Default>(n: usize) -> Vec<T> {
+    let mut y = vec![T::default(); n];
+    let bytes = n * std::mem::size_of::<T>();
     #[cfg(target_os = "linux")]
-    if n * 4 >= 4 << 20 {
+    if bytes >= 4 << 20 {
         extern "C" {
             fn madvise(addr: *mut std::ffi::c_void, len: usize, advice: i32) -> i32;
         }
@@ -240,7 +247,7 @@ pub fn zeroed_output(n: usize) -> Vec<f32> {
         const PAGE: usize = 4096;
         let start = y.as_mut_ptr() as usize;
         let aligned = start.next_multiple_of(PAGE);
-        let len = (start + n * 4 - aligned) / PAGE * PAGE;
+        let len = (start + bytes - aligned) / PAGE * PAGE;
         // SAFETY: the range lies inside `y`'s allocation; the advice changes how pages are backed,
         // never their contents (the memory is still zero when first read). Failure is harmless.
         unsafe {

@@ -1,6 +1,7 @@
 //! CPU data movement (the `layout` family): strided copies (permute, slice, broadcast), concat,
 //! and gathers. Generic over the element so f32 data and u32 indices share one path.
 
+use super::layer_norm::zeroed;
 use rayon::prelude::*;
 
 /// Elements per rayon task.
@@ -11,7 +12,7 @@ const TASK_ELEMS: usize = 1 << 15;
 /// usually long; when its stride is 1 whole runs are copied with `copy_from_slice`.
 pub fn strided_copy<T: Copy + Send + Sync + Default>(src: &[T], shape: &[usize], strides: &[usize], base: usize) -> Vec<T> {
     let numel: usize = shape.iter().product();
-    let mut out = vec![T::default(); numel];
+    let mut out = zeroed::<T>(numel);
     if numel == 0 {
         return out;
     }
@@ -49,7 +50,7 @@ pub fn strided_copy<T: Copy + Send + Sync + Default>(src: &[T], shape: &[usize],
 pub fn concat<T: Copy + Send + Sync + Default>(parts: &[(&[T], usize)], outer: usize, inner: usize) -> Vec<T> {
     let total_n: usize = parts.iter().map(|p| p.1).sum();
     let row = total_n * inner;
-    let mut out = vec![T::default(); outer * row];
+    let mut out = zeroed::<T>(outer * row);
     if out.is_empty() {
         return out;
     }
@@ -72,7 +73,7 @@ pub fn first_out_of_range(idx: &[u32], n: usize) -> Option<(usize, u32)> {
 /// `out[o, j, :] = src[o, idx[j], :]` for `src` `[outer, n, inner]` (indices already checked < n).
 pub fn gather<T: Copy + Send + Sync + Default>(src: &[T], outer: usize, n: usize, inner: usize, idx: &[u32]) -> Vec<T> {
     let m = idx.len();
-    let mut out = vec![T::default(); outer * m * inner];
+    let mut out = zeroed::<T>(outer * m * inner);
     if out.is_empty() {
         return out;
     }
@@ -90,7 +91,7 @@ pub fn gather<T: Copy + Send + Sync + Default>(src: &[T], outer: usize, n: usize
 
 /// `out[b, j, :] = src[b, idx[b, j], :]` for `src` `[batch, n, c]`, `idx` `[batch, m]` (checked < n).
 pub fn gather_rows<T: Copy + Send + Sync + Default>(src: &[T], n: usize, c: usize, idx: &[u32], m: usize) -> Vec<T> {
-    let mut out = vec![T::default(); idx.len() * c];
+    let mut out = zeroed::<T>(idx.len() * c);
     if out.is_empty() {
         return out;
     }

@@ -37,6 +37,44 @@ pub fn beats(v: f32, best: f32) -> bool {
     v > best || (v.is_nan() && !best.is_nan())
 }
 
+/// Maximum of a non-empty contiguous row and its first index, NaN first (see [`max`]). Two
+/// vectorisable passes (lane maxima with a NaN flag, then the first position of the maximum)
+/// instead of one branchy scan; rows with NaN take the scalar scan.
+#[inline]
+fn row_argmax(xs: &[f32]) -> (f32, usize) {
+    let mut acc = [f32::NEG_INFINITY; 8];
+    let mut nan = false;
+    let chunks = xs.chunks_exact(8);
+    let rem = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            nan |= c[l].is_nan();
+            acc[l] = if c[l] > acc[l] { c[l] } else { acc[l] };
+        }
+    }
+    let mut m = acc.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
+    for &v in rem {
+        nan |= v.is_nan();
+        if v > m {
+            m = v;
+        }
+    }
+    if nan {
+        let (mut best, mut bi) = (xs[0], 0usize);
+        for (k, &v) in xs.iter().enumerate().skip(1) {
+            if beats(v, best) {
+                best = v;
+                bi = k;
+            }
+        }
+        return (best, bi);
+    }
+    // every element is a number, so m occurs (-inf rows included); return the element itself so
+    // that +0 / -0 comes from the index that was picked
+    let i = xs.iter().position(|&v| v == m).unwrap_or(0);
+    (xs[i], i)
+}
+
 /// `sum_k x[o, k, i] / div` for every `(o, i)`: output `[outer, inner]` (`div` is 1 for a sum,
 /// `n` for a mean).
 pub fn sum(x: &[f32], outer: usize, n: usize, inner: usize, div: f32) -> Vec<f32> {
@@ -92,14 +130,7 @@ pub fn max(x: &[f32], outer: usize, n: usize, inner: usize) -> (Vec<f32>, Vec<u3
             |(t, (vs, is))| {
                 for r in 0..vs.len() {
                     let row = t * rows_per_task + r;
-                    let xs = &x[row * n..(row + 1) * n];
-                    let (mut best, mut bi) = (xs[0], 0usize);
-                    for (k, &v) in xs.iter().enumerate().skip(1) {
-                        if beats(v, best) {
-                            best = v;
-                            bi = k;
-                        }
-                    }
+                    let (best, bi) = row_argmax(&x[row * n..(row + 1) * n]);
                     vs[r] = best;
                     is[r] = bi as u32;
                 }
