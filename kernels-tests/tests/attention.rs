@@ -91,3 +91,100 @@ fn head_dim_over_128_is_an_error_on_gpu() {
     let e = attention(&g(&[1, 1, 2, 129]), &g(&[1, 1, 3, 129]), &g(&[1, 1, 3, 129]), None).unwrap_err().to_string();
     assert!(e.contains("attention") && e.contains("129"), "{e}");
 }
+
+/// Gradient tolerance: |gpu - cpu| <= 2e-5 + 1e-4 |cpu| (observed max |diff| <= 8e-7). Each
+/// gradient sums O(L or S) products of O(1) terms; the GPU recomputes P as exp(s - lse) in f32
+/// where the CPU normalises a polynomial exp, and sums in another order.
+const G_ATOL: f32 = 2e-5;
+const G_RTOL: f32 = 1e-4;
+
+fn check_grads(b: usize, h: usize, l: usize, s: usize, d: usize, mask: Option<Tensor>, seed: u64) {
+    use fpvnet::autograd::input_grads;
+    let mut ins = vec![rand_tensor(&[b, h, l, d], seed), rand_tensor(&[b, h, s, d], seed + 1), rand_tensor(&[b, h, s, d], seed + 2)];
+    let masked = mask.is_some();
+    ins.extend(mask);
+    let what = format!("d attention B{b} H{h} L{l} S{s} D{d} mask {masked}");
+    parity(&what, &ins, G_ATOL, G_RTOL, |t| {
+        let out = input_grads(|i| attention(&i[0], &i[1], &i[2], i.get(3)), t, seed + 3)?;
+        assert_eq!(out.len(), 4, "output + dq, dk, dv");
+        for g in &out {
+            assert_eq!(g.device(), t[0].device(), "gradients stay on the inputs' device");
+        }
+        Ok(out)
+    });
+}
+
+/// dq, dk, dv on the GPU (stats, key-tile dK/dV and query-tile dQ kernels) against the CPU
+/// backward: odd L, S, D (tile remainders, D padded to vec4s), L != S, batch 1 and > 1, D up to 128.
+#[test]
+fn gradients_match_cpu_unmasked() {
+    if !gpu_available() {
+        return;
+    }
+    check_grads(1, 1, 1, 1, 8, None, 100);
+    check_grads(1, 2, 5, 37, 7, None, 110);
+    check_grads(2, 3, 70, 19, 32, None, 120);
+    check_grads(3, 1, 17, 66, 13, None, 130);
+    check_grads(1, 1, 9, 21, 128, None, 140);
+    // Scaled-up queries: large logits test the LSE path's range.
+    let q: Vec<f32> = rand_vec(2 * 9 * 16, 150, -8.0, 8.0);
+    let ins = [Tensor::from_vec(q, &[1, 2, 9, 16], Device::Cpu).unwrap(), rand_tensor(&[1, 2, 23, 16], 151), rand_tensor(&[1, 2, 23, 16], 152)];
+    parity("d attention large logits", &ins, G_ATOL, G_RTOL, |t| fpvnet::autograd::input_grads(|i| attention(&i[0], &i[1], &i[2], None), t, 153));
+}
+
+/// With keep-masks, including fully masked rows (zero dq there, no contribution to dk / dv).
+#[test]
+fn gradients_match_cpu_masked() {
+    if !gpu_available() {
+        return;
+    }
+    check_grads(1, 2, 21, 45, 8, Some(mask_tensor(21, 45, 0, &[0, 7, 20])), 200);
+    check_grads(2, 2, 19, 33, 5, Some(mask_tensor(19, 33, 3, &[3])), 210);
+    let l = 23;
+    let causal: Vec<u32> = (0..l * l).map(|i| (i % l <= i / l) as u32).collect();
+    check_grads(2, 1, l, l, 16, Some(Tensor::from_u32(causal, &[l, l], Device::Cpu).unwrap()), 220);
+}
+
+/// End to end through `nn::MultiHeadAttention` (qkv Linear, reshape / permute / slice, attention,
+/// proj Linear): every weight gradient and dx on the GPU against the CPU, with and without a
+/// causal mask, batch 1 and 2. Same tolerance as the attention gradients.
+#[test]
+fn multi_head_attention_weight_gradients_match_cpu() {
+    if !gpu_available() {
+        return;
+    }
+    use fpvnet::autograd::backward_with;
+    use fpvnet::nn::{Builder, MultiHeadAttention, ParamStore};
+    let (dim, heads) = (12, 3);
+    for (bsz, len, causal) in [(1usize, 7usize, false), (2, 9, true)] {
+        let run = |device: Device| {
+            let store = ParamStore::new();
+            let mha = MultiHeadAttention::new(&Builder::new(&store, Device::Cpu, 9).pp("attn"), dim, heads).unwrap();
+            // Same weights on both devices: the CPU-initialised values, copied.
+            for p in store.all() {
+                p.set(p.value().to_device(device).unwrap()).unwrap();
+            }
+            let x = rand_tensor(&[bsz, len, dim], 31).to_device(device).unwrap();
+            x.set_requires_grad(true);
+            let mask = causal.then(|| {
+                let m: Vec<u32> = (0..len * len).map(|i| (i % len <= i / len) as u32).collect();
+                Tensor::from_u32(m, &[len, len], Device::Cpu).unwrap().to_device(device).unwrap()
+            });
+            let y = mha.forward(&x, mask.as_ref()).unwrap();
+            let w = rand_tensor(y.shape(), 32).to_device(device).unwrap();
+            let g = backward_with(&y, &w).unwrap();
+            let mut out = vec![("x".to_string(), g.get(&x).expect("dx").clone())];
+            for p in store.all() {
+                let gp = g.get(&p.value()).unwrap_or_else(|| panic!("{} got no gradient", p.name())).clone();
+                out.push((p.name().to_string(), gp));
+            }
+            out
+        };
+        let (c, gp) = (run(Device::Cpu), run(Device::Gpu));
+        assert_eq!(c.len(), 5);
+        for ((name, cg), (_, gg)) in c.iter().zip(&gp) {
+            assert_eq!(gg.device(), Device::Gpu, "{name} gradient stays on the GPU");
+            assert_close(&gg.to_vec_f32().unwrap(), &cg.to_vec_f32().unwrap(), G_ATOL, G_RTOL, &format!("mha B{bsz} L{len} causal {causal} d {name}"));
+        }
+    }
+}

@@ -374,6 +374,173 @@ fn exp_le0<const FMA: bool>(x: f32) -> f32 {
     if x <= -87.0 { 0.0 } else { e }
 }
 
+/// Query rows per backward block: the recomputed [rows, S] score and dP strips (2 x 64 x 267
+/// floats at the paper's size, ~140 KB) stay in L2 between the five GEMMs that use them.
+const BW_ROWS: usize = 64;
+
+/// Backward of [`attention`] (FlashAttention-2 style, nothing saved but the inputs and `o`):
+/// per (b, h) and block of query rows, P is recomputed from q and k (same masking: masked
+/// entries and fully masked rows have P = 0), then dV += P^T dO, dP = dO V^T,
+/// dS = P * (dP - rowsum(dO * O)), dQ = dS K / sqrt(D), dK += dS^T Q / sqrt(D).
+/// `o` is the forward output, `d_o` its gradient; `dq` is [bh, L, D], `dk` and `dv` [bh, S, D]
+/// (all overwritten). Heads run in parallel; with fewer heads than threads the rows of a head
+/// are split into chunks whose dK / dV partials are summed in chunk order (deterministic).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward(
+    sh: &AttnShape,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    mask: Option<&[u32]>,
+    o: &[f32],
+    d_o: &[f32],
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+) {
+    let AttnShape { bh, l, s, d } = *sh;
+    assert_eq!(q.len(), bh * l * d, "attention_backward: q length");
+    assert_eq!(k.len(), bh * s * d, "attention_backward: k length");
+    assert_eq!(v.len(), bh * s * d, "attention_backward: v length");
+    assert!(o.len() == bh * l * d && d_o.len() == bh * l * d && dq.len() == bh * l * d, "attention_backward: o / dO / dQ length");
+    assert!(dk.len() == bh * s * d && dv.len() == bh * s * d, "attention_backward: dK / dV length");
+    if let Some(m) = mask {
+        assert_eq!(m.len(), l * s, "attention_backward: mask length");
+    }
+    let threads = rayon::current_num_threads();
+    // Chunks of query rows per head: one when the heads alone fill the threads.
+    let want = if bh >= 2 * threads { 1 } else { (2 * threads).div_ceil(bh) };
+    backward_chunked(sh, q, k, v, mask, o, d_o, dq, dk, dv, want);
+}
+
+/// [`attention_backward`] with up to `want` row chunks per head (at least 8 rows each).
+#[allow(clippy::too_many_arguments)]
+fn backward_chunked(
+    sh: &AttnShape,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    mask: Option<&[u32]>,
+    o: &[f32],
+    d_o: &[f32],
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+    want: usize,
+) {
+    let AttnShape { bh, l, s, d } = *sh;
+    dq.fill(0.0);
+    dk.fill(0.0);
+    dv.fill(0.0);
+    if bh * l * s * d == 0 {
+        return;
+    }
+    let scale = 1.0 / (d as f32).sqrt();
+    let rpc = l.div_ceil(want.min(l.div_ceil(8)).max(1));
+    let nc = l.div_ceil(rpc);
+    let task = |z: usize, r0: usize, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32], bufs: &mut (Vec<f32>, Vec<f32>, Vec<f32>)| {
+        let rows = dq.len() / d;
+        let (qh, kh, vh) = (&q[z * l * d..(z + 1) * l * d], &k[z * s * d..(z + 1) * s * d], &v[z * s * d..(z + 1) * s * d]);
+        let base = z * l * d + r0 * d;
+        let mrows = mask.map(|m| &m[r0 * s..(r0 + rows) * s]);
+        head_rows_backward(
+            s,
+            d,
+            scale,
+            &qh[r0 * d..(r0 + rows) * d],
+            kh,
+            vh,
+            mrows,
+            &o[base..base + rows * d],
+            &d_o[base..base + rows * d],
+            dq,
+            dk,
+            dv,
+            bufs,
+        );
+    };
+    let init = || (Vec::new(), Vec::new(), Vec::new());
+    if nc == 1 {
+        dq.par_chunks_mut(l * d)
+            .zip(dk.par_chunks_mut(s * d).zip(dv.par_chunks_mut(s * d)))
+            .enumerate()
+            .for_each_init(init, |bufs, (z, (dqh, (dkh, dvh)))| task(z, 0, dqh, dkh, dvh, bufs));
+        return;
+    }
+    let mut dkp = vec![0f32; bh * nc * s * d];
+    let mut dvp = vec![0f32; bh * nc * s * d];
+    // Row chunks within each head (nc = ceil(L / rpc) of them), each with its own dK / dV partial.
+    dq.par_chunks_mut(l * d).zip(dkp.par_chunks_mut(nc * s * d).zip(dvp.par_chunks_mut(nc * s * d))).enumerate().for_each(
+        |(z, (dqh, (dkh, dvh)))| {
+            dqh.par_chunks_mut(rpc * d)
+                .zip(dkh.par_chunks_mut(s * d).zip(dvh.par_chunks_mut(s * d)))
+                .enumerate()
+                .for_each_init(init, |bufs, (c, (dqc, (dkc, dvc)))| task(z, c * rpc, dqc, dkc, dvc, bufs));
+        },
+    );
+    let sum = |dst: &mut [f32], parts: &[f32]| {
+        for (c, part) in parts.chunks_exact(s * d).enumerate() {
+            if c == 0 {
+                dst.copy_from_slice(part);
+            } else {
+                dst.iter_mut().zip(part).for_each(|(a, &b)| *a += b);
+            }
+        }
+    };
+    dk.par_chunks_mut(s * d).zip(dkp.par_chunks(nc * s * d)).for_each(|(dst, parts)| sum(dst, parts));
+    dv.par_chunks_mut(s * d).zip(dvp.par_chunks(nc * s * d)).for_each(|(dst, parts)| sum(dst, parts));
+}
+
+/// Rows `q` ([rows, D]) of one head against all its keys: writes their dQ, adds their share of
+/// dK and dV ([S, D]). `bufs` is per-thread scratch (scores / P, dP / dS, row sums).
+#[allow(clippy::too_many_arguments)]
+fn head_rows_backward(
+    s: usize,
+    d: usize,
+    scale: f32,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    mask: Option<&[u32]>,
+    o: &[f32],
+    d_o: &[f32],
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+    bufs: &mut (Vec<f32>, Vec<f32>, Vec<f32>),
+) {
+    let rows_all = q.len() / d;
+    let (p, ds, sums) = bufs;
+    p.resize(BW_ROWS * s, 0.0);
+    ds.resize(BW_ROWS * s, 0.0);
+    sums.resize(BW_ROWS, 0.0);
+    let mut i0 = 0;
+    while i0 < rows_all {
+        let r = (rows_all - i0).min(BW_ROWS);
+        let (qb, ob, dob) = (&q[i0 * d..(i0 + r) * d], &o[i0 * d..(i0 + r) * d], &d_o[i0 * d..(i0 + r) * d]);
+        let (p, ds) = (&mut p[..r * s], &mut ds[..r * s]);
+        // P: the forward's softmax, recomputed (unnormalised, then scaled by 1 / row sum).
+        sgemm_strided(r, d, s, scale, qb, d, 1, k, 1, d, 0.0, p, s);
+        softmax_rows(p, s, mask.map(|m| &m[i0 * s..(i0 + r) * s]), &mut sums[..r]);
+        for (row, &sum) in p.chunks_exact_mut(s).zip(sums.iter()) {
+            let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+            row.iter_mut().for_each(|x| *x *= inv);
+        }
+        // dV += P^T dO (P^T read through strides).
+        sgemm_strided(s, r, d, 1.0, p, 1, s, dob, d, 1, 1.0, dv, d);
+        // dP = dO V^T, then dS = P (dP - delta) in place, delta_i = dO_i . O_i.
+        sgemm_strided(r, d, s, 1.0, dob, d, 1, v, 1, d, 0.0, ds, s);
+        for ((dsr, pr), (dor, or)) in ds.chunks_exact_mut(s).zip(p.chunks_exact(s)).zip(dob.chunks_exact(d).zip(ob.chunks_exact(d))) {
+            let delta: f32 = dor.iter().zip(or).map(|(a, b)| a * b).sum();
+            dsr.iter_mut().zip(pr).for_each(|(x, &pp)| *x = pp * (*x - delta));
+        }
+        // dQ = scale dS K; dK += scale dS^T Q.
+        sgemm_strided(r, s, d, scale, ds, s, 1, k, d, 1, 0.0, &mut dq[i0 * d..(i0 + r) * d], d);
+        sgemm_strided(s, r, d, scale, ds, 1, s, qb, d, 1, 1.0, dk, d);
+        i0 += r;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -498,6 +665,72 @@ mod tests {
         attention(&sh, &q, &k, &v, Some(&mask), &mut out);
         assert_eq!(&out[..d], &v[..d]);
         check(sh, Some(mask), 1.0);
+    }
+
+    /// f64 reference backward straight from the definition (full P per head).
+    #[allow(clippy::type_complexity)]
+    fn naive_backward(sh: &AttnShape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&[u32]>, d_o: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let AttnShape { bh, l, s, d } = *sh;
+        let sc = 1.0 / (d as f64).sqrt();
+        let (mut dq, mut dk, mut dv) = (vec![0f64; bh * l * d], vec![0f64; bh * s * d], vec![0f64; bh * s * d]);
+        for z in 0..bh {
+            let at = |x: &[f32], r: usize, c: usize, n: usize| x[(z * n + r) * d + c] as f64;
+            for i in 0..l {
+                let sco: Vec<Option<f64>> = (0..s)
+                    .map(|j| (!mask.is_some_and(|m| m[i * s + j] == 0)).then(|| (0..d).map(|c| at(q, i, c, l) * at(k, j, c, s)).sum::<f64>() * sc))
+                    .collect();
+                let m = sco.iter().flatten().cloned().fold(f64::NEG_INFINITY, f64::max);
+                if m == f64::NEG_INFINITY {
+                    continue;
+                }
+                let w: Vec<f64> = sco.iter().map(|x| x.map_or(0.0, |x| (x - m).exp())).collect();
+                let tot: f64 = w.iter().sum();
+                let p: Vec<f64> = w.iter().map(|x| x / tot).collect();
+                let dp: Vec<f64> = (0..s).map(|j| (0..d).map(|c| at(d_o, i, c, l) * at(v, j, c, s)).sum()).collect();
+                let delta: f64 = (0..s).map(|j| p[j] * dp[j]).sum();
+                for j in 0..s {
+                    let ds = p[j] * (dp[j] - delta);
+                    for c in 0..d {
+                        dv[(z * s + j) * d + c] += p[j] * at(d_o, i, c, l);
+                        dq[(z * l + i) * d + c] += ds * at(k, j, c, s) * sc;
+                        dk[(z * s + j) * d + c] += ds * at(q, i, c, l) * sc;
+                    }
+                }
+            }
+        }
+        let f = |x: Vec<f64>| x.into_iter().map(|v| v as f32).collect();
+        (f(dq), f(dk), f(dv))
+    }
+
+    /// Backward against the f64 reference, with one row chunk per head and with several (the
+    /// partial dK / dV sums). Tolerance 2e-5 + 1e-4 |want| (f32 rounding of sums over <= 70 rows).
+    #[test]
+    fn backward_matches_naive_single_and_chunked() {
+        let (l, s) = (37, 21);
+        let mut mask: Vec<u32> = (0..l * s).map(|i| ((i * 7 + i / s) % 3 != 0) as u32).collect();
+        mask[4 * s..5 * s].fill(0);
+        for &(bh, l, s, d, masked) in &[(3, 37, 21, 8, true), (2, 37, 21, 5, true), (1, 70, 9, 16, false), (5, 9, 33, 32, false), (2, 37, 21, 12, false)] {
+            let sh = AttnShape { bh, l, s, d };
+            let m = masked.then(|| mask.clone());
+            let (q, k, v, d_o) = (vals(bh * l * d, 11), vals(bh * s * d, 12), vals(bh * s * d, 13), vals(bh * l * d, 14));
+            let mut o = vec![0f32; bh * l * d];
+            attention(&sh, &q, &k, &v, m.as_deref(), &mut o);
+            let (wq, wk, wv) = naive_backward(&sh, &q, &k, &v, m.as_deref(), &d_o);
+            for want_chunks in [1, 3, 64] {
+                let (mut dq, mut dk, mut dv) = (vec![f32::NAN; q.len()], vec![f32::NAN; k.len()], vec![f32::NAN; v.len()]);
+                backward_chunked(&sh, &q, &k, &v, m.as_deref(), &o, &d_o, &mut dq, &mut dk, &mut dv, want_chunks);
+                for (name, got, want) in [("dq", &dq, &wq), ("dk", &dk, &wk), ("dv", &dv, &wv)] {
+                    for (i, (x, y)) in got.iter().zip(want.iter()).enumerate() {
+                        assert!((x - y).abs() <= 2e-5 + 1e-4 * y.abs(), "{sh:?} chunks {want_chunks} {name}[{i}]: {x} vs {y}");
+                    }
+                }
+            }
+            if masked {
+                let (mut dq, mut dk, mut dv) = (vec![0f32; q.len()], vec![0f32; k.len()], vec![0f32; v.len()]);
+                attention_backward(&sh, &q, &k, &v, m.as_deref(), &o, &d_o, &mut dq, &mut dk, &mut dv);
+                assert!(dq[4 * d..5 * d].iter().all(|&x| x == 0.0), "fully masked row 4 gets no dq");
+            }
+        }
     }
 
     #[test]
