@@ -75,4 +75,37 @@ pub fn bench(c: &mut Criterion) {
         }
     }
     g.finish();
+    bench_backward(c);
+}
+
+/// Forward alone vs forward + backward (dx, dw, db seeded with ones) of the ResNet-18 3x3 convs
+/// that training on the CPU spends its time in (stage-1-like and stage-4-like maps).
+fn bench_backward(c: &mut Criterion) {
+    let mut g = c.benchmark_group("conv2d_backward");
+    for (name, xs, ws) in [("32x16x16x16_k3_o16", [32, 16, 16, 16], [16, 16, 3, 3]), ("32x64x4x4_k3_o64", [32, 64, 4, 4], [64, 64, 3, 3])] {
+        let (x, w, b) = (rand(&xs, 1), rand(&ws, 2), rand(&[ws[0]], 3));
+        g.bench_function(format!("cpu/fwd/{name}"), |bn| bn.iter(|| black_box(conv2d(&x, &w, Some(&b), 1, 1).unwrap())));
+        let geom = fpvnet::ops::conv2d::Conv2dGeom::new(xs, ws, 1, 1).unwrap();
+        let dy = rand(&[xs[0], ws[0], xs[2], xs[3]], 4);
+        g.bench_function(format!("cpu/dx/{name}"), |bn| {
+            bn.iter(|| black_box(fpvnet::ops::conv2d::conv2d_backward_input(&dy, &w, &geom).unwrap()))
+        });
+        g.bench_function(format!("cpu/dw/{name}"), |bn| {
+            bn.iter(|| black_box(fpvnet::ops::conv2d::conv2d_backward_weight(&x, &dy, &geom).unwrap()))
+        });
+        for t in [&x, &w, &b] {
+            t.set_requires_grad(true);
+        }
+        g.bench_function(format!("cpu/fwd_bwd/{name}"), |bn| {
+            bn.iter(|| {
+                let y = conv2d(&x, &w, Some(&b), 1, 1).unwrap();
+                let seed = Tensor::full(y.shape(), 1.0, Device::Cpu).unwrap();
+                black_box(fpvnet::autograd::backward_with(&y, &seed).unwrap())
+            })
+        });
+        for t in [&x, &w, &b] {
+            t.set_requires_grad(false);
+        }
+    }
+    g.finish();
 }
