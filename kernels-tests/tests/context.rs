@@ -18,3 +18,15 @@ fn upload_download_round_trip() {
     let t = Tensor::from_u32(idx.clone(), &[7, 11], Device::Gpu).unwrap();
     assert_eq!(t.to_vec_u32().unwrap(), idx);
 }
+
+#[test]
+fn empty_tensors_round_trip() {
+    if !gpu_available() {
+        return;
+    }
+    let t = Tensor::from_vec(vec![], &[0, 3], Device::Gpu).unwrap();
+    assert!(t.to_vec_f32().unwrap().is_empty());
+    assert_eq!(t.to_device(Device::Cpu).unwrap().shape(), &[0, 3]);
+    let u = Tensor::from_u32(vec![], &[2, 0], Device::Gpu).unwrap();
+    assert!(u.to_vec_u32().unwrap().is_empty());
+}

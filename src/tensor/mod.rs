@@ -112,6 +112,12 @@ pub fn numel(shape: &[usize]) -> usize {
     shape.iter().product()
 }
 
+/// The little-endian 32-bit words of read-back bytes (a `Vec<u8>` need not be 4-aligned, so no
+/// in-place cast).
+fn words(bytes: &[u8]) -> impl Iterator<Item = u32> + '_ {
+    bytes.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+}
+
 /// Row-major strides of a contiguous shape.
 pub fn strides(shape: &[usize]) -> Vec<usize> {
     let mut s = vec![1; shape.len()];
@@ -233,7 +239,7 @@ impl Tensor {
         self.expect_dtype("to_vec_f32", DType::F32)?;
         match &*self.0.storage {
             Storage::Cpu(CpuStorage::F32(v)) => Ok(v.clone()),
-            Storage::Gpu(g) => Ok(bytemuck::cast_slice(&g.download()?).to_vec()),
+            Storage::Gpu(g) => Ok(words(&g.download()?).map(f32::from_bits).collect()),
             Storage::Cpu(CpuStorage::U32(_)) => unreachable!("dtype checked above"),
         }
     }
@@ -243,7 +249,7 @@ impl Tensor {
         self.expect_dtype("to_vec_u32", DType::U32)?;
         match &*self.0.storage {
             Storage::Cpu(CpuStorage::U32(v)) => Ok(v.clone()),
-            Storage::Gpu(g) => Ok(bytemuck::cast_slice(&g.download()?).to_vec()),
+            Storage::Gpu(g) => Ok(words(&g.download()?).collect()),
             Storage::Cpu(CpuStorage::F32(_)) => unreachable!("dtype checked above"),
         }
     }
@@ -273,8 +279,8 @@ impl Tensor {
             (Storage::Gpu(g), Device::Cpu) => {
                 let bytes = g.download()?;
                 Storage::Cpu(match self.dtype() {
-                    DType::F32 => CpuStorage::F32(bytemuck::cast_slice(&bytes).to_vec()),
-                    DType::U32 => CpuStorage::U32(bytemuck::cast_slice(&bytes).to_vec()),
+                    DType::F32 => CpuStorage::F32(words(&bytes).map(f32::from_bits).collect()),
+                    DType::U32 => CpuStorage::U32(words(&bytes).collect()),
                 })
             }
             _ => unreachable!("same-device case returned above"),
