@@ -10,9 +10,12 @@ DEMOS=${DEMO_DEMOS:-30}
 STEPS=${DEMO_STEPS:-1500}
 EPISODES=${DEMO_EPISODES:-10}
 DIR=${DEMO_DIR:-runs/demo}
-FPV=target/release/fpv
-# A plain `cargo build` elsewhere rebuilds the binary without the simulator; make sure it has it.
+# A plain `cargo build` elsewhere rebuilds target/release/fpv without the simulator: build it with
+# the simulator and run a private copy.
 cargo build --release --features sim --bin fpv --quiet
+mkdir -p "$DIR"
+cp target/release/fpv "$DIR/fpv"
+FPV="$DIR/fpv"
 export FPV_DEVICE=cpu
 mkdir -p "$DIR"
 start=$(date +%s)
