@@ -4,22 +4,27 @@
 /// Row-major 3x3 matrix.
 pub type Mat3 = [f64; 9];
 
+/// a - b.
 pub fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
+/// a + b.
 pub fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
+/// a * s.
 pub fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
     [a[0] * s, a[1] * s, a[2] * s]
 }
 
+/// Euclidean length.
 pub fn norm(a: [f64; 3]) -> f64 {
     (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
 }
 
+/// Product of two row-major 3x3 matrices.
 pub fn matmul(a: &Mat3, b: &Mat3) -> Mat3 {
     let mut c = [0.0; 9];
     for i in 0..3 {
@@ -30,6 +35,7 @@ pub fn matmul(a: &Mat3, b: &Mat3) -> Mat3 {
     c
 }
 
+/// Transpose (the inverse of a rotation).
 pub fn transpose(a: &Mat3) -> Mat3 {
     [a[0], a[3], a[6], a[1], a[4], a[7], a[2], a[5], a[8]]
 }
