@@ -97,10 +97,10 @@ fn gradients_match_cpu_and_stay_on_gpu() {
         ([3, 2, 9, 7], 3, 3, 0, 14),
     ] {
         let x = rand_tensor(&shape, seed);
-        parity(&format!("d max_pool2d {shape:?} k{k} s{s} p{p}"), &[x.clone()], 1e-6, 1e-5, |t| {
+        parity(&format!("d max_pool2d {shape:?} k{k} s{s} p{p}"), std::slice::from_ref(&x), 1e-6, 1e-5, |t| {
             on_device(input_grads(|i| Ok(max_pool2d(&i[0], k, s, p)?.0), t, 5)?, t)
         });
-        parity(&format!("d avg_pool2d {shape:?} k{k} s{s} p{p}"), &[x.clone()], 1e-6, 1e-5, |t| {
+        parity(&format!("d avg_pool2d {shape:?} k{k} s{s} p{p}"), std::slice::from_ref(&x), 1e-6, 1e-5, |t| {
             on_device(input_grads(|i| avg_pool2d(&i[0], k, s, p), t, 6)?, t)
         });
         parity(&format!("d global_avg_pool {shape:?}"), &[x], 1e-6, 1e-5, |t| {
