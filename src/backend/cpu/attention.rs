@@ -159,12 +159,12 @@ mod fused {
         while i < rows {
             let r = (rows - i).min(R);
             match r {
-                6 => block::<6>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
-                5 => block::<5>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
-                4 => block::<4>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
-                3 => block::<3>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
-                2 => block::<2>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
-                _ => block::<1>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                6 => block::<6, false>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                5 => block::<5, false>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                4 => block::<4, false>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                3 => block::<3, false>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                2 => block::<2, false>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
+                _ => block::<1, false>(d, sp, scale, &q[i * d..], d, kt, sp, strip, sp),
             }
             let mut sums = [0f32; R];
             for (rr, sum) in sums.iter_mut().enumerate().take(r) {
@@ -181,12 +181,12 @@ mod fused {
             }
             let o = &mut out[i * d..];
             match r {
-                6 => block::<6>(s, d, 1.0, strip, sp, v, d, o, d),
-                5 => block::<5>(s, d, 1.0, strip, sp, v, d, o, d),
-                4 => block::<4>(s, d, 1.0, strip, sp, v, d, o, d),
-                3 => block::<3>(s, d, 1.0, strip, sp, v, d, o, d),
-                2 => block::<2>(s, d, 1.0, strip, sp, v, d, o, d),
-                _ => block::<1>(s, d, 1.0, strip, sp, v, d, o, d),
+                6 => block::<6, false>(s, d, 1.0, strip, sp, v, d, o, d),
+                5 => block::<5, false>(s, d, 1.0, strip, sp, v, d, o, d),
+                4 => block::<4, false>(s, d, 1.0, strip, sp, v, d, o, d),
+                3 => block::<3, false>(s, d, 1.0, strip, sp, v, d, o, d),
+                2 => block::<2, false>(s, d, 1.0, strip, sp, v, d, o, d),
+                _ => block::<1, false>(s, d, 1.0, strip, sp, v, d, o, d),
             }
             for (rr, &sum) in sums.iter().enumerate().take(r) {
                 let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
@@ -196,12 +196,122 @@ mod fused {
         }
     }
 
-    /// C[RR, n] = alpha * A[RR, k] B[k, n] for n % 8 == 0; rows of A, B, C at strides lda, ldb,
-    /// ldc. A's elements are broadcast, B is read 16 (then 8) columns at a time, unpacked.
+    /// C[m, n] (+)= alpha A[m, k] B[k, n], n % 8 == 0, as register blocks of up to R rows.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn gemm_rows<const ACC: bool>(m: usize, k: usize, n: usize, alpha: f32, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+        let mut i = 0;
+        while i < m {
+            let r = (m - i).min(R);
+            let (a, c) = (&a[i * lda..], &mut c[i * ldc..]);
+            match r {
+                6 => block::<6, ACC>(k, n, alpha, a, lda, b, ldb, c, ldc),
+                5 => block::<5, ACC>(k, n, alpha, a, lda, b, ldb, c, ldc),
+                4 => block::<4, ACC>(k, n, alpha, a, lda, b, ldb, c, ldc),
+                3 => block::<3, ACC>(k, n, alpha, a, lda, b, ldb, c, ldc),
+                2 => block::<2, ACC>(k, n, alpha, a, lda, b, ldb, c, ldc),
+                _ => block::<1, ACC>(k, n, alpha, a, lda, b, ldb, c, ldc),
+            }
+            i += r;
+        }
+    }
+
+    /// Query rows per backward block: the reduction length of the dK / dV products.
+    const BB: usize = 48;
+
+    /// The AVX2 twin of `head_rows_backward` for D % 8 == 0: per block of up to 48 rows the
+    /// [rows, S] P and dS strips (padded to whole vectors, padding P = dS = 0), then dQ = dS K and,
+    /// through transposed strips, dV += P^T dO, dK += dS^T Q, all with the unpacked register
+    /// kernel (matrixmultiply's packing dominates at D = 16 .. 32). `bufs`: P, dS, transposed
+    /// strip, K^T, V^T.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn rows_backward(
+        s: usize,
+        d: usize,
+        scale: f32,
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        mask: Option<&[u32]>,
+        o: &[f32],
+        d_o: &[f32],
+        dq: &mut [f32],
+        dk: &mut [f32],
+        dv: &mut [f32],
+        bufs: &mut [Vec<f32>; 5],
+    ) {
+        let sp = s.next_multiple_of(8);
+        let [p, ds, tr, kt, vt] = bufs;
+        p.resize(BB * sp, 0.0);
+        ds.resize(BB * sp, 0.0);
+        tr.resize(sp * BB, 0.0);
+        kt.resize(d * sp, 0.0);
+        vt.resize(d * sp, 0.0);
+        transpose_keys(k, d, sp, kt);
+        transpose_keys(v, d, sp, vt);
+        let rows_all = q.len() / d;
+        assert!(o.len() == q.len() && d_o.len() == q.len() && dq.len() == q.len() && dk.len() == s * d && dv.len() == s * d && d.is_multiple_of(8));
+        let mut i0 = 0;
+        while i0 < rows_all {
+            let r = (rows_all - i0).min(BB);
+            let (qb, ob, dob) = (&q[i0 * d..(i0 + r) * d], &o[i0 * d..(i0 + r) * d], &d_o[i0 * d..(i0 + r) * d]);
+            // SAFETY (all calls below): avx2 and fma were detected by the caller; block asserts
+            // its slice bounds.
+            unsafe {
+                gemm_rows::<false>(r, d, sp, scale, qb, d, kt, sp, p, sp);
+                gemm_rows::<false>(r, d, sp, 1.0, dob, d, vt, sp, ds, sp);
+            }
+            for rr in 0..r {
+                let row = &mut p[rr * sp..(rr + 1) * sp];
+                if let Some(m) = mask {
+                    for (x, &keep) in row[..s].iter_mut().zip(&m[(i0 + rr) * s..(i0 + rr + 1) * s]) {
+                        *x = if keep != 0 { *x } else { f32::NEG_INFINITY };
+                    }
+                }
+                row[s..].fill(f32::NEG_INFINITY);
+                // SAFETY: as above.
+                let sum = unsafe { softmax_row_avx2(row) };
+                let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+                let (dor, or) = (&dob[rr * d..(rr + 1) * d], &ob[rr * d..(rr + 1) * d]);
+                let delta: f32 = dor.iter().zip(or).map(|(a, b)| a * b).sum();
+                for (x, y) in row.iter_mut().zip(&mut ds[rr * sp..(rr + 1) * sp]) {
+                    *x *= inv;
+                    *y = *x * (*y - delta);
+                }
+            }
+            // SAFETY: as above.
+            unsafe {
+                gemm_rows::<false>(r, s, d, scale, ds, sp, k, d, &mut dq[i0 * d..(i0 + r) * d], d);
+                transpose_strip(p, r, s, sp, tr);
+                gemm_rows::<true>(s, r, d, 1.0, tr, r, dob, d, dv, d);
+                transpose_strip(ds, r, s, sp, tr);
+                gemm_rows::<true>(s, r, d, scale, tr, r, qb, d, dk, d);
+            }
+            i0 += r;
+        }
+    }
+
+    /// tr[j, i] = strip[i, j] for the first `s` columns of `r` rows (row stride sp), tr [s, r].
+    fn transpose_strip(strip: &[f32], r: usize, s: usize, sp: usize, tr: &mut [f32]) {
+        for i in 0..r {
+            for (j, &x) in strip[i * sp..i * sp + s].iter().enumerate() {
+                tr[j * r + i] = x;
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn softmax_row_avx2(row: &mut [f32]) -> f32 {
+        super::softmax_row::<true>(row, None)
+    }
+
+    /// C[RR, n] = alpha * A[RR, k] B[k, n] (ACC: C += ...) for n % 8 == 0; rows of A, B, C at
+    /// strides lda, ldb, ldc. A's elements are broadcast, B is read 16 (then 8) columns at a time,
+    /// unpacked.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     #[inline]
-    unsafe fn block<const RR: usize>(k: usize, n: usize, alpha: f32, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+    unsafe fn block<const RR: usize, const ACC: bool>(k: usize, n: usize, alpha: f32, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
         assert!(n % 8 == 0);
         if k == 0 || n == 0 {
             return;
@@ -223,8 +333,14 @@ mod fused {
                 }
             }
             for (r, ac) in acc.iter().enumerate() {
-                _mm256_storeu_ps(c.add(r * ldc + j), _mm256_mul_ps(ac[0], al));
-                _mm256_storeu_ps(c.add(r * ldc + j + 8), _mm256_mul_ps(ac[1], al));
+                let (p0, p1) = (c.add(r * ldc + j), c.add(r * ldc + j + 8));
+                if ACC {
+                    _mm256_storeu_ps(p0, _mm256_fmadd_ps(ac[0], al, _mm256_loadu_ps(p0)));
+                    _mm256_storeu_ps(p1, _mm256_fmadd_ps(ac[1], al, _mm256_loadu_ps(p1)));
+                } else {
+                    _mm256_storeu_ps(p0, _mm256_mul_ps(ac[0], al));
+                    _mm256_storeu_ps(p1, _mm256_mul_ps(ac[1], al));
+                }
             }
             j += 16;
         }
@@ -237,7 +353,12 @@ mod fused {
                 }
             }
             for (r, ac) in acc.iter().enumerate() {
-                _mm256_storeu_ps(c.add(r * ldc + j), _mm256_mul_ps(*ac, al));
+                let p0 = c.add(r * ldc + j);
+                if ACC {
+                    _mm256_storeu_ps(p0, _mm256_fmadd_ps(*ac, al, _mm256_loadu_ps(p0)));
+                } else {
+                    _mm256_storeu_ps(p0, _mm256_mul_ps(*ac, al));
+                }
             }
         }
     }
@@ -410,10 +531,11 @@ pub fn attention_backward(
     let threads = rayon::current_num_threads();
     // Chunks of query rows per head: one when the heads alone fill the threads.
     let want = if bh >= 2 * threads { 1 } else { (2 * threads).div_ceil(bh) };
-    backward_chunked(sh, q, k, v, mask, o, d_o, dq, dk, dv, want);
+    backward_chunked(sh, q, k, v, mask, o, d_o, dq, dk, dv, want, true);
 }
 
-/// [`attention_backward`] with up to `want` row chunks per head (at least 8 rows each).
+/// [`attention_backward`] with up to `want` row chunks per head (at least 8 rows each); `fast`
+/// allows the AVX2 path (taken when D % 8 == 0 and the CPU has AVX2 + FMA).
 #[allow(clippy::too_many_arguments)]
 fn backward_chunked(
     sh: &AttnShape,
@@ -427,6 +549,7 @@ fn backward_chunked(
     dk: &mut [f32],
     dv: &mut [f32],
     want: usize,
+    fast: bool,
 ) {
     let AttnShape { bh, l, s, d } = *sh;
     dq.fill(0.0);
@@ -436,30 +559,25 @@ fn backward_chunked(
         return;
     }
     let scale = 1.0 / (d as f32).sqrt();
+    #[cfg(target_arch = "x86_64")]
+    let fast = fast && d.is_multiple_of(8) && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
     let rpc = l.div_ceil(want.min(l.div_ceil(8)).max(1));
     let nc = l.div_ceil(rpc);
-    let task = |z: usize, r0: usize, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32], bufs: &mut (Vec<f32>, Vec<f32>, Vec<f32>)| {
+    let task = |z: usize, r0: usize, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32], bufs: &mut [Vec<f32>; 5]| {
         let rows = dq.len() / d;
         let (qh, kh, vh) = (&q[z * l * d..(z + 1) * l * d], &k[z * s * d..(z + 1) * s * d], &v[z * s * d..(z + 1) * s * d]);
         let base = z * l * d + r0 * d;
         let mrows = mask.map(|m| &m[r0 * s..(r0 + rows) * s]);
-        head_rows_backward(
-            s,
-            d,
-            scale,
-            &qh[r0 * d..(r0 + rows) * d],
-            kh,
-            vh,
-            mrows,
-            &o[base..base + rows * d],
-            &d_o[base..base + rows * d],
-            dq,
-            dk,
-            dv,
-            bufs,
-        );
+        let (qr, or, dor) = (&qh[r0 * d..(r0 + rows) * d], &o[base..base + rows * d], &d_o[base..base + rows * d]);
+        #[cfg(target_arch = "x86_64")]
+        if fast {
+            fused::rows_backward(s, d, scale, qr, kh, vh, mrows, or, dor, dq, dk, dv, bufs);
+            return;
+        }
+        let _ = fast;
+        head_rows_backward(s, d, scale, qr, kh, vh, mrows, or, dor, dq, dk, dv, bufs);
     };
-    let init = || (Vec::new(), Vec::new(), Vec::new());
+    let init = || std::array::from_fn::<Vec<f32>, 5, _>(|_| Vec::new());
     if nc == 1 {
         dq.par_chunks_mut(l * d)
             .zip(dk.par_chunks_mut(s * d).zip(dv.par_chunks_mut(s * d)))
@@ -507,10 +625,10 @@ fn head_rows_backward(
     dq: &mut [f32],
     dk: &mut [f32],
     dv: &mut [f32],
-    bufs: &mut (Vec<f32>, Vec<f32>, Vec<f32>),
+    bufs: &mut [Vec<f32>; 5],
 ) {
     let rows_all = q.len() / d;
-    let (p, ds, sums) = bufs;
+    let [p, ds, sums, ..] = bufs;
     p.resize(BW_ROWS * s, 0.0);
     ds.resize(BW_ROWS * s, 0.0);
     sums.resize(BW_ROWS, 0.0);
@@ -677,7 +795,7 @@ mod tests {
             let at = |x: &[f32], r: usize, c: usize, n: usize| x[(z * n + r) * d + c] as f64;
             for i in 0..l {
                 let sco: Vec<Option<f64>> = (0..s)
-                    .map(|j| (!mask.is_some_and(|m| m[i * s + j] == 0)).then(|| (0..d).map(|c| at(q, i, c, l) * at(k, j, c, s)).sum::<f64>() * sc))
+                    .map(|j| mask.is_none_or(|m| m[i * s + j] != 0).then(|| (0..d).map(|c| at(q, i, c, l) * at(k, j, c, s)).sum::<f64>() * sc))
                     .collect();
                 let m = sco.iter().flatten().cloned().fold(f64::NEG_INFINITY, f64::max);
                 if m == f64::NEG_INFINITY {
@@ -716,12 +834,12 @@ mod tests {
             let mut o = vec![0f32; bh * l * d];
             attention(&sh, &q, &k, &v, m.as_deref(), &mut o);
             let (wq, wk, wv) = naive_backward(&sh, &q, &k, &v, m.as_deref(), &d_o);
-            for want_chunks in [1, 3, 64] {
+            for (want_chunks, fast) in [(1, true), (3, true), (64, true), (1, false), (3, false)] {
                 let (mut dq, mut dk, mut dv) = (vec![f32::NAN; q.len()], vec![f32::NAN; k.len()], vec![f32::NAN; v.len()]);
-                backward_chunked(&sh, &q, &k, &v, m.as_deref(), &o, &d_o, &mut dq, &mut dk, &mut dv, want_chunks);
+                backward_chunked(&sh, &q, &k, &v, m.as_deref(), &o, &d_o, &mut dq, &mut dk, &mut dv, want_chunks, fast);
                 for (name, got, want) in [("dq", &dq, &wq), ("dk", &dk, &wk), ("dv", &dv, &wv)] {
                     for (i, (x, y)) in got.iter().zip(want.iter()).enumerate() {
-                        assert!((x - y).abs() <= 2e-5 + 1e-4 * y.abs(), "{sh:?} chunks {want_chunks} {name}[{i}]: {x} vs {y}");
+                        assert!((x - y).abs() <= 2e-5 + 1e-4 * y.abs(), "{sh:?} chunks {want_chunks} fast {fast} {name}[{i}]: {x} vs {y}");
                     }
                 }
             }
