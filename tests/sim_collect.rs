@@ -39,12 +39,16 @@ fn shape(f: &hdf5::File, key: &str) -> Vec<usize> {
 }
 
 fn check_layout(path: &Path) {
+    check_layout_of(path, TASK, 5);
+}
+
+fn check_layout_of(path: &Path, task: &str, seed: u64) {
     let f = hdf5::File::open(path).unwrap();
     let data = f.group("data").unwrap();
     let env: serde_json::Value = serde_json::from_str(data.attr("env_args").unwrap().read_scalar::<VarLenUnicode>().unwrap().as_str()).unwrap();
-    assert_eq!(env["task"], TASK);
+    assert_eq!(env["task"], task);
     assert_eq!(env["split"], "train");
-    assert_eq!(env["seed"], 5);
+    assert_eq!(env["seed"], seed);
     assert_eq!(env["control_freq"], 20.0);
     assert_eq!(env["camera_names"], serde_json::json!(["left_agentview", "right_agentview", "eye_in_hand"]));
     let mut demos = data.member_names().unwrap();
@@ -54,12 +58,16 @@ fn check_layout(path: &Path) {
     for d in &demos {
         let g = data.group(d).unwrap();
         let t = g.attr("num_samples").unwrap().read_scalar::<i64>().unwrap() as usize;
-        assert!(t > 1 && t <= 250, "{d}: {t} steps");
+        let horizon = fpvnet::sim::tasks::task_by_name(task).unwrap().horizon;
+        assert!(t > 1 && t <= horizon, "{d}: {t} steps (horizon {horizon})");
         total += t;
         let mjcf = g.attr("model_file").unwrap().read_scalar::<VarLenUnicode>().unwrap();
         assert!(mjcf.as_str().contains("<mujoco") && mjcf.as_str().contains("robot0_base"));
         let lang = g.attr("lang").unwrap().read_scalar::<VarLenUnicode>().unwrap();
-        assert!(lang.as_str().contains("drawer"), "instruction `{}`", lang.as_str());
+        assert!(lang.as_str().split_whitespace().count() >= 3, "instruction `{}`", lang.as_str());
+        if task == TASK {
+            assert!(lang.as_str().contains("drawer"), "instruction `{}`", lang.as_str());
+        }
         let k = |s: &str| format!("data/{d}/{s}");
         assert_eq!(shape(&f, &k("actions")), [t, 7]);
         assert_eq!(dtype(&f, &k("actions")), TypeDescriptor::Float(FloatSize::U4));
@@ -144,5 +152,26 @@ fn unknown_task_lists_valid_names() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("OpenTheFridge") && err.contains("OpenDrawer") && err.contains("CoffeeServeMug"), "{err}");
     assert!(!dir.join("x.hdf5.partial").exists(), "a rejected run must not leave a file");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Issue 4's bar: for every one of the 24 tasks, `fpv collect --demos 2` writes a valid file.
+#[test]
+fn every_task_collects_two_demos() {
+    let dir = tmpdir("all");
+    for t in fpvnet::sim::tasks::all_tasks() {
+        let out = dir.join(format!("{}.hdf5", t.name));
+        let text = run_ok(fpv().args(["collect", "--task", t.name, "--demos", "2", "--split", "train", "--seed", "5"]).args([
+            "--image-size",
+            &SIZE.to_string(),
+            "--points",
+            &POINTS.to_string(),
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        assert!(text.contains("2 demos"), "{}: {text}", t.name);
+        check_layout_of(&out, t.name, 5);
+        std::fs::remove_file(&out).ok();
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
