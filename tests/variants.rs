@@ -101,3 +101,11 @@ fn every_variant_trains_and_its_loss_falls() {
         assert!(last.is_finite() && last < 0.8 * first, "{name}: loss did not fall enough: {first} -> {last}");
     }
 }
+
+#[test]
+fn sugar_encoder_is_refused_until_it_exists() {
+    let mut c = tiny(Variant::CondOnRgb, ImageTokens::Local4x4, CondVector::Cls);
+    c.model.point_encoder = fpvnet::model::PointEncoderKind::Sugar;
+    let e = FpvNet::new(&c, Device::Cpu).err().expect("a SUGAR config must not build the MLP encoder silently").to_string();
+    assert!(e.contains("SUGAR") && e.contains("mlp"), "{e}");
+}

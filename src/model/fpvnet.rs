@@ -99,6 +99,10 @@ impl FpvNet {
     pub fn new(cfg: &Config, device: Device) -> Result<FpvNet> {
         cfg.validate("<model>").map_err(|e| Error::invalid("fpvnet", e.to_string()))?;
         let m = &cfg.model;
+        if m.point_encoder == super::config::PointEncoder::Sugar {
+            // Refuse rather than silently train the MLP encoder under a SUGAR config.
+            return Err(Error::invalid("fpvnet", "the SUGAR point encoder is not implemented yet; use model.point_encoder = \"mlp\""));
+        }
         let store = ParamStore::new();
         let b = Builder::new(&store, device, cfg.train.seed);
         let d = m.embed_dim;
