@@ -78,19 +78,7 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
         let n = labels.len();
         let mut chart = chart.build_cartesian_2d(0f64..n as f64, 0f64..1.0f64).map_err(err)?;
         if fonts {
-            let labels = labels.to_vec();
-            chart
-                .configure_mesh()
-                .disable_x_mesh()
-                .x_labels(n)
-                .x_label_formatter(&move |x| {
-                    let i = x.floor() as usize;
-                    labels.get(i).cloned().unwrap_or_default()
-                })
-                .x_label_style(("sans-serif", 13).into_font().transform(FontTransform::Rotate90))
-                .y_desc("success rate")
-                .draw()
-                .map_err(err)?;
+            chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc("success rate").draw().map_err(err)?;
         }
         chart
             .draw_series(rates.iter().enumerate().map(|(i, &r)| {
@@ -100,6 +88,14 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
         for (i, &(lo, hi)) in intervals.iter().enumerate() {
             let x = i as f64 + 0.5;
             chart.draw_series(std::iter::once(PathElement::new(vec![(x, lo), (x, hi)], BLACK.stroke_width(2)))).map_err(err)?;
+        }
+        if fonts {
+            // Task names under their bars, rotated: mesh labels would land on tick positions.
+            let style = ("sans-serif", 13).into_font().transform(FontTransform::Rotate90).color(&BLACK);
+            for (i, label) in labels.iter().enumerate() {
+                let (px, py) = chart.backend_coord(&(i as f64 + 0.45, 0.0));
+                root.draw(&Text::new(label.clone(), (px, py + 6), style.clone())).map_err(err)?;
+            }
         }
         root.present().map_err(err)?;
     }
