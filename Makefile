@@ -39,5 +39,6 @@ test-core: .setup-apt.stamp
 bench: setup
 	$(CARGO) bench --bench kernels
 
-demo: build
+# The demo builds only the `fpv` binary (scripts/demo.sh), not the examples.
+demo: setup
 	bash scripts/demo.sh

@@ -12,7 +12,7 @@ EPISODES=${DEMO_EPISODES:-10}
 DIR=${DEMO_DIR:-runs/demo}
 # A plain `cargo build` elsewhere rebuilds target/release/fpv without the simulator: build it with
 # the simulator and run a private copy.
-cargo build --release --features sim --bin fpv --quiet
+cargo build --release --features sim --bin fpv
 mkdir -p "$DIR"
 cp target/release/fpv "$DIR/fpv"
 FPV="$DIR/fpv"
