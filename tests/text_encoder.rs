@@ -446,3 +446,41 @@ fn encoder_is_shareable_across_rollout_threads() {
     fn assert_send_sync<T: Send + Sync>() {}
     assert_send_sync::<TextEncoder>();
 }
+
+/// Runs `fpv embed ARGS...` and parses one JSON array per output line.
+fn fpv_embed(args: &[&str]) -> Result<Vec<Vec<f32>>, String> {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fpv")).arg("embed").args(args).output().expect("running fpv");
+    if !out.status.success() {
+        return Err(String::from_utf8_lossy(&out.stderr).into_owned());
+    }
+    let text = String::from_utf8(out.stdout).unwrap();
+    Ok(text.lines().map(|l| serde_json::from_str::<Vec<f32>>(l).unwrap_or_else(|e| panic!("not a JSON array: {l:?}: {e}"))).collect())
+}
+
+#[test]
+fn fpv_embed_prints_one_exact_json_array_per_text() {
+    let Some(dir) = minilm_dir() else { return };
+    let enc = TextEncoder::load(&dir).unwrap();
+    let texts = ["open the drawer", "close the microwave door"];
+    let d = dir.to_string_lossy().into_owned();
+    let got = fpv_embed(&[texts[0], texts[1], "--model", &d]).unwrap();
+    assert_eq!(got.len(), 2);
+    for (t, g) in texts.iter().zip(&got) {
+        assert_eq!(g, &enc.encode(t).unwrap(), "{t:?}: the printed values must round-trip exactly");
+    }
+    // The default model folder is the same MiniLM.
+    assert_eq!(fpv_embed(&[texts[0]]).unwrap()[0], got[0]);
+}
+
+#[test]
+fn fpv_embed_loads_a_clip_tower_and_names_a_missing_model() {
+    let tmp = temp_dir("clip-cli");
+    write_tiny_clip(&tmp, &clip_tensors());
+    let d = tmp.to_string_lossy().into_owned();
+    let got = fpv_embed(&["open the drawer", "--model", &d]).unwrap();
+    assert_eq!(got, vec![TextEncoder::load(&tmp).unwrap().encode("open the drawer").unwrap()]);
+    let missing = tmp.join("nowhere").to_string_lossy().into_owned();
+    let err = fpv_embed(&["x", "--model", &missing]).unwrap_err();
+    assert!(err.contains("nowhere"), "the error must name the folder: {err}");
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 #[cfg(feature = "sim")]
 mod collect;
+mod embed;
 #[cfg(feature = "sim")]
 mod learn;
 #[cfg(feature = "sim")]
@@ -26,6 +27,8 @@ struct Cli {
 enum Command {
     /// Show which compute device would be used (FPV_DEVICE=cpu|gpu|auto).
     Device,
+    /// Print the frozen text encoder's embedding of each text, one JSON array per line.
+    Embed(embed::EmbedCmd),
     /// Collect expert demonstrations into an HDF5 file (robomimic layout).
     #[cfg(feature = "sim")]
     Collect(collect::CollectArgs),
@@ -62,6 +65,7 @@ fn main() {
                 Err(e) => Err(e.into()),
             }
         }
+        Command::Embed(a) => embed::run(&a),
         #[cfg(feature = "sim")]
         Command::Collect(a) => collect::run(&a),
         #[cfg(feature = "sim")]
