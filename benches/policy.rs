@@ -6,7 +6,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use fpvnet::autograd::backward;
-use fpvnet::model::{Config, FpvNet, Observation, Variant};
+use fpvnet::model::{Config, Observation, Policy, Variant};
 use fpvnet::optim::{AdamW, AdamWConfig};
 use fpvnet::{Device, Tensor};
 use rand::SeedableRng;
@@ -53,7 +53,7 @@ fn inference(c: &mut Criterion) {
     for dev in devices() {
         for name in ["tiny", "fpv_mlp"] {
             let cfg = load(name);
-            let model = FpvNet::new(&cfg, dev).unwrap();
+            let model = Policy::new(&cfg, dev).unwrap();
             let (o, _) = obs(&cfg, 1, dev);
             let mut rng = rand::rngs::StdRng::seed_from_u64(0);
             g.bench_function(format!("{name}/{dev:?}/b1_4ddim"), |bch| {
@@ -75,9 +75,9 @@ fn train_step(c: &mut Criterion) {
         for (label, variant) in [("tiny", Variant::CondOnRgb), ("tiny_pc_only", Variant::PcOnly)] {
             let mut cfg = load("tiny");
             cfg.model.variant = variant;
-            let model = FpvNet::new(&cfg, dev).unwrap();
+            let model = Policy::new(&cfg, dev).unwrap();
             let (o, a) = obs(&cfg, 32, dev);
-            let mut opt = AdamW::new(model.store.trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });
+            let mut opt = AdamW::new(model.store().trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });
             let mut rng = rand::rngs::StdRng::seed_from_u64(0);
             g.bench_function(format!("{label}/{dev:?}/b32"), |bch| {
                 bch.iter(|| {

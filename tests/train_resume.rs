@@ -1,7 +1,9 @@
 //! `fpv train`'s loop end to end on tiny synthetic demos: checkpoints, `--resume` continuing the
 //! step count and the loss curve, a run of another config refused, and a finished run reloading.
 
-use fpvnet::data::Episode;
+mod common;
+
+use common::{episodes, text};
 use fpvnet::model::Config;
 use fpvnet::train::{load_run, train, TrainArgs};
 use fpvnet::Device;
@@ -24,49 +26,7 @@ fn tiny_config() -> Config {
     c
 }
 
-/// Two short episodes with 3 views of 32x32 and 80-point clouds.
-fn episodes() -> Vec<Episode> {
-    let cams: Vec<String> = ["left_agentview", "right_agentview", "eye_in_hand"].iter().map(|s| s.to_string()).collect();
-    (0..2)
-        .map(|e| {
-            let mut ep = Episode::new(&cams, 32, 32);
-            ep.num_points = 80;
-            ep.joint_dim = 7;
-            ep.state_dim = 3;
-            for t in 0..6 {
-                let f = (e * 10 + t) as f32;
-                ep.actions.extend([0.1 * f, -0.05, 0.0, 0.0, 0.01 * f, 0.0, if t > 2 { 1.0 } else { -1.0 }]);
-                for c in 0..3 {
-                    ep.images[c].extend((0..32 * 32 * 3).map(|i| ((i + t * 7 + c) % 251) as u8));
-                    ep.depths[c].extend(std::iter::repeat(1.0).take(32 * 32));
-                }
-                ep.point_cloud.extend((0..80 * 6).map(|i| ((i * 37 + t) % 97) as f32 / 97.0 - 0.5));
-                ep.eef_pos.extend([0.1 * t as f32, 0.0, 0.9]);
-                ep.eef_quat.extend([1.0, 0.0, 0.0, 0.0]);
-                ep.gripper_qpos.extend([0.02, -0.02]);
-                ep.joint_pos.extend([0.0; 7]);
-                ep.states.extend([0.0; 3]);
-                ep.rewards.push(0.0);
-                ep.dones.push(t == 5);
-            }
-            ep.lang = if e == 0 { "open the left drawer".into() } else { "close the left drawer".into() };
-            ep
-        })
-        .collect()
-}
 
-fn text() -> Option<fpvnet::text::TextEncoder> {
-    match fpvnet::text::TextEncoder::load_default() {
-        Ok(t) => Some(t),
-        Err(e) => {
-            if std::env::var("REQUIRE_MODEL").as_deref() == Ok("1") || std::env::var("CI").is_ok() {
-                panic!("the text model is required here: {e}");
-            }
-            eprintln!("skipping: {e}");
-            None
-        }
-    }
-}
 
 #[test]
 fn resume_continues_and_other_configs_are_refused() {
@@ -109,7 +69,50 @@ fn resume_continues_and_other_configs_are_refused() {
     assert!(steps.windows(2).all(|w| w[1] > w[0]), "steps must continue after the resume: {steps:?}");
     assert!(dir.join("loss.png").exists());
     let (model, norm) = load_run(&dir, Device::Cpu, true).unwrap();
-    assert_eq!(model.cfg.name, "tiny");
+    assert_eq!(model.cfg().name, "tiny");
     assert_eq!(norm.action_mean.len(), 7);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A run that started from a SUGAR weights file keeps every weight in its own checkpoint: it
+/// resumes and reloads after that file is gone, with the weights it trained, not fresh ones.
+#[test]
+fn sugar_run_reloads_without_its_pretrained_weights_file() {
+    let Some(text) = text() else { return };
+    let dir = std::env::temp_dir().join(format!("fpvnet-train-sugar-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = dir.join("sugar-pretrained.safetensors");
+    let mut cfg = tiny_config();
+    cfg.name = "tiny_sugar".into();
+    let m = &mut cfg.model;
+    m.point_encoder = fpvnet::model::PointEncoderKind::Sugar;
+    (m.sugar_layers, m.sugar_width, m.sugar_heads, m.sugar_frozen_layers) = (2, 16, 2, 1);
+    // Write a "pretrained" file from a model of another seed, then train from it.
+    let mut donor_cfg = cfg.clone();
+    donor_cfg.train.seed = 7;
+    let donor = fpvnet::model::FpvNet::new(&donor_cfg, Device::Cpu).unwrap();
+    donor.sugar_encoder().expect("a SUGAR model has a SUGAR encoder").save_weights(&weights).unwrap();
+    cfg.model.sugar_weights = Some(weights.to_string_lossy().into_owned());
+    let run = dir.join("run");
+    let args = |resume: bool, max_steps: u64| TrainArgs {
+        config: cfg.clone(),
+        episodes: episodes(),
+        out: run.clone(),
+        device: Device::Cpu,
+        resume,
+        max_steps: Some(max_steps),
+        progress: false,
+    };
+    train(args(false, 2), &text).unwrap();
+    std::fs::remove_file(&weights).unwrap();
+    let s = train(args(true, 4), &text).unwrap();
+    assert_eq!(s.steps, 4);
+    let (model, _) = load_run(&run, Device::Cpu, false).unwrap();
+    // The frozen first block still holds the donor's weights (it never trains).
+    let name = "point_encoder.blocks.0.attn.qkv.weight";
+    let got = model.store().get(name).unwrap().value().to_vec_f32().unwrap();
+    let want = donor.store.get(name).unwrap().value().to_vec_f32().unwrap();
+    assert_eq!(got, want, "{name} must come from the pretrained file via the checkpoint");
     let _ = std::fs::remove_dir_all(&dir);
 }

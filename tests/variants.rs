@@ -2,10 +2,13 @@
 //! outputs of the right shapes, and a few AdamW steps on a fixed batch lower the EDM loss.
 
 use fpvnet::autograd::{backward, no_grad};
-use fpvnet::model::{CondVector, Config, FpvNet, ImageTokens, Observation, Variant};
+use fpvnet::model::{CondVector, Config, FpvNet, ImageTokens, Observation, PointEncoderKind, Variant};
 use fpvnet::optim::{AdamW, AdamWConfig};
 use fpvnet::{Device, Tensor};
 use rand::SeedableRng;
+
+mod common;
+use common::rand;
 
 fn tiny(variant: Variant, tokens: ImageTokens, cond: CondVector) -> Config {
     let mut c = Config::from_toml(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml")).unwrap(), "tiny").unwrap();
@@ -28,17 +31,6 @@ fn tiny(variant: Variant, tokens: ImageTokens, cond: CondVector) -> Config {
     c
 }
 
-fn rand(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            scale * (((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0)
-        })
-        .collect()
-}
 
 fn batch(c: &Config, b: usize) -> (Observation, Tensor) {
     let m = &c.model;
@@ -63,7 +55,20 @@ fn all_configs() -> Vec<(String, Config)> {
         v.push((format!("CondOnRgb/{tokens:?}"), tiny(Variant::CondOnRgb, tokens, CondVector::Cls)));
     }
     v.push(("CondOnRgb/Maxpool".into(), tiny(Variant::CondOnRgb, ImageTokens::Local8x8, CondVector::Maxpool)));
+    v.push(("CondOnRgb/Sugar".into(), tiny_sugar(Variant::CondOnRgb)));
     v
+}
+
+/// The tiny model with a 2-block, 32-wide SUGAR point encoder.
+fn tiny_sugar(variant: Variant) -> Config {
+    let mut c = tiny(variant, ImageTokens::Local4x4, CondVector::Cls);
+    let m = &mut c.model;
+    m.point_encoder = PointEncoderKind::Sugar;
+    m.sugar_layers = 2;
+    m.sugar_width = 32;
+    m.sugar_heads = 2;
+    c.validate("tiny-sugar").unwrap();
+    c
 }
 
 #[test]
@@ -103,9 +108,10 @@ fn every_variant_trains_and_its_loss_falls() {
 }
 
 #[test]
-fn sugar_encoder_is_refused_until_it_exists() {
-    let mut c = tiny(Variant::CondOnRgb, ImageTokens::Local4x4, CondVector::Cls);
-    c.model.point_encoder = fpvnet::model::PointEncoderKind::Sugar;
-    let e = FpvNet::new(&c, Device::Cpu).err().expect("a SUGAR config must not build the MLP encoder silently").to_string();
-    assert!(e.contains("SUGAR") && e.contains("mlp"), "{e}");
+fn sugar_config_builds_the_sugar_encoder() {
+    // Not the MLP encoder under a SUGAR config: the parameters are the transformer's.
+    let model = FpvNet::new(&tiny_sugar(Variant::PcOnly), Device::Cpu).unwrap();
+    assert!(model.store.get("point_encoder.blocks.1.attn.qkv.weight").is_some());
+    assert!(model.store.get("point_encoder.encoder.second_conv.1.running_var").is_some());
+    assert!(model.store.all().iter().all(|p| !p.name().starts_with("point_encoder.psi")));
 }

@@ -4,7 +4,7 @@
 
 use super::{Report, TaskResult};
 use crate::data::dataset::{image_to_chw, Normalizer, PROPRIO_DIM};
-use crate::model::{FpvNet, Observation};
+use crate::model::{Observation, Policy};
 use crate::sim::camera::CameraConfig;
 use crate::sim::env::Env;
 use crate::sim::pointcloud::{Observer, PointCloudConfig, KITCHEN_WORKSPACE};
@@ -47,7 +47,7 @@ struct Outcome {
 
 /// Runs one episode; `frames` collects the left agent view when given.
 fn rollout(
-    model: &FpvNet,
+    model: &Policy,
     norm: &Normalizer,
     text: &TextEncoder,
     spec: &TaskSpec,
@@ -60,7 +60,7 @@ fn rollout(
     let pc = PointCloudConfig { num_points: args.num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
     let mut observer = Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")?;
     let lang = text.encode(env.instruction())?;
-    let m = &model.cfg.model;
+    let m = &model.cfg().model;
     let s = m.image_size;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
     loop {
@@ -123,7 +123,7 @@ fn write_gif(frames: &[Vec<u8>], size: usize, path: &Path) -> Result<()> {
 }
 
 /// Runs every task's episodes (in parallel) and returns the report.
-pub fn evaluate(model: &FpvNet, norm: &Normalizer, text: &TextEncoder, args: &EvalArgs, progress: bool) -> Result<Report> {
+pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &EvalArgs, progress: bool) -> Result<Report> {
     let jobs: Vec<(usize, usize)> = (0..args.tasks.len()).flat_map(|t| (0..args.episodes).map(move |e| (t, e))).collect();
     let bar = if progress { indicatif::ProgressBar::new(jobs.len() as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -163,5 +163,5 @@ pub fn evaluate(model: &FpvNet, norm: &Normalizer, text: &TextEncoder, args: &Ev
     for r in &mut tasks {
         r.mean_steps /= r.episodes.max(1) as f64;
     }
-    Ok(Report { model: model.cfg.name.clone(), split: args.split.to_string(), seed: args.seed, tasks })
+    Ok(Report { model: model.cfg().name.clone(), split: args.split.to_string(), seed: args.seed, tasks })
 }

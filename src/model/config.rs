@@ -53,10 +53,24 @@ pub enum PointEncoder {
     Sugar,
 }
 
+/// Which policy network a config builds (`model.architecture`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Architecture {
+    /// FPV-Net and its fusion variants (`model.variant`): [`crate::model::FpvNet`].
+    #[default]
+    #[serde(rename = "fpvnet")]
+    FpvNet,
+    /// The DP3 baseline (3D Diffusion Policy, the `[dp3]` section): [`crate::model::Dp3`].
+    #[serde(rename = "dp3")]
+    Dp3,
+}
+
 /// The network.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
+    /// Which network: `"fpvnet"` (default) or `"dp3"` (the DP3 baseline, sized by `[dp3]`).
+    pub architecture: Architecture,
     /// Fusion variant.
     pub variant: Variant,
     /// Image tokens (global only, 4x4 from stage 4, 8x8 from stage 3).
@@ -101,21 +115,24 @@ pub struct ModelConfig {
     pub horizon: usize,
     /// Observation horizon.
     pub obs_horizon: usize,
-    /// SUGAR transformer layers, width and heads, and how many leading layers stay frozen.
+    /// Transformer blocks of the SUGAR encoder (`point_encoder = "sugar"`; 12 in the paper).
     pub sugar_layers: usize,
-    /// SUGAR width.
+    /// Width of the SUGAR transformer (384); a positive multiple of `sugar_heads`.
     pub sugar_width: usize,
-    /// SUGAR heads.
+    /// Attention heads of the SUGAR transformer (6).
     pub sugar_heads: usize,
-    /// SUGAR layers kept frozen from the start.
+    /// Leading SUGAR blocks kept frozen (at most `sugar_layers`); when at least 1, the group
+    /// encoder and the position MLP that feed them are frozen too.
     pub sugar_frozen_layers: usize,
-    /// Optional SUGAR weights (safetensors).
+    /// Optional SUGAR weights: a safetensors file named as `model::sugar` documents, loaded when
+    /// the model is built (a relative path is relative to the working directory).
     pub sugar_weights: Option<String>,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
+            architecture: Architecture::FpvNet,
             variant: Variant::CondOnRgb,
             image_tokens: ImageTokens::Local8x8,
             cond_vector: CondVector::Cls,
@@ -215,6 +232,58 @@ impl Default for TrainConfig {
     }
 }
 
+/// Sizes of the DP3 baseline (`[dp3]`, used when `model.architecture = "dp3"`); defaults are the
+/// DP3 paper's (Ze et al. 2024, its `dp3.yaml`). Points kept by FPS, horizon, action, proprio and
+/// text widths come from `[model]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Dp3Config {
+    /// Channel widths of the UNet's down levels (the up path mirrors them).
+    pub down_dims: Vec<usize>,
+    /// Kernel size of the UNet's convolutions (odd, so "same" padding keeps the length).
+    pub kernel: usize,
+    /// GroupNorm groups in every conv block (must divide every down_dim).
+    pub groups: usize,
+    /// Width of the point-cloud feature (the PointNet's final Linear).
+    pub encoder_dim: usize,
+    /// Width of the proprioception projection in the condition.
+    pub state_dim: usize,
+    /// Width of the language-embedding projection in the condition.
+    pub lang_dim: usize,
+    /// Width of the diffusion-step embedding (Diffusion Policy's `diffusion_step_embed_dim`).
+    pub step_embed_dim: usize,
+}
+
+impl Default for Dp3Config {
+    fn default() -> Self {
+        Dp3Config { down_dims: vec![512, 1024, 2048], kernel: 5, groups: 8, encoder_dim: 64, state_dim: 64, lang_dim: 64, step_embed_dim: 128 }
+    }
+}
+
+impl Dp3Config {
+    /// Checks that the sizes build a UNet: a message naming the field and the value otherwise.
+    pub fn check(&self) -> Result<(), String> {
+        if self.down_dims.is_empty() {
+            return Err("dp3.down_dims must name at least one level, found []".into());
+        }
+        if self.groups == 0 {
+            return Err("dp3.groups must be positive, found 0".into());
+        }
+        if let Some(d) = self.down_dims.iter().find(|&&d| d == 0 || d % self.groups != 0) {
+            return Err(format!("every dp3.down_dims entry must be a positive multiple of dp3.groups ({}), found {d} in {:?}", self.groups, self.down_dims));
+        }
+        if self.kernel % 2 == 0 {
+            return Err(format!("dp3.kernel must be odd (same-length padding k/2), found {}", self.kernel));
+        }
+        for (name, v) in [("encoder_dim", self.encoder_dim), ("state_dim", self.state_dim), ("lang_dim", self.lang_dim), ("step_embed_dim", self.step_embed_dim)] {
+            if v == 0 {
+                return Err(format!("dp3.{name} must be positive, found 0"));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A whole run's configuration (`configs/*.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -227,6 +296,8 @@ pub struct Config {
     pub diffusion: DiffusionConfig,
     /// Optimisation.
     pub train: TrainConfig,
+    /// Sizes of the DP3 baseline (read when `model.architecture = "dp3"`).
+    pub dp3: Dp3Config,
 }
 
 /// A config that cannot be read or does not describe a buildable model.
@@ -294,6 +365,17 @@ impl Config {
         if m.point_channels != 3 && m.point_channels != 6 {
             return bad(format!("model.point_channels must be 3 (xyz) or 6 (xyz+rgb), found {}", m.point_channels));
         }
+        if m.point_encoder == PointEncoder::Sugar {
+            if m.sugar_width == 0 || m.sugar_heads == 0 || m.sugar_width % m.sugar_heads != 0 {
+                return bad(format!("model.sugar_width ({}) must be a positive multiple of model.sugar_heads ({})", m.sugar_width, m.sugar_heads));
+            }
+            if m.sugar_frozen_layers > m.sugar_layers {
+                return bad(format!(
+                    "model.sugar_frozen_layers ({}) must be at most model.sugar_layers ({})",
+                    m.sugar_frozen_layers, m.sugar_layers
+                ));
+            }
+        }
         // ResNet-18 halves the resolution 5 times (stem conv, max-pool, stages 2-4).
         if m.image_size % 32 != 0 || m.image_size == 0 {
             return bad(format!("model.image_size must be a multiple of 32 (ResNet-18 downsamples by 32), found {}", m.image_size));
@@ -310,6 +392,9 @@ impl Config {
         }
         if self.train.batch_size == 0 || !(self.train.lr > 0.0) {
             return bad(format!("train.batch_size ({}) and train.lr ({}) must be positive", self.train.batch_size, self.train.lr));
+        }
+        if m.architecture == Architecture::Dp3 {
+            self.dp3.check().or_else(bad)?;
         }
         Ok(())
     }

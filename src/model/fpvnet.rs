@@ -12,9 +12,10 @@
 //! The denoiser is a transformer of DiT blocks over [context tokens, noisy action tokens] with
 //! learned position embeddings; every block is AdaLN-conditioned on c = cond + sigma embedding.
 
-use super::config::{CondVector, Config, Variant};
+use super::config::{CondVector, Config, ModelConfig, PointEncoder as PointEncoderKind, Variant};
 use super::image::ImageEncoder;
 use super::point::PointEncoder;
+use super::sugar::SugarEncoder;
 use crate::diffusion::Edm;
 use crate::nn::{sinusoidal_embedding, Builder, DitBlock, Init, LayerNorm, Linear, Param, ParamStore, TransformerBlock};
 use crate::ops::{elementwise as ew, layout, reduce};
@@ -73,13 +74,37 @@ impl CondHead {
     }
 }
 
+/// The configured point-patch encoder (`model.point_encoder`).
+#[derive(Clone, Debug)]
+enum PointTokens {
+    Mlp(PointEncoder),
+    Sugar(SugarEncoder),
+}
+
+impl PointTokens {
+    fn new(b: &Builder, m: &ModelConfig, dim: usize) -> Result<PointTokens> {
+        Ok(match m.point_encoder {
+            PointEncoderKind::Mlp => PointTokens::Mlp(PointEncoder::new(b, m, dim)?),
+            PointEncoderKind::Sugar => PointTokens::Sugar(SugarEncoder::new(b, m, dim)?),
+        })
+    }
+
+    /// `cloud [B, N, C] -> [B, G, D]`.
+    fn forward(&self, cloud: &Tensor, train: bool) -> Result<Tensor> {
+        match self {
+            PointTokens::Mlp(e) => e.forward(cloud),
+            PointTokens::Sugar(e) => e.forward(cloud, train),
+        }
+    }
+}
+
 /// The policy network: encoders, fusion and the DiT denoiser.
 pub struct FpvNet {
     /// The configuration it was built from.
     pub cfg: Config,
     /// All parameters and buffers, named.
     pub store: ParamStore,
-    points: Option<PointEncoder>,
+    points: Option<PointTokens>,
     images: Option<ImageEncoder>,
     cond_head: Option<CondHead>,
     lang_proj: Linear,
@@ -99,16 +124,12 @@ impl FpvNet {
     pub fn new(cfg: &Config, device: Device) -> Result<FpvNet> {
         cfg.validate("<model>").map_err(|e| Error::invalid("fpvnet", e.to_string()))?;
         let m = &cfg.model;
-        if m.point_encoder == super::config::PointEncoder::Sugar {
-            // Refuse rather than silently train the MLP encoder under a SUGAR config.
-            return Err(Error::invalid("fpvnet", "the SUGAR point encoder is not implemented yet; use model.point_encoder = \"mlp\""));
-        }
         let store = ParamStore::new();
         let b = Builder::new(&store, device, cfg.train.seed);
         let d = m.embed_dim;
         let use_points = matches!(m.variant, Variant::PcOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
         let use_images = matches!(m.variant, Variant::RgbOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
-        let points = use_points.then(|| PointEncoder::new(&b.pp("point_encoder"), m, d)).transpose()?;
+        let points = use_points.then(|| PointTokens::new(&b.pp("point_encoder"), m, d)).transpose()?;
         let images = use_images.then(|| ImageEncoder::new(&b.pp("image_encoder"), m, d)).transpose()?;
         let cond_head = matches!(m.variant, Variant::CondOnPc | Variant::CondOnRgb)
             .then(|| CondHead::new(&b.pp("cond_head"), m.cond_vector, d, m.heads, m.mlp_ratio, m.cond_layers))
@@ -150,6 +171,15 @@ impl FpvNet {
         })
     }
 
+    /// The SUGAR point encoder, when the config chose it (e.g. to write its weights with
+    /// [`SugarEncoder::save_weights`]).
+    pub fn sugar_encoder(&self) -> Option<&SugarEncoder> {
+        match &self.points {
+            Some(PointTokens::Sugar(e)) => Some(e),
+            _ => None,
+        }
+    }
+
     /// The EDM parameters the network was configured with.
     pub fn edm(&self) -> &Edm {
         &self.edm
@@ -167,7 +197,7 @@ impl FpvNet {
         let lang_tok = layout::reshape(&self.lang_proj.forward(&obs.lang)?, &[bsz, 1, d])?;
         let prop_tok = layout::reshape(&self.proprio_proj.forward(&obs.proprio)?, &[bsz, 1, d])?;
         let pt = match &self.points {
-            Some(enc) => Some(enc.forward(&need(&obs.points, "points")?)?),
+            Some(enc) => Some(enc.forward(&need(&obs.points, "points")?, train)?),
             None => None,
         };
         let it = match &self.images {

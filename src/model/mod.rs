@@ -1,9 +1,15 @@
 //! FPV-Net and its comparison models: configs, encoders, fusion and the diffusion policy.
 
 pub mod config;
+pub mod dp3;
 pub mod fpvnet;
 pub mod image;
 pub mod point;
+pub mod sugar;
+pub mod policy;
 
 pub use config::{CondVector, Config, ImageTokens, ModelConfig, PointEncoder as PointEncoderKind, Variant};
 pub use fpvnet::{CondHead, FpvNet, Observation};
+pub use config::{Architecture, Dp3Config};
+pub use dp3::Dp3;
+pub use policy::Policy;

@@ -1,11 +1,66 @@
 //! The point-cloud encoder: FPS down-sampling, FPS patch centres, KNN groups relative to their
 //! centre, a per-point MLP max-pooled over each group (psi), plus a position MLP of the centre:
-//! token m = psi(G_m - c_m) + pos(c_m) (DESIGN.md §4).
+//! token m = psi(G_m - c_m) + pos(c_m) (DESIGN.md §4). The grouping ([`Grouping`]) is shared with
+//! the SUGAR encoder (`super::sugar`).
 
 use super::config::ModelConfig;
 use crate::nn::{Builder, LayerNorm, Linear};
 use crate::ops::{elementwise as ew, fps, knn, layout, reduce};
 use crate::{Error, Result, Tensor};
+
+/// How a cloud is cut into point patches (DESIGN.md §4), shared by the MLP and the SUGAR encoders:
+/// FPS down-sampling to `num_points`, `num_groups` centres by FPS, and the `group_size` nearest
+/// neighbours of each centre, relative to it, over the first `channels` channels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Grouping {
+    /// Points kept from the cloud by FPS.
+    pub num_points: usize,
+    /// Patch centres.
+    pub num_groups: usize,
+    /// Neighbours per centre (K).
+    pub group_size: usize,
+    /// Channels per point used (3: xyz, 6: xyz + rgb).
+    pub channels: usize,
+}
+
+/// The patches of a batch of clouds.
+#[derive(Clone, Debug)]
+pub struct Patches {
+    /// Centre coordinates `[B, G, 3]`.
+    pub centres: Tensor,
+    /// Neighbourhoods `[B, G, K, C]`: xyz relative to the centre, then the other channels.
+    pub groups: Tensor,
+}
+
+impl Grouping {
+    /// The grouping `cfg` describes.
+    pub fn new(cfg: &ModelConfig) -> Grouping {
+        Grouping { num_points: cfg.num_points, num_groups: cfg.num_groups, group_size: cfg.group_size, channels: cfg.point_channels }
+    }
+
+    /// `cloud [B, N, C']` (C' >= channels; xyz first, then rgb) -> its patches. Down-samples to
+    /// `num_points` by FPS when N is larger; `op` names the caller in errors.
+    pub fn group(&self, op: &'static str, cloud: &Tensor) -> Result<Patches> {
+        let s = cloud.shape().to_vec();
+        if s.len() != 3 || s[2] < self.channels || s[1] < self.num_groups.max(self.group_size) {
+            return Err(Error::shape(
+                op,
+                format!("expected a cloud [B, N >= {}, C >= {}], found {s:?}", self.num_groups.max(self.group_size), self.channels),
+            ));
+        }
+        let mut pts = if s[2] == self.channels { cloud.clone() } else { layout::slice(cloud, 2, 0, self.channels)? };
+        if s[1] > self.num_points {
+            let xyz = layout::slice(&pts, 2, 0, 3)?;
+            let idx = fps::fps(&xyz, self.num_points, None)?;
+            pts = layout::gather_rows(&pts, &idx)?;
+        }
+        let xyz = if self.channels == 3 { pts.clone() } else { layout::slice(&pts, 2, 0, 3)? };
+        let cidx = fps::fps(&xyz, self.num_groups, None)?;
+        let centres = layout::gather_rows(&xyz, &cidx)?;
+        let groups = knn::knn_group(&pts, &centres, self.group_size)?.groups;
+        Ok(Patches { centres, groups })
+    }
+}
 
 /// One Linear -> LayerNorm -> ReLU stage of psi.
 #[derive(Clone, Debug)]
@@ -21,10 +76,7 @@ pub struct PointEncoder {
     out: Linear,
     pos1: Linear,
     pos2: Linear,
-    num_points: usize,
-    num_groups: usize,
-    group_size: usize,
-    channels: usize,
+    grouping: Grouping,
     /// Token width.
     pub dim: usize,
 }
@@ -44,10 +96,7 @@ impl PointEncoder {
             out: Linear::new(&b.pp("psi_out"), cin, dim, true)?,
             pos1: Linear::new(&b.pp("pos.0"), 3, dim, true)?,
             pos2: Linear::new(&b.pp("pos.2"), dim, dim, true)?,
-            num_points: cfg.num_points,
-            num_groups: cfg.num_groups,
-            group_size: cfg.group_size,
-            channels: cfg.point_channels,
+            grouping: Grouping::new(cfg),
             dim,
         })
     }
@@ -55,30 +104,9 @@ impl PointEncoder {
     /// `cloud [B, N, C']` (C' >= channels; xyz first, then rgb) -> tokens `[B, G, D]`.
     /// Down-samples to `num_points` by FPS when N is larger.
     pub fn forward(&self, cloud: &Tensor) -> Result<Tensor> {
-        let s = cloud.shape().to_vec();
-        if s.len() != 3 || s[2] < self.channels || s[1] < self.num_groups.max(self.group_size) {
-            return Err(Error::shape(
-                "point_encoder",
-                format!(
-                    "expected a cloud [B, N >= {}, C >= {}], found {s:?}",
-                    self.num_groups.max(self.group_size),
-                    self.channels
-                ),
-            ));
-        }
-        let bsz = s[0];
-        let mut pts = if s[2] == self.channels { cloud.clone() } else { layout::slice(cloud, 2, 0, self.channels)? };
-        if s[1] > self.num_points {
-            let xyz = layout::slice(&pts, 2, 0, 3)?;
-            let idx = fps::fps(&xyz, self.num_points, None)?;
-            pts = layout::gather_rows(&pts, &idx)?;
-        }
-        let xyz = if self.channels == 3 { pts.clone() } else { layout::slice(&pts, 2, 0, 3)? };
-        let cidx = fps::fps(&xyz, self.num_groups, None)?;
-        let centres = layout::gather_rows(&xyz, &cidx)?; // [B, G, 3]
-        let groups = knn::knn_group(&pts, &centres, self.group_size)?.groups; // [B, G, K, C]
-        let (g, k) = (self.num_groups, self.group_size);
-        let mut h = layout::reshape(&groups, &[bsz * g * k, self.channels])?;
+        let Patches { centres, groups } = self.grouping.group("point_encoder", cloud)?;
+        let (bsz, g, k, c) = (groups.shape()[0], groups.shape()[1], groups.shape()[2], groups.shape()[3]);
+        let mut h = layout::reshape(&groups, &[bsz * g * k, c])?;
         for layer in &self.layers {
             h = ew::relu(&layer.norm.forward(&layer.lin.forward(&h)?)?)?;
         }
@@ -87,5 +115,29 @@ impl PointEncoder {
         let psi = layout::reshape(&self.out.forward(&pooled)?, &[bsz, g, self.dim])?;
         let pos = self.pos2.forward(&ew::gelu(&self.pos1.forward(&centres)?)?)?;
         ew::add(&psi, &pos)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Device;
+
+    #[test]
+    fn grouping_downsamples_and_centres_each_patch() {
+        let g = Grouping { num_points: 20, num_groups: 4, group_size: 3, channels: 6 };
+        // 30 points on a line, rgb = the index.
+        let v: Vec<f32> = (0..30).flat_map(|i| [i as f32, 0.0, 0.0, i as f32, 0.5, 1.0, 9.0]).collect();
+        let cloud = Tensor::from_vec(v, &[1, 30, 7], Device::Cpu).unwrap();
+        let p = g.group("t", &cloud).unwrap();
+        assert_eq!(p.centres.shape(), &[1, 4, 3]);
+        assert_eq!(p.groups.shape(), &[1, 4, 3, 6]);
+        let gv = p.groups.to_vec_f32().unwrap();
+        let cv = p.centres.to_vec_f32().unwrap();
+        for m in 0..4 {
+            // The centre is its own nearest neighbour: relative xyz 0, its own rgb (x = index).
+            assert_eq!(&gv[m * 18..m * 18 + 4], &[0.0, 0.0, 0.0, cv[m * 3]], "patch {m}");
+        }
+        assert!(g.group("t", &Tensor::zeros(&[1, 30, 2], Device::Cpu).unwrap()).unwrap_err().to_string().contains("C >= 6"));
     }
 }

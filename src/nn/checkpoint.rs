@@ -7,7 +7,7 @@
 //! Loads check every name, shape and dtype before touching the store and report all mismatches
 //! in one error; a truncated or corrupt file is an error, never a panic.
 
-use super::param::ParamStore;
+use super::param::{Param, ParamStore};
 use crate::optim::{AdamW, AdamWState, Ema};
 use crate::{DType, Device, Tensor};
 use safetensors::tensor::{Dtype as StDtype, SafeTensors, TensorView};
@@ -18,6 +18,8 @@ use std::path::{Path, PathBuf};
 pub const FORMAT: &str = "fpvnet-checkpoint-1";
 /// The `format` of optimiser companion files.
 pub const OPTIM_FORMAT: &str = "fpvnet-optimizer-1";
+/// The `format` of weight files of one module ([`save_prefixed`], [`load_prefixed`]).
+pub const WEIGHTS_FORMAT: &str = "fpvnet-weights-1";
 
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -154,11 +156,17 @@ fn read_file(path: &Path) -> CkptResult<Vec<u8>> {
     std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
 }
 
-fn parse<'a>(path: &Path, bytes: &'a [u8], format: &str) -> CkptResult<(SafeTensors<'a>, HashMap<String, String>)> {
+/// The tensors and the `__metadata__` map of a safetensors file, whatever its format tag.
+fn parse_any<'a>(path: &Path, bytes: &'a [u8]) -> CkptResult<(SafeTensors<'a>, HashMap<String, String>)> {
     let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_path_buf(), detail };
     let st = SafeTensors::deserialize(bytes).map_err(|e| corrupt(e.to_string()))?;
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| corrupt(e.to_string()))?;
-    let md = meta.metadata().clone().unwrap_or_default();
+    Ok((st, meta.metadata().clone().unwrap_or_default()))
+}
+
+fn parse<'a>(path: &Path, bytes: &'a [u8], format: &str) -> CkptResult<(SafeTensors<'a>, HashMap<String, String>)> {
+    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_path_buf(), detail };
+    let (st, md) = parse_any(path, bytes)?;
     match md.get("format") {
         Some(f) if f == format => {}
         Some(f) => return Err(corrupt(format!("format {f:?}, expected {format:?}"))),
@@ -195,29 +203,38 @@ pub fn load_checkpoint(path: &Path, store: &ParamStore) -> CkptResult<Checkpoint
         Some(c) => serde_json::from_str(c).map_err(|e| corrupt(format!("config: {e}")))?,
         None => serde_json::Value::Null,
     };
-    let params = store.all();
+    let entries: Vec<(String, Param)> = store.all().into_iter().map(|p| (p.name().to_string(), p)).collect();
+    load_entries(path, &st, &entries)?;
+    Ok(CheckpointMeta { step, config })
+}
+
+/// Loads `entries` (the name each has in the file, and the parameter it goes to) from `st`:
+/// every entry must be in the file with its parameter's shape and dtype, and the file must hold
+/// nothing else; otherwise nothing is changed and the error lists every problem. Tensors go to
+/// each parameter's current device.
+fn load_entries(path: &Path, st: &SafeTensors<'_>, entries: &[(String, Param)]) -> CkptResult<()> {
     let mut problems = Vec::new();
-    let mut views = Vec::with_capacity(params.len());
-    for p in &params {
-        match st.tensor(p.name()) {
+    let mut views = Vec::with_capacity(entries.len());
+    for (name, p) in entries {
+        match st.tensor(name) {
             Ok(v) => {
                 let want_shape = p.shape();
                 let want_dt = our_dtype(p.dtype());
                 if v.shape() != want_shape.as_slice() {
-                    problems.push(format!("{}: shape {:?} in file, model expects {want_shape:?}", p.name(), v.shape()));
+                    problems.push(format!("{name}: shape {:?} in file, model expects {want_shape:?}", v.shape()));
                 }
                 if v.dtype() != want_dt {
-                    problems.push(format!("{}: dtype {} in file, model expects {}", p.name(), dtype_name(v.dtype()), dtype_name(want_dt)));
+                    problems.push(format!("{name}: dtype {} in file, model expects {}", dtype_name(v.dtype()), dtype_name(want_dt)));
                 }
                 views.push(Some(v));
             }
             Err(_) => {
-                problems.push(format!("{}: missing from the file (model expects {:?})", p.name(), p.shape()));
+                problems.push(format!("{name}: missing from the file (model expects {:?})", p.shape()));
                 views.push(None);
             }
         }
     }
-    let known: std::collections::HashSet<&str> = params.iter().map(|p| p.name()).collect();
+    let known: std::collections::HashSet<&str> = entries.iter().map(|(n, _)| n.as_str()).collect();
     let mut extra: Vec<&str> = st.names().into_iter().filter(|n| !known.contains(n)).collect();
     extra.sort_unstable();
     for n in extra {
@@ -227,14 +244,65 @@ pub fn load_checkpoint(path: &Path, store: &ParamStore) -> CkptResult<Checkpoint
         return Err(CheckpointError::Mismatch { path: path.to_path_buf(), problems });
     }
     // Convert everything first so a failure cannot leave the store half loaded.
-    let mut loaded = Vec::with_capacity(params.len());
-    for (p, v) in params.iter().zip(&views) {
+    let mut loaded = Vec::with_capacity(entries.len());
+    for ((_, p), v) in entries.iter().zip(&views) {
         loaded.push(from_view(v.as_ref().expect("checked above"), p.device())?);
     }
-    for (p, t) in params.iter().zip(loaded) {
+    for ((_, p), t) in entries.iter().zip(loaded) {
         p.set(t)?;
     }
-    Ok(CheckpointMeta { step, config })
+    Ok(())
+}
+
+/// The entries of `store` under `prefix` (named `prefix.*`; an empty prefix selects all), each
+/// with its name relative to the prefix.
+fn entries_under(store: &ParamStore, prefix: &str) -> Vec<(String, Param)> {
+    store
+        .all()
+        .into_iter()
+        .filter_map(|p| {
+            let rel = if prefix.is_empty() { Some(p.name()) } else { p.name().strip_prefix(prefix).and_then(|r| r.strip_prefix('.')) };
+            rel.map(|r| r.to_string()).map(|r| (r, p))
+        })
+        .collect()
+}
+
+/// Saves the weights and buffers of `store` under `prefix` (e.g. `point_encoder`) to `path`
+/// (atomically), named without the prefix (`point_encoder.blocks.0.norm1.weight` is stored as
+/// `blocks.0.norm1.weight`), with `format` = [`WEIGHTS_FORMAT`] in the metadata; returns how many
+/// tensors it wrote. Nothing under the prefix is an error. [`load_prefixed`] reads the file back.
+pub fn save_prefixed(path: &Path, store: &ParamStore, prefix: &str) -> CkptResult<usize> {
+    let entries = entries_under(store, prefix);
+    if entries.is_empty() {
+        return Err(crate::Error::invalid("save_prefixed", format!("no parameters under {prefix:?} to write to {}", path.display())).into());
+    }
+    let kinds: BTreeMap<&str, &str> = entries.iter().map(|(n, p)| (n.as_str(), if p.is_buffer() { "buffer" } else { "weight" })).collect();
+    let mut md = HashMap::new();
+    md.insert("format".to_string(), WEIGHTS_FORMAT.to_string());
+    md.insert("prefix".to_string(), prefix.to_string());
+    md.insert("kinds".to_string(), serde_json::to_string(&kinds).expect("a map of strings serialises"));
+    let n = entries.len();
+    write_safetensors(path, entries.into_iter().map(|(name, p)| (name, p.value())).collect(), md)?;
+    Ok(n)
+}
+
+/// Loads a weights file into the entries of `store` under `prefix`: the file names them without
+/// the prefix (as [`save_prefixed`] writes them), and must hold exactly those entries with their
+/// shapes and dtypes; otherwise nothing is changed and the error lists every missing, unexpected
+/// and mismatched tensor. The file's `format` metadata must be [`WEIGHTS_FORMAT`] or absent (a
+/// file converted from another framework carries none). Returns how many tensors it loaded.
+pub fn load_prefixed(path: &Path, store: &ParamStore, prefix: &str) -> CkptResult<usize> {
+    let bytes = read_file(path)?;
+    let (st, md) = parse_any(path, &bytes)?;
+    if let Some(f) = md.get("format").filter(|f| f.as_str() != WEIGHTS_FORMAT) {
+        return Err(CheckpointError::Corrupt {
+            path: path.to_path_buf(),
+            detail: format!("format {f:?}, expected a weights file ({WEIGHTS_FORMAT:?} or no format entry)"),
+        });
+    }
+    let entries = entries_under(store, prefix);
+    load_entries(path, &st, &entries)?;
+    Ok(entries.len())
 }
 
 /// Saves the AdamW state (moments `adamw.m.<name>`, `adamw.v.<name>`, per-parameter step counts
@@ -466,6 +534,35 @@ mod tests {
         assert!(msg.contains("format"), "{msg}");
         let e = load_checkpoint(&dir.join("nope.safetensors"), &store).unwrap_err();
         assert!(matches!(e, CheckpointError::Io { .. }), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn prefixed_weights_round_trip_without_the_prefix() {
+        let dir = tmpdir("pre");
+        let path = dir.join("enc.safetensors");
+        let a = model(1, 5);
+        save_prefixed(&path, &a, "blocks.0").unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let (st, md) = parse_any(&path, &bytes).unwrap();
+        let mut names = st.names();
+        names.sort_unstable();
+        assert_eq!(names, ["fc.bias", "fc.weight"]);
+        assert_eq!(md.get("format").map(String::as_str), Some(WEIGHTS_FORMAT));
+        // Only the entries under the prefix change; the rest of the store keeps its values.
+        let b = model(2, 5);
+        let bn_before = b.get("bn.weight").unwrap().value().to_vec_f32().unwrap();
+        assert_eq!(load_prefixed(&path, &b, "blocks.0").unwrap(), 2);
+        assert_eq!(bits(&a)[..2], bits(&b)[..2]);
+        assert_eq!(b.get("bn.weight").unwrap().value().to_vec_f32().unwrap(), bn_before);
+        // A prefix matches whole name components only, and a full checkpoint is not a weights file.
+        assert!(save_prefixed(&dir.join("none.safetensors"), &a, "blocks.").is_err());
+        let msg = load_prefixed(&path, &b, "bn").unwrap_err().to_string();
+        assert!(msg.contains("fc.weight: in the file but not in the model") && msg.contains("running_mean: missing"), "{msg}");
+        let full = dir.join("full.safetensors");
+        save_checkpoint(&full, &a, &CheckpointMeta::default()).unwrap();
+        let msg = load_prefixed(&full, &b, "blocks.0").unwrap_err().to_string();
+        assert!(msg.contains(FORMAT) && msg.contains(WEIGHTS_FORMAT), "{msg}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

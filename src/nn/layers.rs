@@ -1,4 +1,4 @@
-//! Basic layers: Linear, the norms, Conv2d, BatchNorm2d, Mlp, Dropout, sinusoidal embedding.
+//! Basic layers: Linear, the norms, Conv1d (channels-last), Conv2d, BatchNorm2d, Mlp, Dropout, sinusoidal embedding.
 //! Parameter names and initialisation follow PyTorch (`weight`, `bias`; kaiming-uniform a = sqrt 5
 //! weights, U(+-1/sqrt(fan_in)) biases; norm scales 1 and shifts 0).
 
@@ -118,6 +118,97 @@ impl Conv2d {
         let bias = self.bias.as_ref().map(|p| p.value());
         conv::conv2d(x, &self.weight.value(), bias.as_ref(), self.stride, self.padding)
     }
+}
+
+/// 1-D convolution over a channels-last sequence (`torch.nn.Conv1d` with groups 1 and zero
+/// padding, but with `[B, L, C]` instead of PyTorch's `[B, C, L]`).
+///
+/// The weight is stored `[k * Cin, Cout]`: row `j * Cin + c` holds tap `j` of input channel `c`
+/// (PyTorch's `[Cout, Cin, k]` permuted to `[k, Cin, Cout]`). See [`conv1d`] for the computation.
+#[derive(Clone, Debug)]
+pub struct Conv1d {
+    /// `[k * Cin, Cout]`.
+    pub weight: Param,
+    /// `[Cout]`, when present.
+    pub bias: Option<Param>,
+    /// Stride.
+    pub stride: usize,
+    /// Zero padding on each side.
+    pub padding: usize,
+}
+
+impl Conv1d {
+    /// A convolution with PyTorch's default initialisation (fan_in = Cin k).
+    pub fn new(b: &Builder, in_ch: usize, out_ch: usize, kernel: usize, stride: usize, padding: usize, bias: bool) -> Result<Conv1d> {
+        if kernel == 0 || stride == 0 || in_ch == 0 || out_ch == 0 {
+            return Err(Error::invalid(
+                "Conv1d",
+                format!("kernel, stride and channels must be positive, found kernel {kernel}, stride {stride}, {in_ch} -> {out_ch} channels"),
+            ));
+        }
+        let fan_in = in_ch * kernel;
+        let weight = b.weight("weight", &[kernel * in_ch, out_ch], Init::KaimingUniform { fan_in })?;
+        let bias = if bias { Some(b.weight("bias", &[out_ch], Init::FanInUniform { fan_in })?) } else { None };
+        Ok(Conv1d { weight, bias, stride, padding })
+    }
+
+    /// `x [B, L, Cin] -> [B, Lout, Cout]`, `Lout = (L + 2 padding - k) / stride + 1`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let bias = self.bias.as_ref().map(|p| p.value());
+        conv1d(x, &self.weight.value(), bias.as_ref(), self.stride, self.padding)
+    }
+}
+
+/// Channels-last 1-D convolution: `x [B, L, Cin]`, `weight [k * Cin, Cout]` (row `j * Cin + c` =
+/// tap `j`, input channel `c`), optional `bias [Cout]` -> `[B, Lout, Cout]` with
+/// `out[b, i, o] = bias[o] + sum_{j, c} xpad[b, i * stride + j, c] * weight[j * Cin + c, o]`,
+/// `xpad` being `x` with `padding` zero rows on each side and `Lout = (L + 2 padding - k) / stride + 1`.
+///
+/// Composed from differentiable ops (so autograd gives its backward): zero rows are concatenated
+/// along L, the k shifted windows are sliced and concatenated on the channel axis (im2col,
+/// `[B, rows, k Cin]`), and one matmul with the weight finishes it. For stride s the windows are
+/// `Lout * s` rows long (a few extra zero rows at the end when needed) and every s-th row is kept
+/// through a reshape to `[B, Lout, s, k Cin]` and a slice, before the matmul.
+pub fn conv1d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize) -> Result<Tensor> {
+    use crate::ops::layout;
+    const OP: &str = "conv1d";
+    if x.rank() != 3 || weight.rank() != 2 {
+        return Err(Error::shape(OP, format!("expected x [B, L, Cin] and weight [k * Cin, Cout], found x {:?} and weight {:?}", x.shape(), weight.shape())));
+    }
+    let (bsz, len, cin) = (x.shape()[0], x.shape()[1], x.shape()[2]);
+    let rows_w = weight.shape()[0];
+    if cin == 0 || rows_w == 0 || rows_w % cin != 0 {
+        return Err(Error::shape(OP, format!("weight {:?} must have k * Cin rows for Cin = {cin} (x {:?})", weight.shape(), x.shape())));
+    }
+    if stride == 0 {
+        return Err(Error::invalid(OP, "stride must be positive, found 0"));
+    }
+    let k = rows_w / cin;
+    let padded = len + 2 * padding;
+    if padded < k {
+        return Err(Error::shape(OP, format!("kernel {k} is longer than the padded input ({len} + 2 x {padding}) of x {:?}", x.shape())));
+    }
+    let lout = (padded - k) / stride + 1;
+    let cols = if k == 1 && stride == 1 && padding == 0 {
+        x.clone()
+    } else {
+        // Every window needs `lout * stride` rows: pad the end with up to stride - 1 extra zeros.
+        let rows = lout * stride;
+        let extra = (rows + k - 1).saturating_sub(padded);
+        let zeros = |n: usize| (n > 0).then(|| Tensor::zeros(&[bsz, n, cin], x.device())).transpose();
+        let (front, back) = (zeros(padding)?, zeros(padding + extra)?);
+        let parts: Vec<&Tensor> = front.iter().chain(std::iter::once(x)).chain(back.iter()).collect();
+        let xp = if parts.len() == 1 { x.clone() } else { layout::concat(&parts, 1)? };
+        let windows = (0..k).map(|j| layout::slice(&xp, 1, j, j + rows)).collect::<Result<Vec<_>>>()?;
+        let cols = if k == 1 { windows[0].clone() } else { layout::concat(&windows.iter().collect::<Vec<_>>(), 2)? };
+        if stride == 1 {
+            cols
+        } else {
+            let every = layout::slice(&layout::reshape(&cols, &[bsz, lout, stride, k * cin])?, 2, 0, 1)?;
+            layout::reshape(&every, &[bsz, lout, k * cin])?
+        }
+    };
+    matmul::matmul_ex(&cols, weight, false, false, bias)
 }
 
 /// Batch norm over `[B, C, H, W]` (`torch.nn.BatchNorm2d`): batch statistics in training (and the

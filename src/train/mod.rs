@@ -1,4 +1,4 @@
-//! The training loop: demos -> dataset -> FPV-Net -> EDM loss -> AdamW + EMA, with a progress
+//! The training loop: demos -> dataset -> policy (FPV-Net or DP3) -> EDM loss -> AdamW + EMA, with a progress
 //! bar, JSONL metrics, a loss plot and a checkpoint every epoch that `--resume` continues from.
 //!
 //! Run directory layout (all writes are atomic: temporary file, then rename):
@@ -8,7 +8,7 @@
 
 use crate::data::dataset::{epoch_batches, spawn_loader, Batch, Dataset, Normalizer, PROPRIO_DIM};
 use crate::data::Episode;
-use crate::model::{Config, FpvNet, Observation};
+use crate::model::{Config, Observation, Policy};
 use crate::nn::checkpoint::{load_checkpoint, load_optimizer, optimizer_path, save_checkpoint, save_optimizer, CheckpointMeta};
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, Ema, LrSchedule};
 use crate::{Device, Tensor};
@@ -99,24 +99,33 @@ fn append_jsonl(path: &Path, v: &serde_json::Value) -> Result<()> {
     Ok(())
 }
 
-fn save_run(model: &FpvNet, opt: &AdamW, ema: &mut Ema, out: &Path, meta: &RunMeta) -> Result<()> {
+fn save_run(model: &Policy, opt: &AdamW, ema: &mut Ema, out: &Path, meta: &RunMeta) -> Result<()> {
     let cm = CheckpointMeta { step: opt.steps(), config: serde_json::to_value(meta)? };
-    save_checkpoint(&out.join(MODEL_FILE), &model.store, &cm)?;
+    save_checkpoint(&out.join(MODEL_FILE), model.store(), &cm)?;
     save_optimizer(&optimizer_path(&out.join(MODEL_FILE)), opt, Some(ema))?;
     ema.swap()?;
-    let r = save_checkpoint(&out.join(EMA_FILE), &model.store, &cm);
+    let r = save_checkpoint(&out.join(EMA_FILE), model.store(), &cm);
     ema.swap()?;
     r?;
     Ok(())
 }
 
+/// Builds the network a checkpoint will be loaded into: the checkpoint holds every weight, so
+/// pretrained-weight files the config names (`model.sugar_weights`) are not read again and may
+/// have moved since training.
+fn model_for_checkpoint(cfg: &Config, device: Device) -> crate::Result<Policy> {
+    let mut cfg = cfg.clone();
+    cfg.model.sugar_weights = None;
+    Policy::new(&cfg, device)
+}
+
 /// Reads a run directory's config, normaliser and weights (EMA weights when `ema`).
-pub fn load_run(dir: &Path, device: Device, ema: bool) -> Result<(FpvNet, Normalizer)> {
+pub fn load_run(dir: &Path, device: Device, ema: bool) -> Result<(Policy, Normalizer)> {
     let cfg_path = dir.join("config.toml");
     let cfg = Config::load(&cfg_path)?;
-    let model = FpvNet::new(&cfg, device)?;
+    let model = model_for_checkpoint(&cfg, device)?;
     let file = dir.join(if ema { EMA_FILE } else { MODEL_FILE });
-    let meta = load_checkpoint(&file, &model.store)?;
+    let meta = load_checkpoint(&file, model.store())?;
     let rm: RunMeta = serde_json::from_value(meta.config).map_err(|e| anyhow!("{}: bad run metadata: {e}", file.display()))?;
     Ok((model, rm.normalizer))
 }
@@ -143,17 +152,17 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     }
     crate::nn::checkpoint::atomic_write(&cfg_path, cfg_text.as_bytes())?;
 
-    let model = FpvNet::new(cfg, args.device)?;
+    let model = if args.resume { model_for_checkpoint(cfg, args.device)? } else { Policy::new(cfg, args.device)? };
     let embeddings = embed_instructions(&args.episodes, text)?;
     let mut normalizer = Normalizer::fit(&args.episodes)?;
     let mut start_epoch = 0;
-    let trainable = model.store.trainable();
+    let trainable = model.store().trainable();
     let mut opt = AdamW::new(
         trainable.clone(),
         AdamWConfig { lr: cfg.train.lr, weight_decay: cfg.train.weight_decay, ..AdamWConfig::default() },
     );
     if args.resume {
-        let meta = load_checkpoint(&args.out.join(MODEL_FILE), &model.store)?;
+        let meta = load_checkpoint(&args.out.join(MODEL_FILE), model.store())?;
         let rm: RunMeta = serde_json::from_value(meta.config)?;
         normalizer = rm.normalizer;
         start_epoch = rm.epoch;

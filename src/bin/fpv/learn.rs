@@ -195,13 +195,13 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     }
     let device = Device::from_name(&a.device)?;
     let (model, norm) = load_run(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
-    if a.render_size % model.cfg.model.image_size != 0 {
-        bail!("--render-size {} is not a multiple of the model's image size {}", a.render_size, model.cfg.model.image_size);
+    if a.render_size % model.cfg().model.image_size != 0 {
+        bail!("--render-size {} is not a multiple of the model's image size {}", a.render_size, model.cfg().model.image_size);
     }
     let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
     let out = a.out.clone().unwrap_or_else(|| a.run.join(format!("eval-{}", a.split)));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg.name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
+    eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
     let args = EvalArgs {
         tasks,
         episodes: a.episodes,
@@ -220,7 +220,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let labels: Vec<String> = rows.iter().map(|r| r.name.clone()).collect();
     let rates: Vec<f64> = rows.iter().map(|r| r.rate).collect();
     let cis: Vec<(f64, f64)> = rows.iter().map(|r| r.ci95).collect();
-    fpvnet::eval::plot::bars_png(&labels, &rates, &cis, &format!("{} ({} split)", model.cfg.name, a.split), &out.join("success.png"))?;
+    fpvnet::eval::plot::bars_png(&labels, &rates, &cis, &format!("{} ({} split)", model.cfg().name, a.split), &out.join("success.png"))?;
     println!("results: {}/results.md, results.json, success.png", out.display());
     Ok(())
 }
