@@ -50,7 +50,15 @@ enum Command {
     /// Evaluate a trained policy by rollouts and write the success table and chart.
     #[cfg(feature = "sim")]
     Eval(learn::EvalCmd),
+    /// Any other name: without the simulator, explains how to get the simulator's commands.
+    #[cfg(not(feature = "sim"))]
+    #[command(external_subcommand)]
+    WithoutSim(Vec<String>),
 }
+
+/// The subcommands that need MuJoCo (the `sim` feature).
+#[cfg(not(feature = "sim"))]
+const SIM_COMMANDS: [&str; 7] = ["collect", "render", "replay", "tasks", "expert", "train", "eval"];
 
 fn main() {
     let cli = Cli::parse();
@@ -80,6 +88,18 @@ fn main() {
         Command::Train(a) => learn::run_train(&a),
         #[cfg(feature = "sim")]
         Command::Eval(a) => learn::run_eval(&a),
+        #[cfg(not(feature = "sim"))]
+        Command::WithoutSim(args) => {
+            let name = args.first().map(String::as_str).unwrap_or("");
+            if SIM_COMMANDS.contains(&name) {
+                Err(anyhow::anyhow!(
+                    "`fpv {name}` needs the MuJoCo simulator, and this fpv was built without it; build it with `make build` \
+                     (or `bash scripts/fetch_mujoco.sh && cargo build --release --features sim --bin fpv`)"
+                ))
+            } else {
+                Err(anyhow::anyhow!("unknown command {name:?}; see `fpv --help`"))
+            }
+        }
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
