@@ -1,6 +1,11 @@
 //! Training samples from demonstrations: z-score statistics, (observation, action chunk) pairs
 //! with padding at episode ends, and a background loader thread that prepares batches while the
 //! model trains (DESIGN.md §4: chunk H = 10, observation horizon 1).
+//!
+//! Frame history (`context` C > 1, the BC-Transformer): the sample ending at step t holds the
+//! frames t-C+1..=t, oldest first; steps before the episode start repeat frame 0 (robomimic's
+//! frame-stack padding). Each frame gets its own action chunk, so the BC-Transformer (H = 1) gets
+//! the per-frame actions a_{t-C+1..=t}. With C = 1 a sample is exactly the single-step one.
 
 use super::{DataError, Episode, Result, ACTION_DIM, POINT_DIM};
 use serde::{Deserialize, Serialize};
@@ -122,16 +127,19 @@ pub fn image_to_chw(rgb: &[u8], h: usize, w: usize, size: usize) -> Result<Vec<f
     Ok(out)
 }
 
-/// A batch in host memory, shaped for `model::Observation` and the action chunk.
+/// A batch in host memory, shaped for `model::Observation` (whose doc describes the frame layout)
+/// and the action chunks.
 #[derive(Clone, Debug)]
 pub struct Batch {
     /// Samples in the batch.
     pub size: usize,
-    /// `[B, N, 6]` point clouds.
+    /// Frames per sample (the dataset's context; 1 except for the BC-Transformer).
+    pub frames: usize,
+    /// `[B * frames, N, 6]` point clouds (sample-major, oldest frame first).
     pub points: Vec<f32>,
     /// Points per cloud.
     pub num_points: usize,
-    /// `[B, V, 3, S, S]` images.
+    /// `[B * frames, V, 3, S, S]` images.
     pub images: Vec<f32>,
     /// Views.
     pub views: usize,
@@ -141,9 +149,10 @@ pub struct Batch {
     pub lang: Vec<f32>,
     /// Embedding width.
     pub text_dim: usize,
-    /// `[B, 9]` normalised proprioception.
+    /// `[B * frames, 9]` normalised proprioception.
     pub proprio: Vec<f32>,
-    /// `[B, H, 7]` normalised action chunks.
+    /// `[B, frames, H, 7]` normalised action chunks, one per frame starting at that frame's step
+    /// (`[B, H, 7]` for one frame; the per-frame actions `[B, frames, 7]` for H = 1).
     pub actions: Vec<f32>,
     /// Chunk length.
     pub horizon: usize,
@@ -161,19 +170,27 @@ pub struct Dataset {
     pub horizon: usize,
     /// Image side fed to the model.
     pub image_size: usize,
+    /// Frames per sample (1: the current step only).
+    pub context: usize,
 }
 
 impl Dataset {
-    /// A dataset over `episodes`; `embeddings` must hold every episode's instruction.
+    /// A dataset over `episodes`; `embeddings` must hold every episode's instruction. Each sample
+    /// carries `context` frames (at least 1; see the module doc) and a `horizon`-step action
+    /// chunk per frame.
     pub fn new(
         episodes: Vec<Episode>,
         normalizer: Normalizer,
         embeddings: HashMap<String, Vec<f32>>,
         horizon: usize,
         image_size: usize,
+        context: usize,
     ) -> Result<Dataset> {
         if episodes.is_empty() {
             return Err(DataError::Invalid("the dataset has no episodes".into()));
+        }
+        if context == 0 || horizon == 0 {
+            return Err(DataError::Invalid(format!("a sample needs at least one frame and one action; found context {context}, horizon {horizon}")));
         }
         let first = &episodes[0];
         for (i, e) in episodes.iter().enumerate() {
@@ -190,7 +207,7 @@ impl Dataset {
         }
         image_to_chw(&vec![0; first.height * first.width * 3], first.height, first.width, image_size)?;
         let index = episodes.iter().enumerate().flat_map(|(i, e)| (0..e.len()).map(move |t| (i, t))).collect();
-        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size })
+        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context })
     }
 
     /// Number of samples (one per step of every episode).
@@ -209,41 +226,47 @@ impl Dataset {
     }
 
     /// Builds the batch of samples `ids`. Chunks that run past an episode's end repeat its last
-    /// action (the robot holds still at the end of a demonstration, so this is what it did next).
+    /// action (the robot holds still at the end of a demonstration, so this is what it did next);
+    /// frames before its start repeat frame 0.
     pub fn batch(&self, ids: &[usize]) -> Result<Batch> {
         let first = &self.episodes[0];
         let (views, s, n) = (first.cameras.len(), self.image_size, first.num_points);
         let text_dim = self.embeddings.values().next().map(|v| v.len()).unwrap_or(0);
+        let rows = ids.len() * self.context;
         let mut b = Batch {
             size: ids.len(),
-            points: Vec::with_capacity(ids.len() * n * POINT_DIM),
+            frames: self.context,
+            points: Vec::with_capacity(rows * n * POINT_DIM),
             num_points: n,
-            images: Vec::with_capacity(ids.len() * views * 3 * s * s),
+            images: Vec::with_capacity(rows * views * 3 * s * s),
             views,
             image_size: s,
             lang: Vec::with_capacity(ids.len() * text_dim),
             text_dim,
-            proprio: Vec::with_capacity(ids.len() * PROPRIO_DIM),
-            actions: Vec::with_capacity(ids.len() * self.horizon * ACTION_DIM),
+            proprio: Vec::with_capacity(rows * PROPRIO_DIM),
+            actions: Vec::with_capacity(rows * self.horizon * ACTION_DIM),
             horizon: self.horizon,
         };
         for &id in ids {
-            let &(e, t) = self.index.get(id).ok_or_else(|| DataError::Invalid(format!("sample {id} out of range (len {})", self.len())))?;
+            let &(e, end) = self.index.get(id).ok_or_else(|| DataError::Invalid(format!("sample {id} out of range (len {})", self.len())))?;
             let ep = &self.episodes[e];
-            b.points.extend_from_slice(&ep.point_cloud[t * n * POINT_DIM..(t + 1) * n * POINT_DIM]);
-            for v in 0..views {
-                let img = ep.image(v, t).ok_or_else(|| DataError::Invalid(format!("episode {e} step {t}: no image for view {v}")))?;
-                b.images.extend(image_to_chw(img, ep.height, ep.width, s)?);
-            }
             b.lang.extend_from_slice(&self.embeddings[&ep.lang]);
-            let mut p = proprio_row(ep, t);
-            self.normalizer.normalize_proprio(&mut p);
-            b.proprio.extend(p);
-            for k in 0..self.horizon {
-                let tt = (t + k).min(ep.len() - 1);
-                let mut a = ep.actions[tt * ACTION_DIM..(tt + 1) * ACTION_DIM].to_vec();
-                self.normalizer.normalize_action(&mut a);
-                b.actions.extend(a);
+            for i in 0..self.context {
+                let t = (end + i + 1).saturating_sub(self.context);
+                b.points.extend_from_slice(&ep.point_cloud[t * n * POINT_DIM..(t + 1) * n * POINT_DIM]);
+                for v in 0..views {
+                    let img = ep.image(v, t).ok_or_else(|| DataError::Invalid(format!("episode {e} step {t}: no image for view {v}")))?;
+                    b.images.extend(image_to_chw(img, ep.height, ep.width, s)?);
+                }
+                let mut p = proprio_row(ep, t);
+                self.normalizer.normalize_proprio(&mut p);
+                b.proprio.extend(p);
+                for k in 0..self.horizon {
+                    let tt = (t + k).min(ep.len() - 1);
+                    let mut a = ep.actions[tt * ACTION_DIM..(tt + 1) * ACTION_DIM].to_vec();
+                    self.normalizer.normalize_action(&mut a);
+                    b.actions.extend(a);
+                }
             }
         }
         Ok(b)
@@ -325,7 +348,7 @@ mod tests {
         assert!((norm.action_std[0] - want_std).abs() < 1e-5, "{}", norm.action_std[0]);
         assert_eq!(norm.action_std[1], STD_FLOOR);
         let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
-        let ds = Dataset::new(eps, norm.clone(), emb, 4, 2).unwrap();
+        let ds = Dataset::new(eps, norm.clone(), emb, 4, 2, 1).unwrap();
         assert_eq!(ds.len(), 3);
         let b = ds.batch(&[1]).unwrap();
         // Steps 1, 2, then the last action repeated twice; first action component normalised.
@@ -362,7 +385,7 @@ mod tests {
     fn mismatched_episodes_and_missing_text_are_errors() {
         let eps = vec![episode(2, "x")];
         let norm = Normalizer::fit(&eps).unwrap();
-        let e = Dataset::new(eps, norm, HashMap::new(), 4, 2).err().unwrap().to_string();
+        let e = Dataset::new(eps, norm, HashMap::new(), 4, 2, 1).err().unwrap().to_string();
         assert!(e.contains("no text embedding") && e.contains("\"x\""), "{e}");
     }
 }

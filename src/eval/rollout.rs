@@ -1,6 +1,9 @@
 //! Closed-loop rollouts of a trained policy in the kitchen: every 10-step action chunk comes from
 //! 4 DDIM steps on the current observation (EMA weights), and all of it is executed (DESIGN.md §4).
-//! Episodes run in parallel on rayon's threads, each with its own scene and renderer.
+//! Models with frame history (the BC-Transformer) see the last `Policy::context()` observations,
+//! the first one repeated at the episode start, and act one step per call
+//! (`Policy::actions_per_call()`). Episodes run in parallel on rayon's threads, each with its own
+//! scene and renderer.
 
 use super::{Report, TaskResult};
 use crate::data::dataset::{image_to_chw, Normalizer, PROPRIO_DIM};
@@ -15,6 +18,7 @@ use crate::{Device, Tensor};
 use anyhow::{Context, Result};
 use rand::SeedableRng;
 use rayon::prelude::*;
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 /// What to evaluate.
@@ -45,6 +49,27 @@ struct Outcome {
     steps: usize,
 }
 
+/// One observed step, model-ready (normalised) in host memory.
+#[derive(Clone)]
+struct Frame {
+    points: Vec<f32>,
+    images: Vec<f32>,
+    proprio: Vec<f32>,
+}
+
+/// The observation of the frames in `ring` (oldest first; `Observation`'s history layout).
+fn ring_observation(ring: &VecDeque<Frame>, lang: &[f32], views: usize, s: usize, device: Device) -> Result<Observation> {
+    let c = ring.len();
+    let cat = |f: fn(&Frame) -> &Vec<f32>| ring.iter().flat_map(|fr| f(fr).iter().copied()).collect::<Vec<f32>>();
+    let n = ring.front().map(|f| f.points.len() / 6).unwrap_or(0);
+    Ok(Observation {
+        points: Some(Tensor::from_vec(cat(|f| &f.points), &[c, n, 6], device)?),
+        images: Some(Tensor::from_vec(cat(|f| &f.images), &[c, views, 3, s, s], device)?),
+        lang: Tensor::from_vec(lang.to_vec(), &[1, lang.len()], device)?,
+        proprio: Tensor::from_vec(cat(|f| &f.proprio), &[c, PROPRIO_DIM], device)?,
+    })
+}
+
 /// Runs one episode; `frames` collects the left agent view when given.
 fn rollout(
     model: &Policy,
@@ -63,6 +88,8 @@ fn rollout(
     let m = &model.cfg().model;
     let s = m.image_size;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
+    let (context, per_call) = (model.context(), model.actions_per_call());
+    let mut ring: VecDeque<Frame> = VecDeque::with_capacity(context);
     loop {
         let o = observer.observe(env.data_mut()).with_context(|| format!("{} seed {seed}: rendering", spec.name))?;
         let mut images = Vec::with_capacity(o.views.len() * 3 * s * s);
@@ -75,15 +102,19 @@ fn rollout(
         let p = env.proprio();
         let mut prop: Vec<f32> = p.eef_pos.iter().chain(&p.eef_quat).chain(&p.gripper_qpos).map(|&x| x as f32).collect();
         norm.normalize_proprio(&mut prop);
-        let n = o.point_cloud.len() / 6;
-        let obs = Observation {
-            points: Some(Tensor::from_vec(o.point_cloud, &[1, n, 6], args.device)?),
-            images: Some(Tensor::from_vec(images, &[1, o.views.len(), 3, s, s], args.device)?),
-            lang: Tensor::from_vec(lang.clone(), &[1, lang.len()], args.device)?,
-            proprio: Tensor::from_vec(prop, &[1, PROPRIO_DIM], args.device)?,
-        };
+        let views = o.views.len();
+        let frame = Frame { points: o.point_cloud, images, proprio: prop };
+        // At the episode start the first observation fills the whole context.
+        while ring.len() + 1 < context {
+            ring.push_back(frame.clone());
+        }
+        ring.push_back(frame);
+        if ring.len() > context {
+            ring.pop_front();
+        }
+        let obs = ring_observation(&ring, &lang, views, s, args.device)?;
         let chunk = model.sample(&obs, &mut rng)?.to_vec_f32()?;
-        for a in chunk.chunks_exact(m.action_dim) {
+        for a in chunk.chunks_exact(m.action_dim).take(per_call) {
             let mut a = a.to_vec();
             norm.denormalize_action(&mut a);
             let mut act = [0f32; 7];

@@ -63,13 +63,18 @@ pub enum Architecture {
     /// The DP3 baseline (3D Diffusion Policy, the `[dp3]` section): [`crate::model::Dp3`].
     #[serde(rename = "dp3")]
     Dp3,
+    /// The BC-Transformer baseline (robomimic's BC-Transformer-GMM, the `[bct]` section):
+    /// [`crate::model::BcTransformer`].
+    #[serde(rename = "bc_transformer")]
+    BcTransformer,
 }
 
 /// The network.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
-    /// Which network: `"fpvnet"` (default) or `"dp3"` (the DP3 baseline, sized by `[dp3]`).
+    /// Which network: `"fpvnet"` (default), `"dp3"` (the DP3 baseline, sized by `[dp3]`) or
+    /// `"bc_transformer"` (the BC-Transformer baseline, sized by `[bct]`).
     pub architecture: Architecture,
     /// Fusion variant.
     pub variant: Variant,
@@ -284,6 +289,61 @@ impl Dp3Config {
     }
 }
 
+/// Sizes of the BC-Transformer baseline (`[bct]`, used when `model.architecture =
+/// "bc_transformer"`); defaults are robomimic's BC-Transformer-GMM (DESIGN.md §4, Baselines).
+/// Views, image size, ResNet width, proprio, text and action widths come from `[model]`;
+/// `model.horizon` is not used (the BC-Transformer predicts one action per call).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BctConfig {
+    /// Frames of history the causal transformer sees (robomimic's `context_length`).
+    pub context: usize,
+    /// Transformer blocks.
+    pub layers: usize,
+    /// Transformer width (a positive multiple of `heads`).
+    pub width: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Gaussian-mixture components of the action head.
+    pub modes: usize,
+    /// Spatial-softmax keypoints per view.
+    pub keypoints: usize,
+    /// Width of each view's feature after the spatial softmax.
+    pub feature_dim: usize,
+    /// Floor added to every mixture component's standard deviation (after the softplus).
+    pub min_std: f32,
+}
+
+impl Default for BctConfig {
+    fn default() -> Self {
+        BctConfig { context: 10, layers: 6, width: 512, heads: 8, modes: 5, keypoints: 32, feature_dim: 64, min_std: 1e-4 }
+    }
+}
+
+impl BctConfig {
+    /// Checks that the sizes build the network: a message naming the field and the value otherwise.
+    pub fn check(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("context", self.context),
+            ("layers", self.layers),
+            ("modes", self.modes),
+            ("keypoints", self.keypoints),
+            ("feature_dim", self.feature_dim),
+        ] {
+            if v == 0 {
+                return Err(format!("bct.{name} must be positive, found 0"));
+            }
+        }
+        if self.width == 0 || self.heads == 0 || self.width % self.heads != 0 {
+            return Err(format!("bct.width ({}) must be a positive multiple of bct.heads ({})", self.width, self.heads));
+        }
+        if !(self.min_std > 0.0 && self.min_std.is_finite()) {
+            return Err(format!("bct.min_std must be a positive finite number, found {}", self.min_std));
+        }
+        Ok(())
+    }
+}
+
 /// A whole run's configuration (`configs/*.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -298,6 +358,8 @@ pub struct Config {
     pub train: TrainConfig,
     /// Sizes of the DP3 baseline (read when `model.architecture = "dp3"`).
     pub dp3: Dp3Config,
+    /// Sizes of the BC-Transformer baseline (read when `model.architecture = "bc_transformer"`).
+    pub bct: BctConfig,
 }
 
 /// A config that cannot be read or does not describe a buildable model.
@@ -395,6 +457,12 @@ impl Config {
         }
         if m.architecture == Architecture::Dp3 {
             self.dp3.check().or_else(bad)?;
+        }
+        if m.architecture == Architecture::BcTransformer {
+            self.bct.check().or_else(bad)?;
+            if m.cameras == 0 {
+                return bad("model.cameras must be at least 1 for bc_transformer (it sees only images and proprioception), found 0".into());
+            }
         }
         Ok(())
     }

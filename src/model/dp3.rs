@@ -320,6 +320,7 @@ impl Dp3 {
     /// The global condition `[B, encoder_dim + state_dim + lang_dim]` of an observation (its
     /// points, proprioception and text embedding; images are ignored). Run once per chunk.
     pub fn encode(&self, obs: &Observation) -> Result<Tensor> {
+        obs.expect_single_frame("dp3")?;
         let m = &self.cfg.model;
         let points = obs.points.as_ref().ok_or_else(|| Error::invalid("dp3", "DP3 needs points in the observation, found none"))?;
         let bsz = points.shape().first().copied().unwrap_or(0);

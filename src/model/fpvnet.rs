@@ -22,16 +22,50 @@ use crate::ops::{elementwise as ew, layout, reduce};
 use crate::{Device, Error, Result, Tensor};
 
 /// One batch of observations (time step k), already normalised.
+///
+/// **Frame history** (the BC-Transformer, `model.architecture = "bc_transformer"`): a sample may
+/// carry the C most recent frames instead of one. Then `points`, `images` and `proprio` have
+/// `B * C` rows, sample-major and oldest frame first (row `b * C + i` is frame `i` of sample `b`),
+/// while `lang` keeps one row per sample (the instruction does not change within an episode); C
+/// is `proprio` rows / `lang` rows ([`Observation::frames`]). FPV-Net and DP3 take C = 1 only and
+/// reject anything else ([`Observation::expect_single_frame`]).
 #[derive(Clone, Debug)]
 pub struct Observation {
-    /// Fused point cloud `[B, N, C]` (xyz in the robot base frame, then rgb), if the model uses it.
+    /// Fused point cloud `[B, N, C]` (xyz in the robot base frame, then rgb), if the model uses it
+    /// (`[B * frames, N, C]` with history).
     pub points: Option<Tensor>,
-    /// RGB views `[B, V, 3, S, S]`, if the model uses them.
+    /// RGB views `[B, V, 3, S, S]`, if the model uses them (`[B * frames, V, 3, S, S]` with history).
     pub images: Option<Tensor>,
-    /// Frozen text embedding of the instruction `[B, text_dim]`.
+    /// Frozen text embedding of the instruction `[B, text_dim]` (one row per sample, always).
     pub lang: Tensor,
-    /// Proprioception `[B, proprio_dim]`.
+    /// Proprioception `[B, proprio_dim]` (`[B * frames, proprio_dim]` with history).
     pub proprio: Tensor,
+}
+
+impl Observation {
+    /// Frames per sample: `proprio` rows per `lang` row (1 for a single-step observation); an
+    /// error when `proprio` is not a whole number of frames per sample.
+    pub fn frames(&self) -> Result<usize> {
+        let (rows, bsz) = (self.proprio.shape().first().copied().unwrap_or(0), self.lang.shape().first().copied().unwrap_or(0));
+        if bsz == 0 || rows % bsz != 0 || rows == 0 {
+            return Err(Error::shape(
+                "observation",
+                format!("expected proprio [B * frames, P] for lang [B, T] with B, frames >= 1; found proprio {:?}, lang {:?}", self.proprio.shape(), self.lang.shape()),
+            ));
+        }
+        Ok(rows / bsz)
+    }
+
+    /// Errors (naming `model`) unless the observation holds one frame per sample.
+    pub fn expect_single_frame(&self, model: &'static str) -> Result<()> {
+        match self.frames()? {
+            1 => Ok(()),
+            c => Err(Error::invalid(
+                model,
+                format!("{model} takes one frame per sample, found a {c}-frame history (proprio {:?}, lang {:?}); only bc_transformer uses frame history", self.proprio.shape(), self.lang.shape()),
+            )),
+        }
+    }
 }
 
 /// Makes the condition vector from a modality's tokens: a CLS token through a small transformer,
@@ -188,6 +222,7 @@ impl FpvNet {
     /// Encodes an observation into context tokens `[B, T, D]` and the condition vector `[B, D]`
     /// (zeros for variants without one). Run once per chunk; the denoiser reuses it every step.
     pub fn encode(&self, obs: &Observation, train: bool) -> Result<(Tensor, Option<Tensor>)> {
+        obs.expect_single_frame("fpvnet")?;
         let m = &self.cfg.model;
         let bsz = obs.lang.shape()[0];
         let d = m.embed_dim;

@@ -1,5 +1,6 @@
 //! FPV-Net and its comparison models: configs, encoders, fusion and the diffusion policy.
 
+pub mod bct;
 pub mod config;
 pub mod dp3;
 pub mod fpvnet;
@@ -10,6 +11,7 @@ pub mod policy;
 
 pub use config::{CondVector, Config, ImageTokens, ModelConfig, PointEncoder as PointEncoderKind, Variant};
 pub use fpvnet::{CondHead, FpvNet, Observation};
-pub use config::{Architecture, Dp3Config};
+pub use bct::BcTransformer;
+pub use config::{Architecture, BctConfig, Dp3Config};
 pub use dp3::Dp3;
 pub use policy::Policy;

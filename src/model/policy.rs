@@ -1,7 +1,9 @@
-//! The policy network a config names (`model.architecture`): FPV-Net with its fusion variants, or
-//! the DP3 baseline. `fpv train`, `fpv eval`, run checkpoints and the benches use this one type,
-//! so every model trains and evaluates through the same commands and the same EDM recipe.
+//! The policy network a config names (`model.architecture`): FPV-Net with its fusion variants, the
+//! DP3 baseline or the BC-Transformer baseline. `fpv train`, `fpv eval`, run checkpoints and the
+//! benches use this one type, so every model trains and evaluates through the same commands; the
+//! diffusion models share one EDM recipe, the BC-Transformer has its GMM likelihood instead.
 
+use super::bct::BcTransformer;
 use super::config::{Architecture, Config};
 use super::dp3::Dp3;
 use super::fpvnet::{FpvNet, Observation};
@@ -9,12 +11,14 @@ use crate::diffusion::Edm;
 use crate::nn::ParamStore;
 use crate::{Device, Result, Tensor};
 
-/// A trainable, sampleable policy of either architecture.
+/// A trainable, sampleable policy of any architecture.
 pub enum Policy {
     /// FPV-Net or one of its fusion variants.
     FpvNet(FpvNet),
     /// The DP3 baseline.
     Dp3(Dp3),
+    /// The BC-Transformer (GMM) baseline.
+    BcTransformer(BcTransformer),
 }
 
 impl Policy {
@@ -23,6 +27,7 @@ impl Policy {
         Ok(match cfg.model.architecture {
             Architecture::FpvNet => Policy::FpvNet(FpvNet::new(cfg, device)?),
             Architecture::Dp3 => Policy::Dp3(Dp3::new(cfg, device)?),
+            Architecture::BcTransformer => Policy::BcTransformer(BcTransformer::new(cfg, device)?),
         })
     }
 
@@ -31,6 +36,7 @@ impl Policy {
         match self {
             Policy::FpvNet(m) => &m.cfg,
             Policy::Dp3(m) => &m.cfg,
+            Policy::BcTransformer(m) => &m.cfg,
         }
     }
 
@@ -39,30 +45,55 @@ impl Policy {
         match self {
             Policy::FpvNet(m) => &m.store,
             Policy::Dp3(m) => &m.store,
+            Policy::BcTransformer(m) => &m.store,
         }
     }
 
-    /// The EDM parameters the network was configured with.
-    pub fn edm(&self) -> &Edm {
+    /// The EDM parameters of a diffusion model; `None` for the BC-Transformer (no diffusion).
+    pub fn edm(&self) -> Option<&Edm> {
         match self {
-            Policy::FpvNet(m) => m.edm(),
-            Policy::Dp3(m) => m.edm(),
+            Policy::FpvNet(m) => Some(m.edm()),
+            Policy::Dp3(m) => Some(m.edm()),
+            Policy::BcTransformer(_) => None,
         }
     }
 
-    /// The EDM training loss of clean normalised action chunks `actions [B, H, A]`.
+    /// Frames of history one observation must carry (see [`Observation`]): `bct.context` for the
+    /// BC-Transformer, 1 otherwise.
+    pub fn context(&self) -> usize {
+        match self {
+            Policy::BcTransformer(m) => m.context(),
+            _ => 1,
+        }
+    }
+
+    /// Actions one [`Policy::sample`] call returns and a rollout executes before observing again:
+    /// 1 for the BC-Transformer, the chunk length `model.horizon` for the diffusion models.
+    pub fn actions_per_call(&self) -> usize {
+        match self {
+            Policy::BcTransformer(_) => 1,
+            _ => self.cfg().model.horizon,
+        }
+    }
+
+    /// The training loss. Diffusion models: the EDM loss of clean normalised action chunks
+    /// `actions [B, H, A]` (`rng` draws the noise). BC-Transformer: the GMM negative
+    /// log-likelihood of the per-frame normalised actions `actions [B, C, A]` (`rng` unused).
     pub fn loss<R: rand::Rng + ?Sized>(&self, obs: &Observation, actions: &Tensor, rng: &mut R) -> Result<Tensor> {
         match self {
             Policy::FpvNet(m) => m.loss(obs, actions, rng),
             Policy::Dp3(m) => m.loss(obs, actions, rng),
+            Policy::BcTransformer(m) => m.loss(obs, actions),
         }
     }
 
-    /// Samples normalised action chunks `[B, H, A]` with the configured DDIM steps (no autodiff).
+    /// Normalised actions `[B, actions_per_call(), A]` (no autodiff): a chunk from the configured
+    /// DDIM steps for the diffusion models, the deterministic next action for the BC-Transformer.
     pub fn sample<R: rand::Rng + ?Sized>(&self, obs: &Observation, rng: &mut R) -> Result<Tensor> {
         match self {
             Policy::FpvNet(m) => m.sample(obs, rng),
             Policy::Dp3(m) => m.sample(obs, rng),
+            Policy::BcTransformer(m) => m.sample(obs),
         }
     }
 }
@@ -76,5 +107,11 @@ impl From<FpvNet> for Policy {
 impl From<Dp3> for Policy {
     fn from(m: Dp3) -> Policy {
         Policy::Dp3(m)
+    }
+}
+
+impl From<BcTransformer> for Policy {
+    fn from(m: BcTransformer) -> Policy {
+        Policy::BcTransformer(m)
     }
 }

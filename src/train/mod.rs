@@ -1,5 +1,6 @@
-//! The training loop: demos -> dataset -> policy (FPV-Net or DP3) -> EDM loss -> AdamW + EMA, with a progress
-//! bar, JSONL metrics, a loss plot and a checkpoint every epoch that `--resume` continues from.
+//! The training loop: demos -> dataset -> policy (FPV-Net, DP3: EDM loss; BC-Transformer: GMM
+//! likelihood) -> AdamW + EMA, with a progress bar, JSONL metrics, a loss plot and a checkpoint
+//! every epoch that `--resume` continues from.
 //!
 //! Run directory layout (all writes are atomic: temporary file, then rename):
 //! `config.toml`, `model.safetensors` (weights + buffers; metadata: config, normaliser, epoch),
@@ -67,15 +68,18 @@ pub struct TrainSummary {
     pub last_loss: f32,
 }
 
-/// Turns a host batch into model inputs on `device`.
+/// Turns a host batch into model inputs on `device`: the observation (with `b.frames` frames per
+/// sample, laid out as `Observation` documents) and the actions `[B, frames * H, 7]` (the chunk
+/// `[B, H, 7]` for one frame, the per-frame actions `[B, C, 7]` for the BC-Transformer's H = 1).
 pub fn batch_to_observation(b: &Batch, device: Device) -> crate::Result<(Observation, Tensor)> {
+    let rows = b.size * b.frames;
     let obs = Observation {
-        points: Some(Tensor::from_vec(b.points.clone(), &[b.size, b.num_points, 6], device)?),
-        images: Some(Tensor::from_vec(b.images.clone(), &[b.size, b.views, 3, b.image_size, b.image_size], device)?),
+        points: Some(Tensor::from_vec(b.points.clone(), &[rows, b.num_points, 6], device)?),
+        images: Some(Tensor::from_vec(b.images.clone(), &[rows, b.views, 3, b.image_size, b.image_size], device)?),
         lang: Tensor::from_vec(b.lang.clone(), &[b.size, b.text_dim], device)?,
-        proprio: Tensor::from_vec(b.proprio.clone(), &[b.size, PROPRIO_DIM], device)?,
+        proprio: Tensor::from_vec(b.proprio.clone(), &[rows, PROPRIO_DIM], device)?,
     };
-    let actions = Tensor::from_vec(b.actions.clone(), &[b.size, b.horizon, 7], device)?;
+    let actions = Tensor::from_vec(b.actions.clone(), &[b.size, b.frames * b.horizon, 7], device)?;
     Ok((obs, actions))
 }
 
@@ -133,6 +137,16 @@ pub fn load_run(dir: &Path, device: Device, ema: bool) -> Result<(Policy, Normal
 /// Trains; returns when the epochs (or `max_steps`) are done, or on Ctrl-C after a checkpoint.
 pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSummary> {
     let cfg = &args.config;
+    if text.dim() != cfg.model.text_dim {
+        bail!(
+            "config {:?} expects text embeddings of width model.text_dim = {}, but the text encoder ({}) gives {}; set model.text_dim = {} or use another text model",
+            cfg.name,
+            cfg.model.text_dim,
+            text.fingerprint(),
+            text.dim(),
+            text.dim()
+        );
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let cfg_path = args.out.join("config.toml");
     let cfg_text = cfg.to_toml();
@@ -171,7 +185,9 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     if args.resume {
         load_optimizer(&optimizer_path(&args.out.join(MODEL_FILE)), &mut opt, Some(&mut ema))?;
     }
-    let data = Arc::new(Dataset::new(args.episodes.clone(), normalizer.clone(), embeddings, cfg.model.horizon, cfg.model.image_size)?);
+    // Each sample: the frames the model sees, each with the actions one `sample` call returns.
+    let (horizon, context) = (model.actions_per_call(), model.context());
+    let data = Arc::new(Dataset::new(args.episodes.clone(), normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?);
     let per_epoch = epoch_batches(data.len(), cfg.train.batch_size, cfg.train.seed, 0, true).len() as u64;
     let total_steps = per_epoch * cfg.train.epochs as u64;
     let schedule = if cfg.train.warmup_steps > 0 {
