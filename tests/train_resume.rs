@@ -116,3 +116,17 @@ fn sugar_run_reloads_without_its_pretrained_weights_file() {
     assert_eq!(got, want, "{name} must come from the pretrained file via the checkpoint");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A config whose text width differs from the encoder's is refused before anything is written.
+#[test]
+fn text_width_mismatch_is_refused_up_front() {
+    let Some(text) = text() else { return };
+    let dir = std::env::temp_dir().join(format!("fpvnet-train-textdim-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut cfg = tiny_config();
+    cfg.model.text_dim = 512;
+    let args = TrainArgs { config: cfg, episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: Some(1), progress: false };
+    let e = train(args, &text).unwrap_err().to_string();
+    assert!(e.contains("text_dim = 512") && e.contains("gives 384"), "{e}");
+    assert!(!dir.exists(), "nothing may be written for a refused config");
+}

@@ -199,6 +199,15 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         bail!("--render-size {} is not a multiple of the model's image size {}", a.render_size, model.cfg().model.image_size);
     }
     let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
+    if text.dim() != model.cfg().model.text_dim {
+        bail!(
+            "the run in {} was trained on text embeddings of width {}, but the text encoder ({}) gives {}; set FPV_TEXT_MODEL to the model it was trained with",
+            a.run.display(),
+            model.cfg().model.text_dim,
+            text.fingerprint(),
+            text.dim()
+        );
+    }
     let out = a.out.clone().unwrap_or_else(|| a.run.join(format!("eval-{}", a.split)));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
