@@ -38,6 +38,11 @@ pub fn adaln(x: &Tensor, shift: &Tensor, scale: &Tensor, eps: f32) -> Result<Ten
     Ok(crate::autograd::record(y, OP, &[x, shift, scale], move |gy| {
         // y = xhat (1 + scale) + shift: dshift = sum_L gy, dscale = sum_L gy xhat,
         // dx = LN backward of g = gy (1 + scale).
+        if xs.device() == Device::Cpu {
+            let (dx, dshift, dscale) = cpu::adaln::backward(xs.cpu_f32()?, gy.cpu_f32()?, l, d, sc.cpu_f32()?, eps);
+            let t = |v: Vec<f32>, shape: &[usize]| Tensor::from_storage(Storage::Cpu(CpuStorage::F32(v)), shape, DType::F32);
+            return Ok(vec![Some(t(dx, &[b, l, d])), Some(t(dshift, &[b, d])), Some(t(dscale, &[b, d]))]);
+        }
         let one_plus = ew::add_scalar(&sc, 1.0)?.reshape_view(&[b, 1, d])?;
         let g = ew::mul(gy, &one_plus)?;
         let dx = layer_norm::normalize_backward(&xs, &g, b * l, d, eps, false)?;

@@ -109,12 +109,34 @@ fn per_channel_shape(rank: usize, c: usize) -> Vec<usize> {
     s
 }
 
-/// Gradients `(dx, dweight, dbias)` of batch norm with statistics `mean`, `var` `[C]`, composed
-/// from elementwise ops and `sum_to_shape` (so it runs on `dy`'s device). With `train` the
-/// statistics are this batch's, and dx carries their dependence on x:
-/// `dx = weight * rstd * (dy - mean(dy) - xhat * mean(dy * xhat))`, means over all axes but 1.
-/// Each gradient is computed only when its input requires one.
+/// Gradients `(dx, dweight, dbias)` of batch norm with statistics `mean`, `var` `[C]`. With
+/// `train` the statistics are this batch's, and dx carries their dependence on x:
+/// `dx = weight * rstd * (dy - mean(dy) - xhat * mean(dy * xhat))`, means over all axes but 1;
+/// otherwise `dx = weight * rstd * dy`. On the CPU one fused kernel (`cpu::backward`); on the GPU
+/// composed from elementwise ops and `sum_to_shape`. dx and dweight are computed only when their
+/// input requires a gradient.
 fn backward(
+    x: &Tensor,
+    dy: &Tensor,
+    mean: &Tensor,
+    var: &Tensor,
+    weight: Option<&Tensor>,
+    eps: f32,
+    train: bool,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let need_w = weight.is_some_and(|w| w.requires_grad());
+    if same_device("batch_norm_backward", &[x, dy, mean, var])? == Device::Cpu {
+        let (b, c, s) = layout("batch_norm_backward", x)?;
+        let w = cpu_opt(weight)?;
+        let (dx, dw, db) = cpu::backward(x.cpu_f32()?, dy.cpu_f32()?, (b, c, s), mean.cpu_f32()?, var.cpu_f32()?, w, eps, train, x.requires_grad());
+        let t = |v: Vec<f32>, shape: &[usize]| Tensor::from_storage(Storage::Cpu(CpuStorage::F32(v)), shape, DType::F32);
+        return Ok((dx.map(|v| t(v, x.shape())), need_w.then(|| t(dw, &[c])), Some(t(db, &[c]))));
+    }
+    backward_composed(x, dy, mean, var, weight, eps, train)
+}
+
+/// [`backward`] from elementwise ops and `sum_to_shape` (runs on `dy`'s device).
+fn backward_composed(
     x: &Tensor,
     dy: &Tensor,
     mean: &Tensor,

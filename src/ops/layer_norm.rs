@@ -46,6 +46,20 @@ fn run(op: &'static str, x: &Tensor, w: Option<&Tensor>, b: Option<&Tensor>, eps
     Ok(crate::autograd::record(y, op, &inputs, move |gy| {
         // g = dL/dxhat = gy * w; dw = sum over rows of gy * xhat; db = sum over rows of gy.
         let rows = xs.numel() / d.max(1);
+        if xs.device() == Device::Cpu {
+            // One fused kernel for dx, dw and db.
+            let w = ws.as_ref().map(|t| t.cpu_f32()).transpose()?;
+            let (dx, dw, db) = cpu::layer_norm::backward(xs.cpu_f32()?, gy.cpu_f32()?, d, w, eps, rms);
+            let t = |v: Vec<f32>, shape: &[usize]| Tensor::from_storage(Storage::Cpu(CpuStorage::F32(v)), shape, DType::F32);
+            let mut out = vec![Some(t(dx, xs.shape()))];
+            if ws.is_some() {
+                out.push(Some(t(dw, &[d])));
+            }
+            if has_b {
+                out.push(Some(t(db, &[d])));
+            }
+            return Ok(out);
+        }
         let g = match &ws {
             Some(w) => ew::mul(gy, w)?,
             None => gy.clone(),

@@ -47,12 +47,14 @@ pub fn matmul_ex(a: &Tensor, b: &Tensor, trans_a: bool, trans_b: bool, bias: Opt
 fn matmul_forward(g: &Gemm, out_shape: &[usize], device: Device, a: &Tensor, b: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     match device {
         Device::Cpu => {
-            let mut out = vec![0f32; g.batch * g.m * g.n];
+            let mut out = cpu::layer_norm::uninit_output(g.batch * g.m * g.n);
             let bias = match bias {
                 Some(t) => Some(t.cpu_f32()?),
                 None => None,
             };
             cpu::matmul::gemm(g, a.cpu_f32()?, b.cpu_f32()?, bias, &mut out);
+            // SAFETY: gemm writes every element of its output.
+            let out = unsafe { cpu::layer_norm::assume_init(out) };
             Ok(Tensor::from_storage(Storage::Cpu(CpuStorage::F32(out)), out_shape, DType::F32))
         }
         Device::Gpu => {

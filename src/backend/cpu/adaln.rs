@@ -1,7 +1,7 @@
 //! CPU AdaLN modulation and the gated residual, rows in parallel (the DiT block's two fused
 //! elementwise stages; semantics on `ops::adaln`).
 
-use super::layer_norm::{row_stats, staged, zeroed_output, NT_MIN_ELEMS};
+use super::layer_norm::{assume_init, row_stats, staged, uninit_output, zeroed_output, NT_MIN_ELEMS};
 use rayon::prelude::*;
 
 /// Elements per rayon task.
@@ -99,6 +99,32 @@ pub fn gated_residual(x: &[f32], y: &[f32], l: usize, d: usize, gate: &[f32]) ->
     out
 }
 
+/// Backward of [`adaln`] from `x` and the output gradient `gy` (`[B, L, D]`): `(dx, dshift,
+/// dscale)` with `dshift[b] = sum_L gy`, `dscale[b] = sum_L gy xhat` (`[B, D]`) and `dx` the layer
+/// norm backward of `g = gy (1 + scale[b])`. One fused pass per sample (see
+/// `layer_norm::rows_backward_fast`); samples in parallel.
+pub fn backward(x: &[f32], gy: &[f32], l: usize, d: usize, scale: &[f32], eps: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut dshift = vec![0f32; scale.len()];
+    let mut dscale = vec![0f32; scale.len()];
+    if d == 0 || l == 0 || x.is_empty() {
+        return (vec![0f32; x.len()], dshift, dscale);
+    }
+    let n = l * d;
+    assert!(gy.len() == x.len() && x.len() == scale.len() / d * n, "adaln backward: x, gy [B, L, D] and scale [B, D] disagree");
+    let mut dx = uninit_output(x.len());
+    dx.par_chunks_mut(n)
+        .zip(x.par_chunks(n).zip(gy.par_chunks(n)))
+        .zip(dshift.par_chunks_mut(d).zip(dscale.par_chunks_mut(d)))
+        .enumerate()
+        .for_each(|(bi, ((o, (xs, gs)), (dsh, dsc)))| {
+            let w: Vec<f32> = scale[bi * d..(bi + 1) * d].iter().map(|&v| 1.0 + v).collect();
+            super::layer_norm::rows_backward_fast(xs, gs, o, d, Some(&w), eps, false, dsc, dsh);
+        });
+    // SAFETY: the per-sample chunks of dx, x and gy pair up one to one, and rows_backward_fast
+    // writes every element of each.
+    (unsafe { assume_init(dx) }, dshift, dscale)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -128,6 +154,31 @@ mod tests {
             for j in 0..d {
                 let want = (row[j] as f64 - mean) / (var + 1e-6).sqrt() * (1.0 + scale[bb * d + j] as f64) + shift[bb * d + j] as f64;
                 assert!((y[r * d + j] as f64 - want).abs() < 1e-4, "row {r} col {j}: {} vs {want}", y[r * d + j]);
+            }
+        }
+    }
+
+    #[test]
+    fn backward_matches_composition() {
+        // dx against the layer norm backward of g = gy (1 + scale[b]); dshift, dscale against f64 sums.
+        let (b, l, d) = (3usize, 4usize, 9usize);
+        let x: Vec<f32> = (0..b * l * d).map(|i| ((i * 7919 % 1013) as f32 / 101.3) - 5.0).collect();
+        let gy: Vec<f32> = (0..b * l * d).map(|i| ((i * 31 % 97) as f32 / 48.5) - 1.0).collect();
+        let scale: Vec<f32> = (0..b * d).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect();
+        let (dx, dshift, dscale) = backward(&x, &gy, l, d, &scale, 1e-6);
+        let g: Vec<f32> = gy.iter().enumerate().map(|(i, &v)| v * (1.0 + scale[(i / (l * d)) * d + i % d])).collect();
+        let want = super::super::layer_norm::normalize_backward(&x, &g, d, 1e-6, false);
+        for (i, (a, w)) in dx.iter().zip(&want).enumerate() {
+            assert!((a - w).abs() <= 1e-4 * (1.0 + w.abs()), "dx[{i}] {a} vs {w}");
+        }
+        let xhat = super::super::layer_norm::normalize(&x, d, None, None, 1e-6, false);
+        for bi in 0..b {
+            for j in 0..d {
+                let at = |t: usize| (bi * l + t) * d + j;
+                let sh: f64 = (0..l).map(|t| gy[at(t)] as f64).sum();
+                let sc: f64 = (0..l).map(|t| gy[at(t)] as f64 * xhat[at(t)] as f64).sum();
+                assert!((dshift[bi * d + j] as f64 - sh).abs() < 1e-5, "dshift");
+                assert!((dscale[bi * d + j] as f64 - sc).abs() < 1e-4, "dscale");
             }
         }
     }

@@ -1,6 +1,7 @@
 //! Batch normalisation on the CPU over `[b, c, s]` data (s = H*W, or 1 for `[B, C]`).
 //! GPU twin: `shaders/batch_norm.wgsl` (a per-channel reduction, then a normalise pass).
 
+use super::layer_norm::{assume_init, uninit_output};
 use rayon::prelude::*;
 
 /// `y = (x - mean[c]) / sqrt(var[c] + eps) * weight[c] + bias[c]` for `x` laid out `[b, c, s]`.
@@ -17,20 +18,20 @@ pub fn normalize(
     let scale: Vec<f32> =
         (0..c).map(|ch| weight.map_or(1.0, |w| w[ch]) / (var[ch] + eps).sqrt()).collect();
     let shift: Vec<f32> = (0..c).map(|ch| bias.map_or(0.0, |v| v[ch]) - mean[ch] * scale[ch]).collect();
-    let mut y = vec![0f32; b * c * s];
-    if y.is_empty() {
-        return y;
+    assert_eq!(x.len(), b * c * s, "batch_norm: x must hold b * c * s values");
+    if b * c * s == 0 {
+        return Vec::new();
     }
-    y.par_chunks_mut(s).zip(x.par_chunks(s)).enumerate().with_min_len((1 << 14) / s.max(1) + 1).for_each(
-        |(plane, (yo, xi))| {
-            let ch = plane % c;
-            let (a, d) = (scale[ch], shift[ch]);
-            for (o, &v) in yo.iter_mut().zip(xi) {
-                *o = v * a + d;
-            }
-        },
-    );
-    y
+    let mut y = uninit_output(b * c * s);
+    y.par_chunks_mut(s).zip(x.par_chunks(s)).enumerate().with_min_len((1 << 14) / s + 1).for_each(|(plane, (yo, xi))| {
+        let ch = plane % c;
+        let (a, d) = (scale[ch], shift[ch]);
+        for (o, &v) in yo.iter_mut().zip(xi) {
+            o.write(v * a + d);
+        }
+    });
+    // SAFETY: the planes of y and x pair up one to one and every element of each is written.
+    unsafe { assume_init(y) }
 }
 
 /// `sum f(v)` over `x`: 8 f32 lanes (vectorisable) over blocks of 512, block sums added in f64,
@@ -69,6 +70,103 @@ pub fn stats(x: &[f32], (b, c, s): (usize, usize, usize)) -> (Vec<f32>, Vec<f32>
     per.into_iter().unzip()
 }
 
+/// `(sum dy, sum dy * (x - m))` over one plane: 8 f32 lanes over blocks of 512, blocks added
+/// in f64 (the precision of [`blocked_sum`]).
+#[inline]
+fn plane_grad_sums(x: &[f32], dy: &[f32], m: f32) -> (f64, f64) {
+    let (mut t1, mut t2) = (0f64, 0f64);
+    for (xb, db) in x.chunks(512).zip(dy.chunks(512)) {
+        let (mut l1, mut l2) = ([0f32; 8], [0f32; 8]);
+        let (xc, dc) = (xb.chunks_exact(8), db.chunks_exact(8));
+        let (xr, dr) = (xc.remainder(), dc.remainder());
+        for (xv, dv) in xc.zip(dc) {
+            for l in 0..8 {
+                l1[l] += dv[l];
+                l2[l] += dv[l] * (xv[l] - m);
+            }
+        }
+        let (mut r1, mut r2) = (0f32, 0f32);
+        for (&xv, &dv) in xr.iter().zip(dr) {
+            r1 += dv;
+            r2 += dv * (xv - m);
+        }
+        t1 += l1.iter().map(|&v| v as f64).sum::<f64>() + r1 as f64;
+        t2 += l2.iter().map(|&v| v as f64).sum::<f64>() + r2 as f64;
+    }
+    (t1, t2)
+}
+
+/// The gradients of batch norm over `[b, c, s]` data normalised with the per-channel `mean` and
+/// (biased) `var`: `(dx, dweight, dbias)` with `dbias = sum(dy)` and `dweight = sum(dy * xhat)`
+/// over all axes but the channel, `xhat = (x - mean) rstd`, `rstd = 1 / sqrt(var + eps)`, and,
+/// when `need_dx`, `dx = weight rstd (dy - mean(dy) - xhat mean(dy xhat))` if `train` (the
+/// statistics are the batch's) or `dx = weight rstd dy` if not. Two passes over `x` and `dy`:
+/// per-plane sums (in memory order, added per channel in batch order, so the result does not
+/// depend on the thread count), then dx. GPU path: the same formulas composed from elementwise
+/// ops in `ops::batch_norm`.
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    x: &[f32],
+    dy: &[f32],
+    (b, c, s): (usize, usize, usize),
+    mean: &[f32],
+    var: &[f32],
+    weight: Option<&[f32]>,
+    eps: f32,
+    train: bool,
+    need_dx: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    assert!(x.len() == b * c * s && dy.len() == x.len(), "batch_norm backward: x and dy must hold b * c * s values");
+    let rstd: Vec<f32> = var.iter().map(|&v| 1.0 / (v + eps).sqrt()).collect();
+    let mut dweight = vec![0f32; c];
+    let mut dbias = vec![0f32; c];
+    if b * c * s == 0 {
+        return (need_dx.then(|| vec![0f32; b * c * s]), dweight, dbias);
+    }
+    let min_planes = (1 << 14) / s + 1;
+    let sums: Vec<(f64, f64)> = x
+        .par_chunks(s)
+        .zip(dy.par_chunks(s))
+        .enumerate()
+        .with_min_len(min_planes)
+        .map(|(plane, (xp, dp))| plane_grad_sums(xp, dp, mean[plane % c]))
+        .collect();
+    let n = (b * s) as f64;
+    // Per channel: dx = a * (dy - mdy - (x - mean) * q), a = weight * rstd, q = rstd * mean(dy xhat).
+    let mut coef = vec![(0f32, 0f32, 0f32); c];
+    for ch in 0..c {
+        let (sdy, sdxm) = (0..b).map(|bi| sums[bi * c + ch]).fold((0f64, 0f64), |a, v| (a.0 + v.0, a.1 + v.1));
+        let r = rstd[ch];
+        let sdyx = sdxm * r as f64;
+        dbias[ch] = sdy as f32;
+        dweight[ch] = sdyx as f32;
+        let a = weight.map_or(1.0, |w| w[ch]) * r;
+        coef[ch] = if train { (a, (sdy / n) as f32, r * (sdyx / n) as f32) } else { (a, 0.0, 0.0) };
+    }
+    if !need_dx {
+        return (None, dweight, dbias);
+    }
+    let mut dx = uninit_output(b * c * s);
+    dx.par_chunks_mut(s).zip(x.par_chunks(s).zip(dy.par_chunks(s))).enumerate().with_min_len(min_planes).for_each(
+        |(plane, (o, (xp, dp)))| {
+            let ch = plane % c;
+            let (a, mdy, q) = coef[ch];
+            let m = mean[ch];
+            if train {
+                for ((o, &xv), &dv) in o.iter_mut().zip(xp).zip(dp) {
+                    o.write(a * ((dv - mdy) - (xv - m) * q));
+                }
+            } else {
+                for (o, &dv) in o.iter_mut().zip(dp) {
+                    o.write(a * dv);
+                }
+            }
+        },
+    );
+    // SAFETY: the planes of dx, x and dy pair up one to one and every element of each is written.
+    (Some(unsafe { assume_init(dx) }), dweight, dbias)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -86,6 +184,39 @@ mod tests {
         let want = [-2.5 * r * 2.0, -1.5 * r * 2.0, -2.5 * r - 1.0, -1.5 * r - 1.0, 1.5 * r * 2.0, 2.5 * r * 2.0, 1.5 * r - 1.0, 2.5 * r - 1.0];
         for (g, w) in y.iter().zip(want) {
             assert!((g - w).abs() < 1e-6, "{g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn backward_matches_f64_reference() {
+        // b=3, c=2, s=5 (odd plane length: lane remainders), train and inference, with/without weight.
+        let (b, c, s) = (3, 2, 5);
+        let x: Vec<f32> = (0..b * c * s).map(|i| ((i * 37 % 17) as f32) * 0.3 - 2.0).collect();
+        let dy: Vec<f32> = (0..b * c * s).map(|i| ((i * 11 % 13) as f32) * 0.2 - 1.1).collect();
+        let (mean, var) = stats(&x, (b, c, s));
+        let w = [1.5f32, -0.5];
+        let eps = 1e-5;
+        for train in [true, false] {
+            for weight in [Some(&w[..]), None] {
+                let (dx, dw, db) = backward(&x, &dy, (b, c, s), &mean, &var, weight, eps, train, true);
+                let dx = dx.unwrap();
+                let n = (b * s) as f64;
+                for ch in 0..c {
+                    let idx: Vec<usize> = (0..b).flat_map(|bi| (0..s).map(move |k| (bi * c + ch) * s + k)).collect();
+                    let r = 1.0 / (var[ch] as f64 + eps as f64).sqrt();
+                    let xh = |i: usize| (x[i] as f64 - mean[ch] as f64) * r;
+                    let sdy: f64 = idx.iter().map(|&i| dy[i] as f64).sum();
+                    let sdyx: f64 = idx.iter().map(|&i| dy[i] as f64 * xh(i)).sum();
+                    assert!((db[ch] as f64 - sdy).abs() < 1e-5, "dbias {ch}");
+                    assert!((dw[ch] as f64 - sdyx).abs() < 1e-4, "dweight {ch}");
+                    let a = weight.map_or(1.0, |w| w[ch] as f64) * r;
+                    for &i in &idx {
+                        let want = if train { a * (dy[i] as f64 - sdy / n - xh(i) * sdyx / n) } else { a * dy[i] as f64 };
+                        assert!((dx[i] as f64 - want).abs() < 1e-4, "dx[{i}] train {train}: {} vs {want}", dx[i]);
+                    }
+                }
+                assert!(backward(&x, &dy, (b, c, s), &mean, &var, weight, eps, train, false).0.is_none());
+            }
         }
     }
 

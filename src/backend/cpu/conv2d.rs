@@ -1,10 +1,15 @@
 //! 2-D convolution on the CPU (NCHW, groups = 1, zero padding). 3x3 stride-1 convs with enough
 //! channels use Winograd F(2x2, 3x3) (2.25x fewer multiplies; the CPU is GEMM-bound, so this is
-//! the lever that matters); other convs im2col over column tiles that fit in cache, then
-//! `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input directly as the GEMM's
-//! right operand. GPU twin: `shaders/conv2d.wgsl` (direct implicit GEMM).
+//! the lever that matters), for the forward, the input gradient (the forward of the flipped
+//! kernel) and the weight gradient alike; other convs im2col over column tiles that fit in
+//! cache, then `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input directly as
+//! the GEMM's right operand. Work items go to rayon with each GEMM kept on its thread where its
+//! shape allows, or run in order with matrixmultiply threading the GEMM ([`GemmSplit`]).
+//! GPU twin: `shaders/conv2d.wgsl` (direct implicit GEMM).
 
+use super::layer_norm::{assume_init, uninit_output};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// GEMM columns (output pixels) per tile: big enough for an efficient GEMM, small enough that
 /// the im2col tile (`C*kh*kw` x this) stays in the last-level cache instead of going to memory.
@@ -65,51 +70,195 @@ struct OutPtr(*mut f32);
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
+/// `s` as initialised floats.
+///
+/// # Safety
+/// Every element of `s` must have been written.
+unsafe fn init_ref(s: &[MaybeUninit<f32>]) -> &[f32] {
+    // SAFETY: MaybeUninit<f32> has f32's layout; the caller guarantees initialisation.
+    unsafe { &*(s as *const [MaybeUninit<f32>] as *const [f32]) }
+}
+
+/// Largest `m*k + k*n` that matrixmultiply multiplies on the calling thread: from 2^15 on it
+/// splits a product over its own pool of threads.
+const MM_SERIAL: usize = (1 << 15) - 1;
+
+/// How a loop over work items shares the cores with the `m x k` by `k x n` GEMMs it runs.
+/// Called from rayon tasks that already occupy every core, a GEMM that matrixmultiply threads
+/// can oversubscribe them (the ResNet stem ran 3x slower). So with enough items, the items go to
+/// rayon and each GEMM runs in column blocks small enough to stay on the calling thread (blocks
+/// of columns leave every output's summation, and so the result, unchanged), unless the product
+/// is too deep for useful blocks; with few items, the items run in order and matrixmultiply
+/// threads each GEMM itself.
+#[derive(Clone, Copy, Debug)]
+struct GemmSplit {
+    /// Items in parallel on rayon.
+    par: bool,
+    /// Columns per sgemm call.
+    cols: usize,
+}
+
+impl GemmSplit {
+    fn new(m: usize, k: usize, items: usize) -> GemmSplit {
+        let cols = if m * k + 64 * k <= MM_SERIAL { (MM_SERIAL - m * k) / k.max(1) } else { 0 };
+        let enough = items >= rayon::current_num_threads().max(2);
+        if cols >= 64 && enough {
+            GemmSplit { par: true, cols }
+        } else if enough {
+            // Too deep for column blocks: items still on rayon, each GEMM as matrixmultiply
+            // decides (measured faster than items in order, 3.8 vs 4.6 ms for a 64 -> 128 3x3/2
+            // conv at 64 px).
+            GemmSplit { par: true, cols: usize::MAX }
+        } else {
+            GemmSplit { par: false, cols: usize::MAX }
+        }
+    }
+
+    /// `C = alpha A B + beta C` (strides as `matrixmultiply::sgemm`, C's column stride 1) in
+    /// blocks of `self.cols` columns.
+    ///
+    /// # Safety
+    /// As `matrixmultiply::sgemm` for the whole product.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn sgemm(&self, m: usize, k: usize, n: usize, alpha: f32, a: *const f32, rsa: usize, csa: usize, b: *const f32, rsb: usize, csb: usize, beta: f32, c: *mut f32, rsc: usize) {
+        let mut j0 = 0;
+        while j0 < n {
+            let nn = self.cols.min(n - j0);
+            matrixmultiply::sgemm(m, k, nn, alpha, a, rsa as isize, csa as isize, b.add(j0 * csb), rsb as isize, csb as isize, beta, c.add(j0), rsc as isize, 1);
+            j0 += nn;
+        }
+    }
+
+    /// `body(scratch, item)` for every item, on rayon (one `init()` scratch per task) or in order.
+    fn run<S: Send>(&self, items: usize, init: impl Fn() -> S + Sync + Send, body: impl Fn(&mut S, usize) + Sync + Send) {
+        if self.par {
+            (0..items).into_par_iter().for_each_init(init, body);
+        } else {
+            let mut scratch = init();
+            (0..items).for_each(|t| body(&mut scratch, t));
+        }
+    }
+}
+
+/// `C = alpha A B + beta C` on the calling thread alone, whatever the size: blocks of at most
+/// 256 columns and of a depth that keeps each call below [`MM_SERIAL`], depth blocks after the
+/// first accumulating. For GEMMs inside rayon tasks whose summation order is fixed anyway by
+/// the caller's blocking (the weight gradients' partial sums), so the split is a function of
+/// the sizes alone and the result the same on every machine.
+///
+/// # Safety
+/// As `matrixmultiply::sgemm` for the whole product (C's column stride 1).
+#[allow(clippy::too_many_arguments)]
+unsafe fn sgemm_serial(m: usize, k: usize, n: usize, alpha: f32, a: *const f32, rsa: usize, csa: usize, b: *const f32, rsb: usize, csb: usize, beta: f32, c: *mut f32, rsc: usize) {
+    let nb = n.clamp(1, 256);
+    let kb = (MM_SERIAL / (m + nb)).max(1);
+    let mut j0 = 0;
+    while j0 < n {
+        let nn = nb.min(n - j0);
+        let mut k0 = 0;
+        loop {
+            let kk = kb.min(k - k0);
+            let b0 = if k0 == 0 { beta } else { 1.0 };
+            matrixmultiply::sgemm(m, kk, nn, alpha, a.add(k0 * csa), rsa as isize, csa as isize, b.add(k0 * rsb + j0 * csb), rsb as isize, csb as isize, b0, c.add(j0), rsc as isize, 1);
+            k0 += kk;
+            if k0 >= k {
+                break;
+            }
+        }
+        j0 += nn;
+    }
+}
+
 /// Writes the im2col columns of output pixels `p0..p0 + n` of one image (`img`: `[c, h, w]`)
 /// into `col[row * ld + j]`, row = `(ci, ki, kj)`, zero where the tap falls in the padding.
+/// The input rows the tile reads are first copied, per channel, into zero-padded rows split
+/// into their `stride` column phases (`x[j * stride + ph]`): then every tap row of an output row
+/// is one contiguous copy, with no edge clipping and no strided gather.
 fn im2col(img: &[f32], g: &Conv2dGeom, p0: usize, n: usize, col: &mut [f32], ld: usize) {
-    let (s, pad) = (g.stride as isize, g.padding as isize);
-    for ci in 0..g.c {
-        let plane = &img[ci * g.h * g.w..][..g.h * g.w];
-        for ki in 0..g.kh {
-            for kj in 0..g.kw {
-                let row = &mut col[((ci * g.kh + ki) * g.kw + kj) * ld..][..n];
-                // Output x range whose input x = ox*s + kj - pad lies inside [0, w).
-                let off = kj as isize - pad;
-                let lo = if off >= 0 { 0 } else { ((-off) + s - 1) / s } as usize;
-                let hi = if (g.w as isize) <= off { 0 } else { ((g.w as isize - off + s - 1) / s) as usize };
-                let (lo, hi) = (lo.min(g.wo), hi.min(g.wo).max(lo.min(g.wo)));
-                let mut j = 0;
-                let mut p = p0;
-                while j < n {
-                    let oy = p / g.wo;
-                    let ox0 = p % g.wo;
-                    let len = (g.wo - ox0).min(n - j);
-                    let dst = &mut row[j..j + len];
-                    let iy = oy as isize * s + ki as isize - pad;
-                    if iy < 0 || iy >= g.h as isize {
-                        dst.fill(0.0);
+    thread_local! {
+        static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    if n == 0 {
+        return;
+    }
+    let (s, pad) = (g.stride, g.padding);
+    // Padded phase rows: phase column j holds input column (j - lpad) * s + ph, and every tap's
+    // window of output columns lies inside the row.
+    let lpad = pad.div_ceil(s);
+    let wp = lpad + g.wo + (g.kw - 1) / s + 1;
+    // Input rows touched by output rows oy0..=oy1 of this tile.
+    let (oy0, oy1) = (p0 / g.wo, (p0 + n - 1) / g.wo);
+    let iy_lo = (oy0 * s).saturating_sub(pad).min(g.h);
+    let iy_hi = (oy1 * s + g.kh).saturating_sub(pad).clamp(iy_lo, g.h);
+    let rows = iy_hi - iy_lo;
+    PHASES.with(|cell| {
+        let mut phases = cell.borrow_mut();
+        phases.resize(s * rows * wp, 0.0);
+        for ci in 0..g.c {
+            let plane = &img[ci * g.h * g.w..][..g.h * g.w];
+            phases.fill(0.0);
+            // Only the rows some tap reads (with kh < stride, as a 1x1/2 conv, others are skipped)
+            // and only the phases some tap column falls in.
+            for iy in (iy_lo..iy_hi).filter(|&iy| (0..g.kh).any(|ki| (iy + pad).checked_sub(ki).is_some_and(|t| t % s == 0))) {
+                let src = &plane[iy * g.w..][..g.w];
+                for ph in (0..s).filter(|&ph| (0..g.kw).any(|kj| (kj as isize - pad as isize).rem_euclid(s as isize) as usize == ph)) {
+                    let dst = &mut phases[(ph * rows + iy - iy_lo) * wp + lpad..][..wp - lpad];
+                    if s == 1 {
+                        let m = g.w.min(dst.len());
+                        dst[..m].copy_from_slice(&src[..m]);
                     } else {
-                        let src = &plane[iy as usize * g.w..][..g.w];
-                        let (a, b) = (lo.clamp(ox0, ox0 + len), hi.clamp(ox0, ox0 + len));
-                        dst[..a - ox0].fill(0.0);
-                        dst[b - ox0..].fill(0.0);
-                        if b > a {
-                            let first = (a as isize * s + off) as usize;
-                            if s == 1 {
-                                dst[a - ox0..b - ox0].copy_from_slice(&src[first..first + (b - a)]);
-                            } else {
-                                for (d, k) in dst[a - ox0..b - ox0].iter_mut().zip((first..).step_by(g.stride)) {
-                                    *d = src[k];
-                                }
-                            }
+                        for (d, &v) in dst.iter_mut().zip(src.iter().skip(ph).step_by(s)) {
+                            *d = v;
                         }
                     }
-                    j += len;
-                    p += len;
+                }
+            }
+            let phases = &*phases;
+            for ki in 0..g.kh {
+                for kj in 0..g.kw {
+                    let row = &mut col[((ci * g.kh + ki) * g.kw + kj) * ld..][..n];
+                    // Tap column kj - pad = q s + ph: output column ox reads phase column ox + q + lpad.
+                    let off = kj as isize - pad as isize;
+                    let (q, ph) = (off.div_euclid(s as isize), off.rem_euclid(s as isize) as usize);
+                    let start = (q + lpad as isize) as usize;
+                    let (mut j, mut p) = (0, p0);
+                    while j < n {
+                        let (oy, ox0) = (p / g.wo, p % g.wo);
+                        let len = (g.wo - ox0).min(n - j);
+                        let dst = &mut row[j..j + len];
+                        let iy = (oy * s + ki) as isize - pad as isize;
+                        if iy < 0 || iy >= g.h as isize {
+                            dst.fill(0.0);
+                        } else {
+                            let r = (ph * rows + iy as usize - iy_lo) * wp + start + ox0;
+                            copy_row(dst, &phases[r..r + len]);
+                        }
+                        j += len;
+                        p += len;
+                    }
                 }
             }
         }
+    });
+}
+
+/// `dst.copy_from_slice(src)` for the short rows of small maps: 8 floats at a time inline
+/// (a memcpy call per 32-float row costs more than the copy).
+#[inline(always)]
+fn copy_row(dst: &mut [f32], src: &[f32]) {
+    if dst.len() > 64 {
+        dst.copy_from_slice(src);
+        return;
+    }
+    let src = &src[..dst.len()];
+    let mut d8 = dst.chunks_exact_mut(8);
+    let mut s8 = src.chunks_exact(8);
+    for (d, s) in (&mut d8).zip(&mut s8) {
+        let block: [f32; 8] = s.try_into().expect("8 floats");
+        d.copy_from_slice(&block);
+    }
+    for (d, &v) in d8.into_remainder().iter_mut().zip(s8.remainder()) {
+        *d = v;
     }
 }
 
@@ -117,9 +266,10 @@ fn im2col(img: &[f32], g: &Conv2dGeom, p0: usize, n: usize, col: &mut [f32], ld:
 ///
 /// # Safety
 /// `b` must address `k` rows of `n` floats at stride `rsb`, `c` `o` rows of `n` at stride `rsc`.
-unsafe fn gemm_bias(g: &Conv2dGeom, weight: &[f32], bias: Option<&[f32]>, b: *const f32, rsb: usize, n: usize, c: *mut f32, rsc: usize) {
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_bias(g: &Conv2dGeom, split: &GemmSplit, weight: &[f32], bias: Option<&[f32]>, b: *const f32, rsb: usize, n: usize, c: *mut f32, rsc: usize) {
     let k = g.depth();
-    matrixmultiply::sgemm(g.o, k, n, 1.0, weight.as_ptr(), k as isize, 1, b, rsb as isize, 1, 0.0, c, rsc as isize, 1);
+    split.sgemm(g.o, k, n, 1.0, weight.as_ptr(), k, 1, b, rsb, 1, 0.0, c, rsc);
     if let Some(bias) = bias {
         for (oc, &bv) in bias.iter().enumerate() {
             let row = std::slice::from_raw_parts_mut(c.add(oc * rsc), n);
@@ -133,29 +283,37 @@ unsafe fn gemm_bias(g: &Conv2dGeom, weight: &[f32], bias: Option<&[f32]>, b: *co
 pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
     let p = g.pixels();
     let k = g.depth();
-    let mut y = vec![0f32; g.b * g.o * p];
-    if y.is_empty() {
-        return y;
+    if g.b * g.o * p == 0 {
+        return Vec::new();
     }
     if k == 0 {
-        if let Some(bias) = bias {
-            for (i, v) in y.iter_mut().enumerate() {
-                *v = bias[(i / p) % g.o];
-            }
-        }
-        return y;
+        return (0..g.b * g.o * p).map(|i| bias.map_or(0.0, |b| b[(i / p) % g.o])).collect();
     }
+    // Every path below writes each output element (Winograd: every pixel of every tile row;
+    // GEMM paths: every column block of every channel row), so the buffer starts uninitialised.
+    let mut y = uninit_output(g.b * g.o * p);
+    let out = OutPtr(y.as_mut_ptr() as *mut f32);
     if use_winograd(g) {
-        winograd_3x3(x, weight, bias, g, &mut y);
-        return y;
+        winograd_3x3(x, weight, bias, g, out);
+    } else {
+        im2col_conv(x, weight, bias, g, out);
     }
+    // SAFETY: see above.
+    unsafe { assume_init(y) }
+}
+
+/// The im2col + GEMM paths of [`conv2d`], writing all of `out` (`[b, o, ho, wo]`).
+fn im2col_conv(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom, out: OutPtr) {
+    let (p, k) = (g.pixels(), g.depth());
     let img_len = g.c * g.h * g.w;
-    let out = OutPtr(y.as_mut_ptr());
     let pointwise = g.kh == 1 && g.kw == 1 && g.stride == 1 && g.padding == 0;
     if p * 2 >= TILE_COLS || pointwise {
         // Tiles are pixel ranges of one image; the GEMM writes straight into the output.
         let per_img = p.div_ceil(TILE_COLS);
-        (0..g.b * per_img).into_par_iter().for_each_init(
+        let items = g.b * per_img;
+        let split = GemmSplit::new(g.o, k, items);
+        split.run(
+            items,
             || if pointwise { Vec::new() } else { vec![0f32; k * TILE_COLS.min(p)] },
             |col, t| {
                 let (bi, p0) = (t / per_img, (t % per_img) * TILE_COLS);
@@ -166,19 +324,23 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -
                 unsafe {
                     let c = out.0.add(bi * g.o * p + p0);
                     if pointwise {
-                        gemm_bias(g, weight, bias, img.as_ptr().add(p0), p, n, c, p);
+                        gemm_bias(g, &split, weight, bias, img.as_ptr().add(p0), p, n, c, p);
                     } else {
                         im2col(img, g, p0, n, col, n);
-                        gemm_bias(g, weight, bias, col.as_ptr(), n, n, c, p);
+                        gemm_bias(g, &split, weight, bias, col.as_ptr(), n, n, c, p);
                     }
                 }
             },
         );
     } else {
         // Small maps: several whole images per tile, GEMM into a scratch [o, imgs * p], scattered.
-        let per_tile = (TILE_COLS / p).max(1);
+        // In parallel: at least 4 tiles where the batch allows. In order: the widest tiles.
+        let widest = (TILE_COLS / p).max(1);
+        let split = GemmSplit::new(g.o, k, g.b.div_ceil(widest.min(g.b.div_ceil(4))));
+        let per_tile = if split.par { widest.min(g.b.div_ceil(4)) } else { widest };
         let tiles = g.b.div_ceil(per_tile);
-        (0..tiles).into_par_iter().for_each_init(
+        split.run(
+            tiles,
             || (vec![0f32; k * per_tile * p], vec![0f32; g.o * per_tile * p]),
             |(col, tmp), t| {
                 let b0 = t * per_tile;
@@ -191,19 +353,17 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -
                 let out = out;
                 // SAFETY: tile t owns images b0..b0+imgs of the output; tmp holds o x n floats.
                 unsafe {
-                    gemm_bias(g, weight, bias, col.as_ptr(), n, n, tmp.as_mut_ptr(), n);
+                    gemm_bias(g, &split, weight, bias, col.as_ptr(), n, n, tmp.as_mut_ptr(), n);
                     for i in 0..imgs {
                         for oc in 0..g.o {
                             let src = &tmp[oc * n + i * p..][..p];
-                            let dst = std::slice::from_raw_parts_mut(out.0.add(((b0 + i) * g.o + oc) * p), p);
-                            dst.copy_from_slice(src);
+                            std::ptr::copy_nonoverlapping(src.as_ptr(), out.0.add(((b0 + i) * g.o + oc) * p), p);
                         }
                     }
                 }
             },
         );
     }
-    y
 }
 
 /// Whether `g` takes the Winograd path: 3x3, stride 1, and channels enough that the GEMMs
@@ -215,150 +375,74 @@ pub fn use_winograd(g: &Conv2dGeom) -> bool {
 /// Winograd F(2x2, 3x3): per 2x2 output tile, `Y = A^T [sum_c (G g G^T) .* (B^T d B)] A` over the
 /// 4x4 input patch `d`; the channel sum is 16 GEMMs `[o, c] x [c, tiles]`, one per patch position.
 /// Work items are runs of whole tile rows, so both transforms run along contiguous rows.
-fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom, y: &mut [f32]) {
+fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom, out: OutPtr) {
     let (c, o) = (g.c, g.o);
-    let (th, tw) = (g.ho.div_ceil(2), g.wo.div_ceil(2));
-    // u[xi][o][c] = (G f G^T)[xi] with G = [[1,0,0],[.5,.5,.5],[.5,-.5,.5],[0,0,1]].
-    let mut u = vec![0f32; 16 * o * c];
-    for oc in 0..o {
-        for ci in 0..c {
-            let f = &weight[(oc * c + ci) * 9..][..9];
-            let mut gf = [[0f32; 3]; 4];
-            for j in 0..3 {
-                let (a, b, d) = (f[j], f[3 + j], f[6 + j]);
-                gf[0][j] = a;
-                gf[1][j] = 0.5 * (a + b + d);
-                gf[2][j] = 0.5 * (a - b + d);
-                gf[3][j] = d;
-            }
-            for (i, r) in gf.iter().enumerate() {
-                let row = [r[0], 0.5 * (r[0] + r[1] + r[2]), 0.5 * (r[0] - r[1] + r[2]), r[2]];
-                for (j, v) in row.into_iter().enumerate() {
-                    u[((i * 4 + j) * o + oc) * c + ci] = v;
-                }
-            }
-        }
-    }
-    // Tiles per work item: V and M chunks (16 x (c + o) x tc floats) fit in about 2 MB. An item
-    // is a run of tile rows of one image, or, for small maps, several whole images, so that the
-    // GEMMs stay wide (ResNet's late stages have only 4..16 tiles per image).
-    let target = (32768 / (c + o)).clamp(16, 256);
-    let tiles = th * tw;
-    let whole = tiles * 2 <= target;
-    let (rows, ipi) = if whole { (th, target / tiles) } else { ((target / tw).clamp(1, th), 1) };
-    let tc = ipi * rows * tw;
-    let per_img = th.div_ceil(rows);
-    let items = if whole { g.b.div_ceil(ipi) } else { g.b * per_img };
-    // Padded input row width: every tile's 4 columns lie inside it.
-    let wp = 2 * tw + 2;
-    let out = OutPtr(y.as_mut_ptr());
+    let us = xi_stride(o * c);
+    let u = winograd_weights(weight, o, c, us);
+    let plan = WinoPlan::new(g);
+    let (tw, tc) = (plan.tw, plan.tc);
     let npix = g.pixels();
-    (0..items).into_par_iter().for_each_init(
-        || (vec![0f32; 16 * c * tc], vec![0f32; 16 * o * tc], vec![0f32; 4 * wp], vec![0f32; 2 * (tw + 1)], vec![0f32; 10 * tw]),
-        |(v, m, prow, eo, sy), item| {
-            let (b0, nimg, ty0) =
-                if whole { (item * ipi, ipi.min(g.b - item * ipi), 0) } else { (item / per_img, 1, (item % per_img) * rows) };
-            let nrows = rows.min(th - ty0);
+    (0..plan.items).into_par_iter().for_each_init(
+        // V and M start uninitialised: an item writes (and then reads) only their first n
+        // columns, and zeroing them per rayon job cost a memset of up to 2 MB each.
+        || (uninit_output(16 * plan.vs), uninit_output(16 * plan.ms), WinoScratch::new(&plan)),
+        |(v, m, scratch), item| {
+            let it = plan.item(g, item);
+            let (b0, nimg, ty0, nrows) = it;
             let n = nimg * nrows * tw;
-            // V[xi][c][t] = (B^T d B)[xi], B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]]:
-            // the row combination runs on whole padded rows, the column one on even/odd halves.
-            // Column of tile (image im, row r, tx) in V and M: (im * nrows + r) * tw + tx.
-            for (im, ci) in (0..nimg).flat_map(|im| (0..c).map(move |ci| (im, ci))) {
-                let rb = im * nrows;
-                let plane = &x[((b0 + im) * c + ci) * g.h * g.w..][..g.h * g.w];
-                for r in 0..nrows {
-                    let ty = ty0 + r;
-                    for k in 0..4 {
-                        let dst = &mut prow[k * wp..][..wp];
-                        let iy = (2 * ty + k) as isize - g.padding as isize;
-                        if iy < 0 || iy >= g.h as isize {
-                            dst.fill(0.0);
-                        } else {
-                            let len = g.w.min(wp - g.padding);
-                            dst[..g.padding].fill(0.0);
-                            dst[g.padding..g.padding + len].copy_from_slice(&plane[iy as usize * g.w..][..len]);
-                            dst[g.padding + len..].fill(0.0);
-                        }
-                    }
-                    let (p0, rest) = prow.split_at(wp);
-                    let (p1, rest) = rest.split_at(wp);
-                    let (p2, p3) = rest.split_at(wp);
-                    for i in 0..4 {
-                        let (e, od) = eo.split_at_mut(tw + 1);
-                        let (e, od) = (&mut e[..tw + 1], &mut od[..tw + 1]);
-                        match i {
-                            0 => row_comb(p0, p2, e, od, |a, b| a - b),
-                            1 => row_comb(p1, p2, e, od, |a, b| a + b),
-                            2 => row_comb(p2, p1, e, od, |a, b| a - b),
-                            _ => row_comb(p1, p3, e, od, |a, b| a - b),
-                        }
-                        let at = |jj: usize| ((i * 4 + jj) * c + ci) * tc + (rb + r) * tw;
-                        let v0 = &mut v[at(0)..][..tw];
-                        for (tx, d) in v0.iter_mut().enumerate() {
-                            *d = e[tx] - e[tx + 1];
-                        }
-                        let v1 = &mut v[at(1)..][..tw];
-                        for (tx, d) in v1.iter_mut().enumerate() {
-                            *d = od[tx] + e[tx + 1];
-                        }
-                        let v2 = &mut v[at(2)..][..tw];
-                        for (tx, d) in v2.iter_mut().enumerate() {
-                            *d = e[tx + 1] - od[tx];
-                        }
-                        let v3 = &mut v[at(3)..][..tw];
-                        for (tx, d) in v3.iter_mut().enumerate() {
-                            *d = od[tx] - od[tx + 1];
-                        }
-                    }
-                }
-            }
-            for xi in 0..16 {
-                // SAFETY: u[xi] is o x c, v[xi] c x n (stride tc), m[xi] o x n (stride tc).
+            winograd_input(x, g, &plan, it, v, scratch);
+            // m[xi] = u[xi] v[xi]: u[xi] is o x c, v[xi] c x n (stride tc), m[xi] o x n (stride tc).
+            plan.per_position(m, plan.ms, |xi, mx| {
+                // SAFETY: mx holds o rows of tc >= n floats; u and v hold the slices named above.
                 unsafe {
                     matrixmultiply::sgemm(
                         o, c, n, 1.0,
-                        u.as_ptr().add(xi * o * c), c as isize, 1,
-                        v.as_ptr().add(xi * c * tc), tc as isize, 1,
+                        u.as_ptr().add(xi * us), c as isize, 1,
+                        v.as_ptr().add(xi * plan.vs) as *const f32, tc as isize, 1,
                         0.0,
-                        m.as_mut_ptr().add(xi * o * tc), tc as isize, 1,
+                        mx.as_mut_ptr() as *mut f32, tc as isize, 1,
                     );
                 }
-            }
-            // Y = A^T M A, A^T = [[1,1,1,0],[0,1,-1,-1]], a tile row at a time into even / odd
-            // output columns, then interleaved; tiles past the edge are clipped.
+            });
+            // Y = A^T M A, A^T = [[1,1,1,0],[0,1,-1,-1]]: the four outputs of each tile over all
+            // the item's tiles of one image and channel at once, then into the output rows
+            // (tiles past the edge clipped).
             let out = out;
-            let (s, yr) = sy.split_at_mut(8 * tw);
+            let len = nrows * tw;
+            let (y00, rest) = scratch.quads.split_at_mut(len);
+            let (y01, rest) = rest.split_at_mut(len);
+            let (y10, rest) = rest.split_at_mut(len);
+            let y11 = &mut rest[..len];
             for (im, oc) in (0..nimg).flat_map(|im| (0..o).map(move |oc| (im, oc))) {
-                let rb = im * nrows;
                 let bv = bias.map_or(0.0, |b| b[oc]);
+                // SAFETY: the GEMM above wrote these n columns (len of them per image) of m[xi].
+                let mr = |xi: usize| unsafe { init_ref(&m[xi * plan.ms + oc * tc + im * len..][..len]) };
+                let (m0, m1, m2, m3) = (mr(0), mr(1), mr(2), mr(3));
+                let (m4, m5, m6, m7) = (mr(4), mr(5), mr(6), mr(7));
+                let (m8, m9, m10, m11) = (mr(8), mr(9), mr(10), mr(11));
+                let (m12, m13, m14, m15) = (mr(12), mr(13), mr(14), mr(15));
+                for t in 0..len {
+                    // rows of A^T M: s0k = M0k + M1k + M2k, s1k = M1k - M2k - M3k
+                    let (s00, s01, s02, s03) = (m0[t] + m4[t] + m8[t], m1[t] + m5[t] + m9[t], m2[t] + m6[t] + m10[t], m3[t] + m7[t] + m11[t]);
+                    let (s10, s11, s12, s13) = (m4[t] - m8[t] - m12[t], m5[t] - m9[t] - m13[t], m6[t] - m10[t] - m14[t], m7[t] - m11[t] - m15[t]);
+                    y00[t] = s00 + s01 + s02 + bv;
+                    y01[t] = s01 - s02 - s03 + bv;
+                    y10[t] = s10 + s11 + s12 + bv;
+                    y11[t] = s11 - s12 - s13 + bv;
+                }
                 // SAFETY: this item alone writes the output rows of its tile rows in its images.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(((b0 + im) * o + oc) * npix), npix) };
+                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(((b0 + im) * o + oc) * npix) as *mut MaybeUninit<f32>, npix) };
                 for r in 0..nrows {
-                    let mr = |xi: usize| &m[(xi * o + oc) * tc + (rb + r) * tw..][..tw];
-                    for k in 0..4 {
-                        let (a, b, cc, d) = (mr(k), mr(4 + k), mr(8 + k), mr(12 + k));
-                        let (s0, s1) = s[2 * k * tw..(2 * k + 2) * tw].split_at_mut(tw);
-                        for tx in 0..tw {
-                            s0[tx] = a[tx] + b[tx] + cc[tx];
-                            s1[tx] = b[tx] - cc[tx] - d[tx];
-                        }
-                    }
-                    let sk = |k: usize, half: usize| &s[(2 * k + half) * tw..][..tw];
                     let oy = 2 * (ty0 + r);
-                    for half in 0..2.min(g.ho - oy) {
-                        let (q0, q1, q2, q3) = (sk(0, half), sk(1, half), sk(2, half), sk(3, half));
-                        let (ev, od) = yr[..2 * tw].split_at_mut(tw);
-                        for tx in 0..tw {
-                            ev[tx] = q0[tx] + q1[tx] + q2[tx] + bv;
-                            od[tx] = q1[tx] - q2[tx] - q3[tx] + bv;
-                        }
+                    for (half, (ev, od)) in [(&*y00, &*y01), (&*y10, &*y11)].into_iter().enumerate().take(g.ho - oy) {
+                        let (ev, od) = (&ev[r * tw..][..tw], &od[r * tw..][..tw]);
                         let row = &mut dst[(oy + half) * g.wo..][..g.wo];
-                        for (pair, (&a, &b)) in row.chunks_exact_mut(2).zip(ev.iter().zip(od.iter())) {
-                            pair[0] = a;
-                            pair[1] = b;
+                        for (pair, (&a, &b)) in row.chunks_exact_mut(2).zip(ev.iter().zip(od)) {
+                            pair[0].write(a);
+                            pair[1].write(b);
                         }
                         if g.wo % 2 == 1 {
-                            row[g.wo - 1] = ev[tw - 1];
+                            row[g.wo - 1].write(ev[tw - 1]);
                         }
                     }
                 }
@@ -367,14 +451,363 @@ fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom,
     );
 }
 
-/// One row of `B^T d`: `f(p, q)` over a pair of padded rows, split into even and odd columns
-/// (the column step of the transform then reads both halves contiguously).
-#[inline(always)]
-fn row_comb(p: &[f32], q: &[f32], e: &mut [f32], od: &mut [f32], f: impl Fn(f32, f32) -> f32) {
-    for (k, (pp, qq)) in p.chunks_exact(2).zip(q.chunks_exact(2)).enumerate().take(e.len()) {
-        e[k] = f(pp[0], qq[0]);
-        od[k] = f(pp[1], qq[1]);
+/// One Winograd work item: `(first image, images, first tile row, tile rows)`.
+type WinoItem = (usize, usize, usize, usize);
+
+/// How the Winograd passes (forward and weight gradient) split the 2x2 output tiles into work
+/// items. Tiles per item: the V and M chunks (16 x (c + o) x tc floats) fit in about 2 MB. An
+/// item is a run of tile rows of one image, or, for small maps, several whole images, so that the
+/// GEMMs stay wide (ResNet's late stages have only 1..16 tiles per image).
+#[derive(Clone, Copy, Debug)]
+struct WinoPlan {
+    /// Tile rows and columns of one image.
+    th: usize,
+    tw: usize,
+    /// Tile rows per item (all `th` when `whole`).
+    rows: usize,
+    /// Images per item (1 unless `whole`).
+    ipi: usize,
+    /// Tile columns of one item's V and M chunks.
+    tc: usize,
+    /// Items per image (1 when `whole`).
+    per_img: usize,
+    /// Number of items.
+    items: usize,
+    /// Items are groups of whole images.
+    whole: bool,
+    /// Run the 16 per-position GEMMs of an item in parallel: too few items to fill the threads.
+    par_positions: bool,
+    /// Input channels.
+    c: usize,
+    /// Floats between the 16 per-position matrices of V (`c x tc`) and of M (`o x tc`).
+    vs: usize,
+    ms: usize,
+}
+
+/// Floats between consecutive per-position matrices of `len` floats: padded by one cache line,
+/// so that the 16 rows a transform reads or writes at once do not all map to the same L1 set
+/// (power-of-two sizes, as ResNet's, put them exactly 4 KiB multiples apart).
+fn xi_stride(len: usize) -> usize {
+    len + 16
+}
+
+impl WinoPlan {
+    fn new(g: &Conv2dGeom) -> WinoPlan {
+        let (th, tw) = (g.ho.div_ceil(2), g.wo.div_ceil(2));
+        let target = (32768 / (g.c + g.o)).clamp(16, 256);
+        let tiles = th * tw;
+        let whole = tiles * 2 <= target;
+        // Whole images per item: as many as fit the target, but at most a quarter of the batch
+        // (so that there are items for every thread) as long as the GEMMs keep 16 columns (one
+        // AVX-512 panel of matrixmultiply).
+        let quarter = g.b.div_ceil(4).max(1);
+        let ipi = (target / tiles).min(g.b.max(1)).min(if quarter * tiles >= 16 { quarter } else { 16usize.div_ceil(tiles) }).max(1);
+        let (rows, ipi) = if whole { (th, ipi) } else { ((target / tw).clamp(1, th), 1) };
+        let per_img = th.div_ceil(rows);
+        let items = if whole { g.b.div_ceil(ipi) } else { g.b * per_img };
+        let par_positions = items < 2 * rayon::current_num_threads();
+        let tc = ipi * rows * tw;
+        WinoPlan { th, tw, rows, ipi, tc, per_img, items, whole, par_positions, c: g.c, vs: xi_stride(g.c * tc), ms: xi_stride(g.o * tc) }
     }
+
+    fn item(&self, g: &Conv2dGeom, item: usize) -> WinoItem {
+        if self.whole {
+            (item * self.ipi, self.ipi.min(g.b - item * self.ipi), 0, self.th)
+        } else {
+            let ty0 = (item % self.per_img) * self.rows;
+            (item / self.per_img, 1, ty0, self.rows.min(self.th - ty0))
+        }
+    }
+
+    /// `f(xi, chunk xi of buf)` for the 16 patch positions, `buf` split into chunks of `len`:
+    /// in parallel when the items alone would not fill the threads.
+    fn per_position<T: Send>(&self, buf: &mut [T], len: usize, f: impl Fn(usize, &mut [T]) + Sync + Send) {
+        let buf = &mut buf[..16 * len];
+        if self.par_positions {
+            buf.par_chunks_mut(len).enumerate().for_each(|(xi, b)| f(xi, b));
+        } else {
+            buf.chunks_mut(len).enumerate().for_each(|(xi, b)| f(xi, b));
+        }
+    }
+}
+
+/// Buffers of the Winograd transforms of one item.
+struct WinoScratch {
+    /// The zero-padded input rows an item reads, `(2 rows + 2) x (2 tw + 2)` per image and channel.
+    plane: Vec<f32>,
+    /// The four row combinations of one tile row (or, for the gradient, four dy half-rows).
+    rows: Vec<f32>,
+    /// The four outputs of every tile of one item row block, `4 x rows x tw`.
+    quads: Vec<f32>,
+}
+
+impl WinoScratch {
+    fn new(p: &WinoPlan) -> WinoScratch {
+        let wp = 2 * p.tw + 2;
+        WinoScratch { plane: vec![0f32; p.ipi * p.c * (2 * p.rows + 2) * wp], rows: vec![0f32; 4 * wp], quads: vec![0f32; 4 * p.rows * p.tw] }
+    }
+}
+
+/// The input transform of one item: `V[xi][c][t] = (B^T d B)[xi]` of every tile's 4x4 input patch
+/// `d` (zero outside the image), B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]]. Per input
+/// plane the rows the item reads are copied once into a zero-padded block; per tile row the row
+/// combination then runs along whole padded rows, the column one over the tiles. Column of tile
+/// (image im of the item, tile row r, tx) in V: `(im * nrows + r) * tw + tx`.
+fn winograd_input(x: &[f32], g: &Conv2dGeom, p: &WinoPlan, (b0, nimg, ty0, nrows): WinoItem, v: &mut [MaybeUninit<f32>], s: &mut WinoScratch) {
+    let (c, tw, tc, pad) = (g.c, p.tw, p.tc, g.padding);
+    // Padded row width: every tile's 4 columns lie inside it.
+    let wp = 2 * tw + 2;
+    let hp = 2 * nrows + 2;
+    let len = g.w.min(wp - pad);
+    // One zeroing pass for the padded planes of all the item's images and channels (small maps
+    // have tiny planes, for which a fill per plane costs more in calls than in stores).
+    let planes = &mut s.plane[..nimg * c * hp * wp];
+    planes.fill(0.0);
+    let rc = &mut s.rows[..4 * wp];
+    for (im, ci) in (0..nimg).flat_map(|im| (0..c).map(move |ci| (im, ci))) {
+        let plane = &x[((b0 + im) * c + ci) * g.h * g.w..][..g.h * g.w];
+        // pp[q][j] = plane[2 ty0 + q - pad][j - pad], 0 outside.
+        let pp = &mut planes[(im * c + ci) * hp * wp..][..hp * wp];
+        for q in 0..hp {
+            let iy = (2 * ty0 + q) as isize - pad as isize;
+            if iy >= 0 && iy < g.h as isize {
+                pp[q * wp + pad..][..len].copy_from_slice(&plane[iy as usize * g.w..][..len]);
+            }
+        }
+        let pp = &*pp;
+        for r in 0..nrows {
+            let d = &pp[2 * r * wp..][..4 * wp];
+            let (d0, d1, d2, d3) = (&d[..wp], &d[wp..2 * wp], &d[2 * wp..3 * wp], &d[3 * wp..]);
+            // Row combinations of B^T d, as even / odd column halves of h = tw + 1 each.
+            let h = tw + 1;
+            {
+                let (lo, hi) = rc.split_at_mut(4 * h);
+                let [e0, o0, e1, o1] = four_mut(lo, [0, h, 2 * h, 3 * h], h);
+                let [e2, o2, e3, o3] = four_mut(hi, [0, h, 2 * h, 3 * h], h);
+                for j in 0..h {
+                    let (a, b, c2, e) = ((d0[2 * j], d0[2 * j + 1]), (d1[2 * j], d1[2 * j + 1]), (d2[2 * j], d2[2 * j + 1]), (d3[2 * j], d3[2 * j + 1]));
+                    (e0[j], o0[j]) = (a.0 - c2.0, a.1 - c2.1);
+                    (e1[j], o1[j]) = (b.0 + c2.0, b.1 + c2.1);
+                    (e2[j], o2[j]) = (c2.0 - b.0, c2.1 - b.1);
+                    (e3[j], o3[j]) = (b.0 - e.0, b.1 - e.1);
+                }
+            }
+            let col = ci * tc + (im * nrows + r) * tw;
+            for i in 0..4 {
+                let (e, od) = (&rc[2 * i * h..][..h], &rc[(2 * i + 1) * h..][..h]);
+                let [v0, v1, v2, v3] = four_mut(v, [0, 1, 2, 3].map(|jj| (i * 4 + jj) * p.vs + col), tw);
+                for tx in 0..tw {
+                    v0[tx].write(e[tx] - e[tx + 1]);
+                    v1[tx].write(od[tx] + e[tx + 1]);
+                    v2[tx].write(e[tx + 1] - od[tx]);
+                    v3[tx].write(od[tx] - od[tx + 1]);
+                }
+            }
+        }
+    }
+}
+
+/// Four disjoint windows of `len` elements of `buf` at increasing offsets `at` (each window
+/// ending before the next begins), borrowed together so that loops over them vectorise.
+fn four_mut<T>(buf: &mut [T], at: [usize; 4], len: usize) -> [&mut [T]; 4] {
+    let (a, rest) = buf.split_at_mut(at[1]);
+    let (b, rest) = rest.split_at_mut(at[2] - at[1]);
+    let (c, d) = rest.split_at_mut(at[3] - at[2]);
+    [&mut a[at[0]..at[0] + len], &mut b[..len], &mut c[..len], &mut d[..len]]
+}
+
+/// The output-gradient transform of one item, the adjoint of the forward's output transform:
+/// `M[xi][o][t] = (A dY A^T)[xi]` of every tile's 2x2 block of `dy` (0 past the edge), with
+/// A^T = [[1,1,1,0],[0,1,-1,-1]]. Columns as in [`winograd_input`].
+fn winograd_grad(dy: &[f32], g: &Conv2dGeom, p: &WinoPlan, (b0, nimg, ty0, nrows): WinoItem, m: &mut [MaybeUninit<f32>], s: &mut WinoScratch) {
+    let (o, tw, tc, npix) = (g.o, p.tw, p.tc, g.pixels());
+    let (e0, rest) = s.rows.split_at_mut(tw);
+    let (o0, rest) = rest.split_at_mut(tw);
+    let (e1, rest) = rest.split_at_mut(tw);
+    let o1 = &mut rest[..tw];
+    // Even / odd columns of output row oy of a plane into (e, od), zeros past the edge.
+    let split = |plane: &[f32], oy: usize, e: &mut [f32], od: &mut [f32]| {
+        if oy >= g.ho {
+            e.fill(0.0);
+            od.fill(0.0);
+            return;
+        }
+        let row = &plane[oy * g.wo..][..g.wo];
+        for ((pair, ev), ov) in row.chunks_exact(2).zip(e.iter_mut()).zip(od.iter_mut()) {
+            *ev = pair[0];
+            *ov = pair[1];
+        }
+        if g.wo % 2 == 1 {
+            e[tw - 1] = row[g.wo - 1];
+            od[tw - 1] = 0.0;
+        }
+    };
+    for (im, oc) in (0..nimg).flat_map(|im| (0..o).map(move |oc| (im, oc))) {
+        let plane = &dy[((b0 + im) * o + oc) * npix..][..npix];
+        for r in 0..nrows {
+            let oy = 2 * (ty0 + r);
+            split(plane, oy, e0, o0);
+            split(plane, oy + 1, e1, o1);
+            let col = (im * nrows + r) * tw;
+            // Row i of A q for each tile, as its two columns (a, b): q0, q0 + q1, q0 - q1, -q1.
+            for i in 0..4 {
+                let mi = four_mut(m, [0, 1, 2, 3].map(|jj| (i * 4 + jj) * p.ms + oc * tc + col), tw);
+                match i {
+                    0 => put_grad_row(mi, |tx| (e0[tx], o0[tx])),
+                    1 => put_grad_row(mi, |tx| (e0[tx] + e1[tx], o0[tx] + o1[tx])),
+                    2 => put_grad_row(mi, |tx| (e0[tx] - e1[tx], o0[tx] - o1[tx])),
+                    _ => put_grad_row(mi, |tx| (-e1[tx], -o1[tx])),
+                }
+            }
+        }
+    }
+}
+
+/// `(a, a + b, a - b, -b)` of each tile's row `(a, b) = f(tx)` into the four M rows of one row
+/// of `A q A^T`.
+#[inline(always)]
+fn put_grad_row(m: [&mut [MaybeUninit<f32>]; 4], f: impl Fn(usize) -> (f32, f32)) {
+    let [m0, m1, m2, m3] = m;
+    for tx in 0..m0.len() {
+        let (a, b) = f(tx);
+        m0[tx].write(a);
+        m1[tx].write(a + b);
+        m2[tx].write(a - b);
+        m3[tx].write(-b);
+    }
+}
+
+/// Weight gradient of a Winograd-eligible conv ([`use_winograd`]): with U = G f G^T the forward
+/// is linear in U, so `dw = G^T [sum over tiles of V .* (A dY A^T)] G`: per patch position a GEMM
+/// `[o, tiles] x [tiles, c]`, 2.25x fewer multiplies than the im2col GEMM. Items are accumulated
+/// in [`BACKWARD_CHUNKS`] fixed partial sums added in order (deterministic).
+fn winograd_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32> {
+    let (c, o) = (g.c, g.o);
+    let plan = WinoPlan::new(g);
+    let (tw, tc) = (plan.tw, plan.tc);
+    let ss = xi_stride(o * c);
+    let items: Vec<usize> = (0..plan.items).collect();
+    let per_chunk = items.len().div_ceil(BACKWARD_CHUNKS);
+    let partials: Vec<Vec<f32>> = items
+        .par_chunks(per_chunk)
+        .map(|chunk| {
+            let mut s = vec![0f32; 16 * ss];
+            // Uninitialised: each item writes the n columns its GEMMs read.
+            let (mut v, mut m) = (uninit_output(16 * plan.vs), uninit_output(16 * plan.ms));
+            let mut scratch = WinoScratch::new(&plan);
+            for &item in chunk {
+                let it = plan.item(g, item);
+                let n = it.1 * it.3 * tw;
+                winograd_input(x, g, &plan, it, &mut v, &mut scratch);
+                winograd_grad(dy, g, &plan, it, &mut m, &mut scratch);
+                plan.per_position(&mut s, ss, |xi, sx| {
+                    // SAFETY: m[xi] is o x n (stride tc), v[xi] c x n (stride tc, read transposed),
+                    // sx o x c.
+                    unsafe {
+                        sgemm_serial(o, n, c, 1.0, m.as_ptr().add(xi * plan.ms) as *const f32, tc, 1, v.as_ptr().add(xi * plan.vs) as *const f32, 1, tc, 1.0, sx.as_mut_ptr(), c);
+                    }
+                });
+            }
+            s
+        })
+        .collect();
+    let mut s = partials[0].clone();
+    for part in &partials[1..] {
+        s.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+    }
+    winograd_weight_grad(&s, o, c, ss)
+}
+
+/// `(a, b, d) -> (a, (a + b + d) / 2, (a - b + d) / 2, d)` elementwise: G = [[1,0,0],[.5,.5,.5],
+/// [.5,-.5,.5],[0,0,1]] applied to columns held as three slices, into four consecutive rows of
+/// `out`. Slices, not per-filter scalars, so the filter transforms vectorise over channels.
+#[inline(always)]
+fn apply_g(a: &[f32], b: &[f32], d: &[f32], out: &mut [f32]) {
+    let n = a.len();
+    let (b, d) = (&b[..n], &d[..n]);
+    let (o0, rest) = out.split_at_mut(n);
+    let (o1, rest) = rest.split_at_mut(n);
+    let (o2, o3) = rest.split_at_mut(n);
+    let o3 = &mut o3[..n];
+    for i in 0..n {
+        let (x, y, z) = (a[i], b[i], d[i]);
+        o0[i] = x;
+        o1[i] = 0.5 * (x + y + z);
+        o2[i] = 0.5 * (x - y + z);
+        o3[i] = z;
+    }
+}
+
+/// `(s0, s1, s2, s3) -> (s0 + (s1 + s2) / 2, (s1 - s2) / 2, (s1 + s2) / 2 + s3)` elementwise:
+/// G^T applied to columns held as four slices, into three consecutive rows of `out`.
+#[inline(always)]
+fn apply_gt(s0: &[f32], s1: &[f32], s2: &[f32], s3: &[f32], out: &mut [f32]) {
+    let n = s0.len();
+    let (s1, s2, s3) = (&s1[..n], &s2[..n], &s3[..n]);
+    let (o0, rest) = out.split_at_mut(n);
+    let (o1, o2) = rest.split_at_mut(n);
+    let o2 = &mut o2[..n];
+    for i in 0..n {
+        let h = 0.5 * (s1[i] + s2[i]);
+        o0[i] = s0[i] + h;
+        o1[i] = 0.5 * (s1[i] - s2[i]);
+        o2[i] = h + s3[i];
+    }
+}
+
+/// `u[xi][oc][ci] = (G f G^T)[xi]` for every 3x3 filter `f = weight[oc][ci]`, the 16 matrices
+/// `us` floats apart. Per output channel over all input channels at once: taps gathered into
+/// rows, G applied along the filter's columns and then its rows, 16 contiguous rows copied out.
+fn winograd_weights(weight: &[f32], o: usize, c: usize, us: usize) -> Vec<f32> {
+    let mut u = vec![0f32; 16 * us];
+    let (mut taps, mut gf, mut uo) = (vec![0f32; 9 * c], vec![0f32; 12 * c], vec![0f32; 16 * c]);
+    for oc in 0..o {
+        for (ci, f) in weight[oc * c * 9..][..c * 9].chunks_exact(9).enumerate() {
+            for (t, &v) in f.iter().enumerate() {
+                taps[t * c + ci] = v;
+            }
+        }
+        let tap = |t: usize| &taps[t * c..][..c];
+        // gf[(j * 4 + i) * c + ci] = (G f)[i][j]: G down each filter column j.
+        for j in 0..3 {
+            apply_g(tap(j), tap(3 + j), tap(6 + j), &mut gf[j * 4 * c..][..4 * c]);
+        }
+        // uo[(i * 4 + j) * c + ci] = (G f G^T)[i][j]: G along each row i of G f.
+        for i in 0..4 {
+            let row = |j: usize| &gf[(j * 4 + i) * c..][..c];
+            apply_g(row(0), row(1), row(2), &mut uo[i * 4 * c..][..4 * c]);
+        }
+        for xi in 0..16 {
+            u[xi * us + oc * c..][..c].copy_from_slice(&uo[xi * c..][..c]);
+        }
+    }
+    u
+}
+
+/// `dw[oc][ci] = G^T S[oc][ci] G` (3x3) from the 16 per-position sums `s[xi][oc][ci]` (`ss`
+/// floats apart), G^T = [[1,.5,.5,0],[0,.5,-.5,0],[0,.5,.5,1]]; vectorised over input channels
+/// as [`winograd_weights`].
+fn winograd_weight_grad(s: &[f32], o: usize, c: usize, ss: usize) -> Vec<f32> {
+    let mut dw = vec![0f32; o * c * 9];
+    let (mut t, mut fo) = (vec![0f32; 12 * c], vec![0f32; 9 * c]);
+    for oc in 0..o {
+        let sv = |i: usize, j: usize| &s[(i * 4 + j) * ss + oc * c..][..c];
+        // t[(j * 3 + i) * c + ci] = (G^T S)[i][j]: G^T down each column j of S.
+        for j in 0..4 {
+            apply_gt(sv(0, j), sv(1, j), sv(2, j), sv(3, j), &mut t[j * 3 * c..][..3 * c]);
+        }
+        // fo[(i * 3 + j) * c + ci] = (G^T S G)[i][j]: G^T along each row i of G^T S.
+        for i in 0..3 {
+            let col = |j: usize| &t[(j * 3 + i) * c..][..c];
+            apply_gt(col(0), col(1), col(2), col(3), &mut fo[i * 3 * c..][..3 * c]);
+        }
+        for (ci, f) in dw[oc * c * 9..][..c * 9].chunks_exact_mut(9).enumerate() {
+            for (k, v) in f.iter_mut().enumerate() {
+                *v = fo[k * c + ci];
+            }
+        }
+    }
+    dw
 }
 
 /// The definition, loop by loop: the reference the fast path is tested against.
@@ -599,10 +1032,13 @@ pub fn conv2d_backward_input(dy: &[f32], weight: &[f32], g: &Conv2dGeom) -> Vec<
     let out = OutPtr(dx.as_mut_ptr());
     // Items of one image (pixel tiles) must not run concurrently: group them per image.
     let per_img = if p * 2 >= TILE_COLS { p.div_ceil(TILE_COLS) } else { 1 };
-    items.par_chunks(per_img).for_each_init(
+    let groups = items.len().div_ceil(per_img);
+    let split = GemmSplit::new(k, g.o, groups);
+    split.run(
+        groups,
         || (Vec::new(), Vec::new()),
-        |(dyt, dcol): &mut (Vec<f32>, Vec<f32>), group| {
-            for &item in group {
+        |(dyt, dcol): &mut (Vec<f32>, Vec<f32>), gi| {
+            for &item in &items[gi * per_img..((gi + 1) * per_img).min(items.len())] {
                 let (b0, imgs, p0, n) = item;
                 let cols = imgs * n;
                 dyt.resize(g.o * cols, 0.0);
@@ -610,7 +1046,7 @@ pub fn conv2d_backward_input(dy: &[f32], weight: &[f32], g: &Conv2dGeom) -> Vec<
                 gather_dy(dy, g, item, dyt);
                 // SAFETY: dcol is k x cols, dyt o x cols, weight o x k (read transposed).
                 unsafe {
-                    matrixmultiply::sgemm(k, g.o, cols, 1.0, weight.as_ptr(), 1, k as isize, dyt.as_ptr(), cols as isize, 1, 0.0, dcol.as_mut_ptr(), cols as isize, 1);
+                    split.sgemm(k, g.o, cols, 1.0, weight.as_ptr(), 1, k, dyt.as_ptr(), cols, 1, 0.0, dcol.as_mut_ptr(), cols);
                 }
                 let out = out;
                 for i in 0..imgs {
@@ -633,6 +1069,9 @@ pub fn conv2d_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
     if g.o * k == 0 || g.b * p == 0 {
         return vec![0f32; g.o * k];
     }
+    if use_winograd(g) {
+        return winograd_backward_weight(x, dy, g);
+    }
     let items = backward_items(g);
     let per_chunk = items.len().div_ceil(BACKWARD_CHUNKS);
     let partials: Vec<Vec<f32>> = items
@@ -651,7 +1090,7 @@ pub fn conv2d_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
                 }
                 // SAFETY: dyt is o x cols, col k x cols (read transposed), dw o x k.
                 unsafe {
-                    matrixmultiply::sgemm(g.o, cols, k, 1.0, dyt.as_ptr(), cols as isize, 1, col.as_ptr(), 1, cols as isize, 1.0, dw.as_mut_ptr(), k as isize, 1);
+                    sgemm_serial(g.o, cols, k, 1.0, dyt.as_ptr(), cols, 1, col.as_ptr(), 1, cols, 1.0, dw.as_mut_ptr(), k);
                 }
             }
             dw
@@ -725,6 +1164,14 @@ mod backward_tests {
         for (x, w, s, p) in [
             ([2, 3, 23, 21], [5, 3, 7, 7], 2, 3),
             ([3, 16, 9, 7], [16, 16, 3, 3], 1, 1),
+            // Winograd weight gradient: paddings 0 and 2, several whole images per item and
+            // several items per partial sum, tile-row items of a large map.
+            ([1, 20, 9, 11], [17, 20, 3, 3], 1, 0),
+            ([3, 16, 7, 6], [24, 16, 3, 3], 1, 2),
+            ([5, 32, 3, 5], [16, 32, 3, 3], 1, 1),
+            ([70, 16, 4, 4], [16, 16, 3, 3], 1, 1),
+            ([40, 16, 16, 16], [16, 16, 3, 3], 1, 1),
+            ([1, 64, 40, 36], [32, 64, 3, 3], 1, 1),
             ([2, 3, 70, 40], [4, 3, 3, 3], 1, 1),
             ([3, 4, 9, 8], [6, 4, 3, 3], 2, 1),
             ([5, 6, 7, 9], [4, 6, 1, 1], 2, 0),

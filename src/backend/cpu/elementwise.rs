@@ -1,7 +1,9 @@
 //! Elementwise kernels on the CPU: unary maps and broadcasting binary ops.
 //! GPU twin: `shaders/elementwise.wgsl` (same formulas and op codes).
 
+use super::layer_norm::{assume_init, uninit_output};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Elements per rayon task; below this a single thread is faster than the fork.
 const PAR_CHUNK: usize = 1 << 15;
@@ -115,6 +117,31 @@ pub fn erf(x: f32) -> f32 {
     s * y
 }
 
+/// tanh as the ratio of an odd and an even polynomial, fitted on [-7.905, 7.905] (beyond it
+/// tanh rounds to +-1 in f32) — the rational form Eigen and XLA use — and `x` itself for
+/// |x| < 4e-4. |error| <= 5e-7 against f64 tanh (libm's `tanhf`: 1e-7), but plain multiplies
+/// and adds, so loops over it vectorise where the libm call costs ~10 ns an element.
+#[inline(always)]
+pub fn tanh(a: f32) -> f32 {
+    let x = a.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let mut p = x2 * -2.760_768_5e-16 + 2.000_187_9e-13;
+    p = x2 * p + -8.604_671_5e-11;
+    p = x2 * p + 5.122_297e-8;
+    p = x2 * p + 1.485_722_4e-5;
+    p = x2 * p + 6.372_619_3e-4;
+    p = x2 * p + 4.893_524_6e-3;
+    p *= x;
+    let mut q = x2 * 1.198_258_4e-6 + 1.185_347_1e-4;
+    q = x2 * q + 2.268_434_6e-3;
+    q = x2 * q + 4.893_525e-3;
+    if a.abs() < 4e-4 {
+        a
+    } else {
+        p / q
+    }
+}
+
 /// Numerically stable logistic function.
 pub fn sigmoid(x: f32) -> f32 {
     if x >= 0.0 {
@@ -131,21 +158,21 @@ pub fn softplus(x: f32) -> f32 {
 }
 
 /// One unary map applied to one value.
-#[inline]
+#[inline(always)]
 pub fn apply_unary(op: Unary, x: f32) -> f32 {
     use Unary::*;
     match op {
         Neg => -x,
         Relu => x.max(0.0),
         GeluErf => 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2)),
-        GeluTanh => 0.5 * x * (1.0 + (0.797_884_6 * (x + 0.044_715 * x * x * x)).tanh()),
+        GeluTanh => 0.5 * x * (1.0 + tanh(0.797_884_6 * (x + 0.044_715 * x * x * x))),
         Silu => x * sigmoid(x),
-        Mish => x * softplus(x).tanh(),
+        Mish => x * tanh(softplus(x)),
         Exp => x.exp(),
         Log => x.ln(),
         Sqrt => x.sqrt(),
         Rsqrt => 1.0 / x.sqrt(),
-        Tanh => x.tanh(),
+        Tanh => tanh(x),
         Sigmoid => sigmoid(x),
         Abs => x.abs(),
         Square => x * x,
@@ -160,7 +187,7 @@ pub fn apply_unary(op: Unary, x: f32) -> f32 {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn apply_binary(op: Binary, a: f32, b: f32) -> f32 {
     match op {
         Binary::Add => a + b,
@@ -172,49 +199,156 @@ fn apply_binary(op: Binary, a: f32, b: f32) -> f32 {
     }
 }
 
+/// Output chunks are uninitialised (`layer_norm::uninit_output`); every kernel below writes each
+/// element of its chunk exactly once, which the `assume_init` calls rely on.
+type Out = [MaybeUninit<f32>];
+
+/// `o[i] = f(x[i])` (`x` at least as long as `o`).
+#[inline(always)]
+fn map1(o: &mut Out, x: &[f32], f: impl Fn(f32) -> f32) {
+    debug_assert!(x.len() >= o.len());
+    for (o, &v) in o.iter_mut().zip(x) {
+        o.write(f(v));
+    }
+}
+
+/// `o[i] = f(x[i], d[i])` (inputs at least as long as `o`).
+#[inline(always)]
+fn map2(o: &mut Out, x: &[f32], d: &[f32], f: impl Fn(f32, f32) -> f32) {
+    debug_assert!(x.len() >= o.len() && d.len() >= o.len());
+    for ((o, &v), &g) in o.iter_mut().zip(x).zip(d) {
+        o.write(f(v, g));
+    }
+}
+
+/// `op` over one chunk. The hot ops get a loop of their own, in which the formula is inlined
+/// with the op known, so it vectorises (a loop that matches on `op` per element does not).
+fn unary_chunk(o: &mut Out, x: &[f32], op: Unary) {
+    use Unary::*;
+    match op {
+        Relu => map1(o, x, |v| apply_unary(Relu, v)),
+        GeluTanh => map1(o, x, |v| apply_unary(GeluTanh, v)),
+        Tanh => map1(o, x, |v| apply_unary(Tanh, v)),
+        Neg => map1(o, x, |v| apply_unary(Neg, v)),
+        Square => map1(o, x, |v| apply_unary(Square, v)),
+        AddScalar(a) => map1(o, x, |v| v + a),
+        MulScalar(a) => map1(o, x, |v| v * a),
+        _ => map1(o, x, |v| apply_unary(op, v)),
+    }
+}
+
+/// `dy * f'(x)` over one chunk, hot ops in loops of their own (see [`unary_chunk`]).
+fn unary_backward_chunk(o: &mut Out, x: &[f32], dy: &[f32], op: Unary) {
+    use Unary::*;
+    match op {
+        Relu => map2(o, x, dy, |v, d| d * unary_derivative(Relu, v)),
+        GeluTanh => map2(o, x, dy, |v, d| d * unary_derivative(GeluTanh, v)),
+        Tanh => map2(o, x, dy, |v, d| d * unary_derivative(Tanh, v)),
+        Square => map2(o, x, dy, |v, d| d * unary_derivative(Square, v)),
+        _ => map2(o, x, dy, |v, d| d * unary_derivative(op, v)),
+    }
+}
+
 /// `op` applied to every element.
 pub fn unary(x: &[f32], op: Unary) -> Vec<f32> {
-    let mut out = vec![0.0; x.len()];
-    out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).for_each(|(o, i)| {
-        for (o, &v) in o.iter_mut().zip(i) {
-            *o = apply_unary(op, v);
-        }
-    });
-    out
+    let mut out = uninit_output(x.len());
+    out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).for_each(|(o, i)| unary_chunk(o, i, op));
+    // SAFETY: the chunks of out and x pair up one to one, and unary_chunk writes all of each.
+    unsafe { assume_init(out) }
 }
 
 /// `op(a, b)` with numpy broadcasting: `sa` and `sb` are each input's strides over `out_shape`
 /// (0 on broadcast axes).
 pub fn binary(a: &[f32], b: &[f32], op: Binary, out_shape: &[usize], sa: &[usize], sb: &[usize]) -> Vec<f32> {
     let n: usize = out_shape.iter().product();
-    let mut out = vec![0.0; n];
-    if a.len() == n && b.len() == n {
-        out.par_chunks_mut(PAR_CHUNK).enumerate().for_each(|(c, o)| {
-            let base = c * PAR_CHUNK;
-            for (j, o) in o.iter_mut().enumerate() {
-                *o = apply_binary(op, a[base + j], b[base + j]);
-            }
-        });
-        return out;
+    if n == 0 {
+        return Vec::new();
     }
-    // Broadcast: the innermost axis is walked in a tight loop with fixed strides.
-    let rank = out_shape.len();
-    let inner = out_shape[rank - 1];
+    let mut out = uninit_output(n);
+    if a.len() == n && b.len() == n {
+        out.par_chunks_mut(PAR_CHUNK)
+            .zip(a.par_chunks(PAR_CHUNK).zip(b.par_chunks(PAR_CHUNK)))
+            .for_each(|(o, (x, y))| binary_row(o, x, 1, y, 1, op));
+        // SAFETY: the chunks pair up one to one, and binary_row writes all of each.
+        return unsafe { assume_init(out) };
+    }
+    // Broadcast: the innermost (merged) axis is walked in a tight loop with fixed strides.
+    let (shape, sa, sb) = coalesce_broadcast(out_shape, sa, sb);
+    let rank = shape.len();
+    let inner = shape[rank - 1];
     let (ia, ib) = (sa[rank - 1], sb[rank - 1]);
-    out.par_chunks_mut(inner.max(1)).enumerate().for_each(|(row, o)| {
+    out.par_chunks_mut(inner).enumerate().with_min_len((PAR_CHUNK / inner).max(1)).for_each(|(row, o)| {
         let mut rem = row;
         let (mut oa, mut ob) = (0, 0);
         for d in (0..rank - 1).rev() {
-            let c = rem % out_shape[d];
-            rem /= out_shape[d];
+            let c = rem % shape[d];
+            rem /= shape[d];
             oa += c * sa[d];
             ob += c * sb[d];
         }
-        for (j, o) in o.iter_mut().enumerate() {
-            *o = apply_binary(op, a[oa + j * ia], b[ob + j * ib]);
-        }
+        binary_row(o, &a[oa..], ia, &b[ob..], ib, op);
     });
-    out
+    // SAFETY: the rows cover out, and binary_row writes all of each.
+    unsafe { assume_init(out) }
+}
+
+/// Drops size-1 axes and merges neighbours that are contiguous in the output and in both inputs
+/// (strides `sa`, `sb` over `shape`, 0 on broadcast axes), so the inner loop runs as long as it
+/// can: `[B, C, H, W] * [B, C, 1, 1]` walks rows of `H * W`. At least one axis remains.
+pub fn coalesce_broadcast(shape: &[usize], sa: &[usize], sb: &[usize]) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let (mut sh, mut a, mut b): (Vec<usize>, Vec<usize>, Vec<usize>) = (Vec::new(), Vec::new(), Vec::new());
+    for d in 0..shape.len() {
+        if shape[d] == 1 {
+            continue;
+        }
+        if let (Some(n), Some(x), Some(y)) = (sh.last_mut(), a.last_mut(), b.last_mut()) {
+            if *x == sa[d] * shape[d] && *y == sb[d] * shape[d] {
+                *n *= shape[d];
+                *x = sa[d];
+                *y = sb[d];
+                continue;
+            }
+        }
+        sh.push(shape[d]);
+        a.push(sa[d]);
+        b.push(sb[d]);
+    }
+    if sh.is_empty() {
+        return (vec![1], vec![0], vec![0]);
+    }
+    (sh, a, b)
+}
+
+/// `o[j] = f(a[j * ia], b[j * ib])`, with the unit / zero stride cases in plain loops that vectorise.
+#[inline(always)]
+fn binary_row_with(o: &mut Out, a: &[f32], ia: usize, b: &[f32], ib: usize, f: impl Fn(f32, f32) -> f32) {
+    match (ia, ib) {
+        (1, 1) => map2(o, a, b, f),
+        (1, 0) => {
+            let y = b[0];
+            map1(o, a, |x| f(x, y))
+        }
+        (0, 1) => {
+            let x = a[0];
+            map1(o, b, |y| f(x, y))
+        }
+        _ => {
+            for (j, o) in o.iter_mut().enumerate() {
+                o.write(f(a[j * ia], b[j * ib]));
+            }
+        }
+    }
+}
+
+/// One row of `op(a, b)` (see [`binary_row_with`]), the op's formula inlined per op.
+fn binary_row(o: &mut Out, a: &[f32], ia: usize, b: &[f32], ib: usize, op: Binary) {
+    match op {
+        Binary::Add => binary_row_with(o, a, ia, b, ib, |x, y| x + y),
+        Binary::Sub => binary_row_with(o, a, ia, b, ib, |x, y| x - y),
+        Binary::Mul => binary_row_with(o, a, ia, b, ib, |x, y| x * y),
+        Binary::Div => binary_row_with(o, a, ia, b, ib, |x, y| x / y),
+        _ => binary_row_with(o, a, ia, b, ib, |x, y| apply_binary(op, x, y)),
+    }
 }
 
 impl Unary {
@@ -265,7 +399,7 @@ impl Binary {
 /// f'(x) of one unary map, the derivative of exactly the formula `apply_unary` computes (up to the
 /// erf approximation, whose own error is below 1.5e-7). At kinks it takes PyTorch's choice:
 /// relu'(0) = 0, abs'(0) = 0, clamp passes the gradient on the closed interval [lo, hi].
-#[inline]
+#[inline(always)]
 pub fn unary_derivative(op: Unary, x: f32) -> f32 {
     use Unary::*;
     match op {
@@ -284,7 +418,7 @@ pub fn unary_derivative(op: Unary, x: f32) -> f32 {
         }
         GeluTanh => {
             let c = 0.797_884_6;
-            let t = (c * (x + 0.044_715 * x * x * x)).tanh();
+            let t = tanh(c * (x + 0.044_715 * x * x * x));
             0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044_715 * x * x)
         }
         Silu => {
@@ -292,7 +426,7 @@ pub fn unary_derivative(op: Unary, x: f32) -> f32 {
             s + x * s * (1.0 - s)
         }
         Mish => {
-            let t = softplus(x).tanh();
+            let t = tanh(softplus(x));
             t + x * (1.0 - t * t) * sigmoid(x)
         }
         Exp => x.exp(),
@@ -300,7 +434,7 @@ pub fn unary_derivative(op: Unary, x: f32) -> f32 {
         Sqrt => 0.5 / x.sqrt(),
         Rsqrt => -0.5 / (x * x.sqrt()),
         Tanh => {
-            let t = x.tanh();
+            let t = tanh(x);
             1.0 - t * t
         }
         Sigmoid => {
@@ -342,13 +476,15 @@ pub fn unary_derivative(op: Unary, x: f32) -> f32 {
 
 /// dy * f'(x) elementwise: the input gradient of a unary map.
 pub fn unary_backward(x: &[f32], dy: &[f32], op: Unary) -> Vec<f32> {
-    let mut out = vec![0.0; x.len()];
-    out.par_chunks_mut(PAR_CHUNK).zip(x.par_chunks(PAR_CHUNK)).zip(dy.par_chunks(PAR_CHUNK)).for_each(|((o, xs), ds)| {
-        for ((o, &v), &d) in o.iter_mut().zip(xs).zip(ds) {
-            *o = d * unary_derivative(op, v);
-        }
-    });
-    out
+    assert_eq!(x.len(), dy.len(), "unary_backward: x and dy lengths");
+    let mut out = uninit_output(x.len());
+    out.par_chunks_mut(PAR_CHUNK)
+        .zip(x.par_chunks(PAR_CHUNK))
+        .zip(dy.par_chunks(PAR_CHUNK))
+        .for_each(|((o, xs), ds)| unary_backward_chunk(o, xs, ds, op));
+    // SAFETY: the chunks of out, x and dy pair up one to one (equal lengths), and
+    // unary_backward_chunk writes all of each.
+    unsafe { assume_init(out) }
 }
 
 /// Which operand of a binary op a gradient is for.
@@ -362,7 +498,7 @@ pub enum Side {
 
 /// d op(a, b) / d(side) times dy, for one element. Ties of maximum/minimum split the gradient in
 /// half between the operands, as PyTorch does.
-#[inline]
+#[inline(always)]
 pub fn binary_partial(op: Binary, side: Side, a: f32, b: f32, dy: f32) -> f32 {
     let lhs = side == Side::Lhs;
     match op {
@@ -414,28 +550,30 @@ pub fn binary_backward(
     sb: &[usize],
 ) -> Vec<f32> {
     let n: usize = out_shape.iter().product();
-    let mut out = vec![0.0; n];
     if n == 0 {
-        return out;
+        return Vec::new();
     }
-    let rank = out_shape.len();
-    let inner = out_shape[rank - 1];
+    let mut out = uninit_output(n);
+    let (shape, sa, sb) = coalesce_broadcast(out_shape, sa, sb);
+    let rank = shape.len();
+    let inner = shape[rank - 1];
     let (ia, ib) = (sa[rank - 1], sb[rank - 1]);
-    out.par_chunks_mut(inner.max(1)).enumerate().for_each(|(row, o)| {
+    out.par_chunks_mut(inner).enumerate().with_min_len((PAR_CHUNK / inner).max(1)).for_each(|(row, o)| {
         let mut rem = row;
         let (mut oa, mut ob) = (0, 0);
         for d in (0..rank - 1).rev() {
-            let c = rem % out_shape[d];
-            rem /= out_shape[d];
+            let c = rem % shape[d];
+            rem /= shape[d];
             oa += c * sa[d];
             ob += c * sb[d];
         }
         let base = row * inner;
         for (j, o) in o.iter_mut().enumerate() {
-            *o = binary_partial(op, side, a[oa + j * ia], b[ob + j * ib], dy[base + j]);
+            o.write(binary_partial(op, side, a[oa + j * ia], b[ob + j * ib], dy[base + j]));
         }
     });
-    out
+    // SAFETY: the rows cover out, and each row writes all of its elements.
+    unsafe { assume_init(out) }
 }
 
 /// The axes of a `sum_to` reduction: (extent, stride in the source) of the kept axes, row-major in
@@ -590,6 +728,19 @@ mod tests {
     }
 
     #[test]
+    fn rational_tanh_matches_f64() {
+        let mut worst = 0f64;
+        for i in -400_000..=400_000 {
+            let x = i as f32 * 5e-5; // [-20, 20]
+            worst = worst.max((tanh(x) as f64 - (x as f64).tanh()).abs());
+        }
+        assert!(worst < 5e-7, "max |error| {worst:e}");
+        assert!((tanh(f32::INFINITY) - 1.0).abs() < 1e-6 && (tanh(f32::NEG_INFINITY) + 1.0).abs() < 1e-6);
+        assert_eq!(tanh(0.0), 0.0);
+        assert!(tanh(f32::NAN).is_nan());
+    }
+
+    #[test]
     fn activations_match_hand_values() {
         assert_eq!(unary(&[-2.0, 0.0, 3.0], Unary::Relu), vec![0.0, 0.0, 3.0]);
         let g = apply_unary(Unary::GeluErf, 1.0);
@@ -613,6 +764,18 @@ mod tests {
         let c = [2.0, 3.0];
         assert_eq!(binary(&a, &c, Binary::Mul, &[2, 3], &[3, 1], &[1, 0]), vec![2.0, 4.0, 6.0, 12.0, 15.0, 18.0]);
         assert_eq!(binary(&a, &a, Binary::Sub, &[6], &[1], &[1]), vec![0.0; 6]);
+    }
+
+    #[test]
+    fn broadcast_axes_are_merged() {
+        // [2, 3, 4, 5] * [2, 3, 1, 1]: rows of 20 with the per-(b, c) scalar; size-1 axes dropped.
+        assert_eq!(coalesce_broadcast(&[2, 3, 4, 5], &[60, 20, 5, 1], &[3, 1, 0, 0]), (vec![6, 20], vec![20, 1], vec![1, 0]));
+        assert_eq!(coalesce_broadcast(&[1, 4], &[0, 1], &[0, 0]), (vec![4], vec![1], vec![0]));
+        assert_eq!(coalesce_broadcast(&[1], &[0], &[0]), (vec![1], vec![0], vec![0]));
+        let a: Vec<f32> = (0..24).map(|v| v as f32).collect();
+        let got = binary(&a, &[1.0, 2.0], Binary::Mul, &[2, 3, 4], &[12, 4, 1], &[1, 0, 0]);
+        let want: Vec<f32> = a.iter().enumerate().map(|(i, v)| v * if i < 12 { 1.0 } else { 2.0 }).collect();
+        assert_eq!(got, want);
     }
 
     #[test]

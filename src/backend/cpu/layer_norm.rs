@@ -6,6 +6,7 @@
 //! large against the spread (the unit tests compare with a two-pass f64 reference on such rows).
 
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Elements per rayon task.
 const TASK_ELEMS: usize = 1 << 14;
@@ -237,7 +238,12 @@ pub fn zeroed_output(n: usize) -> Vec<f32> {
 /// f32 and u32, so the allocation comes zeroed from the system).
 pub fn zeroed<T: Clone + Default>(n: usize) -> Vec<T> {
     let mut y = vec![T::default(); n];
-    let bytes = n * std::mem::size_of::<T>();
+    advise_huge_pages(y.as_mut_ptr() as usize, n * std::mem::size_of::<T>());
+    y
+}
+
+/// Asks for transparent huge pages for a buffer of at least 4 MiB before its first touch.
+fn advise_huge_pages(start: usize, bytes: usize) {
     #[cfg(target_os = "linux")]
     if bytes >= 4 << 20 {
         extern "C" {
@@ -245,16 +251,39 @@ pub fn zeroed<T: Clone + Default>(n: usize) -> Vec<T> {
         }
         const MADV_HUGEPAGE: i32 = 14;
         const PAGE: usize = 4096;
-        let start = y.as_mut_ptr() as usize;
         let aligned = start.next_multiple_of(PAGE);
         let len = (start + bytes - aligned) / PAGE * PAGE;
-        // SAFETY: the range lies inside `y`'s allocation; the advice changes how pages are backed,
-        // never their contents (the memory is still zero when first read). Failure is harmless.
+        // SAFETY: the range lies inside the caller's allocation; the advice changes how pages are
+        // backed, never their contents. Failure is harmless.
         unsafe {
             madvise(aligned as *mut std::ffi::c_void, len, MADV_HUGEPAGE);
         }
     }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (start, bytes);
+}
+
+/// An op output of `n` floats that the op writes in full, left uninitialised: zeroing it first
+/// (a memset of reused heap memory, or the kernel clearing fresh pages) costs a whole extra pass,
+/// as much as a simple op itself. Huge outputs get huge pages as in [`zeroed`]. Once every element
+/// is written, [`assume_init`] makes it the output.
+pub fn uninit_output(n: usize) -> Vec<MaybeUninit<f32>> {
+    let mut y: Vec<MaybeUninit<f32>> = Vec::with_capacity(n);
+    // SAFETY: the capacity is n, and MaybeUninit elements need no initialisation.
+    unsafe { y.set_len(n) };
+    advise_huge_pages(y.as_mut_ptr() as usize, n * 4);
     y
+}
+
+/// The finished output of [`uninit_output`].
+///
+/// # Safety
+/// Every element of `y` must have been written.
+pub unsafe fn assume_init(y: Vec<MaybeUninit<f32>>) -> Vec<f32> {
+    let mut y = std::mem::ManuallyDrop::new(y);
+    // SAFETY: same allocation, length and capacity; MaybeUninit<f32> has f32's layout, and the
+    // caller guarantees every element is initialised.
+    unsafe { Vec::from_raw_parts(y.as_mut_ptr() as *mut f32, y.len(), y.capacity()) }
 }
 
 /// Normalises each row of length `d`: layer norm `(x - mean) / sqrt(var + eps)` with the biased
@@ -388,4 +417,158 @@ pub fn normalize_backward(x: &[f32], g: &[f32], d: usize, eps: f32, rms: bool) -
             }
         });
     dx
+}
+
+/// Backward of one block of rows that share the affine scale `w` (`None`: 1): writes
+/// `dx = rstd (g - mean(g) - xhat mean(g xhat))` with `g = gy w` (RMS norm: no `mean(g)` term,
+/// xhat = x rstd) and adds `gy xhat` into `dw` and `gy` into `db` (both length `d`, summed over
+/// the rows). Statistics recomputed from `x` as in [`normalize`].
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn rows_backward(x: &[f32], gy: &[f32], dx: &mut [MaybeUninit<f32>], d: usize, w: Option<&[f32]>, eps: f32, rms: bool, dw: &mut [f32], db: &mut [f32]) {
+    let inv_d = 1.0 / d as f32;
+    for ((o, r), gr) in dx.chunks_exact_mut(d).zip(x.chunks_exact(d)).zip(gy.chunks_exact(d)) {
+        let (c, m, var) = if rms { (0.0, 0.0, row_mean_sq(r)) } else { row_stats(r) };
+        let rstd = 1.0 / (var + eps).sqrt();
+        let (sg, sgx) = match w {
+            Some(w) => row_grad_sums(r, gr, |j| w[j], c, m, rstd, dw, db),
+            None => row_grad_sums(r, gr, |_| 1.0, c, m, rstd, dw, db),
+        };
+        let mg = if rms { 0.0 } else { sg * inv_d };
+        let mgx = sgx * inv_d;
+        match w {
+            Some(w) => {
+                for (((o, &xv), &gv), &wv) in o.iter_mut().zip(r).zip(gr).zip(w) {
+                    let xh = ((xv - c) - m) * rstd;
+                    o.write(rstd * (gv * wv - mg - xh * mgx));
+                }
+            }
+            None => {
+                for ((o, &xv), &gv) in o.iter_mut().zip(r).zip(gr) {
+                    let xh = ((xv - c) - m) * rstd;
+                    o.write(rstd * (gv - mg - xh * mgx));
+                }
+            }
+        }
+    }
+}
+
+/// First pass of one row's backward: `(sum g, sum g xhat)` with `g = gy w(j)` and `xhat =
+/// ((x - c) - m) rstd`, adding `gy xhat` into `dw` and `gy` into `db`. The sums run in 8 lanes
+/// (a single running sum would be a serial chain of adds, one per element).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn row_grad_sums(r: &[f32], gr: &[f32], w: impl Fn(usize) -> f32, c: f32, m: f32, rstd: f32, dw: &mut [f32], db: &mut [f32]) -> (f32, f32) {
+    let d = r.len();
+    let (gr, dw, db) = (&gr[..d], &mut dw[..d], &mut db[..d]);
+    let (mut sg, mut sgx) = ([0f32; 8], [0f32; 8]);
+    let n8 = d - d % 8;
+    for k in (0..n8).step_by(8) {
+        for l in 0..8 {
+            let j = k + l;
+            let xh = ((r[j] - c) - m) * rstd;
+            let gv = gr[j];
+            let g = gv * w(j);
+            sg[l] += g;
+            sgx[l] += g * xh;
+            dw[j] += gv * xh;
+            db[j] += gv;
+        }
+    }
+    let (mut tg, mut tgx) = (0f32, 0f32);
+    for j in n8..d {
+        let xh = ((r[j] - c) - m) * rstd;
+        let gv = gr[j];
+        let g = gv * w(j);
+        tg += g;
+        tgx += g * xh;
+        dw[j] += gv * xh;
+        db[j] += gv;
+    }
+    let lanes = |s: [f32; 8]| ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7]));
+    (lanes(sg) + tg, lanes(sgx) + tgx)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn rows_backward_avx2(x: &[f32], gy: &[f32], dx: &mut [MaybeUninit<f32>], d: usize, w: Option<&[f32]>, eps: f32, rms: bool, dw: &mut [f32], db: &mut [f32]) {
+    rows_backward(x, gy, dx, d, w, eps, rms, dw, db)
+}
+
+/// [`rows_backward`] with AVX2 + FMA when the CPU has them. Writes every element of the whole
+/// rows of `dx` (`x`, `gy` and `dx` hold the same whole rows).
+#[allow(clippy::too_many_arguments)]
+pub fn rows_backward_fast(x: &[f32], gy: &[f32], dx: &mut [MaybeUninit<f32>], d: usize, w: Option<&[f32]>, eps: f32, rms: bool, dw: &mut [f32], db: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the features the function is compiled for were detected at run time.
+        return unsafe { rows_backward_avx2(x, gy, dx, d, w, eps, rms, dw, db) };
+    }
+    rows_backward(x, gy, dx, d, w, eps, rms, dw, db)
+}
+
+/// The whole backward of layer norm / RMS norm with optional affine scale `w`, from `x` and the
+/// output gradient `gy` (rows of length `d`): `(dx, dw, db)` with `dx` as
+/// [`normalize_backward`] of `g = gy w`, `dw = sum_rows gy xhat` and `db = sum_rows gy`. One pass
+/// for the statistics and two over each row (in cache), instead of separate elementwise ops and
+/// a second normalisation. Rows go in fixed blocks whose partial sums are added in block order,
+/// so the result does not depend on the thread count.
+pub fn backward(x: &[f32], gy: &[f32], d: usize, w: Option<&[f32]>, eps: f32, rms: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    assert!(gy.len() == x.len() && (d == 0 || x.len() % d == 0), "layer_norm backward: x and gy must be whole rows of {d}");
+    if d == 0 || x.is_empty() {
+        return (vec![0f32; x.len()], vec![0f32; d], vec![0f32; d]);
+    }
+    let mut dx = uninit_output(x.len());
+    let task = (TASK_ELEMS / d).max(1) * d;
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+        .par_chunks_mut(task)
+        .zip(x.par_chunks(task).zip(gy.par_chunks(task)))
+        .map(|(o, (xc, gc))| {
+            let (mut pw, mut pb) = (vec![0f32; d], vec![0f32; d]);
+            rows_backward_fast(xc, gc, o, d, w, eps, rms, &mut pw, &mut pb);
+            (pw, pb)
+        })
+        .collect();
+    let (mut dw, mut db) = (vec![0f64; d], vec![0f64; d]);
+    for (pw, pb) in &partials {
+        dw.iter_mut().zip(pw).for_each(|(a, &v)| *a += v as f64);
+        db.iter_mut().zip(pb).for_each(|(a, &v)| *a += v as f64);
+    }
+    // SAFETY: the chunks of dx, x and gy pair up one to one (equal lengths, whole rows), and
+    // rows_backward writes every element of each.
+    let dx = unsafe { assume_init(dx) };
+    (dx, dw.into_iter().map(|v| v as f32).collect(), db.into_iter().map(|v| v as f32).collect())
+}
+
+#[cfg(test)]
+mod backward_tests {
+    use super::*;
+
+    #[test]
+    fn fused_backward_matches_composition() {
+        // dx against normalize_backward of g = gy w; dw, db against f64 sums of gy xhat, gy.
+        for &(rows, d) in &[(5usize, 7usize), (300, 128), (3, 1)] {
+            let x: Vec<f32> = (0..rows * d).map(|i| ((i * 7919 % 1013) as f32 / 101.3) - 5.0 + (i / d) as f32).collect();
+            let gy: Vec<f32> = (0..rows * d).map(|i| ((i * 31 % 97) as f32 / 48.5) - 1.0).collect();
+            let w: Vec<f32> = (0..d).map(|j| 0.5 + (j % 5) as f32 * 0.3).collect();
+            for rms in [false, true] {
+                for wo in [Some(&w[..]), None] {
+                    let (dx, dw, db) = backward(&x, &gy, d, wo, 1e-5, rms);
+                    let g: Vec<f32> = gy.iter().enumerate().map(|(i, &v)| v * wo.map_or(1.0, |w| w[i % d])).collect();
+                    let want = normalize_backward(&x, &g, d, 1e-5, rms);
+                    for (i, (a, b)) in dx.iter().zip(&want).enumerate() {
+                        assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "rows {rows} d {d} rms {rms}: dx[{i}] {a} vs {b}");
+                    }
+                    let xhat = normalize(&x, d, None, None, 1e-5, rms);
+                    for j in 0..d {
+                        let sw: f64 = (0..rows).map(|r| gy[r * d + j] as f64 * xhat[r * d + j] as f64).sum();
+                        let sb: f64 = (0..rows).map(|r| gy[r * d + j] as f64).sum();
+                        assert!((dw[j] as f64 - sw).abs() <= 1e-3 * (1.0 + sw.abs()), "dw[{j}] {} vs {sw}", dw[j]);
+                        assert!((db[j] as f64 - sb).abs() <= 1e-4 * (1.0 + sb.abs()), "db[{j}] {} vs {sb}", db[j]);
+                    }
+                }
+            }
+        }
+    }
 }

@@ -2,6 +2,7 @@
 //! GPU twin: `shaders/matmul.wgsl` (same layouts, same fused bias).
 
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// matrixmultiply only threads a product when `m*k + k*n` reaches 2^14 per thread (2 threads need
 /// 2^15); below that it runs on one thread and a batch is better spread over rayon's threads.
@@ -68,21 +69,54 @@ pub fn sgemm_strided(
     c: &mut [f32],
     rsc: usize,
 ) {
+    // SAFETY: c is borrowed mutably, so nothing aliases it, and it is initialised.
+    unsafe { sgemm_strided_ptr(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), c.len(), rsc) }
+}
+
+/// [`sgemm_strided`] into the `c_len` floats at `c`, which may be uninitialised when `beta` is 0
+/// (as in BLAS, C is then overwritten, never read).
+///
+/// # Safety
+/// `c` must be valid for reads and writes of `c_len` floats (reads only when `beta != 0`) and
+/// not alias `a` or `b`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn sgemm_strided_ptr(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: &[f32],
+    rsa: usize,
+    csa: usize,
+    b: &[f32],
+    rsb: usize,
+    csb: usize,
+    beta: f32,
+    c: *mut f32,
+    c_len: usize,
+    rsc: usize,
+) {
     if m == 0 || n == 0 {
         return;
     }
-    assert!(c.len() > (m - 1) * rsc + (n - 1), "sgemm_strided: C too small");
+    assert!(c_len > (m - 1) * rsc + (n - 1), "sgemm_strided: C too small");
     if k == 0 {
         for i in 0..m {
-            // beta == 0 means C may be uninitialised (as in BLAS), so it is overwritten, not scaled.
-            c[i * rsc..i * rsc + n].iter_mut().for_each(|x| *x = if beta == 0.0 { 0.0 } else { *x * beta });
+            for j in 0..n {
+                // SAFETY: in bounds (asserted above); beta == 0 means C may be uninitialised,
+                // so it is overwritten, not scaled.
+                unsafe {
+                    let p = c.add(i * rsc + j);
+                    *p = if beta == 0.0 { 0.0 } else { *p * beta };
+                }
+            }
         }
         return;
     }
     assert!(a.len() > (m - 1) * rsa + (k - 1) * csa, "sgemm_strided: A too small");
     assert!(b.len() > (k - 1) * rsb + (n - 1) * csb, "sgemm_strided: B too small");
-    // SAFETY: every index the GEMM touches is within the slices (asserted above); C is borrowed
-    // mutably so nothing aliases it.
+    // SAFETY: every index the GEMM touches is within the slices (asserted above); the caller
+    // guarantees C's validity and that nothing aliases it.
     unsafe {
         matrixmultiply::sgemm(
             m,
@@ -96,19 +130,22 @@ pub fn sgemm_strided(
             rsb as isize,
             csb as isize,
             beta,
-            c.as_mut_ptr(),
+            c,
             rsc as isize,
             1,
         );
     }
 }
 
-/// One batch item: fills `c` [M, N] with bias rows (or zeros) and accumulates A B into it.
-fn gemm_one(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
+/// One batch item: fills `c` [M, N] with bias rows (or, with no bias, lets the GEMM overwrite
+/// it) and accumulates A B into it. Every element of `c` is written.
+fn gemm_one(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [MaybeUninit<f32>]) {
     let beta = match bias {
         Some(bias) => {
             for row in c.chunks_exact_mut(g.n) {
-                row.copy_from_slice(bias);
+                for (d, &v) in row.iter_mut().zip(bias) {
+                    d.write(v);
+                }
             }
             1.0
         }
@@ -116,12 +153,15 @@ fn gemm_one(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32])
     };
     let (rsa, csa) = g.a_strides();
     let (rsb, csb) = g.b_strides();
-    sgemm_strided(g.m, g.k, g.n, 1.0, a, rsa, csa, b, rsb, csb, beta, c, g.n);
+    // SAFETY: c is borrowed mutably (no aliasing) and holds m x n floats; with beta 1 all of it
+    // was just written, with beta 0 the GEMM only writes it.
+    unsafe { sgemm_strided_ptr(g.m, g.k, g.n, 1.0, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr() as *mut f32, c.len(), g.n) }
 }
 
 /// Batched C = op(A) op(B) (+ bias). `a` holds `batch` matrices of M*K, `b` holds `batch` (or one,
-/// when `!b_batched`) of K*N, `out` receives `batch` row-major [M, N] matrices.
-pub fn gemm(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [f32]) {
+/// when `!b_batched`) of K*N, `out` receives `batch` row-major [M, N] matrices: every element is
+/// written, so `out` may be uninitialised (`layer_norm::uninit_output`).
+pub fn gemm(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
     let g = g.folded();
     let (mk, kn, mn) = (g.m * g.k, g.k * g.n, g.m * g.n);
     assert_eq!(a.len(), g.batch * mk, "gemm: A length");
@@ -133,14 +173,56 @@ pub fn gemm(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [f32
     if mn == 0 {
         return;
     }
+    if g.batch == 1 && g.k >= DEEP_MIN_K && g.k >= 4 * (g.m + g.n) {
+        return gemm_deep(&g, a, b, bias, out);
+    }
     let bs = g.b_batch_stride();
-    let item = |i: usize, c: &mut [f32]| gemm_one(&g, &a[i * mk..(i + 1) * mk], &b[i * bs..i * bs + kn], bias, c);
+    let item = |i: usize, c: &mut [MaybeUninit<f32>]| gemm_one(&g, &a[i * mk..(i + 1) * mk], &b[i * bs..i * bs + kn], bias, c);
     // Small products in a batch: rayon over items (matrixmultiply would run each single-threaded
     // anyway, so there is no oversubscription). Large ones: sequential, matrixmultiply threads.
     if g.batch > 1 && mk + kn < MM_THREAD_FACTOR {
         out.par_chunks_mut(mn).enumerate().for_each(|(i, c)| item(i, c));
     } else {
         out.chunks_mut(mn).enumerate().for_each(|(i, c)| item(i, c));
+    }
+}
+
+/// Depth from which a product much deeper than wide (a Linear's weight gradient, summed over
+/// every row of the batch) takes [`gemm_deep`].
+const DEEP_MIN_K: usize = 2048;
+
+/// Depth chunks of [`gemm_deep`]: a fixed count, so the summation order, and the result, is the
+/// same on every machine.
+const DEEP_CHUNKS: usize = 8;
+
+/// One product with `k` far larger than `m` and `n`: matrixmultiply threads such a product over
+/// its rows or columns, which ran slower than one thread here (73 vs 97 GFLOP/s for 128 x 32768
+/// x 64). Instead [`DEEP_CHUNKS`] depth ranges go to rayon, each multiplied on its own thread in
+/// depth blocks small enough that matrixmultiply does not thread them, and the partial products
+/// are added in order (onto the bias rows, if any). Writes every element of `out`.
+fn gemm_deep(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
+    let (m, k, n) = (g.m, g.k, g.n);
+    let (rsa, csa) = g.a_strides();
+    let (rsb, csb) = g.b_strides();
+    let chunk = k.div_ceil(DEEP_CHUNKS);
+    let block = ((1 << 15) - 1) / (m + n);
+    let partials: Vec<Vec<f32>> = (0..DEEP_CHUNKS)
+        .into_par_iter()
+        .map(|ch| {
+            let mut c = vec![0f32; m * n];
+            let mut k0 = ch * chunk;
+            let end = ((ch + 1) * chunk).min(k);
+            while k0 < end {
+                let kk = block.max(1).min(end - k0);
+                sgemm_strided(m, kk, n, 1.0, &a[k0 * csa..], rsa, csa, &b[k0 * rsb..], rsb, csb, 1.0, &mut c, n);
+                k0 += kk;
+            }
+            c
+        })
+        .collect();
+    for (j, o) in out.iter_mut().enumerate() {
+        let init = bias.map_or(0.0, |bias| bias[j % n]);
+        o.write(partials.iter().fold(init, |acc, p| acc + p[j]));
     }
 }
 
@@ -158,6 +240,13 @@ mod tests {
                 (s % 2001) as f32 / 1000.0 - 1.0
             })
             .collect()
+    }
+
+    /// `gemm` into a fresh output buffer whose old contents are NaN (so a read of C would show).
+    fn run(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+        let mut out: Vec<MaybeUninit<f32>> = vec![MaybeUninit::new(f32::NAN); g.batch * g.m * g.n];
+        gemm(g, a, b, bias, &mut out);
+        out.into_iter().map(|v| unsafe { v.assume_init() }).collect()
     }
 
     /// The independent reference: a triple loop over the stored layouts, in f64.
@@ -185,8 +274,7 @@ mod tests {
         let a = vals(g.batch * g.m * g.k, 1);
         let b = vals(if g.b_batched { g.batch } else { 1 } * g.k * g.n, 2);
         let bias = with_bias.then(|| vals(g.n, 3));
-        let mut out = vec![f32::NAN; g.batch * g.m * g.n];
-        gemm(&g, &a, &b, bias.as_deref(), &mut out);
+        let out = run(&g, &a, &b, bias.as_deref());
         let want = naive(&g, &a, &b, bias.as_deref());
         for (i, (x, y)) in out.iter().zip(&want).enumerate() {
             assert!((x - y).abs() <= 1e-4 * (1.0 + g.k as f32).sqrt() + 1e-5 * y.abs(), "{g:?} bias {with_bias}: [{i}] {x} vs {y}");
@@ -213,23 +301,22 @@ mod tests {
         // Exercises rayon over many small items and matrixmultiply's own threads on a big one.
         check(Gemm { batch: 64, m: 9, k: 12, n: 10, trans_a: false, trans_b: true, b_batched: true }, true);
         check(Gemm { batch: 1, m: 200, k: 190, n: 210, trans_a: true, trans_b: false, b_batched: true }, false);
+        // Deep products (depth chunks on rayon), with a depth that does not divide evenly.
+        for (ta, tb) in [(true, false), (false, true), (false, false)] {
+            check(Gemm { batch: 1, m: 13, k: 5001, n: 7, trans_a: ta, trans_b: tb, b_batched: true }, true);
+        }
     }
 
     #[test]
     fn hand_computed_2x2() {
         let g = Gemm { batch: 1, m: 2, k: 2, n: 2, trans_a: false, trans_b: false, b_batched: true };
-        let mut out = vec![0f32; 4];
-        gemm(&g, &[1., 2., 3., 4.], &[5., 6., 7., 8.], Some(&[10., 20.]), &mut out);
-        assert_eq!(out, vec![29., 42., 53., 70.]);
+        assert_eq!(run(&g, &[1., 2., 3., 4.], &[5., 6., 7., 8.], Some(&[10., 20.])), vec![29., 42., 53., 70.]);
     }
 
     #[test]
     fn zero_k_gives_bias_or_zeros() {
         let g = Gemm { batch: 2, m: 2, k: 0, n: 3, trans_a: false, trans_b: false, b_batched: true };
-        let mut out = vec![f32::NAN; 12];
-        gemm(&g, &[], &[], None, &mut out);
-        assert_eq!(out, vec![0.0; 12]);
-        gemm(&g, &[], &[], Some(&[1., 2., 3.]), &mut out);
-        assert_eq!(out, [1., 2., 3.].repeat(4));
+        assert_eq!(run(&g, &[], &[], None), vec![0.0; 12]);
+        assert_eq!(run(&g, &[], &[], Some(&[1., 2., 3.])), [1., 2., 3.].repeat(4));
     }
 }

@@ -121,34 +121,22 @@ pub fn windows_containing(i: usize, kernel: usize, stride: usize, padding: usize
     (lo.min(hi), hi)
 }
 
-/// Input gradient of `max_pool2d`: each input element gathers `dy` of the windows whose saved
+/// Input gradient of `max_pool2d`: each input element sums `dy` of the windows whose saved
 /// argmax (`idx`, flat in-plane index) is that element, in row-major window order — the same
-/// deterministic order as the GPU twin `max_pool2d_backward` in `shaders/pool_backward.wgsl`.
+/// deterministic order as the GPU twin `max_pool2d_backward` in `shaders/pool_backward.wgsl`,
+/// which gathers per input element; here each plane scatters its windows in that order instead
+/// (one pass over the outputs rather than a window search per input element).
 pub fn max_pool2d_backward(dy: &[f32], idx: &[u32], g: &PoolGeom) -> Vec<f32> {
     let (hw, out) = (g.h * g.w, g.ho * g.wo);
     let mut dx = vec![0f32; g.planes * hw];
     if dx.is_empty() || out == 0 {
         return dx;
     }
-    let min_len = planes_per_task(hw * 4);
+    let min_len = planes_per_task(hw + out);
     dx.par_chunks_mut(hw).enumerate().with_min_len(min_len).for_each(|(pl, dxp)| {
         let (dyp, ip) = (&dy[pl * out..][..out], &idx[pl * out..][..out]);
-        for iy in 0..g.h {
-            let (oy0, oy1) = windows_containing(iy, g.kernel, g.stride, g.padding, g.ho);
-            for ix in 0..g.w {
-                let (ox0, ox1) = windows_containing(ix, g.kernel, g.stride, g.padding, g.wo);
-                let me = (iy * g.w + ix) as u32;
-                let mut acc = 0f32;
-                for oy in oy0..oy1 {
-                    for ox in ox0..ox1 {
-                        let o = oy * g.wo + ox;
-                        if ip[o] == me {
-                            acc += dyp[o];
-                        }
-                    }
-                }
-                dxp[iy * g.w + ix] = acc;
-            }
+        for (&d, &i) in dyp.iter().zip(ip) {
+            dxp[i as usize] += d;
         }
     });
     dx
