@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 GROUP=${DEMO_GROUP:-Drawer}
 DEMOS=${DEMO_DEMOS:-30}
-STEPS=${DEMO_STEPS:-1000}
+STEPS=${DEMO_STEPS:-2000}
 EPISODES=${DEMO_EPISODES:-10}
 DIR=${DEMO_DIR:-runs/demo}
 # A plain `cargo build` elsewhere rebuilds target/release/fpv without the simulator: build it with
