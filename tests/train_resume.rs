@@ -70,6 +70,9 @@ fn resume_continues_and_other_configs_are_refused() {
     assert!(dir.join("loss.png").exists());
     let (model, norm) = load_run(&dir, Device::Cpu, true).unwrap();
     assert_eq!(model.cfg().name, "tiny");
+    // The run remembers which text encoder it was trained with (fpv eval refuses another).
+    let (_, _, trained_text) = fpvnet::train::load_run_with_text(&dir, Device::Cpu, true).unwrap();
+    assert_eq!(trained_text, text.fingerprint());
     assert_eq!(norm.action_mean.len(), 7);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -125,13 +125,19 @@ fn model_for_checkpoint(cfg: &Config, device: Device) -> crate::Result<Policy> {
 
 /// Reads a run directory's config, normaliser and weights (EMA weights when `ema`).
 pub fn load_run(dir: &Path, device: Device, ema: bool) -> Result<(Policy, Normalizer)> {
+    load_run_with_text(dir, device, ema).map(|(model, norm, _)| (model, norm))
+}
+
+/// [`load_run`], plus the fingerprint of the text encoder the run was trained with (compare it
+/// with [`TextEncoder::fingerprint`](crate::text::TextEncoder::fingerprint) before evaluating).
+pub fn load_run_with_text(dir: &Path, device: Device, ema: bool) -> Result<(Policy, Normalizer, String)> {
     let cfg_path = dir.join("config.toml");
     let cfg = Config::load(&cfg_path)?;
     let model = model_for_checkpoint(&cfg, device)?;
     let file = dir.join(if ema { EMA_FILE } else { MODEL_FILE });
     let meta = load_checkpoint(&file, model.store())?;
     let rm: RunMeta = serde_json::from_value(meta.config).map_err(|e| anyhow!("{}: bad run metadata: {e}", file.display()))?;
-    Ok((model, rm.normalizer))
+    Ok((model, rm.normalizer, rm.text_encoder))
 }
 
 /// Trains; returns when the epochs (or `max_steps`) are done, or on Ctrl-C after a checkpoint.

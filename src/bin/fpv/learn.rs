@@ -7,7 +7,7 @@ use fpvnet::data::Episode;
 use fpvnet::eval::rollout::{evaluate, EvalArgs};
 use fpvnet::model::Config;
 use fpvnet::sim::tasks::{all_tasks, task_by_name, tasks_in_group, TaskSpec};
-use fpvnet::train::{load_run, train, TrainArgs, STOP};
+use fpvnet::train::{load_run_with_text, train, TrainArgs, STOP};
 use fpvnet::Device;
 use std::path::{Path, PathBuf};
 
@@ -194,7 +194,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     let device = Device::from_name(&a.device)?;
-    let (model, norm) = load_run(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
+    let (model, norm, trained_text) = load_run_with_text(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
     if a.render_size % model.cfg().model.image_size != 0 {
         bail!("--render-size {} is not a multiple of the model's image size {}", a.render_size, model.cfg().model.image_size);
     }
@@ -206,6 +206,13 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
             model.cfg().model.text_dim,
             text.fingerprint(),
             text.dim()
+        );
+    }
+    if text.fingerprint() != trained_text {
+        bail!(
+            "the run in {} was trained with text encoder {trained_text}, but the one loaded now is {}; set FPV_TEXT_MODEL to the model it was trained with",
+            a.run.display(),
+            text.fingerprint()
         );
     }
     let out = a.out.clone().unwrap_or_else(|| a.run.join(format!("eval-{}", a.split)));
