@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 mod common;
-use common::{episodes, rand};
+use common::{episodes, median_secs, rand};
 
 fn config_file(name: &str) -> Config {
     Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(format!("{name}.toml"))).unwrap()
@@ -329,50 +329,25 @@ fn bad_bct_configs_name_the_problem() {
 #[test]
 fn bct_trains_through_fpvnet_train_and_reloads() {
     let Some(text) = common::text() else { return };
-    let dir = std::env::temp_dir().join(format!("fpvnet-bct-run-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
     let mut cfg = small();
     cfg.name = "bct_small".into();
     cfg.model.text_dim = text.dim();
     cfg.train.batch_size = 4;
     cfg.train.epochs = 2;
-    let args = fpvnet::train::TrainArgs { config: cfg.clone(), episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: None, progress: false };
-    let s = fpvnet::train::train(args, &text).unwrap();
+    let run = common::train_and_reload(&cfg, &text, "bct");
+    let s = &run.summary;
     // 12 samples, batch 4 -> 3 steps per epoch.
     assert_eq!((s.steps, s.epochs), (6, 2), "{s:?}");
     assert!(s.first_loss.is_finite() && s.last_loss.is_finite(), "{s:?}");
-    let (model, norm) = fpvnet::train::load_run(&dir, Device::Cpu, false).unwrap();
-    assert!(matches!(model, Policy::BcTransformer(_)), "the run must reload as the BC-Transformer");
-    assert_eq!(model.cfg(), &cfg);
-    assert_eq!(norm.action_mean.len(), 7);
-    let fresh = Policy::new(&cfg, Device::Cpu).unwrap();
-    let changed = model
-        .store()
-        .trainable()
-        .iter()
-        .filter(|p| p.value().to_vec_f32().unwrap() != fresh.store().get(p.name()).unwrap().value().to_vec_f32().unwrap())
-        .count();
-    assert!(changed > 0, "no parameter differs from a fresh initialisation");
-    let (ema, _) = fpvnet::train::load_run(&dir, Device::Cpu, true).unwrap();
+    assert!(matches!(run.model, Policy::BcTransformer(_)), "the run must reload as the BC-Transformer");
+    assert_eq!(run.model.cfg(), &cfg);
+    assert_eq!(run.norm.action_mean.len(), 7);
+    let ema = run.ema;
     let (obs, _) = batch(&cfg, 1, cfg.bct.context);
     let a = ema.sample(&obs, &mut rand::rngs::StdRng::seed_from_u64(1)).unwrap();
     assert_eq!(a.shape(), &[1, 1, 7]);
     assert!(a.to_vec_f32().unwrap().iter().all(|v| v.is_finite()));
-    let _ = std::fs::remove_dir_all(&dir);
-}
-
-/// Median seconds of `runs` calls of `f` after one warm-up call.
-fn median_secs(runs: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t0 = std::time::Instant::now();
-            f();
-            t0.elapsed().as_secs_f64()
-        })
-        .collect();
-    t.sort_by(|a, b| a.total_cmp(b));
-    t[runs / 2]
+    let _ = std::fs::remove_dir_all(&run.dir);
 }
 
 #[test]

@@ -11,6 +11,8 @@ use fpvnet::optim::{AdamW, AdamWConfig};
 use fpvnet::{Device, Tensor};
 use std::path::PathBuf;
 
+mod common;
+
 /// A tiny SUGAR config: 128 points, 16 groups of 8, 2 blocks of width 32 with 2 heads.
 fn tiny() -> ModelConfig {
     ModelConfig {
@@ -33,18 +35,9 @@ fn build(m: &ModelConfig, seed: u64) -> fpvnet::Result<(ParamStore, SugarEncoder
     Ok((store, enc))
 }
 
-/// `[b, n, c]` uniform in (-0.5, 0.5), deterministic.
+/// `[b, n, c]` uniform in [-0.5, 0.5), deterministic.
 fn cloud(b: usize, n: usize, c: usize, seed: u64) -> Tensor {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let v = (0..b * n * c)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        })
-        .collect();
-    Tensor::from_vec(v, &[b, n, c], Device::Cpu).unwrap()
+    Tensor::from_vec(common::rand(b * n * c, seed, 0.5), &[b, n, c], Device::Cpu).unwrap()
 }
 
 fn bits(t: &Tensor) -> Vec<u32> {

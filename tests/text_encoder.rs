@@ -14,6 +14,8 @@ use safetensors::Dtype;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+mod common;
+
 const OPEN_THE_DRAWER: [u32; 5] = [101, 2330, 1996, 13065, 102];
 /// The criterion for "open the drawer" (and the other reference sentences).
 const MIN_COSINE: f64 = 1.0 - 1e-4;
@@ -193,19 +195,6 @@ fn missing_files_are_named_with_the_setup_hint() {
 // ---------------------------------------------------------------------------------------------
 // Tiny random checkpoints.
 
-/// Deterministic values in [-scale, scale) (xorshift).
-fn rand_vec(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            scale * (2.0 * ((s >> 40) as f32 / (1u64 << 24) as f32) - 1.0)
-        })
-        .collect()
-}
-
 fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)]) {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
@@ -262,7 +251,7 @@ fn clip_tensors() -> Vec<(String, Vec<usize>, Vec<f32>)> {
     let mut seed = 1;
     let mut push = |name: String, shape: Vec<usize>, scale: f32, offset: f32| {
         seed += 1;
-        let v = rand_vec(shape.iter().product(), seed, scale).into_iter().map(|x| x + offset).collect();
+        let v = common::rand(shape.iter().product(), seed, scale).into_iter().map(|x| x + offset).collect();
         t.push((name, shape, v));
     };
     push("text_model.embeddings.token_embedding.weight".into(), vec![VOCAB, H], 1.0, 0.0);

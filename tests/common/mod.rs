@@ -1,7 +1,12 @@
 //! Fixtures shared by the integration tests (`mod common;` in each test file).
 #![allow(dead_code)]
 
+use fpvnet::data::dataset::Normalizer;
 use fpvnet::data::Episode;
+use fpvnet::model::{Config, Policy};
+use fpvnet::train::{load_run, train, TrainArgs, TrainSummary};
+use fpvnet::Device;
+use std::path::PathBuf;
 
 /// Deterministic values in [-scale, scale] (xorshift), the same for a given seed.
 pub fn rand(n: usize, seed: u64, scale: f32) -> Vec<f32> {
@@ -60,4 +65,54 @@ pub fn text() -> Option<fpvnet::text::TextEncoder> {
             None
         }
     }
+}
+
+/// Median seconds of `runs` calls of `f` after one warm-up call.
+pub fn median_secs(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            f();
+            t0.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(|a, b| a.total_cmp(b));
+    t[runs / 2]
+}
+
+/// A finished run of `train` on [`episodes`] (CPU, all of `cfg`'s epochs) in a fresh temporary
+/// folder, reloaded: its weights, its EMA weights and its normaliser.
+pub struct ReloadedRun {
+    /// The run folder (removed by the caller).
+    pub dir: PathBuf,
+    /// What `train` returned.
+    pub summary: TrainSummary,
+    /// The reloaded weights.
+    pub model: Policy,
+    /// The reloaded EMA weights.
+    pub ema: Policy,
+    /// The reloaded normaliser.
+    pub norm: Normalizer,
+}
+
+/// Trains `cfg` into a fresh folder named after `tag`, reloads it, and checks that the reloaded
+/// weights are the trained ones: some trainable parameter differs from a fresh initialisation of
+/// the same seed.
+pub fn train_and_reload(cfg: &Config, text: &fpvnet::text::TextEncoder, tag: &str) -> ReloadedRun {
+    let dir = std::env::temp_dir().join(format!("fpvnet-{tag}-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let args = TrainArgs { config: cfg.clone(), episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: None, progress: false };
+    let summary = train(args, text).unwrap();
+    let (model, norm) = load_run(&dir, Device::Cpu, false).unwrap();
+    let fresh = Policy::new(cfg, Device::Cpu).unwrap();
+    let changed = model
+        .store()
+        .trainable()
+        .iter()
+        .filter(|p| p.value().to_vec_f32().unwrap() != fresh.store().get(p.name()).unwrap().value().to_vec_f32().unwrap())
+        .count();
+    assert!(changed > 0, "no parameter differs from a fresh initialisation");
+    let (ema, _) = load_run(&dir, Device::Cpu, true).unwrap();
+    ReloadedRun { dir, summary, model, ema, norm }
 }
