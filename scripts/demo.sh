@@ -10,9 +10,11 @@ DEMOS=${DEMO_DEMOS:-30}
 STEPS=${DEMO_STEPS:-2000}
 EPISODES=${DEMO_EPISODES:-10}
 DIR=${DEMO_DIR:-runs/demo}
+t_build=$(date +%s)
 # A plain `cargo build` elsewhere rebuilds target/release/fpv without the simulator: build it with
 # the simulator and run a private copy.
 cargo build --release --features sim --bin fpv
+t_collect=$(date +%s)
 mkdir -p "$DIR"
 cp target/release/fpv "$DIR/fpv"
 FPV="$DIR/fpv"
@@ -25,12 +27,16 @@ if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
 else
   echo "   (reusing $DIR/data)"
 fi
+t_train=$(date +%s)
 echo "== 2/3 train: tiny FPV-Net, $STEPS steps on the CPU"
 if [ -f "$DIR/run/model.safetensors" ]; then
   $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --resume
 else
   $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS"
 fi
+t_eval=$(date +%s)
 echo "== 3/3 eval: $EPISODES episodes per $GROUP task on unseen kitchens (eval split)"
-$FPV eval --run "$DIR/run" --tasks "$GROUP" --episodes "$EPISODES" --split eval --seed 1000000 --device cpu
-echo "demo finished in $(( $(date +%s) - start )) s; run directory: $DIR/run"
+$FPV eval --run "$DIR/run" --tasks "$GROUP" --episodes "$EPISODES" --split eval --seed 1000000 --device cpu $EXECUTE
+t_end=$(date +%s)
+echo "wall time per stage: build $(( t_collect - t_build )) s, collect $(( t_train - t_collect )) s, train $(( t_eval - t_train )) s, eval $(( t_end - t_eval )) s; total $(( t_end - t_build )) s"
+echo "demo finished in $(( t_end - start )) s after the build; run directory: $DIR/run"

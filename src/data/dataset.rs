@@ -31,6 +31,18 @@ pub struct Normalizer {
     pub proprio_mean: Vec<f32>,
     /// Proprioception standard deviation (floored).
     pub proprio_std: Vec<f32>,
+    /// Mean of the training instructions' text embeddings (each distinct instruction counted
+    /// once); empty: embeddings are used as the text encoder gives them (runs before 2026-12-16).
+    #[serde(default)]
+    pub lang_mean: Vec<f32>,
+    /// Scale applied after subtracting `lang_mean`: one over the root mean square norm of the
+    /// centred training embeddings, so that they have unit norm on average.
+    #[serde(default = "one")]
+    pub lang_scale: f32,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 /// Smallest standard deviation used for scaling (a gripper that never moves has std 0).
@@ -74,7 +86,39 @@ impl Normalizer {
         let (action_mean, action_std) = mean_std(acts, ACTION_DIM);
         let props = episodes.iter().flat_map(|e| (0..e.len()).map(move |t| proprio_row(e, t)));
         let (proprio_mean, proprio_std) = mean_std(props, PROPRIO_DIM);
-        Ok(Normalizer { action_mean, action_std, proprio_mean, proprio_std })
+        Ok(Normalizer { action_mean, action_std, proprio_mean, proprio_std, lang_mean: Vec::new(), lang_scale: 1.0 })
+    }
+
+    /// Fits the instruction statistics to `embeddings` (instruction -> text embedding).
+    /// Sentence embeddings of instructions that differ in one word ("open the left drawer",
+    /// "open the right drawer") have cosine similarity near 0.96: centring them on their mean
+    /// leaves mostly the part that tells them apart, which the policy then sees at unit scale.
+    pub fn fit_lang(&mut self, embeddings: &HashMap<String, Vec<f32>>) -> Result<()> {
+        let mut rows: Vec<&Vec<f32>> = embeddings.values().collect();
+        let dim = rows.first().map_or(0, |r| r.len());
+        if dim == 0 || rows.iter().any(|r| r.len() != dim || r.iter().any(|x| !x.is_finite())) {
+            return Err(DataError::Invalid(format!("text embeddings must be non-empty, finite and of one width; found widths {:?}", rows.iter().map(|r| r.len()).collect::<Vec<_>>())));
+        }
+        rows.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal)); // order-independent sums
+        let n = rows.len() as f64;
+        let mean: Vec<f64> = (0..dim).map(|j| rows.iter().map(|r| r[j] as f64).sum::<f64>() / n).collect();
+        let ms = rows.iter().map(|r| r.iter().zip(&mean).map(|(x, m)| (*x as f64 - m).powi(2)).sum::<f64>()).sum::<f64>() / n;
+        self.lang_mean = mean.iter().map(|&m| m as f32).collect();
+        // One instruction only: nothing to tell apart, keep the (zero) centred vector unscaled.
+        self.lang_scale = if ms > 1e-12 { (1.0 / ms.sqrt()) as f32 } else { 1.0 };
+        Ok(())
+    }
+
+    /// The model input for a text embedding: centred and scaled by the training statistics
+    /// (unchanged when none were fitted); an error when its width differs from them.
+    pub fn normalize_lang(&self, e: &[f32]) -> Result<Vec<f32>> {
+        if self.lang_mean.is_empty() {
+            return Ok(e.to_vec());
+        }
+        if e.len() != self.lang_mean.len() {
+            return Err(DataError::Invalid(format!("text embedding of width {}; the run's statistics have width {}", e.len(), self.lang_mean.len())));
+        }
+        Ok(e.iter().zip(&self.lang_mean).map(|(x, m)| (x - m) * self.lang_scale).collect())
     }
 
     /// Normalises one action row in place.
@@ -127,6 +171,105 @@ pub fn image_to_chw(rgb: &[u8], h: usize, w: usize, size: usize) -> Result<Vec<f
     Ok(out)
 }
 
+/// Training-time augmentation of a batch (`[train.augment]` in a config; all off by default).
+/// Drawn from a generator seeded by `seed` and the batch's sample ids, so a batch is augmented
+/// the same way whenever it is built (a resumed run repeats it exactly) and differently in every
+/// epoch (the shuffled ids differ).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Augment {
+    /// Random shift of each view by up to this many pixels (at the model's image size) along
+    /// each axis, edges replicated (DrQ / Diffusion Policy's random crop after padding); 0: off.
+    pub image_shift: usize,
+    /// Brightness and contrast jitter: each view's are scaled by factors in [1 - c, 1 + c]; 0: off.
+    pub color_jitter: f32,
+    /// Standard deviation (m) of Gaussian noise on every point's xyz; 0: off.
+    pub point_jitter: f32,
+    /// Seed of the augmentation draws (mixed with the batch's sample ids).
+    pub seed: u64,
+}
+
+impl Augment {
+    /// Whether any augmentation is on.
+    pub fn active(&self) -> bool {
+        self.image_shift > 0 || self.color_jitter > 0.0 || self.point_jitter > 0.0
+    }
+
+    /// Errors unless every setting is finite and in range for images of side `size`.
+    pub fn validate(&self, size: usize) -> Result<()> {
+        if !(self.color_jitter.is_finite() && (0.0..1.0).contains(&self.color_jitter)) {
+            return Err(DataError::Invalid(format!("train.augment.color_jitter must be in [0, 1); found {}", self.color_jitter)));
+        }
+        if !(self.point_jitter.is_finite() && self.point_jitter >= 0.0) {
+            return Err(DataError::Invalid(format!("train.augment.point_jitter must be a finite number >= 0; found {}", self.point_jitter)));
+        }
+        if self.image_shift >= size.max(1) {
+            return Err(DataError::Invalid(format!("train.augment.image_shift must be smaller than the image size {size}; found {}", self.image_shift)));
+        }
+        Ok(())
+    }
+
+    /// Augments `b` in place (images: shift then colour, per sample and view, the same for every
+    /// frame of a sample; points: xyz jitter).
+    pub fn apply(&self, b: &mut Batch, ids: &[usize]) {
+        if !self.active() {
+            return;
+        }
+        let mut st = ids.iter().fold(self.seed ^ 0xA5A5_5A5A_0F0F_F0F0, |h, &i| splitmix(&mut (h ^ i as u64)));
+        let mut uniform = move || (splitmix(&mut st) >> 40) as f32 / (1u64 << 24) as f32;
+        let (s, views, frames) = (b.image_size, b.views, b.frames);
+        let plane = s * s;
+        let mut tmp = vec![0f32; plane];
+        for sample in 0..b.size {
+            for v in 0..views {
+                let p = self.image_shift as i64;
+                let (dx, dy) = if p > 0 {
+                    let r = |u: f32| ((u * (2 * p + 1) as f32) as i64).min(2 * p) - p;
+                    (r(uniform()), r(uniform()))
+                } else {
+                    (0, 0)
+                };
+                let c = self.color_jitter;
+                let (bright, contrast) = if c > 0.0 { (1.0 + c * (2.0 * uniform() - 1.0), 1.0 + c * (2.0 * uniform() - 1.0)) } else { (1.0, 1.0) };
+                for f in 0..frames {
+                    let img = ((sample * frames + f) * views + v) * 3 * plane;
+                    for ch in 0..3 {
+                        let chan = &mut b.images[img + ch * plane..img + (ch + 1) * plane];
+                        if dx != 0 || dy != 0 {
+                            for y in 0..s {
+                                let sy = (y as i64 + dy).clamp(0, s as i64 - 1) as usize;
+                                for x in 0..s {
+                                    let sx = (x as i64 + dx).clamp(0, s as i64 - 1) as usize;
+                                    tmp[y * s + x] = chan[sy * s + sx];
+                                }
+                            }
+                            chan.copy_from_slice(&tmp);
+                        }
+                        if c > 0.0 {
+                            // In [0, 1] pixel units: contrast about the view's mean, then brightness.
+                            let (m, sd) = (IMAGE_MEAN[ch], IMAGE_STD[ch]);
+                            let mean = chan.iter().map(|x| x * sd + m).sum::<f32>() / plane as f32;
+                            for x in chan.iter_mut() {
+                                let px = (((*x * sd + m) - mean) * contrast + mean) * bright;
+                                *x = (px.clamp(0.0, 1.0) - m) / sd;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        if self.point_jitter > 0.0 {
+            for pt in b.points.chunks_exact_mut(POINT_DIM) {
+                for x in &mut pt[..3] {
+                    // Box-Muller from two uniforms in (0, 1].
+                    let (u1, u2) = (1.0 - uniform(), uniform());
+                    *x += self.point_jitter * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos();
+                }
+            }
+        }
+    }
+}
+
 /// A batch in host memory, shaped for `model::Observation` (whose doc describes the frame layout)
 /// and the action chunks.
 #[derive(Clone, Debug)]
@@ -172,6 +315,8 @@ pub struct Dataset {
     pub image_size: usize,
     /// Frames per sample (1: the current step only).
     pub context: usize,
+    /// Training-time augmentation applied by [`Dataset::batch`] (off unless set).
+    pub augment: Augment,
 }
 
 impl Dataset {
@@ -207,7 +352,7 @@ impl Dataset {
         }
         image_to_chw(&vec![0; first.height * first.width * 3], first.height, first.width, image_size)?;
         let index = episodes.iter().enumerate().flat_map(|(i, e)| (0..e.len()).map(move |t| (i, t))).collect();
-        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context })
+        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context, augment: Augment::default() })
     }
 
     /// Number of samples (one per step of every episode).
@@ -250,7 +395,7 @@ impl Dataset {
         for &id in ids {
             let &(e, end) = self.index.get(id).ok_or_else(|| DataError::Invalid(format!("sample {id} out of range (len {})", self.len())))?;
             let ep = &self.episodes[e];
-            b.lang.extend_from_slice(&self.embeddings[&ep.lang]);
+            b.lang.extend(self.normalizer.normalize_lang(&self.embeddings[&ep.lang])?);
             for i in 0..self.context {
                 let t = (end + i + 1).saturating_sub(self.context);
                 b.points.extend_from_slice(&ep.point_cloud[t * n * POINT_DIM..(t + 1) * n * POINT_DIM]);
@@ -269,7 +414,16 @@ impl Dataset {
                 }
             }
         }
+        self.augment.apply(&mut b, ids);
         Ok(b)
+    }
+
+    /// The same dataset with `augment` applied to every batch; an error when a setting is out of
+    /// range for the dataset's image size.
+    pub fn with_augment(mut self, augment: Augment) -> Result<Dataset> {
+        augment.validate(self.image_size)?;
+        self.augment = augment;
+        Ok(self)
     }
 }
 
@@ -362,6 +516,23 @@ mod tests {
     }
 
     #[test]
+    fn instruction_embeddings_are_centred_and_scaled() {
+        let mut norm = Normalizer::fit(&[episode(2, "x")]).unwrap();
+        assert_eq!(norm.normalize_lang(&[0.3, 0.4]).unwrap(), vec![0.3, 0.4], "no statistics: unchanged");
+        // Two near-parallel embeddings (cosine ~0.98) become opposite unit vectors.
+        let emb = HashMap::from([("l".to_string(), vec![1.0, 0.1]), ("r".to_string(), vec![1.0, -0.1])]);
+        norm.fit_lang(&emb).unwrap();
+        let (l, r) = (norm.normalize_lang(&emb["l"]).unwrap(), norm.normalize_lang(&emb["r"]).unwrap());
+        assert!((l[0]).abs() < 1e-6 && (l[1] - 1.0).abs() < 1e-5 && (r[1] + 1.0).abs() < 1e-5, "{l:?} {r:?}");
+        assert!(norm.normalize_lang(&[1.0]).is_err());
+        assert!(norm.clone().fit_lang(&HashMap::from([("a".to_string(), vec![f32::NAN])])).is_err());
+        // A checkpoint written before the statistics existed reads as "unchanged".
+        let old = r#"{"action_mean":[0],"action_std":[1],"proprio_mean":[0],"proprio_std":[1]}"#;
+        let n: Normalizer = serde_json::from_str(old).unwrap();
+        assert!(n.lang_mean.is_empty() && n.lang_scale == 1.0);
+    }
+
+    #[test]
     fn image_downsampling_averages_blocks() {
         // 2x2 image, one channel pattern: mean of all four pixels after a factor-2 reduction.
         let rgb = [0u8, 0, 0, 255, 255, 255, 255, 255, 255, 0, 0, 0];
@@ -379,6 +550,41 @@ mod tests {
         all.sort();
         assert_eq!(all, (0..10).collect::<Vec<_>>());
         assert_eq!(epoch_batches(10, 3, 7, 0, true).len(), 3);
+    }
+
+    #[test]
+    fn augmentation_keeps_shapes_and_ranges_and_is_seeded_by_the_ids() {
+        let mut eps = vec![episode(6, "x")];
+        // A gradient image so that a shift changes pixel values.
+        eps[0].images[0] = (0..6 * 48).map(|i| ((i * 37) % 256) as u8).collect();
+        let norm = Normalizer::fit(&eps).unwrap();
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let ds = Dataset::new(eps, norm, emb, 4, 4, 1).unwrap();
+        let plain = ds.batch(&[0, 3]).unwrap();
+        let aug = Augment { image_shift: 2, color_jitter: 0.2, point_jitter: 0.01, seed: 9 };
+        let ds = ds.with_augment(aug).unwrap();
+        let a = ds.batch(&[0, 3]).unwrap();
+        assert_eq!(a.images.len(), plain.images.len());
+        assert_eq!(a.points.len(), plain.points.len());
+        assert_eq!(a.actions, plain.actions, "actions are never augmented");
+        assert_eq!(a.proprio, plain.proprio);
+        assert_ne!(a.images, plain.images);
+        // Pixels stay inside the normalised image of [0, 1] pixel values.
+        for (i, x) in a.images.iter().enumerate() {
+            let ch = (i / 16) % 3;
+            let px = x * IMAGE_STD[ch] + IMAGE_MEAN[ch];
+            assert!((-1e-5..=1.0 + 1e-5).contains(&px), "pixel {i}: {px}");
+        }
+        // Points move by centimetres at most, rgb channels not at all.
+        for (p, q) in a.points.chunks(POINT_DIM).zip(plain.points.chunks(POINT_DIM)) {
+            assert!(p[..3].iter().zip(&q[..3]).all(|(x, y)| (x - y).abs() < 0.08));
+            assert_eq!(&p[3..], &q[3..]);
+        }
+        // Same ids, same draws; other ids, other draws.
+        assert_eq!(ds.batch(&[0, 3]).unwrap().images, a.images);
+        assert_ne!(ds.batch(&[3, 0]).unwrap().images, a.images);
+        assert!(Augment { image_shift: 4, ..aug }.validate(4).is_err());
+        assert!(Augment { color_jitter: f32::NAN, ..aug }.validate(4).is_err());
     }
 
     #[test]

@@ -34,6 +34,32 @@ pub struct TaskResult {
     pub successes: usize,
     /// Mean control steps per episode.
     pub mean_steps: f64,
+    /// Every episode, in the order run (absent in reports written before 2026-12-16).
+    #[serde(default)]
+    pub details: Vec<EpisodeResult>,
+}
+
+/// One episode, with where a failure stopped (measured by a noise-free shadow of the task's
+/// scripted expert that follows the states the policy reaches but never acts).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    /// Scene seed.
+    pub seed: u64,
+    /// Whether the success predicate held.
+    pub success: bool,
+    /// Control steps taken.
+    pub steps: usize,
+    /// The expert script's stage at the end (0-based; `stages` when the script had finished).
+    pub stage: usize,
+    /// Stages in the expert's script.
+    pub stages: usize,
+    /// Distance (m) from the hand to that stage's target at the end (None when finished).
+    pub target_dist: Option<f64>,
+    /// Root mean square difference between the policy's motion commands and the expert's, in
+    /// action units ([-1, 1] per component), over the episode.
+    pub action_rmse: f64,
+    /// Fraction of steps whose gripper command (open / close) agreed with the expert's.
+    pub gripper_agreement: f64,
 }
 
 impl TaskResult {
@@ -115,6 +141,39 @@ impl Report {
         s
     }
 
+    /// Where the failed episodes stopped: per task, a line per failure with the expert script's
+    /// stage and the hand's distance to that stage's target (empty when nothing failed or the
+    /// report has no per-episode details).
+    pub fn failures(&self) -> String {
+        let mut s = String::new();
+        for t in &self.tasks {
+            let fails: Vec<&EpisodeResult> = t.details.iter().filter(|e| !e.success).collect();
+            if fails.is_empty() {
+                continue;
+            }
+            let mut hist = vec![0usize; fails[0].stages + 1];
+            for e in &fails {
+                if let Some(h) = hist.get_mut(e.stage) {
+                    *h += 1;
+                }
+            }
+            let hist: Vec<String> = hist.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, n)| format!("stage {i}: {n}")).collect();
+            s += &format!("{}: {} failures; expert stage at the end ({} stages): {}\n", t.task, fails.len(), fails[0].stages, hist.join(", "));
+            for e in fails {
+                let dist = e.target_dist.map_or("-".to_string(), |d| format!("{d:.3} m"));
+                s += &format!(
+                    "  seed {}: stage {}/{}, {dist} from its target, action rmse {:.3}, gripper agreement {:.0}%\n",
+                    e.seed,
+                    e.stage,
+                    e.stages,
+                    e.action_rmse,
+                    100.0 * e.gripper_agreement
+                );
+            }
+        }
+        s
+    }
+
     /// A plain aligned table for the terminal.
     pub fn table(&self) -> String {
         let (tasks, groups, total) = self.rows();
@@ -164,7 +223,7 @@ mod tests {
 
     #[test]
     fn report_aggregates_groups() {
-        let t = |task: &str, group: &str, k, n| TaskResult { task: task.into(), group: group.into(), episodes: n, successes: k, mean_steps: 10.0 };
+        let t = |task: &str, group: &str, k, n| TaskResult { task: task.into(), group: group.into(), episodes: n, successes: k, mean_steps: 10.0, details: Vec::new() };
         let r = Report { model: "m".into(), split: "eval".into(), seed: 1000, tasks: vec![t("OpenDrawer", "Drawer", 3, 4), t("CloseDrawer", "Drawer", 4, 4), t("TurnOnStove", "Stove", 0, 4)] };
         let (tasks, groups, total) = r.rows();
         assert_eq!(tasks.len(), 3);

@@ -4,12 +4,19 @@
 //! the first one repeated at the episode start, and act one step per call
 //! (`Policy::actions_per_call()`). Episodes run in parallel on rayon's threads, each with its own
 //! scene and renderer.
+//!
+//! Beside every rollout runs a *shadow* of the task's scripted expert (no noise): it never acts,
+//! but advances through its stages on the states the policy reaches, so a failed episode reports
+//! the stage the expert's script was in at the end, the distance from the hand to that stage's
+//! target, and how far the policy's actions were from the expert's on the way
+//! ([`EpisodeResult`]).
 
-use super::{Report, TaskResult};
+use super::{EpisodeResult, Report, TaskResult};
 use crate::data::dataset::{image_to_chw, Normalizer, PROPRIO_DIM};
 use crate::model::{Observation, Policy};
 use crate::sim::camera::CameraConfig;
 use crate::sim::env::Env;
+use crate::sim::Expert;
 use crate::sim::pointcloud::{Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use crate::sim::tasks::TaskSpec;
 use crate::sim::Split;
@@ -36,17 +43,20 @@ pub struct EvalArgs {
     pub render_size: usize,
     /// Points per fused cloud before the model's own FPS.
     pub num_points: usize,
-    /// Where GIFs of the first episode per task go (None: no GIFs).
+    /// Where GIFs go (None: no GIFs): the first episode of each task and its first failure, one
+    /// frame per control step.
     pub gif_dir: Option<PathBuf>,
     /// Device the policy runs on.
     pub device: Device,
+    /// Actions of each sampled chunk executed before observing again (None: all of them,
+    /// `Policy::actions_per_call`); fewer closes the loop more often.
+    pub execute: Option<usize>,
 }
 
 /// One finished episode.
 struct Outcome {
     task: usize,
-    success: bool,
-    steps: usize,
+    episode: EpisodeResult,
 }
 
 /// One observed step, model-ready (normalised) in host memory.
@@ -70,7 +80,7 @@ fn ring_observation(ring: &VecDeque<Frame>, lang: &[f32], views: usize, s: usize
     })
 }
 
-/// Runs one episode; `frames` collects the left agent view when given.
+/// Runs one episode; `frames` collects the left agent view at every control step when given.
 fn rollout(
     model: &Policy,
     norm: &Normalizer,
@@ -79,17 +89,22 @@ fn rollout(
     seed: u64,
     args: &EvalArgs,
     mut frames: Option<&mut Vec<Vec<u8>>>,
-) -> Result<(bool, usize)> {
+) -> Result<EpisodeResult> {
     let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
     let cams = CameraConfig::square(args.render_size);
     let pc = PointCloudConfig { num_points: args.num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
     let mut observer = Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")?;
-    let lang = text.encode(env.instruction())?;
+    let lang = norm.normalize_lang(&text.encode(env.instruction())?)?;
     let m = &model.cfg().model;
     let s = m.image_size;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
-    let (context, per_call) = (model.context(), model.actions_per_call());
+    let (context, chunk_len) = (model.context(), model.actions_per_call());
+    let per_call = args.execute.unwrap_or(chunk_len).clamp(1, chunk_len);
     let mut ring: VecDeque<Frame> = VecDeque::with_capacity(context);
+    let mut shadow = Expert::new(&env, seed).with_noise(0.0);
+    // FPV_EVAL_TRACE=1 prints every control step: hand, the policy's and the expert's command.
+    let trace = std::env::var_os("FPV_EVAL_TRACE").is_some();
+    let (mut sq_err, mut grip_agree, mut n_act) = (0f64, 0usize, 0usize);
     loop {
         let o = observer.observe(env.data_mut()).with_context(|| format!("{} seed {seed}: rendering", spec.name))?;
         let mut images = Vec::with_capacity(o.views.len() * 3 * s * s);
@@ -114,16 +129,53 @@ fn rollout(
         }
         let obs = ring_observation(&ring, &lang, views, s, args.device)?;
         let chunk = model.sample(&obs, &mut rng)?.to_vec_f32()?;
-        for a in chunk.chunks_exact(m.action_dim).take(per_call) {
+        for (k, a) in chunk.chunks_exact(m.action_dim).take(per_call).enumerate() {
+            if k > 0 {
+                if let Some(f) = frames.as_deref_mut() {
+                    f.push(observer.cameras.render_one(env.data_mut(), 0).with_context(|| format!("{} seed {seed}: rendering", spec.name))?.rgb);
+                }
+            }
             let mut a = a.to_vec();
             norm.denormalize_action(&mut a);
             let mut act = [0f32; 7];
             for (d, v) in act.iter_mut().zip(&a) {
                 *d = v.clamp(-1.0, 1.0);
             }
+            let want = shadow.actions(&env).clean;
+            if trace {
+                let (hand, _) = env.eef_pose();
+                let (i, n) = shadow.progress();
+                eprintln!(
+                    "{} seed {seed} t={:3} chunk[{k}] stage {i}/{n} hand ({:.3},{:.3},{:.3}) policy {:?} expert {:?}",
+                    spec.name,
+                    env.t(),
+                    hand[0],
+                    hand[1],
+                    hand[2],
+                    act.map(|x| (x * 100.0).round() / 100.0),
+                    want.map(|x| (x * 100.0).round() / 100.0)
+                );
+            }
+            sq_err += act[..6].iter().zip(&want[..6]).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>();
+            grip_agree += ((act[6] > 0.0) == (want[6] > 0.0)) as usize;
+            n_act += 1;
             let r = env.step(&act);
             if r.done {
-                return Ok((r.success, env.t()));
+                let (stage, stages) = shadow.progress();
+                let (hand, _) = env.eef_pose();
+                let target_dist = shadow.current_target(&env).map(|(p, _)| {
+                    (0..3).map(|i| (p[i] - hand[i]).powi(2)).sum::<f64>().sqrt()
+                });
+                return Ok(EpisodeResult {
+                    seed,
+                    success: r.success,
+                    steps: env.t(),
+                    stage: stage.min(stages),
+                    stages,
+                    target_dist,
+                    action_rmse: (sq_err / (6 * n_act.max(1)) as f64).sqrt(),
+                    gripper_agreement: grip_agree as f64 / n_act.max(1) as f64,
+                });
             }
         }
     }
@@ -153,6 +205,11 @@ fn write_gif(frames: &[Vec<u8>], size: usize, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// File name of the GIF of a failed episode.
+fn failure_gif(task: &str, seed: u64) -> String {
+    format!("{task}-fail-seed{seed}.gif")
+}
+
 /// Runs every task's episodes (in parallel) and returns the report.
 pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &EvalArgs, progress: bool) -> Result<Report> {
     let jobs: Vec<(usize, usize)> = (0..args.tasks.len()).flat_map(|t| (0..args.episodes).map(move |e| (t, e))).collect();
@@ -168,31 +225,45 @@ pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &Ev
         .par_iter()
         .map(|&(t, e)| {
             let spec = args.tasks[t];
-            let mut frames = (e == 0 && args.gif_dir.is_some()).then(Vec::new);
-            let (success, steps) = rollout(model, norm, text, spec, args.seed + e as u64, args, frames.as_mut())?;
+            let mut frames = args.gif_dir.is_some().then(Vec::new);
+            let ep = rollout(model, norm, text, spec, args.seed + e as u64, args, frames.as_mut())?;
+            // Every failure's GIF is written as it happens; all but each task's first are pruned
+            // below, so no episode's frames wait in memory for the others.
             if let (Some(f), Some(d)) = (frames, &args.gif_dir) {
-                write_gif(&f, args.render_size, &d.join(format!("{}.gif", spec.name)))?;
+                if e == 0 {
+                    write_gif(&f, args.render_size, &d.join(format!("{}.gif", spec.name)))?;
+                }
+                if !ep.success {
+                    write_gif(&f, args.render_size, &d.join(failure_gif(spec.name, ep.seed)))?;
+                }
             }
             bar.inc(1);
-            bar.set_message(format!("{} seed {}: {}", spec.name, args.seed + e as u64, if success { "success" } else { "fail" }));
-            Ok(Outcome { task: t, success, steps })
+            bar.set_message(format!("{} seed {}: {}", spec.name, ep.seed, if ep.success { "success" } else { "fail" }));
+            Ok(Outcome { task: t, episode: ep })
         })
         .collect();
     bar.finish_and_clear();
     let mut tasks: Vec<TaskResult> = args
         .tasks
         .iter()
-        .map(|s| TaskResult { task: s.name.into(), group: s.group.into(), episodes: 0, successes: 0, mean_steps: 0.0 })
+        .map(|s| TaskResult { task: s.name.into(), group: s.group.into(), episodes: 0, successes: 0, mean_steps: 0.0, details: Vec::new() })
         .collect();
     for o in outcomes {
         let o = o?;
         let r = &mut tasks[o.task];
         r.episodes += 1;
-        r.successes += o.success as usize;
-        r.mean_steps += o.steps as f64;
+        r.successes += o.episode.success as usize;
+        r.mean_steps += o.episode.steps as f64;
+        r.details.push(o.episode);
     }
     for r in &mut tasks {
         r.mean_steps /= r.episodes.max(1) as f64;
+        if let Some(d) = &args.gif_dir {
+            let first_fail = r.details.iter().find(|e| !e.success).map(|e| e.seed);
+            for e in r.details.iter().filter(|e| !e.success && Some(e.seed) != first_fail) {
+                let _ = std::fs::remove_file(d.join(failure_gif(&r.task, e.seed)));
+            }
+        }
     }
     Ok(Report { model: model.cfg().name.clone(), split: args.split.to_string(), seed: args.seed, tasks })
 }

@@ -220,6 +220,8 @@ pub struct TrainConfig {
     pub warmup_steps: usize,
     /// Seed of initialisation, batching and noise.
     pub seed: u64,
+    /// Training-time image and point-cloud augmentation (`[train.augment]`; off by default).
+    pub augment: crate::data::dataset::Augment,
 }
 
 impl Default for TrainConfig {
@@ -233,6 +235,7 @@ impl Default for TrainConfig {
             grad_clip: None,
             warmup_steps: 0,
             seed: 0,
+            augment: Default::default(),
         }
     }
 }

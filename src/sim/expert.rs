@@ -37,6 +37,15 @@ struct Stage {
     freeze: bool,
 }
 
+/// One step of the expert: the action it means and the action it executes (see [`Expert::actions`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExpertAction {
+    /// The script's command without noise (what a demonstration records).
+    pub clean: [f32; 7],
+    /// The command with the expert's noise (what is sent to the robot).
+    pub executed: [f32; 7],
+}
+
 /// A scripted expert for one episode.
 pub struct Expert {
     stages: Vec<Stage>,
@@ -46,7 +55,12 @@ pub struct Expert {
     noise: f64,
     retries: usize,
     frozen: Option<([f64; 3], f64)>,
+    gain: f64,
+    max_action: f64,
 }
+
+/// Default tracking gain of [`Expert::with_gain`].
+pub const DEFAULT_GAIN: f64 = 0.8;
 
 fn fixed(p: [f64; 3], yaw: f64) -> TargetFn {
     Rc::new(move |_| (p, yaw))
@@ -113,7 +127,32 @@ impl Expert {
     /// The expert for `env`'s task, built from the episode's initial state; `seed` drives the noise.
     pub fn new(env: &Env, seed: u64) -> Expert {
         let stages = build(env);
-        Expert { stages, idx: 0, steps_in_stage: 0, rng: Rng::derive(seed, 0x6578_7074), noise: 0.04, retries: 0, frozen: None }
+        Expert {
+            stages,
+            idx: 0,
+            steps_in_stage: 0,
+            rng: Rng::derive(seed, 0x6578_7074),
+            noise: 0.04,
+            retries: 0,
+            frozen: None,
+            gain: DEFAULT_GAIN,
+            max_action: 1.0,
+        }
+    }
+
+    /// Set the tracking gain: the fraction of the remaining error to a stage's target that one
+    /// step's command asks for (default 0.8). A lower gain slows the approach to every target,
+    /// so the command is a smoother function of the state and demonstrations are longer.
+    pub fn with_gain(mut self, gain: f64) -> Expert {
+        self.gain = gain.clamp(0.01, 1.0);
+        self
+    }
+
+    /// Cap every motion component of the command at this magnitude (default 1, the controller's
+    /// limit: 5 cm and 0.5 rad per step).
+    pub fn with_max_action(mut self, max_action: f64) -> Expert {
+        self.max_action = max_action.clamp(0.01, 1.0);
+        self
     }
 
     /// Set the action noise (std of the motion components, in action units; default 0.04).
@@ -137,8 +176,16 @@ impl Expert {
         self.idx >= self.stages.len()
     }
 
-    /// The next 7-D action for the current state.
+    /// The next 7-D action for the current state, noise included: what the expert executes.
     pub fn action(&mut self, env: &Env) -> [f32; 7] {
+        self.actions(env).executed
+    }
+
+    /// The next action twice: `clean`, the script's own command, and `executed`, the same with the
+    /// expert's Gaussian noise on the motion components. Demonstrations record the clean action
+    /// and execute the noisy one (DART, Laskey et al. 2017): the data then shows how the expert
+    /// recovers from perturbed states without teaching the policy the noise itself.
+    pub fn actions(&mut self, env: &Env) -> ExpertAction {
         let (p, r) = env.eef_pose();
         // Advance through finished stages (several may finish at once).
         while self.idx < self.stages.len() {
@@ -176,21 +223,29 @@ impl Expert {
         }
         let st = match self.stages.get(self.idx).or(self.stages.last()) {
             Some(s) => s,
-            None => return [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
+            None => {
+                let idle = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+                return ExpertAction { clean: idle, executed: idle };
+            }
         };
         self.steps_in_stage += 1;
         let (tp, yaw) = if st.freeze { self.frozen.unwrap_or_else(|| (st.target)(env)) } else { (st.target)(env) };
-        let gain = 0.8;
+        let gain = self.gain;
         let dp = math::scale(math::sub(tp, p), gain / MAX_DPOS);
         let dr = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(&r)));
         let dr = math::scale(dr, gain / MAX_DROT);
-        let mut a = [0.0f32; 7];
+        let (mut clean, mut executed) = ([0.0f32; 7], [0.0f32; 7]);
+        let cap = self.max_action;
         for i in 0..3 {
-            a[i] = (dp[i] + self.noise * self.rng.normal()).clamp(-1.0, 1.0) as f32;
-            a[i + 3] = (dr[i] + self.noise * self.rng.normal()).clamp(-1.0, 1.0) as f32;
+            let (p, r) = (dp[i].clamp(-cap, cap), dr[i].clamp(-cap, cap));
+            clean[i] = p as f32;
+            clean[i + 3] = r as f32;
+            executed[i] = (p + self.noise * self.rng.normal()).clamp(-1.0, 1.0) as f32;
+            executed[i + 3] = (r + self.noise * self.rng.normal()).clamp(-1.0, 1.0) as f32;
         }
-        a[6] = st.grip as f32;
-        a
+        clean[6] = st.grip as f32;
+        executed[6] = st.grip as f32;
+        ExpertAction { clean, executed }
     }
 }
 

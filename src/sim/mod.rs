@@ -28,7 +28,7 @@ mod tests;
 
 pub use error::{SimError, Split};
 pub use env::{Env, Episode, Proprio, SimData, StepResult, CONTROL_HZ, SUBSTEPS};
-pub use expert::{run_expert_episode, Expert, ExpertOutcome};
+pub use expert::{run_expert_episode, Expert, ExpertAction, ExpertOutcome};
 pub use kitchen::{generate, Kitchen, Layout};
 pub use rng::Rng;
 pub use tasks::{all_tasks, task_by_name, tasks_in_group, TaskKind, TaskSpec};

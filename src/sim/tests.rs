@@ -169,3 +169,36 @@ fn success_is_not_trivially_true_at_reset() {
         assert!(!env.instruction().is_empty());
     }
 }
+
+#[test]
+fn dart_records_the_clean_command_and_executes_the_noisy_one() {
+    // Two experts on the same scene: one noisy, one noise-free. On every state the noisy one
+    // reaches, its clean command equals the noise-free expert's command for that state, and its
+    // executed command differs from it by the noise only (gripper untouched).
+    let mut env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let mut noisy = Expert::new(&env, 3).with_noise(0.2);
+    let mut clean_twin = Expert::new(&env, 3).with_noise(0.0);
+    let mut max_diff = 0f32;
+    for _ in 0..20 {
+        let a = noisy.actions(&env);
+        let b = clean_twin.actions(&env);
+        assert_eq!(a.clean, b.clean, "t={}", env.t());
+        assert_eq!(b.clean, b.executed, "a noise-free expert executes its clean command");
+        assert_eq!(a.clean[6], a.executed[6], "the gripper command carries no noise");
+        max_diff = max_diff.max(a.clean.iter().zip(&a.executed).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max));
+        if env.step(&a.executed).done {
+            break;
+        }
+    }
+    assert!(max_diff > 0.05, "noise of std 0.2 must show in the executed commands (max diff {max_diff})");
+}
+
+#[test]
+fn expert_gain_and_cap_shape_the_command() {
+    let env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let fast = Expert::new(&env, 3).with_noise(0.0).actions(&env).clean;
+    let slow = Expert::new(&env, 3).with_noise(0.0).with_gain(0.3).with_max_action(0.4).actions(&env).clean;
+    assert!(slow[..6].iter().all(|x| x.abs() <= 0.4 + 1e-6), "{slow:?}");
+    assert!(fast[..3].iter().any(|x| x.abs() > 0.4), "the first reach is fast by default: {fast:?}");
+    assert_eq!(fast[6], slow[6]);
+}

@@ -175,6 +175,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     let model = if args.resume { model_for_checkpoint(cfg, args.device)? } else { Policy::new(cfg, args.device)? };
     let embeddings = embed_instructions(&args.episodes, text)?;
     let mut normalizer = Normalizer::fit(&args.episodes)?;
+    normalizer.fit_lang(&embeddings)?;
     let mut start_epoch = 0;
     let trainable = model.store().trainable();
     let mut opt = AdamW::new(
@@ -193,7 +194,10 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     }
     // Each sample: the frames the model sees, each with the actions one `sample` call returns.
     let (horizon, context) = (model.actions_per_call(), model.context());
-    let data = Arc::new(Dataset::new(args.episodes.clone(), normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?);
+    let data = Arc::new(
+        Dataset::new(args.episodes.clone(), normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
+            .with_augment(cfg.train.augment)?,
+    );
     let per_epoch = epoch_batches(data.len(), cfg.train.batch_size, cfg.train.seed, 0, true).len() as u64;
     let total_steps = per_epoch * cfg.train.epochs as u64;
     let schedule = if cfg.train.warmup_steps > 0 {

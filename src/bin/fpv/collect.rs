@@ -50,6 +50,50 @@ pub struct CollectArgs {
     /// Give up after this many attempts per task (default: 2 x demos + 10).
     #[arg(long)]
     pub max_attempts: Option<usize>,
+    /// Which expert action a demo stores: `clean` (the script's command; the noisy one is
+    /// executed, DART-style) or `executed` (the noisy command itself, as before 2026-12-16).
+    #[arg(long, default_value = "clean", value_parser = ["clean", "executed"])]
+    pub record: String,
+    /// Std of the expert's action noise on the motion components, in action units.
+    #[arg(long, default_value_t = 0.04)]
+    pub noise: f64,
+    /// The expert's tracking gain: the fraction of the remaining error to each target that one
+    /// step asks for (lower: slower, smoother, longer demos).
+    #[arg(long, default_value_t = fpvnet::sim::expert::DEFAULT_GAIN)]
+    pub expert_gain: f64,
+    /// Cap on each motion component of the expert's command (1: the controller's full 5 cm and
+    /// 0.5 rad per step).
+    #[arg(long, default_value_t = 1.0)]
+    pub expert_max_action: f64,
+}
+
+/// How the scripted expert acts and what a demonstration records.
+#[derive(Debug, Clone, Copy)]
+pub struct ExpertStyle {
+    /// Action noise std (executed).
+    pub noise: f64,
+    /// Tracking gain.
+    pub gain: f64,
+    /// Cap on each motion component.
+    pub max_action: f64,
+    /// Record the clean command (DART) instead of the executed one.
+    pub record_clean: bool,
+}
+
+impl CollectArgs {
+    /// The expert settings these arguments ask for, checked.
+    pub fn expert_style(&self) -> Result<ExpertStyle> {
+        let ok = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
+        if !ok(self.noise, 0.0, 1.0) || !ok(self.expert_gain, 0.01, 1.0) || !ok(self.expert_max_action, 0.01, 1.0) {
+            bail!(
+                "expected --noise in [0, 1], --expert-gain and --expert-max-action in [0.01, 1]; found {}, {}, {}",
+                self.noise,
+                self.expert_gain,
+                self.expert_max_action
+            );
+        }
+        Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean" })
+    }
 }
 
 /// A `--crop` value: a box, or none.
@@ -81,9 +125,14 @@ pub fn make_expert(env: &Env) -> Result<ExpertPolicy> {
 pub struct ExpertPolicy(Expert);
 
 impl ExpertPolicy {
-    /// The next action.
+    /// The next action (noise included: what is executed).
     pub fn act(&mut self, env: &Env) -> [f32; 7] {
         self.0.action(env)
+    }
+
+    /// The next action, clean and as executed (see [`Expert::actions`]).
+    pub fn actions(&mut self, env: &Env) -> fpvnet::sim::ExpertAction {
+        self.0.actions(env)
     }
 }
 
@@ -100,6 +149,7 @@ pub fn proprio(env: &Env) -> Proprio {
 
 /// Runs `fpv collect`.
 pub fn run(args: &CollectArgs) -> Result<()> {
+    args.expert_style()?;
     let _: Split = args.split.parse()?;
     if args.demos == 0 {
         bail!("--demos must be at least 1");
@@ -145,6 +195,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     // A resumed run continues after the last seed it stored, so no scene is used twice.
     let first_seed = writer.last_seed().map_or(args.seed, |s| s + 1);
     let max_attempts = args.max_attempts.unwrap_or(2 * args.demos + 10);
+    let style = args.expert_style()?;
     let bar = ProgressBar::new(args.demos as u64);
     bar.set_style(
         ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} demos {msg} ({elapsed})")
@@ -182,7 +233,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
             }
             let seed = first_seed + attempts as u64;
             attempts += 1;
-            let (ep, len) = match run_episode(task, seed, &args.split, &cams, &pc) {
+            let (ep, len) = match run_episode(task, seed, &args.split, &cams, &pc, &style) {
                 Ok(r) => r,
                 Err(e) => {
                     failure = Some(e);
@@ -229,18 +280,19 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
 }
 
 /// One expert episode with full observations and its length; `None` when the expert failed (not
-/// kept).
+/// kept). The expert executes its noisy action; the demo stores the clean one when `style.record_clean`.
 pub fn run_episode(
     task: &str,
     seed: u64,
     split: &str,
     cams: &CameraConfig,
     pc: &PointCloudConfig,
+    style: &ExpertStyle,
 ) -> Result<(Option<Episode>, usize)> {
     let mut env = make_env(task, seed, split)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
     let mut observer = Observer::new(env.model(), cams, pc).context("opening the headless renderer")?;
-    let mut expert = make_expert(&env)?;
+    let mut expert = ExpertPolicy(Expert::new(&env, env.seed()).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action));
     let mut ep = Episode::new(&cams.names, cams.height, cams.width);
     ep.model_file = env.mjcf().to_string();
     ep.lang = env.instruction().to_string();
@@ -249,8 +301,9 @@ pub fn run_episode(
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
         let state = env.state();
         let proprio = proprio(&env);
-        let action = expert.act(&env);
-        let r = env.step(&action);
+        let a = expert.actions(&env);
+        let r = env.step(&a.executed);
+        let action = if style.record_clean { a.clean } else { a.executed };
         let step = Step {
             frames: obs.views.into_iter().map(|v| Frame { rgb: v.rgb, depth: v.depth }).collect(),
             point_cloud: obs.point_cloud,

@@ -67,6 +67,10 @@ pub struct EvalCmd {
     /// Skip the GIF of each task's first episode.
     #[arg(long)]
     pub no_gif: bool,
+    /// Actions of each sampled chunk to execute before observing again (default: the whole
+    /// chunk, 10 for FPV-Net and DP3; the BC-Transformer acts one step per call).
+    #[arg(long)]
+    pub execute: Option<usize>,
     /// Where the table, JSON, chart and GIFs go (default: RUN/eval-<split>).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -215,6 +219,11 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
             text.fingerprint()
         );
     }
+    if let Some(n) = a.execute {
+        if n == 0 || n > model.actions_per_call() {
+            bail!("--execute must be between 1 and the model's chunk length {}; found {n}", model.actions_per_call());
+        }
+    }
     let out = a.out.clone().unwrap_or_else(|| a.run.join(format!("eval-{}", a.split)));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
@@ -227,10 +236,16 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         num_points: a.points,
         gif_dir: (!a.no_gif).then(|| out.clone()),
         device,
+        execute: a.execute,
     };
     let report = evaluate(&model, &norm, &text, &args, true)?;
     print!("{}", report.table());
-    write_atomic(&out.join("results.md"), &report.markdown())?;
+    let failures = report.failures();
+    if !failures.is_empty() {
+        print!("where the failures stopped (the scripted expert's stage on the policy's states):\n{failures}");
+    }
+    let md = if failures.is_empty() { report.markdown() } else { format!("{}\n## Failures\n\n```\n{failures}```\n", report.markdown()) };
+    write_atomic(&out.join("results.md"), &md)?;
     write_atomic(&out.join("results.json"), &serde_json::to_string_pretty(&report.json())?)?;
     let (rows, _, _) = report.rows();
     let labels: Vec<String> = rows.iter().map(|r| r.name.clone()).collect();
