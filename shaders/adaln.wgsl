@@ -12,7 +12,7 @@ struct Params {
     numel: u32,
 }
 
-const WG: u32 = 128u;
+const WG: u32 = WG_ROW;
 
 @group(0) @binding(0) var<storage, read> a: array<f32>;      // x
 @group(0) @binding(1) var<storage, read> bvec: array<f32>;   // shift | gate
@@ -20,23 +20,7 @@ const WG: u32 = 128u;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 @group(0) @binding(4) var<uniform> p: Params;
 
-var<workgroup> red: array<f32, WG>;
-
-fn reduce_sum(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
-
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn adaln_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(local_invocation_index) lid: u32) {
     let row = wid.x + wid.y * nwg.x;
@@ -51,21 +35,21 @@ fn adaln_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     for (var j = lid; j < p.d; j += WG) {
         s += a[base + j] - c0;
     }
-    let m = reduce_sum(lid, s) * inv_d;
+    let m = workgroup_sum(lid, s) * inv_d;
     var s2 = 0.0;
     for (var j = lid; j < p.d; j += WG) {
         let v = (a[base + j] - c0) - m;
         s2 += v * v;
     }
-    let rstd = inverseSqrt(reduce_sum(lid, s2) * inv_d + p.eps);
+    let rstd = inverseSqrt(workgroup_sum(lid, s2) * inv_d + p.eps);
     for (var j = lid; j < p.d; j += WG) {
         out[base + j] = ((a[base + j] - c0) - m) * rstd * (1.0 + c[bd + j]) + bvec[bd + j];
     }
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn gated_residual(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let q = gid.x + gid.y * nwg.x * 256u;
+    let q = gid.x + gid.y * nwg.x * WG_1D;
     if (q >= p.numel) {
         return;
     }

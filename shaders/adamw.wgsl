@@ -20,7 +20,7 @@ struct EmaParams {
     decay: f32,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 
 @group(0) @binding(0) var<storage, read> a_p: array<f32>;
 @group(0) @binding(1) var<storage, read> a_g: array<f32>;
@@ -32,7 +32,7 @@ const WG: u32 = 256u;
 @group(0) @binding(7) var<storage, read_write> a_v_out: array<f32>;
 @group(0) @binding(8) var<uniform> ap: AdamWParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn adamw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= ap.n) {
@@ -55,7 +55,7 @@ fn adamw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
 @group(0) @binding(2) var<storage, read_write> e_out: array<f32>;
 @group(0) @binding(3) var<uniform> ep: EmaParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn ema(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= ep.n) {

@@ -21,18 +21,16 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
 @group(0) @binding(5) var<uniform> p: Params;
 
-const BR: u32 = 64u;
+const BR: u32 = ATTN_ROWS;
 const BC: u32 = 16u;
-const DMAX: u32 = 128u;
-// Below every real score; stands for -inf (WGSL has no infinity literal).
-const NEG_BIG: f32 = -3.0e38;
+const DMAX: u32 = ATTN_MAX_HEAD_DIM;
 
 // [BC][d4] vec4s: a tile of keys / values with D padded to whole vec4s. Workgroup memory starts
 // zeroed and the padding lanes are never written, so they stay 0 and drop out of the dots.
 var<workgroup> Ks: array<vec4<f32>, 512>;
 var<workgroup> Vs: array<vec4<f32>, 512>;
 
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(BR, 1, 1)
 fn attention(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let bh = wid.y + p.bh0;
     let row = wid.x * BR + lid.x;

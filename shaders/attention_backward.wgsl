@@ -17,10 +17,9 @@ struct Params {
     bh0: u32,    // first (batch, head) of this dispatch (more than 65535 take several)
 }
 
-const WG: u32 = 64u;
+const WG: u32 = ATTN_BW_ROWS;
 const T: u32 = 16u;      // rows (keys or queries) per workgroup-memory tile
-const DMAX4: u32 = 32u;  // DMAX / 4
-const NEG_BIG: f32 = -3.0e38;
+const DMAX4: u32 = ATTN_MAX_HEAD_DIM / 4u;
 
 // Two tiles of T rows x DMAX4 vec4s, staged per loop step. Padding lanes are written as 0.
 var<workgroup> ta: array<vec4<f32>, 512>;
@@ -37,7 +36,7 @@ var<workgroup> tdelta: array<f32, 16>;
 @group(0) @binding(5) var<storage, read_write> sstats: array<f32>;
 @group(0) @binding(6) var<uniform> ps: Params;
 
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn attention_backward_stats(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let bh = wid.y + ps.bh0;
     let row = wid.x * WG + lid.x;
@@ -113,7 +112,7 @@ fn attention_backward_stats(@builtin(local_invocation_id) lid: vec3<u32>, @built
 @group(0) @binding(7) var<storage, read_write> kdv: array<f32>;
 @group(0) @binding(8) var<uniform> pk: Params;
 
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn attention_backward_dkdv(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let bh = wid.y + pk.bh0;
     let key = wid.x * WG + lid.x;
@@ -202,7 +201,7 @@ fn attention_backward_dkdv(@builtin(local_invocation_id) lid: vec3<u32>, @builti
 @group(0) @binding(6) var<storage, read_write> qdq: array<f32>;
 @group(0) @binding(7) var<uniform> pq: Params;
 
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn attention_backward_dq(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let bh = wid.y + pq.bh0;
     let row = wid.x * WG + lid.x;

@@ -23,31 +23,14 @@ struct ApplyParams {
     _p2: u32,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 
 @group(0) @binding(0) var<storage, read> sx: array<f32>;
 @group(0) @binding(1) var<storage, read_write> s_mean: array<f32>;
 @group(0) @binding(2) var<storage, read_write> s_var: array<f32>;
 @group(0) @binding(3) var<uniform> sp: StatParams;
 
-var<workgroup> red: array<f32, 256>;
-
-// Tree sum of `red` across the workgroup; every invocation gets the total.
-fn workgroup_sum(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var off = WG / 2u; off > 0u; off >>= 1u) {
-        if (lid < off) {
-            red[lid] += red[lid + off];
-        }
-        workgroupBarrier();
-    }
-    let total = red[0];
-    workgroupBarrier();
-    return total;
-}
-
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn bn_stats(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
             @builtin(local_invocation_index) lid: u32) {
     // Uniform across the workgroup, so the early return keeps barriers uniform.
@@ -81,7 +64,7 @@ fn bn_stats(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
 @group(0) @binding(5) var<storage, read_write> ay: array<f32>;
 @group(0) @binding(6) var<uniform> ap: ApplyParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn bn_apply(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= ap.n) {

@@ -24,8 +24,8 @@ struct Params {
     _pad: u32,
 }
 
-const BM: u32 = 64u;
-const BN: u32 = 64u;
+const BM: u32 = CONV2D_TILE;
+const BN: u32 = CONV2D_TILE;
 const BK: u32 = 16u;
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;

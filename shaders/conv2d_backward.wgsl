@@ -21,7 +21,7 @@ struct Params {
     _p0: u32,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 const WG_W: u32 = 64u;
 
 @group(0) @binding(0) var<storage, read> idy: array<f32>;
@@ -29,7 +29,7 @@ const WG_W: u32 = 64u;
 @group(0) @binding(2) var<storage, read_write> idx_out: array<f32>;
 @group(0) @binding(3) var<uniform> ip: Params;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     let hw = ip.h * ip.w;

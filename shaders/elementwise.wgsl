@@ -1,5 +1,6 @@
 // Elementwise kernels: unary maps (with up to two scalar arguments) and broadcasting binary ops.
-// CPU twin: src/backend/cpu/elementwise.rs (same formulas, same op codes).
+// CPU twin: src/backend/cpu/elementwise.rs (same formulas); the op codes (UNARY_*, BINARY_*) are
+// generated from the Rust enums into the prelude.
 
 struct UnaryParams {
     op: u32,
@@ -12,77 +13,51 @@ struct BinaryParams {
     op: u32,
     n: u32,
     rank: u32,
-    _pad: u32,
-    // Output shape, and the strides of each input in elements (0 on broadcast axes), 8 slots each.
-    shape: array<vec4<u32>, 2>,
-    sa: array<vec4<u32>, 2>,
-    sb: array<vec4<u32>, 2>,
+    side: u32,    // the backward kernels' operand; unused here (one Rust struct for both)
+    // Output shape, and the strides of each input in elements (0 on broadcast axes), MAX_RANK slots each.
+    shape: array<vec4<u32>, MAX_RANK / 4u>,
+    sa: array<vec4<u32>, MAX_RANK / 4u>,
+    sb: array<vec4<u32>, MAX_RANK / 4u>,
 }
 
-const WG: u32 = 256u;
-
-fn erf_approx(x: f32) -> f32 {
-    // Abramowitz & Stegun 7.1.26, |error| <= 1.5e-7; the CPU twin uses the same formula.
-    let s = sign(x);
-    let ax = abs(x);
-    let t = 1.0 / (1.0 + 0.3275911 * ax);
-    let y = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * exp(-ax * ax);
-    return s * y;
-}
-
-fn stable_tanh(x: f32) -> f32 {
-    let e = exp(-2.0 * abs(x));
-    return sign(x) * (1.0 - e) / (1.0 + e);
-}
-
-fn sigmoid(x: f32) -> f32 {
-    if (x >= 0.0) {
-        return 1.0 / (1.0 + exp(-x));
-    }
-    let e = exp(x);
-    return e / (1.0 + e);
-}
-
-fn softplus(x: f32) -> f32 {
-    return max(x, 0.0) + log(1.0 + exp(-abs(x)));
-}
+const WG: u32 = WG_1D;
 
 fn apply_unary(op: u32, x: f32, a: f32, b: f32) -> f32 {
     switch op {
-        case 0u: { return -x; }
-        case 1u: { return max(x, 0.0); }
-        case 2u: { return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752)); }
-        case 3u: { return 0.5 * x * (1.0 + stable_tanh(0.79788456080286536 * (x + 0.044715 * x * x * x))); }
-        case 4u: { return x * sigmoid(x); }
-        case 5u: { return x * stable_tanh(softplus(x)); }
-        case 6u: { return exp(x); }
-        case 7u: { return log(x); }
-        case 8u: { return sqrt(x); }
-        case 9u: { return inverseSqrt(x); }
-        case 10u: { return stable_tanh(x); }
-        case 11u: { return sigmoid(x); }
-        case 12u: { return abs(x); }
-        case 13u: { return x * x; }
-        case 14u: { return 1.0 / x; }
-        case 15u: { return sin(x); }
-        case 16u: { return cos(x); }
-        case 17u: { return x + a; }
-        case 18u: { return x * a; }
-        case 19u: { return pow(x, a); }
-        case 20u: { return clamp(x, a, b); }
-        case 21u: { return softplus(x); }
+        case UNARY_NEG: { return -x; }
+        case UNARY_RELU: { return max(x, 0.0); }
+        case UNARY_GELU_ERF: { return 0.5 * x * (1.0 + erf_approx(x * FRAC_1_SQRT_2)); }
+        case UNARY_GELU_TANH: { return 0.5 * x * (1.0 + stable_tanh(GELU_TANH_C * (x + GELU_TANH_A * x * x * x))); }
+        case UNARY_SILU: { return x * sigmoid(x); }
+        case UNARY_MISH: { return x * stable_tanh(softplus(x)); }
+        case UNARY_EXP: { return exp(x); }
+        case UNARY_LOG: { return log(x); }
+        case UNARY_SQRT: { return sqrt(x); }
+        case UNARY_RSQRT: { return inverseSqrt(x); }
+        case UNARY_TANH: { return stable_tanh(x); }
+        case UNARY_SIGMOID: { return sigmoid(x); }
+        case UNARY_ABS: { return abs(x); }
+        case UNARY_SQUARE: { return x * x; }
+        case UNARY_RECIP: { return 1.0 / x; }
+        case UNARY_SIN: { return sin(x); }
+        case UNARY_COS: { return cos(x); }
+        case UNARY_ADD_SCALAR: { return x + a; }
+        case UNARY_MUL_SCALAR: { return x * a; }
+        case UNARY_POW_SCALAR: { return pow(x, a); }
+        case UNARY_CLAMP: { return clamp(x, a, b); }
+        case UNARY_SOFTPLUS: { return softplus(x); }
         default: { return x; }
     }
 }
 
 fn apply_binary(op: u32, x: f32, y: f32) -> f32 {
     switch op {
-        case 0u: { return x + y; }
-        case 1u: { return x - y; }
-        case 2u: { return x * y; }
-        case 3u: { return x / y; }
-        case 4u: { return max(x, y); }
-        case 5u: { return min(x, y); }
+        case BINARY_ADD: { return x + y; }
+        case BINARY_SUB: { return x - y; }
+        case BINARY_MUL: { return x * y; }
+        case BINARY_DIV: { return x / y; }
+        case BINARY_MAXIMUM: { return max(x, y); }
+        case BINARY_MINIMUM: { return min(x, y); }
         default: { return x; }
     }
 }
@@ -91,7 +66,7 @@ fn apply_binary(op: u32, x: f32, y: f32) -> f32 {
 @group(0) @binding(1) var<storage, read_write> u_out: array<f32>;
 @group(0) @binding(2) var<uniform> up: UnaryParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= up.n) {
@@ -105,7 +80,7 @@ fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
 @group(0) @binding(2) var<storage, read_write> b_out: array<f32>;
 @group(0) @binding(3) var<uniform> bp: BinaryParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= bp.n) {

@@ -14,10 +14,10 @@ struct BinaryParams {
     n: u32,
     rank: u32,
     side: u32,
-    // Output shape, and the strides of each input in elements (0 on broadcast axes), 8 slots each.
-    shape: array<vec4<u32>, 2>,
-    sa: array<vec4<u32>, 2>,
-    sb: array<vec4<u32>, 2>,
+    // Output shape, and the strides of each input in elements (0 on broadcast axes), MAX_RANK slots each.
+    shape: array<vec4<u32>, MAX_RANK / 4u>,
+    sa: array<vec4<u32>, MAX_RANK / 4u>,
+    sb: array<vec4<u32>, MAX_RANK / 4u>,
 }
 
 struct SumParams {
@@ -26,106 +26,81 @@ struct SumParams {
     n_kept_axes: u32,
     n_sum_axes: u32,
     // (extent, source stride) of the kept axes and of the summed axes, outermost first.
-    kept_e: array<vec4<u32>, 2>,
-    kept_s: array<vec4<u32>, 2>,
-    sum_e: array<vec4<u32>, 2>,
-    sum_s: array<vec4<u32>, 2>,
+    kept_e: array<vec4<u32>, MAX_RANK / 4u>,
+    kept_s: array<vec4<u32>, MAX_RANK / 4u>,
+    sum_e: array<vec4<u32>, MAX_RANK / 4u>,
+    sum_s: array<vec4<u32>, MAX_RANK / 4u>,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 
-fn erf_approx(x: f32) -> f32 {
-    let s = sign(x);
-    let ax = abs(x);
-    let t = 1.0 / (1.0 + 0.3275911 * ax);
-    let y = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * exp(-ax * ax);
-    return s * y;
-}
-
-fn stable_tanh(x: f32) -> f32 {
-    let e = exp(-2.0 * abs(x));
-    return sign(x) * (1.0 - e) / (1.0 + e);
-}
-
-fn sigmoid(x: f32) -> f32 {
-    if (x >= 0.0) {
-        return 1.0 / (1.0 + exp(-x));
-    }
-    let e = exp(x);
-    return e / (1.0 + e);
-}
-
-fn softplus(x: f32) -> f32 {
-    return max(x, 0.0) + log(1.0 + exp(-abs(x)));
-}
-
-// f'(x) for each unary op code (codes as in elementwise.wgsl).
+// f'(x) for each unary op (codes generated from `UnaryOp` into the prelude).
 fn derivative(op: u32, x: f32, a: f32, b: f32) -> f32 {
     switch op {
-        case 0u: { return -1.0; }
-        case 1u: { return select(0.0, 1.0, x > 0.0); }
-        case 2u: {
-            let cdf = 0.5 * (1.0 + erf_approx(x * 0.70710678118654752));
-            return cdf + x * exp(-0.5 * x * x) * 0.3989422804014327;
+        case UNARY_NEG: { return -1.0; }
+        case UNARY_RELU: { return select(0.0, 1.0, x > 0.0); }
+        case UNARY_GELU_ERF: {
+            let cdf = 0.5 * (1.0 + erf_approx(x * FRAC_1_SQRT_2));
+            return cdf + x * exp(-0.5 * x * x) * FRAC_1_SQRT_2PI;
         }
-        case 3u: {
-            let c = 0.79788456080286536;
-            let t = stable_tanh(c * (x + 0.044715 * x * x * x));
-            return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * x * x);
+        case UNARY_GELU_TANH: {
+            let c = GELU_TANH_C;
+            let t = stable_tanh(c * (x + GELU_TANH_A * x * x * x));
+            return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * GELU_TANH_A * x * x);
         }
-        case 4u: {
+        case UNARY_SILU: {
             let s = sigmoid(x);
             return s + x * s * (1.0 - s);
         }
-        case 5u: {
+        case UNARY_MISH: {
             let t = stable_tanh(softplus(x));
             return t + x * (1.0 - t * t) * sigmoid(x);
         }
-        case 6u: { return exp(x); }
-        case 7u: { return 1.0 / x; }
-        case 8u: { return 0.5 / sqrt(x); }
-        case 9u: { return -0.5 / (x * sqrt(x)); }
-        case 10u: {
+        case UNARY_EXP: { return exp(x); }
+        case UNARY_LOG: { return 1.0 / x; }
+        case UNARY_SQRT: { return 0.5 / sqrt(x); }
+        case UNARY_RSQRT: { return -0.5 / (x * sqrt(x)); }
+        case UNARY_TANH: {
             let t = stable_tanh(x);
             return 1.0 - t * t;
         }
-        case 11u: {
+        case UNARY_SIGMOID: {
             let s = sigmoid(x);
             return s * (1.0 - s);
         }
-        case 12u: { return sign(x); }
-        case 13u: { return 2.0 * x; }
-        case 14u: { return -1.0 / (x * x); }
-        case 15u: { return cos(x); }
-        case 16u: { return -sin(x); }
-        case 17u: { return 1.0; }
-        case 18u: { return a; }
-        case 19u: {
+        case UNARY_ABS: { return sign(x); }
+        case UNARY_SQUARE: { return 2.0 * x; }
+        case UNARY_RECIP: { return -1.0 / (x * x); }
+        case UNARY_SIN: { return cos(x); }
+        case UNARY_COS: { return -sin(x); }
+        case UNARY_ADD_SCALAR: { return 1.0; }
+        case UNARY_MUL_SCALAR: { return a; }
+        case UNARY_POW_SCALAR: {
             if (a == 0.0) {
                 return 0.0;
             }
             return a * pow(x, a - 1.0);
         }
-        case 20u: { return select(0.0, 1.0, x >= a && x <= b); }
-        case 21u: { return sigmoid(x); }
+        case UNARY_CLAMP: { return select(0.0, 1.0, x >= a && x <= b); }
+        case UNARY_SOFTPLUS: { return sigmoid(x); }
         default: { return 0.0; }
     }
 }
 
 // d op(a, b) / d(side) times dy; ties of maximum/minimum split the gradient in half.
 fn partial(op: u32, side: u32, a: f32, b: f32, dy: f32) -> f32 {
-    let lhs = side == 0u;
+    let lhs = side == SIDE_LHS;
     switch op {
-        case 0u: { return dy; }
-        case 1u: { return select(-dy, dy, lhs); }
-        case 2u: { return select(dy * a, dy * b, lhs); }
-        case 3u: { return select(-dy * a / (b * b), dy / b, lhs); }
-        case 4u, 5u: {
+        case BINARY_ADD: { return dy; }
+        case BINARY_SUB: { return select(-dy, dy, lhs); }
+        case BINARY_MUL: { return select(dy * a, dy * b, lhs); }
+        case BINARY_DIV: { return select(-dy * a / (b * b), dy / b, lhs); }
+        case BINARY_MAXIMUM, BINARY_MINIMUM: {
             if (a == b) {
                 return 0.5 * dy;
             }
             var a_wins = a > b;
-            if (op == 5u) {
+            if (op == BINARY_MINIMUM) {
                 a_wins = a < b;
             }
             return select(0.0, dy, a_wins == lhs);
@@ -139,7 +114,7 @@ fn partial(op: u32, side: u32, a: f32, b: f32, dy: f32) -> f32 {
 @group(0) @binding(2) var<storage, read_write> u_out: array<f32>;
 @group(0) @binding(3) var<uniform> up: UnaryParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= up.n) {
@@ -154,7 +129,7 @@ fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
 @group(0) @binding(3) var<storage, read_write> b_out: array<f32>;
 @group(0) @binding(4) var<uniform> bp: BinaryParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn binary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= bp.n) {
@@ -203,7 +178,7 @@ fn summed_offset(r: u32) -> u32 {
 }
 
 // One thread per output element: for short sums (few summed elements per output).
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn sum_to_thread(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let j = gid.x + gid.y * nwg.x * WG;
     if (j >= sp.n_out) {
@@ -217,10 +192,8 @@ fn sum_to_thread(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     s_out[j] = acc;
 }
 
-var<workgroup> partials: array<f32, 256>;
-
 // One workgroup per output element: long sums (bias gradients, a whole-tensor sum).
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn sum_to_group(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32, @builtin(num_workgroups) nwg: vec3<u32>) {
     let j = wid.x + wid.y * nwg.x;
     // Every invocation reaches the barriers; out-of-range groups just add zeros.
@@ -231,15 +204,8 @@ fn sum_to_group(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             acc = acc + s_src[base + summed_offset(r)];
         }
     }
-    partials[lid] = acc;
-    workgroupBarrier();
-    for (var w = WG / 2u; w > 0u; w = w / 2u) {
-        if (lid < w) {
-            partials[lid] = partials[lid] + partials[lid + w];
-        }
-        workgroupBarrier();
-    }
+    let total = workgroup_sum(lid, acc);
     if (lid == 0u && j < sp.n_out) {
-        s_out[j] = partials[0];
+        s_out[j] = total;
     }
 }

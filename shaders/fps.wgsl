@@ -8,10 +8,9 @@
 // `fps_shared` keeps the min-distances in workgroup memory (N <= SHARED_CAP, ~30 KiB in all);
 // `fps_global` keeps them in a scratch buffer of B*N floats for any N.
 
-const WG: u32 = 256u;
-const SHARED_CAP: u32 = 7168u;
-// Same start value and chosen marker as the CPU (FAR = f32::MAX, CHOSEN = -1).
-const FAR: f32 = 3.40282347e+38;
+const WG: u32 = WG_1D;
+const SHARED_CAP: u32 = FPS_SHARED_CAP;
+// Same start value and chosen marker as the CPU (FLT_MAX = f32::MAX, CHOSEN = -1).
 const CHOSEN: f32 = -1.0;
 
 struct Params {
@@ -96,7 +95,7 @@ fn fps_shared(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     let base = b * n;
     let inf = P.inf;
     for (var i = t; i < n; i += WG) {
-        md_shared[i] = FAR;
+        md_shared[i] = FLT_MAX;
     }
     var cur = P.start;
     if (cur % WG == t) {
@@ -146,7 +145,7 @@ fn fps_global(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     let base = b * n;
     let inf = PG.inf;
     for (var i = t; i < n; i += WG) {
-        scratch[base + i] = FAR;
+        scratch[base + i] = FLT_MAX;
     }
     var cur = PG.start;
     if (cur % WG == t) {

@@ -7,9 +7,9 @@
 // `knn_gather`: one thread per output element of the [B, M, K, C] groups: xyz minus the centre,
 // other channels copied.
 
-const WG: u32 = 64u;
+const WG: u32 = KNN_WG;
 const TILE: u32 = 256u;
-const KMAX: u32 = 64u;
+const KMAX: u32 = KNN_KMAX;
 
 struct Params {
     b: u32,
@@ -106,9 +106,9 @@ fn knn(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid:
     }
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn knn_gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let e = gid.x + gid.y * nwg.x * 256u;
+    let e = gid.x + gid.y * nwg.x * WG_1D;
     let c = P.c;
     if (e >= P.b * P.m * P.k * c) {
         return;

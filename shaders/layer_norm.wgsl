@@ -2,7 +2,7 @@
 // length d. Statistics take two passes over the row (mean, then mean of squared deviations; the
 // row stays in cache), both over x shifted by its first element as on the CPU.
 // flags: bit 0 = weight given, bit 1 = bias given, bit 2 = RMS norm. An absent weight or bias is
-// bound to x so that every binding is used; the flags keep it from being read.
+// bound to the context's placeholder buffer; the flags keep it from being read.
 
 struct Params {
     rows: u32,
@@ -11,7 +11,7 @@ struct Params {
     flags: u32,
 }
 
-const WG: u32 = 128u;
+const WG: u32 = WG_ROW;
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> w: array<f32>;
@@ -19,23 +19,7 @@ const WG: u32 = 128u;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 @group(0) @binding(4) var<uniform> p: Params;
 
-var<workgroup> red: array<f32, WG>;
-
-fn reduce_sum(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
-
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn layer_norm_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                    @builtin(local_invocation_index) lid: u32) {
     let row = wid.x + wid.y * nwg.x;
@@ -55,14 +39,14 @@ fn layer_norm_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
         for (var j = lid; j < p.d; j += WG) {
             s += x[base + j] - c0;
         }
-        m = reduce_sum(lid, s) * inv_d;
+        m = workgroup_sum(lid, s) * inv_d;
     }
     var s2 = 0.0;
     for (var j = lid; j < p.d; j += WG) {
         let v = (x[base + j] - c0) - m;
         s2 += v * v;
     }
-    let rstd = inverseSqrt(reduce_sum(lid, s2) * inv_d + p.eps);
+    let rstd = inverseSqrt(workgroup_sum(lid, s2) * inv_d + p.eps);
     let has_w = (p.flags & 1u) != 0u;
     let has_b = (p.flags & 2u) != 0u && !rms;
     for (var j = lid; j < p.d; j += WG) {

@@ -12,30 +12,14 @@ struct Params {
     flags: u32,
 }
 
-const WG: u32 = 128u;
+const WG: u32 = WG_ROW;
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> g: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(3) var<uniform> p: Params;
 
-var<workgroup> red: array<f32, WG>;
-
-fn reduce_sum(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
-
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn layer_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                             @builtin(local_invocation_index) lid: u32) {
     let row = wid.x + wid.y * nwg.x;
@@ -53,14 +37,14 @@ fn layer_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_
         for (var j = lid; j < p.d; j += WG) {
             s += x[base + j] - c0;
         }
-        m = reduce_sum(lid, s) * inv_d;
+        m = workgroup_sum(lid, s) * inv_d;
     }
     var s2 = 0.0;
     for (var j = lid; j < p.d; j += WG) {
         let v = (x[base + j] - c0) - m;
         s2 += v * v;
     }
-    let rstd = inverseSqrt(reduce_sum(lid, s2) * inv_d + p.eps);
+    let rstd = inverseSqrt(workgroup_sum(lid, s2) * inv_d + p.eps);
     var sg = 0.0;
     var sgx = 0.0;
     for (var j = lid; j < p.d; j += WG) {
@@ -68,8 +52,8 @@ fn layer_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_
         sg += g[base + j];
         sgx += g[base + j] * xh;
     }
-    var mg = reduce_sum(lid, sg) * inv_d;
-    let mgx = reduce_sum(lid, sgx) * inv_d;
+    var mg = workgroup_sum(lid, sg) * inv_d;
+    let mgx = workgroup_sum(lid, sgx) * inv_d;
     if (rms) {
         mg = 0.0;
     }

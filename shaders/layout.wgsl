@@ -1,7 +1,7 @@
 // Data movement (see ops::layout). Every kernel moves 32-bit words, whatever the dtype: f32 and
 // u32 tensors share them. One invocation per output element.
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 
 // strided: out[q] = src[base + sum_d i_d * st[d]] with i the row-major multi-index of q over
 // shape sh (rank <= 8, packed 4 per vec4). Serves permute, slice and broadcast_to.
@@ -10,8 +10,8 @@ struct Strided {
     base: u32,
     rank: u32,
     _pad: u32,
-    sh: array<vec4<u32>, 2>,
-    st: array<vec4<u32>, 2>,
+    sh: array<vec4<u32>, MAX_RANK / 4u>,
+    st: array<vec4<u32>, MAX_RANK / 4u>,
 }
 
 // concat_into: copies src [outer, n, inner] into dst [outer, big_n, inner] at axis offset `at`.
@@ -46,7 +46,7 @@ fn linear(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * WG;
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn strided(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = linear(gid, nwg);
     if (q >= ps.numel) {
@@ -63,7 +63,7 @@ fn strided(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     dst[q] = src[off];
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn concat_into(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = linear(gid, nwg);
     let block = pc.n * pc.inner;
@@ -75,7 +75,7 @@ fn concat_into(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     dst[o * pc.big_n * pc.inner + pc.at * pc.inner + r] = src[q];
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = linear(gid, nwg);
     if (q >= pg.outer * pg.m * pg.inner) {

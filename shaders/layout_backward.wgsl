@@ -23,9 +23,9 @@ struct GatherBw {
     chunks: u32,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 // Inner elements one gather_backward invocation accumulates (one index scan serves them all).
-const CH: u32 = 16u;
+const CH: u32 = GATHER_BW_CHUNK;
 
 @group(0) @binding(0) var<storage, read> dy: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dx: array<f32>;
@@ -40,7 +40,7 @@ fn linear(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * WG;
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn slice_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = linear(gid, nwg);
     if (q >= ps.outer * ps.n * ps.inner) {
@@ -57,7 +57,7 @@ fn slice_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     dx[q] = v;
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn gather_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = linear(gid, nwg);
     if (q >= pg.outer * pg.n * pg.chunks) {

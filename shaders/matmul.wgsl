@@ -27,8 +27,8 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> c: array<f32>;
 @group(0) @binding(4) var<uniform> p: Params;
 
-const TM: u32 = 64u;
-const TN: u32 = 64u;
+const TM: u32 = MATMUL_TILE;
+const TN: u32 = MATMUL_TILE;
 const TK: u32 = 16u;
 
 // [TK][TM] and [TK][TN]: a k-slice of A's rows and B's columns, so the inner loop reads both

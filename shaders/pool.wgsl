@@ -22,7 +22,7 @@ struct GlobalParams {
     _p1: u32,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 
 // The window's [start, end) along one axis of extent `n`, clipped to the input.
 fn span(o: u32, n: u32, p: Params) -> vec2<u32> {
@@ -36,7 +36,7 @@ fn span(o: u32, n: u32, p: Params) -> vec2<u32> {
 @group(0) @binding(2) var<storage, read_write> midx: array<u32>;
 @group(0) @binding(3) var<uniform> mp: Params;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn max_pool(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     let per = mp.ho * mp.wo;
@@ -70,7 +70,7 @@ fn max_pool(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
 @group(0) @binding(1) var<storage, read_write> ay: array<f32>;
 @group(0) @binding(2) var<uniform> apar: Params;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn avg_pool(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     let per = apar.ho * apar.wo;
@@ -95,7 +95,7 @@ fn avg_pool(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
 @group(0) @binding(1) var<storage, read_write> gy: array<f32>;
 @group(0) @binding(2) var<uniform> gp: GlobalParams;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn global_avg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     if (i >= gp.planes) {

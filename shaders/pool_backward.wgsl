@@ -14,7 +14,7 @@ struct Params {
     wo: u32,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 
 // Output positions [lo, hi) along one axis whose windows contain input coordinate `i`.
 fn windows(i: u32, n_out: u32, p: Params) -> vec2<u32> {
@@ -32,7 +32,7 @@ fn windows(i: u32, n_out: u32, p: Params) -> vec2<u32> {
 @group(0) @binding(2) var<storage, read_write> mdx: array<f32>;
 @group(0) @binding(3) var<uniform> mp: Params;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn max_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     let hw = mp.h * mp.w;
@@ -60,7 +60,7 @@ fn max_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
 @group(0) @binding(1) var<storage, read_write> adx: array<f32>;
 @group(0) @binding(2) var<uniform> ap: Params;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn avg_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
     let hw = ap.h * ap.w;

@@ -12,7 +12,7 @@ struct Params {
     divisor: f32,
 }
 
-const WG: u32 = 128u;
+const WG: u32 = WG_ROW;
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read_write> out: array<f32>;
@@ -39,7 +39,7 @@ fn better(a: f32, ia: u32, b: f32, ib: u32) -> bool {
     return a > b || (a == b && ia < ib);
 }
 
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn sum_group(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_index) lid: u32) {
     let q = wid.x + wid.y * nwg.x;
@@ -54,20 +54,13 @@ fn sum_group(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
             acc += x[e];
         }
     }
-    sval[lid] = acc;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) {
-            sval[lid] += sval[lid + s];
-        }
-        workgroupBarrier();
-    }
+    let total = workgroup_sum(lid, acc);
     if (lid == 0u) {
-        out[q] = sval[0] / p.divisor;
+        out[q] = total / p.divisor;
     }
 }
 
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn sum_thread(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = gid.x + gid.y * nwg.x * WG;
     if (q >= p.outer * p.inner) {
@@ -81,7 +74,7 @@ fn sum_thread(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     out[q] = acc / p.divisor;
 }
 
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn max_group(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_index) lid: u32) {
     let q = wid.x + wid.y * nwg.x;
@@ -116,7 +109,7 @@ fn max_group(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     }
 }
 
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn max_thread(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = gid.x + gid.y * nwg.x * WG;
     if (q >= pm.outer * pm.inner) {

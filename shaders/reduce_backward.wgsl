@@ -10,14 +10,14 @@ struct MaxBw {
     inner: u32,
 }
 
-const WG: u32 = 256u;
+const WG: u32 = WG_1D;
 
 @group(0) @binding(0) var<storage, read> dy: array<f32>;
 @group(0) @binding(1) var<storage, read> argmax: array<u32>;
 @group(0) @binding(2) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(3) var<uniform> p: MaxBw;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn max_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = gid.x + gid.y * nwg.x * WG;
     if (q >= p.outer * p.n * p.inner) {

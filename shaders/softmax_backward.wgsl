@@ -10,28 +10,14 @@ struct Params {
     log: u32,
 }
 
-const WG: u32 = 128u;
+const WG: u32 = WG_ROW;
 
 @group(0) @binding(0) var<storage, read> y: array<f32>;
 @group(0) @binding(1) var<storage, read> g: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(3) var<uniform> p: Params;
 
-var<workgroup> red: array<f32, WG>;
-
-fn reduce_sum(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        workgroupBarrier();
-    }
-    return red[0];
-}
-
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG_ROW)
 fn softmax_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                          @builtin(local_invocation_index) lid: u32) {
     let row = wid.x + wid.y * nwg.x;
@@ -44,7 +30,7 @@ fn softmax_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wor
     for (var j = lid; j < p.d; j += WG) {
         s += select(g[base + j] * y[base + j], g[base + j], log_sm);
     }
-    s = reduce_sum(lid, s);
+    s = workgroup_sum(lid, s);
     for (var j = lid; j < p.d; j += WG) {
         let yj = y[base + j];
         let gj = g[base + j];

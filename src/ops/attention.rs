@@ -9,7 +9,7 @@ use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};
 
 /// Largest head dimension the fused GPU kernel handles (its per-thread accumulators are sized for it).
-pub const GPU_MAX_HEAD_DIM: usize = 128;
+pub const GPU_MAX_HEAD_DIM: usize = crate::backend::gpu::attention::MAX_HEAD_DIM;
 
 /// `softmax(q k^T / sqrt(D), masked entries at -inf) v` per batch item and head.
 ///

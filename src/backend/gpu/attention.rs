@@ -1,19 +1,44 @@
 //! Fused attention on the GPU (`shaders/attention.wgsl`); CPU twin `backend::cpu::attention`.
 
-use super::{context, GpuStorage, Kernel};
+use super::{context, for_each_chunk, GpuStorage, Kernel, Shader, Uniform};
 use crate::backend::cpu::attention::AttnShape;
 use crate::Result;
 
-const KERNEL: Kernel =
-    Kernel { family: "attention", source: include_str!("../../../shaders/attention.wgsl"), entry: "attention" };
+/// Query rows per forward workgroup (`ATTN_ROWS`, the shader's BR).
+pub const ROWS: usize = 64;
+/// Rows (queries or keys) per backward workgroup (`ATTN_BW_ROWS`, the shader's WG).
+pub const BW_ROWS: usize = 64;
+/// Largest head dim the kernels hold in registers and workgroup memory (`ATTN_MAX_HEAD_DIM`).
+pub const MAX_HEAD_DIM: usize = 128;
 
-/// Query rows per workgroup (BR in the shader).
-const ROWS: usize = 64;
-/// Largest workgroup count per dimension; more (batch, head) pairs take several dispatches.
-const MAX_GROUPS: usize = 65535;
+crate::uniform! {
+    /// `Params` of `attention.wgsl` and `attention_backward.wgsl`.
+    pub(crate) struct AttnParams = "Params" {
+        l: u32,
+        s: u32,
+        d: u32,
+        has_mask: u32,
+        scale: f32,
+        bh0: u32,
+    }
+}
+
+/// `shaders/attention.wgsl`.
+pub static SHADER: Shader = Shader {
+    name: "attention",
+    source: include_str!("../../../shaders/attention.wgsl"),
+    common: &[],
+    uniforms: &[AttnParams::LAYOUT],
+};
+const KERNEL: Kernel = Kernel { shader: &SHADER, entry: "attention" };
+
+fn params(sh: &AttnShape, has_mask: bool, bh0: usize) -> AttnParams {
+    let scale = 1.0 / (sh.d as f32).sqrt();
+    AttnParams { l: sh.l as u32, s: sh.s as u32, d: sh.d as u32, has_mask: has_mask as u32, scale, bh0: bh0 as u32 }
+}
 
 /// Records the attention pass and returns the output buffer ([bh, L, D]); the caller checked
-/// D <= 128 and the mask's shape.
+/// D <= MAX_HEAD_DIM and the mask's shape.
 pub fn attention(
     sh: &AttnShape,
     q: &GpuStorage,
@@ -26,39 +51,29 @@ pub fn attention(
     if sh.bh * sh.l * sh.d == 0 {
         return Ok(out);
     }
-    // The mask binding needs a buffer even without a mask: a 4-byte one that is never read (a
-    // separate buffer rather than q again, so no buffer is viewed as both f32 and u32).
-    let dummy;
-    let mask_buf = match mask {
-        Some(m) => m,
-        None => {
-            dummy = ctx.alloc(4);
-            &dummy
-        }
-    };
+    let mask_buf = ctx.or_placeholder(mask);
     let gx = sh.l.div_ceil(ROWS) as u32;
-    let scale = 1.0 / (sh.d as f32).sqrt();
-    let mut z0 = 0;
-    while z0 < sh.bh {
-        let nz = (sh.bh - z0).min(MAX_GROUPS);
-        let params = [sh.l as u32, sh.s as u32, sh.d as u32, mask.is_some() as u32, scale.to_bits(), z0 as u32];
-        ctx.dispatch(&KERNEL, &[q, k, v, mask_buf, &out], &params, [gx, nz as u32, 1]);
-        z0 += nz;
-    }
+    for_each_chunk(sh.bh, |z0, nz| {
+        ctx.dispatch(&KERNEL, &[q, k, v, mask_buf, &out], &params(sh, mask.is_some(), z0), [gx, nz as u32, 1]);
+    });
     Ok(out)
 }
 
-const BW_SOURCE: &str = include_str!("../../../shaders/attention_backward.wgsl");
-const BW_STATS: Kernel = Kernel { family: "attention_backward", source: BW_SOURCE, entry: "attention_backward_stats" };
-const BW_DKDV: Kernel = Kernel { family: "attention_backward", source: BW_SOURCE, entry: "attention_backward_dkdv" };
-const BW_DQ: Kernel = Kernel { family: "attention_backward", source: BW_SOURCE, entry: "attention_backward_dq" };
-/// Rows (queries or keys) per backward workgroup (WG in the shader).
-const BW_ROWS: usize = 64;
+/// `shaders/attention_backward.wgsl`.
+pub static BACKWARD_SHADER: Shader = Shader {
+    name: "attention_backward",
+    source: include_str!("../../../shaders/attention_backward.wgsl"),
+    common: &[],
+    uniforms: &[AttnParams::LAYOUT],
+};
+const BW_STATS: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "attention_backward_stats" };
+const BW_DKDV: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "attention_backward_dkdv" };
+const BW_DQ: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "attention_backward_dq" };
 
 /// Records the three backward passes (row stats, dK/dV over key tiles, dQ over query tiles) and
 /// returns (dq [bh, L, D], dk, dv [bh, S, D]); `o` is the forward output, `d_o` its gradient.
-/// Scratch is only the [bh, L, 2] row statistics; the caller checked D <= 128 and handles empty
-/// problems (their gradients are zeros, which this does not write).
+/// Scratch is only the [bh, L, 2] row statistics; the caller checked D <= MAX_HEAD_DIM and
+/// handles empty problems (their gradients are zeros, which this does not write).
 pub fn attention_backward(
     sh: &AttnShape,
     q: &GpuStorage,
@@ -77,24 +92,13 @@ pub fn attention_backward(
         return Ok((dq, dk, dv));
     }
     let stats = ctx.alloc((sh.bh * sh.l * 2 * 4) as u64);
-    let dummy;
-    let mask_buf = match mask {
-        Some(m) => m,
-        None => {
-            dummy = ctx.alloc(4);
-            &dummy
-        }
-    };
-    let scale = 1.0 / (sh.d as f32).sqrt();
+    let mask_buf = ctx.or_placeholder(mask);
     let (gl, gs) = (sh.l.div_ceil(BW_ROWS) as u32, sh.s.div_ceil(BW_ROWS) as u32);
-    let mut z0 = 0;
-    while z0 < sh.bh {
-        let nz = (sh.bh - z0).min(MAX_GROUPS);
-        let params = [sh.l as u32, sh.s as u32, sh.d as u32, mask.is_some() as u32, scale.to_bits(), z0 as u32];
+    for_each_chunk(sh.bh, |z0, nz| {
+        let params = params(sh, mask.is_some(), z0);
         ctx.dispatch(&BW_STATS, &[q, k, mask_buf, o, d_o, &stats], &params, [gl, nz as u32, 1]);
         ctx.dispatch(&BW_DKDV, &[q, k, v, mask_buf, d_o, &stats, &dk, &dv], &params, [gs, nz as u32, 1]);
         ctx.dispatch(&BW_DQ, &[q, k, v, mask_buf, d_o, &stats, &dq], &params, [gl, nz as u32, 1]);
-        z0 += nz;
-    }
+    });
     Ok((dq, dk, dv))
 }

@@ -1,9 +1,23 @@
 //! GPU layer norm / RMS norm (`shaders/layer_norm.wgsl`): one workgroup per row.
 
-use super::{context, f32_word, groups_1d, GpuStorage, Kernel};
+use super::prelude::Common;
+use super::{context, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_ROW};
 use crate::Result;
 
-const WG: u32 = 128;
+crate::uniform! {
+    /// `Params` of `layer_norm.wgsl` and `layer_norm_backward.wgsl`. flags: bit 0 weight given,
+    /// bit 1 bias given, bit 2 RMS norm.
+    pub(crate) struct NormParams = "Params" { rows: u32, d: u32, eps: f32, flags: u32 }
+}
+
+/// `shaders/layer_norm.wgsl`.
+pub static SHADER: Shader = Shader {
+    name: "layer_norm",
+    source: include_str!("../../../shaders/layer_norm.wgsl"),
+    common: &[Common::Reduce],
+    uniforms: &[NormParams::LAYOUT],
+};
+const ROWS: Kernel = Kernel { shader: &SHADER, entry: "layer_norm_rows" };
 
 /// Normalises `rows` rows of length `d` into a new buffer (see `cpu::layer_norm::normalize`).
 pub fn normalize(
@@ -21,16 +35,23 @@ pub fn normalize(
         return Ok(y);
     }
     let flags = w.is_some() as u32 | (b.is_some() as u32) << 1 | (rms as u32) << 2;
-    let k = Kernel { family: "layer_norm", source: include_str!("../../../shaders/layer_norm.wgsl"), entry: "layer_norm_rows" };
-    // absent affine parts are bound to x (never read: the flags say so)
     ctx.dispatch(
-        &k,
-        &[x, w.unwrap_or(x), b.unwrap_or(x), &y],
-        &[rows as u32, d as u32, f32_word(eps), flags],
-        groups_1d(rows * WG as usize, WG),
+        &ROWS,
+        &[x, ctx.or_placeholder(w), ctx.or_placeholder(b), &y],
+        &NormParams { rows: rows as u32, d: d as u32, eps, flags },
+        groups_1d(rows * WG_ROW as usize, WG_ROW),
     );
     Ok(y)
 }
+
+/// `shaders/layer_norm_backward.wgsl`.
+pub static BACKWARD_SHADER: Shader = Shader {
+    name: "layer_norm_backward",
+    source: include_str!("../../../shaders/layer_norm_backward.wgsl"),
+    common: &[Common::Reduce],
+    uniforms: &[NormParams::LAYOUT],
+};
+const BACKWARD_ROWS: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "layer_norm_backward_rows" };
 
 /// `dx` from `x` and `g = dL/dxhat` (see `cpu::layer_norm::normalize_backward`).
 pub fn normalize_backward(x: &GpuStorage, g: &GpuStorage, rows: usize, d: usize, eps: f32, rms: bool) -> Result<GpuStorage> {
@@ -39,11 +60,7 @@ pub fn normalize_backward(x: &GpuStorage, g: &GpuStorage, rows: usize, d: usize,
     if rows * d == 0 {
         return Ok(dx);
     }
-    let k = Kernel {
-        family: "layer_norm_backward",
-        source: include_str!("../../../shaders/layer_norm_backward.wgsl"),
-        entry: "layer_norm_backward_rows",
-    };
-    ctx.dispatch(&k, &[x, g, &dx], &[rows as u32, d as u32, f32_word(eps), (rms as u32) << 2], groups_1d(rows * WG as usize, WG));
+    let params = NormParams { rows: rows as u32, d: d as u32, eps, flags: (rms as u32) << 2 };
+    ctx.dispatch(&BACKWARD_ROWS, &[x, g, &dx], &params, groups_1d(rows * WG_ROW as usize, WG_ROW));
     Ok(dx)
 }

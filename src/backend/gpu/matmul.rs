@@ -1,15 +1,39 @@
 //! Batched tiled GEMM on the GPU (`shaders/matmul.wgsl`); CPU twin `backend::cpu::matmul`.
 
-use super::{context, GpuStorage, Kernel};
+use super::{context, for_each_chunk, GpuStorage, Kernel, Shader, Uniform, MAX_GROUPS};
 use crate::backend::cpu::matmul::Gemm;
 use crate::{Error, Result};
 
-const KERNEL: Kernel = Kernel { family: "matmul", source: include_str!("../../../shaders/matmul.wgsl"), entry: "matmul" };
+/// Output tile edge of one workgroup (`MATMUL_TILE`, TM = TN in the shader).
+pub const TILE: usize = 64;
 
-/// Output tile edge of one workgroup (TM = TN in the shader).
-const TILE: usize = 64;
-/// Largest workgroup count per dimension; longer batches take several dispatches.
-const MAX_GROUPS: usize = 65535;
+crate::uniform! {
+    /// `Params` of `matmul.wgsl`.
+    pub(crate) struct MatmulParams = "Params" {
+        m: u32,
+        n: u32,
+        k: u32,
+        rsa: u32,
+        csa: u32,
+        rsb: u32,
+        csb: u32,
+        a_bs: u32,
+        b_bs: u32,
+        has_bias: u32,
+        z0: u32,
+        trans_a: u32,
+        trans_b: u32,
+    }
+}
+
+/// `shaders/matmul.wgsl`.
+pub static SHADER: Shader = Shader {
+    name: "matmul",
+    source: include_str!("../../../shaders/matmul.wgsl"),
+    common: &[],
+    uniforms: &[MatmulParams::LAYOUT],
+};
+const KERNEL: Kernel = Kernel { shader: &SHADER, entry: "matmul" };
 
 /// Records the batched product and returns the output buffer ([batch, M, N] row-major).
 pub fn gemm(g: &Gemm, a: &GpuStorage, b: &GpuStorage, bias: Option<&GpuStorage>) -> Result<GpuStorage> {
@@ -21,40 +45,29 @@ pub fn gemm(g: &Gemm, a: &GpuStorage, b: &GpuStorage, bias: Option<&GpuStorage>)
     }
     let (rsa, csa) = g.a_strides();
     let (rsb, csb) = g.b_strides();
-    // With no bias the binding still needs a buffer: a 4-byte one that is never read.
-    let dummy;
-    let bias_buf = match bias {
-        Some(b) => b,
-        None => {
-            dummy = ctx.alloc(4);
-            &dummy
-        }
-    };
+    let bias_buf = ctx.or_placeholder(bias);
     let gx = g.n.div_ceil(TILE) as u32;
     let gy = g.m.div_ceil(TILE) as u32;
     if g.n.div_ceil(TILE) > MAX_GROUPS || g.m.div_ceil(TILE) > MAX_GROUPS {
         return Err(Error::invalid("matmul", format!("M = {} and N = {} must each be at most {} on the GPU", g.m, g.n, MAX_GROUPS * TILE)));
     }
-    let mut z0 = 0;
-    while z0 < g.batch {
-        let nz = (g.batch - z0).min(MAX_GROUPS);
-        let params = [
-            g.m as u32,
-            g.n as u32,
-            g.k as u32,
-            rsa as u32,
-            csa as u32,
-            rsb as u32,
-            csb as u32,
-            (g.m * g.k) as u32,
-            g.b_batch_stride() as u32,
-            bias.is_some() as u32,
-            z0 as u32,
-            g.trans_a as u32,
-            g.trans_b as u32,
-        ];
+    for_each_chunk(g.batch, |z0, nz| {
+        let params = MatmulParams {
+            m: g.m as u32,
+            n: g.n as u32,
+            k: g.k as u32,
+            rsa: rsa as u32,
+            csa: csa as u32,
+            rsb: rsb as u32,
+            csb: csb as u32,
+            a_bs: (g.m * g.k) as u32,
+            b_bs: g.b_batch_stride() as u32,
+            has_bias: bias.is_some() as u32,
+            z0: z0 as u32,
+            trans_a: g.trans_a as u32,
+            trans_b: g.trans_b as u32,
+        };
         ctx.dispatch(&KERNEL, &[a, b, bias_buf, &out], &params, [gx, gy, nz as u32]);
-        z0 += nz;
-    }
+    });
     Ok(out)
 }

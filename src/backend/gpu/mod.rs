@@ -16,15 +16,128 @@ pub enum AdapterChoice {
     Any,
 }
 
-/// A WGSL kernel: its family's shader source and an entry point.
+/// A WGSL shader file of one kernel family: its source, the `shaders/common/` parts joined in
+/// front of it, and the Rust structs of the uniforms its entry points bind.
+#[derive(Debug)]
+pub struct Shader {
+    /// The shader file's stem (`matmul` for `shaders/matmul.wgsl`); the module cache's key.
+    pub name: &'static str,
+    /// The family's own WGSL (`include_str!` of the shader file).
+    pub source: &'static str,
+    /// Common parts joined in front of `source`, after the generated constants.
+    pub common: &'static [prelude::Common],
+    /// The layouts of the uniform structs its entry points bind (checked against the WGSL).
+    pub uniforms: &'static [UniformLayout],
+}
+
+impl Shader {
+    /// The source the device compiles: generated constants, then `common`, then `source`.
+    pub fn joined(&self) -> String {
+        prelude::join(self.common, self.source)
+    }
+}
+
+/// A WGSL kernel: its family's shader and an entry point.
 #[derive(Clone, Copy, Debug)]
 pub struct Kernel {
-    /// Family name, which is also the shader file's stem (`matmul` for `shaders/matmul.wgsl`).
-    pub family: &'static str,
-    /// The WGSL source (`include_str!` of the shader file).
-    pub source: &'static str,
+    /// The shader file holding the entry point.
+    pub shader: &'static Shader,
     /// The `@compute` entry point.
     pub entry: &'static str,
+}
+
+/// The field list of a `#[repr(C)]` uniform struct, for checking it against its WGSL twin.
+#[derive(Clone, Copy, Debug)]
+pub struct UniformLayout {
+    /// The Rust struct's name.
+    pub rust: &'static str,
+    /// The WGSL struct's name in the shader.
+    pub wgsl: &'static str,
+    /// (field name, byte offset) in declaration order.
+    pub fields: &'static [(&'static str, usize)],
+    /// `size_of` the Rust struct in bytes.
+    pub size: usize,
+}
+
+/// A kernel's uniform: a `#[repr(C)]` Pod struct whose fields mirror a WGSL struct's members.
+/// Implemented by [`uniform!`](crate::uniform), which also records the layout.
+pub trait Uniform: bytemuck::Pod {
+    /// The struct's layout, checked against the WGSL by the naga test.
+    const LAYOUT: UniformLayout;
+}
+
+/// Defines a `#[repr(C)]` Pod uniform struct and its [`UniformLayout`]:
+/// `uniform! { /// doc \n pub(crate) struct MatmulParams = "Params" { m: u32, ... } }`, where the
+/// string is the WGSL struct's name. Fields are u32 / f32 (or arrays of them) laid out as WGSL does.
+#[macro_export]
+#[doc(hidden)]
+macro_rules! uniform {
+    ($(#[$m:meta])* $vis:vis struct $name:ident = $wgsl:literal { $($f:ident : $t:ty),* $(,)? }) => {
+        $(#[$m])*
+        #[repr(C)]
+        #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+        $vis struct $name { $(pub(crate) $f: $t),* }
+        impl $crate::backend::gpu::Uniform for $name {
+            const LAYOUT: $crate::backend::gpu::UniformLayout = $crate::backend::gpu::UniformLayout {
+                rust: stringify!($name),
+                wgsl: $wgsl,
+                fields: &[$((stringify!($f), ::core::mem::offset_of!($name, $f))),*],
+                size: ::core::mem::size_of::<$name>(),
+            };
+        }
+    };
+}
+
+/// Every shader of every family (what the naga test validates, joined, and checks uniforms of).
+pub fn shaders() -> Vec<&'static Shader> {
+    vec![
+        &elementwise::SHADER,
+        &elementwise::BACKWARD_SHADER,
+        &matmul::SHADER,
+        &attention::SHADER,
+        &attention::BACKWARD_SHADER,
+        &reduce::SHADER,
+        &reduce::BACKWARD_SHADER,
+        &softmax::SHADER,
+        &softmax::BACKWARD_SHADER,
+        &layer_norm::SHADER,
+        &layer_norm::BACKWARD_SHADER,
+        &adaln::SHADER,
+        &conv2d::SHADER,
+        &conv2d::BACKWARD_SHADER,
+        &batch_norm::SHADER,
+        &group_norm::SHADER,
+        &pool::SHADER,
+        &pool::BACKWARD_SHADER,
+        &fps::SHADER,
+        &knn::SHADER,
+        &layout::SHADER,
+        &layout::BACKWARD_SHADER,
+        &adamw::SHADER,
+    ]
+}
+
+/// Invocations per workgroup of the one-invocation-per-element kernels (`WG_1D` in WGSL).
+pub const WG_1D: u32 = 256;
+/// Invocations per workgroup of the one-workgroup-per-row kernels: norms, softmax, reductions
+/// (`WG_ROW` in WGSL).
+pub const WG_ROW: u32 = 128;
+/// Shape / stride slots of the broadcasting and strided-copy kernels (`MAX_RANK` in WGSL).
+pub const MAX_RANK: usize = 8;
+
+/// Largest workgroup count per dispatch dimension (the WebGPU default limit).
+pub const MAX_GROUPS: usize = 65535;
+
+/// Splits `total` workgroups along one dimension into dispatches of at most [`MAX_GROUPS`]:
+/// calls `f(first, count)` for each, in order. Kernels add `first` (a params field) to their
+/// workgroup id along that dimension.
+pub fn for_each_chunk(total: usize, mut f: impl FnMut(usize, usize)) {
+    let mut first = 0;
+    while first < total {
+        let count = (total - first).min(MAX_GROUPS);
+        f(first, count);
+        first += count;
+    }
 }
 
 /// Dispatches recorded but not submitted before a submit is forced (bounds encoder memory).
@@ -42,6 +155,7 @@ pub struct GpuContext {
     info: wgpu::AdapterInfo,
     limits: wgpu::Limits,
     modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
+    placeholder: OnceLock<GpuStorage>,
     pipelines: Mutex<HashMap<(&'static str, &'static str), wgpu::ComputePipeline>>,
     pool: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
     pending: Mutex<Pending>,
@@ -123,6 +237,7 @@ impl GpuContext {
             info,
             limits,
             modules: Mutex::new(HashMap::new()),
+            placeholder: OnceLock::new(),
             pipelines: Mutex::new(HashMap::new()),
             pool: Mutex::new(HashMap::new()),
             pending: Mutex::new(Pending { encoder: None, dispatches: 0 }),
@@ -181,19 +296,27 @@ impl GpuContext {
         s
     }
 
+    /// `buffer`, or when it is `None` a 16-byte buffer that stands in for it at its binding. The
+    /// one way to bind an absent optional input: the kernel's params say it is absent, so the
+    /// stand-in is never read (one shared buffer, never a tensor, so no buffer is viewed under two
+    /// element types or bound as both input and output).
+    pub fn or_placeholder<'a>(&'static self, buffer: Option<&'a GpuStorage>) -> &'a GpuStorage {
+        buffer.unwrap_or_else(|| self.placeholder.get_or_init(|| self.alloc(16)))
+    }
+
     fn pipeline(&self, k: &Kernel) -> wgpu::ComputePipeline {
-        let key = (k.family, k.entry);
+        let key = (k.shader.name, k.entry);
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return p.clone();
         }
         let module = {
             let mut modules = self.modules.lock().unwrap();
             modules
-                .entry(k.family)
+                .entry(k.shader.name)
                 .or_insert_with(|| {
                     self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                        label: Some(k.family),
-                        source: wgpu::ShaderSource::Wgsl(k.source.into()),
+                        label: Some(k.shader.name),
+                        source: wgpu::ShaderSource::Wgsl(k.shader.joined().into()),
                     })
                 })
                 .clone()
@@ -210,32 +333,33 @@ impl GpuContext {
         p
     }
 
-    /// Records one dispatch of `kernel`. Binding `i` (group 0) is `buffers[i]`; when `params` is
-    /// not empty it is bound after them as a uniform (u32 words; f32 values go in as bits).
-    /// Shaders must read sizes from the params, never from `arrayLength` (pooled buffers are
-    /// larger than the tensor).
-    pub fn dispatch(&self, kernel: &Kernel, buffers: &[&GpuStorage], params: &[u32], groups: [u32; 3]) {
+    /// Records one dispatch of `kernel`. Binding `i` (group 0) is `buffers[i]`; `params` is bound
+    /// after them as the uniform (padded to 16 bytes). Shaders must read sizes from the params,
+    /// never from `arrayLength` (pooled buffers are larger than the tensor).
+    pub fn dispatch<P: Uniform>(&self, kernel: &Kernel, buffers: &[&GpuStorage], params: &P, groups: [u32; 3]) {
         if groups.iter().any(|&g| g == 0) {
             return;
         }
+        assert!(
+            kernel.shader.uniforms.iter().any(|u| u.rust == P::LAYOUT.rust),
+            "{} bound to {}.wgsl, which declares no uniform of that layout",
+            P::LAYOUT.rust,
+            kernel.shader.name
+        );
         let pipeline = self.pipeline(kernel);
-        let uniform = (!params.is_empty()).then(|| {
-            let mut words = params.to_vec();
-            words.resize(params.len().next_multiple_of(4), 0);
-            self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("params"),
-                contents: bytemuck::cast_slice(&words),
-                usage: wgpu::BufferUsages::UNIFORM,
-            })
+        let mut bytes = bytemuck::bytes_of(params).to_vec();
+        bytes.resize(bytes.len().next_multiple_of(16), 0);
+        let uniform = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("params"),
+            contents: &bytes,
+            usage: wgpu::BufferUsages::UNIFORM,
         });
         let mut entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
             .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.buffer().as_entire_binding() })
             .collect();
-        if let Some(u) = &uniform {
-            entries.push(wgpu::BindGroupEntry { binding: buffers.len() as u32, resource: u.as_entire_binding() });
-        }
+        entries.push(wgpu::BindGroupEntry { binding: buffers.len() as u32, resource: uniform.as_entire_binding() });
         let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
             layout: &pipeline.get_bind_group_layout(0),
@@ -386,19 +510,15 @@ impl Drop for GpuStorage {
 /// `gid.x + gid.y * num_workgroups.x * WG` and bounds-check it.
 pub fn groups_1d(threads: usize, wg: u32) -> [u32; 3] {
     let groups = threads.div_ceil(wg as usize).max(1) as u64;
-    if groups <= 65535 {
+    if groups <= MAX_GROUPS as u64 {
         [groups as u32, 1, 1]
     } else {
-        let y = groups.div_ceil(65535);
+        let y = groups.div_ceil(MAX_GROUPS as u64);
         [groups.div_ceil(y) as u32, y as u32, 1]
     }
 }
 
-/// f32 as the u32 word a params uniform carries.
-pub fn f32_word(x: f32) -> u32 {
-    x.to_bits()
-}
-
+pub mod prelude;
 pub mod elementwise;
 pub mod matmul;
 pub mod attention;

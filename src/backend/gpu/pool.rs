@@ -1,16 +1,51 @@
 //! 2-D pooling on the GPU (`shaders/pool.wgsl`).
 
-use super::{context, groups_1d, GpuStorage, Kernel};
+use super::{context, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_1D};
 use crate::backend::cpu::pool::PoolGeom;
 use crate::Result;
 
-const SRC: &str = include_str!("../../../shaders/pool.wgsl");
-const MAX: Kernel = Kernel { family: "pool", source: SRC, entry: "max_pool" };
-const AVG: Kernel = Kernel { family: "pool", source: SRC, entry: "avg_pool" };
-const GLOBAL: Kernel = Kernel { family: "pool", source: SRC, entry: "global_avg" };
+crate::uniform! {
+    /// `Params` of `pool.wgsl` and `pool_backward.wgsl`.
+    pub(crate) struct PoolParams = "Params" {
+        planes: u32,
+        h: u32,
+        w: u32,
+        kernel: u32,
+        stride: u32,
+        pad: u32,
+        ho: u32,
+        wo: u32,
+    }
+}
 
-fn params(g: &PoolGeom) -> [u32; 8] {
-    [g.planes, g.h, g.w, g.kernel, g.stride, g.padding, g.ho, g.wo].map(|v| v as u32)
+crate::uniform! {
+    /// `GlobalParams` of `pool.wgsl`.
+    pub(crate) struct GlobalParams = "GlobalParams" { planes: u32, hw: u32, _p0: u32, _p1: u32 }
+}
+
+/// `shaders/pool.wgsl`.
+pub static SHADER: Shader = Shader {
+    name: "pool",
+    source: include_str!("../../../shaders/pool.wgsl"),
+    common: &[],
+    uniforms: &[PoolParams::LAYOUT, GlobalParams::LAYOUT],
+};
+const MAX: Kernel = Kernel { shader: &SHADER, entry: "max_pool" };
+const AVG: Kernel = Kernel { shader: &SHADER, entry: "avg_pool" };
+const GLOBAL: Kernel = Kernel { shader: &SHADER, entry: "global_avg" };
+
+fn params(g: &PoolGeom) -> PoolParams {
+    let u = |v: usize| v as u32;
+    PoolParams {
+        planes: u(g.planes),
+        h: u(g.h),
+        w: u(g.w),
+        kernel: u(g.kernel),
+        stride: u(g.stride),
+        pad: u(g.padding),
+        ho: u(g.ho),
+        wo: u(g.wo),
+    }
 }
 
 /// Window max and its flat in-plane index (u32), `[planes, ho, wo]` each.
@@ -19,7 +54,7 @@ pub fn max_pool2d(x: &GpuStorage, g: &PoolGeom) -> Result<(GpuStorage, GpuStorag
     let n = g.planes * g.ho * g.wo;
     let y = ctx.alloc((n * 4) as u64);
     let idx = ctx.alloc((n * 4) as u64);
-    ctx.dispatch(&MAX, &[x, &y, &idx], &params(g), groups_1d(n, 256));
+    ctx.dispatch(&MAX, &[x, &y, &idx], &params(g), groups_1d(n, WG_1D));
     Ok((y, idx))
 }
 
@@ -28,7 +63,7 @@ pub fn avg_pool2d(x: &GpuStorage, g: &PoolGeom) -> Result<GpuStorage> {
     let ctx = context()?;
     let n = g.planes * g.ho * g.wo;
     let y = ctx.alloc((n * 4) as u64);
-    ctx.dispatch(&AVG, &[x, &y], &params(g), groups_1d(n, 256));
+    ctx.dispatch(&AVG, &[x, &y], &params(g), groups_1d(n, WG_1D));
     Ok(y)
 }
 
@@ -36,20 +71,27 @@ pub fn avg_pool2d(x: &GpuStorage, g: &PoolGeom) -> Result<GpuStorage> {
 pub fn global_avg_pool(x: &GpuStorage, planes: usize, hw: usize) -> Result<GpuStorage> {
     let ctx = context()?;
     let y = ctx.alloc((planes * 4) as u64);
-    ctx.dispatch(&GLOBAL, &[x, &y], &[planes as u32, hw as u32, 0, 0], groups_1d(planes, 256));
+    let params = GlobalParams { planes: planes as u32, hw: hw as u32, _p0: 0, _p1: 0 };
+    ctx.dispatch(&GLOBAL, &[x, &y], &params, groups_1d(planes, WG_1D));
     Ok(y)
 }
 
-const BACKWARD_SRC: &str = include_str!("../../../shaders/pool_backward.wgsl");
-const MAX_BACKWARD: Kernel = Kernel { family: "pool_backward", source: BACKWARD_SRC, entry: "max_pool2d_backward" };
-const AVG_BACKWARD: Kernel = Kernel { family: "pool_backward", source: BACKWARD_SRC, entry: "avg_pool2d_backward" };
+/// `shaders/pool_backward.wgsl`.
+pub static BACKWARD_SHADER: Shader = Shader {
+    name: "pool_backward",
+    source: include_str!("../../../shaders/pool_backward.wgsl"),
+    common: &[],
+    uniforms: &[PoolParams::LAYOUT],
+};
+const MAX_BACKWARD: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "max_pool2d_backward" };
+const AVG_BACKWARD: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "avg_pool2d_backward" };
 
 /// Input gradient `[planes, h, w]` of max pooling from `dy` and the saved argmax.
 pub fn max_pool2d_backward(dy: &GpuStorage, idx: &GpuStorage, g: &PoolGeom) -> Result<GpuStorage> {
     let ctx = context()?;
     let n = g.planes * g.h * g.w;
     let dx = ctx.alloc((n * 4) as u64);
-    ctx.dispatch(&MAX_BACKWARD, &[dy, idx, &dx], &params(g), groups_1d(n, 256));
+    ctx.dispatch(&MAX_BACKWARD, &[dy, idx, &dx], &params(g), groups_1d(n, WG_1D));
     Ok(dx)
 }
 
@@ -58,6 +100,6 @@ pub fn avg_pool2d_backward(dy: &GpuStorage, g: &PoolGeom) -> Result<GpuStorage> 
     let ctx = context()?;
     let n = g.planes * g.h * g.w;
     let dx = ctx.alloc((n * 4) as u64);
-    ctx.dispatch(&AVG_BACKWARD, &[dy, &dx], &params(g), groups_1d(n, 256));
+    ctx.dispatch(&AVG_BACKWARD, &[dy, &dx], &params(g), groups_1d(n, WG_1D));
     Ok(dx)
 }
