@@ -15,6 +15,8 @@ pub mod optim;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod tensor;
+#[cfg(any(test, feature = "testutil"))]
+pub mod testutil;
 pub mod text;
 pub mod train;
 

@@ -118,8 +118,10 @@ fn every_family_is_paired_by_name() {
             format!("kernels-tests/tests/{family}.rs"),
             format!("benches/kernels/{family}.rs"),
         ] {
-            if !root.join(&want).exists() {
-                missing.push(format!("{stem}.wgsl: no {want}"));
+            // A family split by algorithm is a folder: `<family>/mod.rs` stands for `<family>.rs`.
+            let folder = want.strip_suffix(".rs").map(|s| format!("{s}/mod.rs")).unwrap();
+            if !root.join(&want).exists() && !root.join(&folder).exists() {
+                missing.push(format!("{stem}.wgsl: no {want} (or {folder})"));
             }
         }
     }

@@ -3,7 +3,7 @@
 
 use super::{expect_f32, same_device};
 use crate::backend::cpu::adamw as cpu;
-pub use crate::backend::cpu::adamw::AdamWStep;
+pub use crate::backend::desc::AdamWStep;
 use crate::backend::gpu::adamw as gpu;
 use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};

@@ -2,7 +2,7 @@
 
 use super::{expect_f32, expect_rank, same_device};
 use crate::autograd::record;
-use crate::backend::cpu::attention::AttnShape;
+use crate::backend::desc::AttnShape;
 use crate::backend::gpu::GpuStorage;
 use crate::backend::{cpu, gpu};
 use crate::tensor::{CpuStorage, Storage};
@@ -130,17 +130,7 @@ mod tests {
     use crate::autograd::gradcheck;
 
     fn rnd(shape: &[usize], seed: u64) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let v = (0..n)
-            .map(|_| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+        crate::testutil::rand_tensor(shape, seed, -1.0, 1.0)
     }
 
     fn mask(l: usize, s: usize, dead_row: usize) -> Tensor {

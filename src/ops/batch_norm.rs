@@ -235,17 +235,7 @@ mod tests {
     use crate::autograd::gradcheck;
 
     fn rnd(shape: &[usize], seed: u64, lo: f32, hi: f32) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let v = (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                lo + (hi - lo) * ((s >> 40) as f32 / (1u64 << 24) as f32)
-            })
-            .collect();
-        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+        crate::testutil::rand_tensor(shape, seed, lo, hi)
     }
 
     // Normalisation is smooth; eps 1e-2 on inputs in [-1, 2) with per-channel spread of order 1

@@ -3,7 +3,7 @@
 use super::{expect_f32, expect_rank, same_device};
 use crate::autograd::record;
 use crate::backend::cpu::conv2d as cpu;
-pub use crate::backend::cpu::conv2d::Conv2dGeom;
+pub use crate::backend::desc::Conv2dGeom;
 use crate::backend::gpu::conv2d as gpu;
 use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};
@@ -107,17 +107,7 @@ mod tests {
     use crate::autograd::gradcheck;
 
     fn rnd(shape: &[usize], seed: u64) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let v = (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+        crate::testutil::rand_tensor(shape, seed, -1.0, 1.0)
     }
 
     // conv2d is bilinear, so central differences are exact up to rounding: eps 1e-2, atol 2e-3,

@@ -4,7 +4,7 @@
 use super::{expect_f32, same_device};
 use crate::autograd::record;
 use crate::backend::cpu::elementwise as cpu;
-pub use crate::backend::cpu::elementwise::{Binary, Side, SumToPlan, Unary};
+pub use crate::backend::desc::{Binary, Side, SumToPlan, Unary};
 use crate::backend::gpu::elementwise as gpu;
 use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};

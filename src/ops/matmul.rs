@@ -2,7 +2,7 @@
 
 use super::{expect_f32, same_device};
 use crate::autograd::record;
-use crate::backend::cpu::matmul::Gemm;
+use crate::backend::desc::Gemm;
 use crate::backend::{cpu, gpu};
 use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};
@@ -47,14 +47,14 @@ pub fn matmul_ex(a: &Tensor, b: &Tensor, trans_a: bool, trans_b: bool, bias: Opt
 fn matmul_forward(g: &Gemm, out_shape: &[usize], device: Device, a: &Tensor, b: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     match device {
         Device::Cpu => {
-            let mut out = cpu::layer_norm::uninit_output(g.batch * g.m * g.n);
+            let mut out = cpu::alloc::uninit_output(g.batch * g.m * g.n);
             let bias = match bias {
                 Some(t) => Some(t.cpu_f32()?),
                 None => None,
             };
             cpu::matmul::gemm(g, a.cpu_f32()?, b.cpu_f32()?, bias, &mut out);
             // SAFETY: gemm writes every element of its output.
-            let out = unsafe { cpu::layer_norm::assume_init(out) };
+            let out = unsafe { cpu::alloc::assume_init(out) };
             Ok(Tensor::from_storage(Storage::Cpu(CpuStorage::F32(out)), out_shape, DType::F32))
         }
         Device::Gpu => {
@@ -151,17 +151,7 @@ mod tests {
     use crate::autograd::gradcheck;
 
     fn rnd(shape: &[usize], seed: u64) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let v = (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+        crate::testutil::rand_tensor(shape, seed, -1.0, 1.0)
     }
 
     // matmul is bilinear, so central differences are exact up to rounding: eps 1e-2,

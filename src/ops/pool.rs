@@ -3,7 +3,7 @@
 use super::{expect_f32, expect_rank};
 use crate::autograd::record;
 use crate::backend::cpu::pool as cpu;
-pub use crate::backend::cpu::pool::PoolGeom;
+pub use crate::backend::desc::PoolGeom;
 use crate::backend::gpu::pool as gpu;
 use crate::tensor::{CpuStorage, Storage};
 use crate::{DType, Device, Error, Result, Tensor};
@@ -123,13 +123,10 @@ mod tests {
     /// neighbours differ by >= 0.05 > eps, so a perturbation never changes an argmax.
     fn distinct(shape: &[usize], seed: u64) -> Tensor {
         let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut rng = crate::testutil::Rng::new(seed);
         let mut v: Vec<f32> = (0..n).map(|i| i as f32 * 0.05 - n as f32 * 0.025).collect();
         for i in (1..n).rev() {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            v.swap(i, (s % (i as u64 + 1)) as usize);
+            v.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }
         Tensor::from_vec(v, shape, Device::Cpu).unwrap()
     }

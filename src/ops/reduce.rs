@@ -128,17 +128,7 @@ mod tests {
     use crate::autograd::gradcheck;
 
     fn rnd(shape: &[usize], seed: u64) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let v = (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+        crate::testutil::rand_tensor(shape, seed, -1.0, 1.0)
     }
 
     // sum, mean and sum_all are linear: eps 1e-2, atol 1e-3, rtol 1e-2 (only f32 rounding of the

@@ -54,17 +54,8 @@ mod tests {
     use crate::autograd::gradcheck;
 
     fn rnd(shape: &[usize], seed: u64, scale: f32) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let v = (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                scale * ((s >> 40) as f32 / (1u64 << 23) as f32 - 1.0)
-            })
-            .collect();
-        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+        let v = crate::testutil::rand_vec(shape.iter().product(), seed, -1.0, 1.0);
+        Tensor::from_vec(v.into_iter().map(|x| scale * x).collect(), shape, Device::Cpu).unwrap()
     }
 
     // Smooth functions of O(1) inputs: eps 1e-2 (truncation ~ eps^2 times the third derivative, ~1e-4), atol 2e-3,

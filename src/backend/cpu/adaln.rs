@@ -1,7 +1,8 @@
 //! CPU AdaLN modulation and the gated residual, rows in parallel (the DiT block's two fused
 //! elementwise stages; semantics on `ops::adaln`).
 
-use super::layer_norm::{assume_init, row_stats, staged, uninit_output, zeroed_output, NT_MIN_ELEMS};
+use super::alloc::{assume_init, uninit_output, zeroed_output, NT_MIN_ELEMS};
+use super::layer_norm::{row_stats, staged};
 use rayon::prelude::*;
 
 /// Elements per rayon task.

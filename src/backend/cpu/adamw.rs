@@ -1,45 +1,11 @@
 //! Optimiser kernels on the CPU: the fused AdamW step and the EMA update.
 //! GPU twin: `shaders/adamw.wgsl` (same formulas, same order of operations).
 
+use crate::backend::desc::AdamWStep;
 use rayon::prelude::*;
 
 /// Elements per rayon task.
 const PAR_CHUNK: usize = 1 << 14;
-
-/// Hyper-parameters of one AdamW step (PyTorch's `torch.optim.AdamW` semantics).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct AdamWStep {
-    /// Learning rate.
-    pub lr: f32,
-    /// First-moment decay.
-    pub beta1: f32,
-    /// Second-moment decay.
-    pub beta2: f32,
-    /// Added to sqrt(v_hat) in the denominator.
-    pub eps: f32,
-    /// Decoupled weight decay: p *= 1 - lr * weight_decay before the Adam update.
-    pub weight_decay: f32,
-    /// 1 - beta1^t (t = 1 on the first step).
-    pub bias_correction1: f32,
-    /// sqrt(1 - beta2^t).
-    pub bias_correction2_sqrt: f32,
-}
-
-impl AdamWStep {
-    /// The step for iteration `t` (1-based), bias corrections computed in f64.
-    pub fn new(lr: f32, beta1: f32, beta2: f32, eps: f32, weight_decay: f32, t: u64) -> AdamWStep {
-        let t = t.max(1) as i32;
-        AdamWStep {
-            lr,
-            beta1,
-            beta2,
-            eps,
-            weight_decay,
-            bias_correction1: (1.0 - (beta1 as f64).powi(t)) as f32,
-            bias_correction2_sqrt: (1.0 - (beta2 as f64).powi(t)).sqrt() as f32,
-        }
-    }
-}
 
 /// One AdamW step for one element: returns (p', m', v'); `scale` multiplies the gradient.
 #[inline]

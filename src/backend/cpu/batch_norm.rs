@@ -1,7 +1,7 @@
 //! Batch normalisation on the CPU over `[b, c, s]` data (s = H*W, or 1 for `[B, C]`).
 //! GPU twin: `shaders/batch_norm.wgsl` (a per-channel reduction, then a normalise pass).
 
-use super::layer_norm::{assume_init, uninit_output};
+use super::alloc::{assume_init, uninit_output};
 use rayon::prelude::*;
 
 /// `y = (x - mean[c]) / sqrt(var[c] + eps) * weight[c] + bias[c]` for `x` laid out `[b, c, s]`.

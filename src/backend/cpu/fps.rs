@@ -460,13 +460,8 @@ mod tests {
 
     #[test]
     fn matches_reference_on_random_batches_and_extra_channels() {
-        let mut s = 12345u64;
-        let mut rnd = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rng = crate::testutil::Rng::from_state(12345u64);
+        let mut rnd = move || rng.unit();
         for &(b, n, m, c) in &[(1usize, 1usize, 1usize, 3usize), (3, 17, 9, 3), (2, 100, 100, 6), (4, 333, 64, 4)] {
             let data: Vec<f32> = (0..b * n * c).map(|_| rnd() * 2.0 - 1.0).collect();
             let got = fps(&data, b, n, c, m, 0);
@@ -501,13 +496,8 @@ mod tests {
     #[test]
     fn block_skipping_is_exact_on_large_and_tied_clouds() {
         // Large clouds make most blocks skippable; integer grids add exact ties across blocks.
-        let mut s = 99u64;
-        let mut rnd = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rng = crate::testutil::Rng::from_state(99u64);
+        let mut rnd = move || rng.unit();
         let uniform: Vec<[f32; 3]> = (0..4096).map(|_| [rnd(), rnd(), rnd()]).collect();
         let grid: Vec<[f32; 3]> = (0..1500).map(|_| [(rnd() * 6.0).floor(), (rnd() * 6.0).floor(), (rnd() * 3.0).floor()]).collect();
         // Two far-apart clusters and a flat sheet (degenerate box extents).

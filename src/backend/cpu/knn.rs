@@ -201,13 +201,10 @@ mod tests {
     use super::*;
 
     fn rnd_vec(n: usize, seed: u64, scale: f32, int: bool) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut rng = crate::testutil::Rng::new(seed);
         (0..n)
             .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                let u = (s >> 40) as f32 / (1u64 << 24) as f32;
+                let u = rng.unit();
                 if int { (u * scale).floor() } else { (u * 2.0 - 1.0) * scale }
             })
             .collect()

@@ -1,7 +1,7 @@
 //! CPU data movement (the `layout` family): strided copies (permute, slice, broadcast), concat,
 //! and gathers. Generic over the element so f32 data and u32 indices share one path.
 
-use super::layer_norm::zeroed;
+use super::alloc::zeroed;
 use rayon::prelude::*;
 
 /// Elements per rayon task.

@@ -1,55 +1,13 @@
 //! Batched GEMM on the CPU over `matrixmultiply::sgemm` (strided, so transposes cost nothing).
 //! GPU twin: `shaders/matmul.wgsl` (same layouts, same fused bias).
 
+use crate::backend::desc::Gemm;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 /// matrixmultiply only threads a product when `m*k + k*n` reaches 2^14 per thread (2 threads need
 /// 2^15); below that it runs on one thread and a batch is better spread over rayon's threads.
 const MM_THREAD_FACTOR: usize = 1 << 15;
-
-/// One batched product: `batch` times C[M,N] = op(A)[M,K] op(B)[K,N] (+ bias[N] on every row).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Gemm {
-    /// Number of products (1 for a plain 2-D matmul).
-    pub batch: usize,
-    /// Rows of the output.
-    pub m: usize,
-    /// The contracted dimension.
-    pub k: usize,
-    /// Columns of the output.
-    pub n: usize,
-    /// A is stored as [K, M] per batch item instead of [M, K].
-    pub trans_a: bool,
-    /// B is stored as [N, K] per batch item instead of [K, N].
-    pub trans_b: bool,
-    /// B has one matrix per batch item; false means one 2-D B shared by all items.
-    pub b_batched: bool,
-}
-
-impl Gemm {
-    /// Row and column strides of A's logical [M, K] view.
-    pub fn a_strides(&self) -> (usize, usize) {
-        if self.trans_a { (1, self.m) } else { (self.k, 1) }
-    }
-    /// Row and column strides of B's logical [K, N] view.
-    pub fn b_strides(&self) -> (usize, usize) {
-        if self.trans_b { (1, self.k) } else { (self.n, 1) }
-    }
-    /// Elements between consecutive B matrices (0 when B is broadcast).
-    pub fn b_batch_stride(&self) -> usize {
-        if self.b_batched { self.k * self.n } else { 0 }
-    }
-    /// The same product with a broadcast B and untransposed A folded into one [batch*M, K] GEMM:
-    /// identical memory, one large call instead of many small ones.
-    pub fn folded(&self) -> Gemm {
-        if self.batch > 1 && !self.b_batched && !self.trans_a {
-            Gemm { batch: 1, m: self.batch * self.m, ..*self }
-        } else {
-            *self
-        }
-    }
-}
 
 /// C = alpha * A B + beta * C for one strided product, C row-major with row stride `rsc`.
 /// Bounds are checked here so the unsafe call below cannot read or write out of the slices.
@@ -160,7 +118,7 @@ fn gemm_one(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [Maybe
 
 /// Batched C = op(A) op(B) (+ bias). `a` holds `batch` matrices of M*K, `b` holds `batch` (or one,
 /// when `!b_batched`) of K*N, `out` receives `batch` row-major [M, N] matrices: every element is
-/// written, so `out` may be uninitialised (`layer_norm::uninit_output`).
+/// written, so `out` may be uninitialised (`alloc::uninit_output`).
 pub fn gemm(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
     let g = g.folded();
     let (mk, kn, mn) = (g.m * g.k, g.k * g.n, g.m * g.n);
@@ -231,15 +189,7 @@ mod tests {
     use super::*;
 
     fn vals(n: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2654435761) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
+        crate::testutil::rand_vec(n, seed as u64, -1.0, 1.0)
     }
 
     /// `gemm` into a fresh output buffer whose old contents are NaN (so a read of C would show).

@@ -1,6 +1,7 @@
 //! The CPU backend: plain functions over slices, one file per kernel family. It is the reference
 //! the GPU kernels are tested against and also what trains on machines without a GPU, so the hot
 //! families use a real GEMM and rayon.
+pub mod alloc;
 pub mod elementwise;
 pub mod matmul;
 pub mod attention;

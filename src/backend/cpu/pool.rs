@@ -1,28 +1,8 @@
 //! 2-D max / average pooling and global average pooling on the CPU over `[b, c, h, w]` data
 //! (any leading planes). GPU twin: `shaders/pool.wgsl` (one thread per output element).
 
+use crate::backend::desc::PoolGeom;
 use rayon::prelude::*;
-
-/// The sizes of one pooling, checked by `ops::pool` before any kernel runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct PoolGeom {
-    /// Planes (batch x channels).
-    pub planes: usize,
-    /// Input height.
-    pub h: usize,
-    /// Input width.
-    pub w: usize,
-    /// Square window side.
-    pub kernel: usize,
-    /// Stride (both axes).
-    pub stride: usize,
-    /// Padding (both sides of both axes).
-    pub padding: usize,
-    /// Output height, `(h + 2 padding - kernel) / stride + 1`.
-    pub ho: usize,
-    /// Output width.
-    pub wo: usize,
-}
 
 impl PoolGeom {
     /// The window's rows (or columns) inside the input for output coordinate `o` along an axis

@@ -3,7 +3,8 @@
 //! `exp` is a branch-free polynomial ([`exp_fast`], relative error about 2e-7) so that the row
 //! loops vectorise; libm's scalar `expf` would dominate the time otherwise.
 
-use super::layer_norm::{staged, zeroed_output, NT_MIN_ELEMS};
+use super::alloc::{zeroed_output, NT_MIN_ELEMS};
+use super::layer_norm::staged;
 use rayon::prelude::*;
 
 /// Elements per rayon task.

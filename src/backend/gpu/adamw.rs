@@ -1,7 +1,7 @@
 //! Optimiser kernels on the GPU (`shaders/adamw.wgsl`).
 
 use super::{context, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_1D};
-use crate::backend::cpu::adamw::AdamWStep;
+use crate::backend::desc::AdamWStep;
 use crate::Result;
 
 crate::uniform! {

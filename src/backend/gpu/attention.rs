@@ -1,7 +1,7 @@
 //! Fused attention on the GPU (`shaders/attention.wgsl`); CPU twin `backend::cpu::attention`.
 
 use super::{context, for_each_chunk, GpuStorage, Kernel, Shader, Uniform};
-use crate::backend::cpu::attention::AttnShape;
+use crate::backend::desc::AttnShape;
 use crate::Result;
 
 /// Query rows per forward workgroup (`ATTN_ROWS`, the shader's BR).

@@ -1,7 +1,7 @@
 //! 2-D convolution on the GPU (`shaders/conv2d.wgsl`, tiled implicit GEMM).
 
 use super::{context, for_each_chunk, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_1D};
-use crate::backend::cpu::conv2d::Conv2dGeom;
+use crate::backend::desc::Conv2dGeom;
 use crate::{Error, Result};
 
 /// Output pixels and channels per workgroup tile (`CONV2D_TILE`, the shader's BN and BM).

@@ -2,7 +2,7 @@
 
 use super::prelude::Common;
 use super::{context, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_1D};
-use crate::backend::cpu::elementwise::{Binary, Side, SumToPlan, Unary};
+use crate::backend::desc::{Binary, Side, SumToPlan, Unary};
 use crate::{Error, Result};
 
 pub use super::MAX_RANK;
@@ -62,7 +62,7 @@ fn unary_params(op: Unary, n: usize) -> UnaryParams {
     UnaryParams { op: code, n: n as u32, a, b }
 }
 
-fn binary_params(what: &str, op: Binary, side: Side, out_shape: &[usize], sa: &[usize], sb: &[usize]) -> Result<BinaryParams> {
+fn binary_params(what: &'static str, op: Binary, side: Side, out_shape: &[usize], sa: &[usize], sb: &[usize]) -> Result<BinaryParams> {
     if out_shape.len() > MAX_RANK {
         return Err(Error::shape(what, format!("gpu broadcasting supports rank <= {MAX_RANK}, found {out_shape:?}")));
     }

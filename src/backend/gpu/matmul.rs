@@ -1,7 +1,7 @@
 //! Batched tiled GEMM on the GPU (`shaders/matmul.wgsl`); CPU twin `backend::cpu::matmul`.
 
 use super::{context, for_each_chunk, GpuStorage, Kernel, Shader, Uniform, MAX_GROUPS};
-use crate::backend::cpu::matmul::Gemm;
+use crate::backend::desc::Gemm;
 use crate::{Error, Result};
 
 /// Output tile edge of one workgroup (`MATMUL_TILE`, TM = TN in the shader).

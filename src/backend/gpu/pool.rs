@@ -1,7 +1,7 @@
 //! 2-D pooling on the GPU (`shaders/pool.wgsl`).
 
 use super::{context, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_1D};
-use crate::backend::cpu::pool::PoolGeom;
+use crate::backend::desc::PoolGeom;
 use crate::Result;
 
 crate::uniform! {

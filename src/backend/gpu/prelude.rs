@@ -3,7 +3,7 @@
 //! numbered, so Rust and WGSL cannot disagree), then `shaders/common/constants.wgsl`, then the
 //! `shaders/common/` parts the family asks for ([`Common`]).
 
-use crate::backend::cpu::elementwise::{Binary, Side, UnaryOp};
+use crate::backend::desc::{Binary, Side, UnaryOp};
 use std::fmt::Write;
 
 /// A part of `shaders/common/` a family may ask for.

@@ -1,0 +1,190 @@
+//! 2-D convolution on the CPU (NCHW, groups = 1, zero padding). 3x3 stride-1 convs with enough
+//! channels use Winograd F(2x2, 3x3) (2.25x fewer multiplies; the CPU is GEMM-bound, so this is
+//! the lever that matters), for the forward, the input gradient (the forward of the flipped
+//! kernel) and the weight gradient alike; other convs im2col over column tiles that fit in
+//! cache, then `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input directly as
+//! the GEMM's right operand. Work items go to rayon with each GEMM kept on its thread where its
+//! shape allows, or run in order with matrixmultiply threading the GEMM.
+//! Files: `winograd.rs`, `im2col.rs` (the two algorithms), `gemm.rs` (how their GEMMs share the
+//! cores), `backward.rs` (input and weight gradients); which algorithm runs is decided once, by
+//! [`algorithm`]. GPU twin: `shaders/conv2d.wgsl` (direct implicit GEMM).
+
+mod backward;
+mod gemm;
+mod im2col;
+mod winograd;
+
+pub use backward::{conv2d_backward_input, conv2d_backward_weight};
+
+use super::alloc::{assume_init, uninit_output};
+use crate::backend::desc::Conv2dGeom;
+use std::mem::MaybeUninit;
+
+/// How a convolution (its forward, and its weight gradient) is computed on the CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Algorithm {
+    /// Winograd F(2x2, 3x3) (`winograd.rs`).
+    Winograd,
+    /// im2col tiles + GEMM, or the input itself as the GEMM operand for pointwise convs (`im2col.rs`).
+    Im2col,
+}
+
+/// The one place the algorithm is chosen: Winograd for 3x3 stride-1 convs with channels enough
+/// that the GEMMs (depth `c`) stay efficient and the transforms are amortised, im2col otherwise.
+pub fn algorithm(g: &Conv2dGeom) -> Algorithm {
+    if g.kh == 3 && g.kw == 3 && g.stride == 1 && g.c >= 16 && g.o >= 16 {
+        Algorithm::Winograd
+    } else {
+        Algorithm::Im2col
+    }
+}
+
+/// `y[b, o, oy, ox] = bias[o] + sum_{c, ki, kj} x[b, c, oy*s + ki - p, ox*s + kj - p] * w[o, c, ki, kj]`
+/// (taps outside the input read 0). `x` is `[b, c, h, w]`, `weight` `[o, c, kh, kw]`, `bias` `[o]`.
+pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
+    let p = g.pixels();
+    let k = g.depth();
+    if g.b * g.o * p == 0 {
+        return Vec::new();
+    }
+    if k == 0 {
+        return (0..g.b * g.o * p).map(|i| bias.map_or(0.0, |b| b[(i / p) % g.o])).collect();
+    }
+    // Every path below writes each output element (Winograd: every pixel of every tile row;
+    // GEMM paths: every column block of every channel row), so the buffer starts uninitialised.
+    let mut y = uninit_output(g.b * g.o * p);
+    let out = OutPtr(y.as_mut_ptr() as *mut f32);
+    match algorithm(g) {
+        Algorithm::Winograd => winograd::winograd_3x3(x, weight, bias, g, out),
+        Algorithm::Im2col => im2col::im2col_conv(x, weight, bias, g, out),
+    }
+    // SAFETY: see above.
+    unsafe { assume_init(y) }
+}
+
+/// A raw output pointer shared by rayon tasks that write disjoint regions.
+#[derive(Clone, Copy)]
+pub(super) struct OutPtr(pub(super) *mut f32);
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// `s` as initialised floats.
+///
+/// # Safety
+/// Every element of `s` must have been written.
+unsafe fn init_ref(s: &[MaybeUninit<f32>]) -> &[f32] {
+    // SAFETY: MaybeUninit<f32> has f32's layout; the caller guarantees initialisation.
+    unsafe { &*(s as *const [MaybeUninit<f32>] as *const [f32]) }
+}
+
+/// The definition, loop by loop: the reference the fast path is tested against.
+pub fn conv2d_naive(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
+    let mut y = vec![0f32; g.b * g.o * g.pixels()];
+    for bi in 0..g.b {
+        for oc in 0..g.o {
+            for oy in 0..g.ho {
+                for ox in 0..g.wo {
+                    let mut acc = bias.map_or(0.0, |b| b[oc] as f64);
+                    for ci in 0..g.c {
+                        for ki in 0..g.kh {
+                            for kj in 0..g.kw {
+                                let iy = (oy * g.stride + ki) as isize - g.padding as isize;
+                                let ix = (ox * g.stride + kj) as isize - g.padding as isize;
+                                if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                                    continue;
+                                }
+                                let xv = x[((bi * g.c + ci) * g.h + iy as usize) * g.w + ix as usize];
+                                let wv = weight[((oc * g.c + ci) * g.kh + ki) * g.kw + kj];
+                                acc += xv as f64 * wv as f64;
+                            }
+                        }
+                    }
+                    y[((bi * g.o + oc) * g.ho + oy) * g.wo + ox] = acc as f32;
+                }
+            }
+        }
+    }
+    y
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        crate::testutil::rand_vec(n, seed, -1.0, 1.0)
+    }
+
+    #[test]
+    fn box_filter_stride2_pad1_hand_computed() {
+        // x = 0..16 on a 4x4 image; 3x3 box of ones, stride 2, padding 1 -> 2x2 output.
+        let x: Vec<f32> = (0..16).map(|v| v as f32).collect();
+        let w = vec![1.0; 9];
+        let g = Conv2dGeom::new([1, 1, 4, 4], [1, 1, 3, 3], 2, 1).unwrap();
+        assert_eq!((g.ho, g.wo), (2, 2));
+        // (0,0): rows -1..1, cols -1..1 -> x[0,0..2] + x[1,0..2] = 0+1+4+5 = 10
+        // (0,1): rows -1..1, cols 1..3 -> 1+2+3+5+6+7 = 24
+        // (1,0): rows 1..3, cols -1..1 -> 4+5+8+9+12+13 = 51
+        // (1,1): rows 1..3, cols 1..3 -> 5+6+7+9+10+11+13+14+15 = 90
+        let want = vec![10.0, 24.0, 51.0, 90.0];
+        assert_eq!(conv2d(&x, &w, None, &g), want);
+        assert_eq!(conv2d_naive(&x, &w, None, &g), want);
+        assert_eq!(conv2d(&x, &w, Some(&[0.5]), &g), vec![10.5, 24.5, 51.5, 90.5]);
+    }
+
+    fn check(x: [usize; 4], w: [usize; 4], stride: usize, padding: usize, bias: bool) {
+        let g = Conv2dGeom::new(x, w, stride, padding).unwrap();
+        let xv = rand(x.iter().product(), 1);
+        let wv = rand(w.iter().product(), 2);
+        let bv = rand(w[0], 3);
+        let b = bias.then_some(&bv[..]);
+        let got = conv2d(&xv, &wv, b, &g);
+        let want = conv2d_naive(&xv, &wv, b, &g);
+        for (i, (a, e)) in got.iter().zip(&want).enumerate() {
+            assert!((a - e).abs() <= 1e-4 + 1e-4 * e.abs(), "{x:?} {w:?} s{stride} p{padding}: [{i}] {a} vs {e}");
+        }
+    }
+
+    #[test]
+    fn matches_naive_on_odd_shapes() {
+        check([2, 3, 17, 13], [5, 3, 3, 3], 1, 1, true);
+        check([2, 3, 17, 13], [4, 3, 5, 5], 2, 2, false);
+        check([1, 5, 9, 11], [3, 5, 1, 1], 1, 0, true);
+        check([3, 5, 9, 11], [3, 5, 1, 1], 2, 0, true);
+        check([2, 2, 6, 7], [3, 2, 3, 2], 3, 2, true);
+        check([1, 1, 3, 3], [1, 1, 5, 5], 1, 1, false);
+    }
+
+    #[test]
+    fn winograd_matches_naive() {
+        // Odd output sizes (partial 2x2 tiles), paddings 0..2, tile chunks split across images.
+        for (x, w, p) in [
+            ([2, 16, 17, 13], [16, 16, 3, 3], 1),
+            ([1, 20, 9, 11], [17, 20, 3, 3], 0),
+            ([3, 16, 7, 6], [24, 16, 3, 3], 2),
+            ([1, 64, 40, 36], [32, 64, 3, 3], 1),
+            // Small maps: several whole images per work item, and a partial last item.
+            ([7, 16, 4, 4], [16, 16, 3, 3], 1),
+            ([5, 32, 3, 5], [16, 32, 3, 3], 1),
+            ([70, 16, 4, 4], [16, 16, 3, 3], 1),
+        ] {
+            assert_eq!(algorithm(&Conv2dGeom::new(x, w, 1, p).unwrap()), Algorithm::Winograd);
+            check(x, w, 1, p, true);
+            check(x, w, 1, p, false);
+        }
+    }
+
+    #[test]
+    fn large_maps_use_pixel_tiles() {
+        // 50x50 = 2500 pixels > TILE_COLS / 2: the per-image tiled path with a partial last tile.
+        check([2, 3, 50, 50], [4, 3, 3, 3], 1, 1, true);
+        check([1, 4, 70, 64], [2, 4, 1, 1], 1, 0, false);
+    }
+
+    #[test]
+    fn rejects_zero_stride_and_oversized_kernel() {
+        assert!(Conv2dGeom::new([1, 1, 4, 4], [1, 1, 3, 3], 0, 0).is_none());
+        assert!(Conv2dGeom::new([1, 1, 2, 2], [1, 1, 5, 5], 1, 1).is_none());
+        assert!(Conv2dGeom::new([1, 1, 2, 2], [1, 1, 4, 4], 1, 1).is_some());
+    }
+}
