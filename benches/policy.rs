@@ -33,10 +33,8 @@ fn obs(c: &Config, b: usize, dev: Device) -> (Observation, Tensor) {
 
 fn devices() -> Vec<Device> {
     let mut v = vec![Device::Cpu];
-    if let Ok(ctx) = fpvnet::backend::gpu::context() {
-        if !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1") {
-            v.push(Device::Gpu);
-        }
+    if fpvnet::testutil::gpu_wanted() {
+        v.push(Device::Gpu);
     }
     v
 }

@@ -48,10 +48,7 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("train_step_dit_block");
     let mut cpu = setup(Device::Cpu);
     g.bench_function("cpu", |b| b.iter(|| step(&mut cpu)));
-    let gpu_ok = match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    };
+    let gpu_ok = fpvnet::testutil::gpu_wanted();
     if gpu_ok {
         let ctx = fpvnet::backend::gpu::context().unwrap();
         let mut gpu = setup(Device::Gpu);

@@ -1,7 +1,7 @@
 //! Benchmarks of the `adaln` family at 256 x 267 x 128 (one DiT block's modulation and gated
 //! residual at the paper's batch); CPU, and GPU on hardware (or `BENCH_GPU=1`).
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use fpvnet::ops::adaln::{adaln, gated_residual};
 use fpvnet::{Device, Tensor};
 use std::hint::black_box;
@@ -10,16 +10,9 @@ const B: usize = 256;
 const L: usize = 267;
 const D: usize = 128;
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        })
-        .collect()
+    fpvnet::testutil::rand_vec(n, seed, -1.0, 1.0)
 }
 
 /// Registers this family's benchmarks.
@@ -29,15 +22,17 @@ pub fn bench(c: &mut Criterion) {
     let y = Tensor::from_vec(rand(B * L * D, 2), &[B, L, D], Device::Cpu).unwrap();
     let shift = Tensor::from_vec(rand(B * D, 3), &[B, D], Device::Cpu).unwrap();
     let scale = Tensor::from_vec(rand(B * D, 4), &[B, D], Device::Cpu).unwrap();
+    // Bytes: x read, y written (shift and scale are 1/L of that).
+    let bytes = (B * L * D * 4) as u64;
+    g.throughput(Throughput::Bytes(2 * bytes));
     g.bench_function("cpu_adaln_256x267x128", |bb| bb.iter(|| black_box(adaln(&x, &shift, &scale, 1e-6).unwrap())));
+    g.throughput(Throughput::Bytes(3 * bytes));
     g.bench_function("cpu_gated_residual_256x267x128", |bb| bb.iter(|| black_box(gated_residual(&x, &scale, &y).unwrap())));
-    let gpu_ok = match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    };
+    let gpu_ok = fpvnet::testutil::gpu_wanted();
     if gpu_ok {
         let ctx = fpvnet::backend::gpu::context().unwrap();
         let [xg, yg, sg, cg] = [&x, &y, &shift, &scale].map(|t| t.to_device(Device::Gpu).unwrap());
+        g.throughput(Throughput::Bytes(2 * bytes));
         g.bench_function("gpu_adaln_256x267x128", |bb| {
             bb.iter(|| {
                 let r = adaln(&xg, &sg, &cg, 1e-6).unwrap();
@@ -45,6 +40,7 @@ pub fn bench(c: &mut Criterion) {
                 black_box(r)
             })
         });
+        g.throughput(Throughput::Bytes(3 * bytes));
         g.bench_function("gpu_gated_residual_256x267x128", |bb| {
             bb.iter(|| {
                 let r = gated_residual(&xg, &cg, &yg).unwrap();

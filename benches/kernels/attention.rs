@@ -2,29 +2,16 @@
 //! (B = 1 and B = 256, H = 4, L = S = 267, D = 32), and forward vs forward + backward at the
 //! training sizes (B = 32, H = 4; L = 76, D = 16 and L = 267, D = 32).
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use fpvnet::ops::attention::attention;
+use fpvnet::testutil::gpu_wanted;
 use fpvnet::{Device, Tensor};
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-        })
-        .collect()
+    fpvnet::testutil::rand_vec(n, seed, -1.0, 1.0)
 }
 
-/// Whether to time the GPU: a hardware adapter, or BENCH_GPU=1 (lavapipe is 50-75x slower).
-fn gpu_wanted() -> bool {
-    match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    }
-}
 
 /// Registers this family's benchmarks.
 pub fn bench(c: &mut Criterion) {
@@ -35,6 +22,8 @@ pub fn bench(c: &mut Criterion) {
         let n = b * h * l * d;
         let t = |seed| Tensor::from_vec(rand(n, seed), &[b, h, l, d], Device::Cpu).unwrap();
         let (q, k, v) = (t(1), t(2), t(3));
+        // Elements = FLOPs: Q K^T and P V, 2 L^2 D each per (batch, head).
+        g.throughput(Throughput::Elements((4 * b * h * l * l * d) as u64));
         g.bench_function(format!("cpu_b{b}_h{h}_l{l}_d{d}"), |bch| bch.iter(|| attention(&q, &k, &v, None).unwrap()));
         if gpu {
             let ctx = fpvnet::backend::gpu::context().unwrap();
@@ -61,9 +50,14 @@ pub fn bench(c: &mut Criterion) {
         let (q, k, v) = (t(1), t(2), t(3));
         let w = Tensor::from_vec(rand(n, 4), &[b, h, l, d], Device::Cpu).unwrap();
         let name = format!("b{b}_h{h}_l{l}_d{d}");
+        // FLOPs: forward 4 L^2 D per (batch, head); the backward recomputes P and runs four more
+        // products (dV, dP, dQ, dK), 10 L^2 D.
+        let (fwd, fwd_bwd) = ((4 * b * h * l * l * d) as u64, (14 * b * h * l * l * d) as u64);
+        g.throughput(Throughput::Elements(fwd));
         g.bench_function(format!("cpu_fwd_{name}"), |bch| {
             bch.iter(|| fpvnet::autograd::no_grad(|| attention(&q, &k, &v, None).unwrap()))
         });
+        g.throughput(Throughput::Elements(fwd_bwd));
         g.bench_function(format!("cpu_fwd_bwd_{name}"), |bch| {
             bch.iter(|| {
                 let o = attention(&q, &k, &v, None).unwrap();
@@ -78,6 +72,7 @@ pub fn bench(c: &mut Criterion) {
                 y
             };
             let (gq, gk, gv, gw) = (dev(&q), dev(&k), dev(&v), w.to_device(Device::Gpu).unwrap());
+            g.throughput(Throughput::Elements(fwd));
             g.bench_function(format!("gpu_fwd_{name}"), |bch| {
                 bch.iter(|| {
                     let o = fpvnet::autograd::no_grad(|| attention(&gq, &gk, &gv, None).unwrap());
@@ -85,6 +80,7 @@ pub fn bench(c: &mut Criterion) {
                     o
                 })
             });
+            g.throughput(Throughput::Elements(fwd_bwd));
             g.bench_function(format!("gpu_fwd_bwd_{name}"), |bch| {
                 bch.iter(|| {
                     let o = attention(&gq, &gk, &gv, None).unwrap();

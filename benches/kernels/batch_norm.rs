@@ -1,32 +1,17 @@
 //! Benchmarks of the `batch_norm` kernel family, CPU and GPU, at FiLM-ResNet-18 stage-1 size
 //! 3x64x32x32 and at the 128x128-input stem output 3x64x64x64.
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use std::hint::black_box;
 use fpvnet::ops::batch_norm::{batch_norm, batch_norm_train};
+use fpvnet::testutil::gpu_wanted;
 use fpvnet::{Device, Tensor};
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(shape: &[usize], seed: u64, lo: f32) -> Tensor {
-    let n: usize = shape.iter().product();
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let v = (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            lo + (s >> 40) as f32 / (1u64 << 24) as f32
-        })
-        .collect();
-    Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+    fpvnet::testutil::rand_tensor(shape, seed, lo, lo + 1.0)
 }
 
-/// Whether to time the GPU: a hardware adapter, or `BENCH_GPU=1` for a software one.
-fn gpu_wanted() -> bool {
-    match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    }
-}
 
 /// Registers this family's benchmarks.
 pub fn bench(c: &mut Criterion) {
@@ -35,6 +20,8 @@ pub fn bench(c: &mut Criterion) {
     for shape in [[3usize, 64, 32, 32], [3, 64, 64, 64]] {
         let name = format!("{}x{}x{}x{}", shape[0], shape[1], shape[2], shape[3]);
         let x = rand(&shape, 1, -0.5);
+        // Bytes: x read and y written once (the per-channel vectors are negligible).
+        g.throughput(Throughput::Bytes(2 * 4 * shape.iter().product::<usize>() as u64));
         let (m, v, w, b) = (rand(&[64], 2, -0.5), rand(&[64], 3, 0.5), rand(&[64], 4, 0.5), rand(&[64], 5, -0.5));
         g.bench_function(format!("cpu/infer/{name}"), |bn| bn.iter(|| black_box(batch_norm(&x, &m, &v, Some(&w), Some(&b), 1e-5).unwrap())));
         g.bench_function(format!("cpu/train/{name}"), |bn| bn.iter(|| black_box(batch_norm_train(&x, Some(&w), Some(&b), 1e-5).unwrap())));

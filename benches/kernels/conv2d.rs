@@ -2,31 +2,22 @@
 //! 3x64x128x128 -> 64, 3x3, stride 1, padding 1 (issue target: <= 1.2x torch CPU's 19.2 ms),
 //! plus a stride-2 3x3 and a 1x1 downsample shortcut at stage-2 sizes.
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use std::hint::black_box;
 use fpvnet::ops::conv2d::conv2d;
+use fpvnet::testutil::gpu_wanted;
 use fpvnet::{Device, Tensor};
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let v = (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        })
-        .collect();
-    Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+    fpvnet::testutil::rand_tensor(shape, seed, -0.5, 0.5)
 }
 
-/// Whether to time the GPU: a hardware adapter, or `BENCH_GPU=1` for a software one.
-fn gpu_wanted() -> bool {
-    match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    }
+
+/// FLOPs of one convolution (2 per multiply-add), criterion's "elements" for these benches.
+fn flops(xs: [usize; 4], ws: [usize; 4], stride: usize, padding: usize) -> u64 {
+    let g = fpvnet::ops::conv2d::Conv2dGeom::new(xs, ws, stride, padding).expect("bench geometry is valid");
+    (2 * g.b * g.o * g.pixels() * g.depth()) as u64
 }
 
 /// Registers this family's benchmarks.
@@ -44,6 +35,7 @@ pub fn bench(c: &mut Criterion) {
         let a = vec![0.5f32; m * k];
         let bm = vec![0.25f32; k * n];
         let mut cm = vec![0f32; m * n];
+        g.throughput(Throughput::Elements((3 * 2 * m * k * n) as u64));
         g.bench_function("cpu/sgemm_floor_3x_64x576x16384", |bn| {
             bn.iter(|| {
                 for _ in 0..3 {
@@ -61,6 +53,7 @@ pub fn bench(c: &mut Criterion) {
         let x = rand(&xs, 1);
         let w = rand(&ws, 2);
         let b = rand(&[ws[0]], 3);
+        g.throughput(Throughput::Elements(flops(xs, ws, stride, padding)));
         g.bench_function(format!("cpu/{name}"), |bn| bn.iter(|| black_box(conv2d(&x, &w, Some(&b), stride, padding).unwrap())));
         if gpu {
             let ctx = fpvnet::backend::gpu::context().unwrap();
@@ -84,6 +77,9 @@ fn bench_backward(c: &mut Criterion) {
     let mut g = c.benchmark_group("conv2d_backward");
     for (name, xs, ws) in [("32x16x16x16_k3_o16", [32, 16, 16, 16], [16, 16, 3, 3]), ("32x64x4x4_k3_o64", [32, 64, 4, 4], [64, 64, 3, 3])] {
         let (x, w, b) = (rand(&xs, 1), rand(&ws, 2), rand(&[ws[0]], 3));
+        // Each of the forward, dx and dw is one product of the forward's FLOPs.
+        let fwd = flops(xs, ws, 1, 1);
+        g.throughput(Throughput::Elements(fwd));
         g.bench_function(format!("cpu/fwd/{name}"), |bn| bn.iter(|| black_box(conv2d(&x, &w, Some(&b), 1, 1).unwrap())));
         let geom = fpvnet::ops::conv2d::Conv2dGeom::new(xs, ws, 1, 1).unwrap();
         let dy = rand(&[xs[0], ws[0], xs[2], xs[3]], 4);
@@ -96,6 +92,7 @@ fn bench_backward(c: &mut Criterion) {
         for t in [&x, &w, &b] {
             t.set_requires_grad(true);
         }
+        g.throughput(Throughput::Elements(3 * fwd));
         g.bench_function(format!("cpu/fwd_bwd/{name}"), |bn| {
             bn.iter(|| {
                 let y = conv2d(&x, &w, Some(&b), 1, 1).unwrap();

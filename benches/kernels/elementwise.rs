@@ -2,7 +2,7 @@
 //! (tanh-GELU on 32 x 267 x 512 = 4.4M elements, the DiT MLP hidden activation), a broadcasting
 //! binary op, and `sum_to_shape` reducing a `[8544, 128]` gradient to a bias gradient `[128]`.
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use fpvnet::ops::elementwise::{self as ew, Unary};
 use fpvnet::{Device, Tensor};
 
@@ -20,6 +20,9 @@ fn group(c: &mut Criterion, device: Device, sync: &dyn Fn()) {
     let mut g = c.benchmark_group("elementwise");
     let x = rand(&[32, 267, 512], 1, device);
     let dy = rand(&[32, 267, 512], 2, device);
+    // Bytes: every input read and the output written once.
+    let bytes = (32 * 267 * 512 * 4) as u64;
+    g.throughput(Throughput::Bytes(2 * bytes));
     g.bench_function(format!("{tag}_gelu_tanh_4.4M"), |b| {
         b.iter(|| {
             let y = ew::gelu_tanh(&x).unwrap();
@@ -27,6 +30,7 @@ fn group(c: &mut Criterion, device: Device, sync: &dyn Fn()) {
             y
         })
     });
+    g.throughput(Throughput::Bytes(3 * bytes));
     g.bench_function(format!("{tag}_gelu_tanh_backward_4.4M"), |b| {
         b.iter(|| {
             let y = ew::unary_backward(&x, &dy, Unary::GeluTanh).unwrap();
@@ -35,6 +39,7 @@ fn group(c: &mut Criterion, device: Device, sync: &dyn Fn()) {
         })
     });
     let bias = rand(&[512], 3, device);
+    g.throughput(Throughput::Bytes(2 * bytes));
     g.bench_function(format!("{tag}_add_broadcast_row_4.4M"), |b| {
         b.iter(|| {
             let y = ew::add(&x, &bias).unwrap();
@@ -43,6 +48,7 @@ fn group(c: &mut Criterion, device: Device, sync: &dyn Fn()) {
         })
     });
     let gr = rand(&[8544, 128], 4, device);
+    g.throughput(Throughput::Bytes((8544 * 128 * 4) as u64));
     g.bench_function(format!("{tag}_sum_to_bias_8544x128"), |b| {
         b.iter(|| {
             let y = ew::sum_to_shape(&gr, &[128]).unwrap();
@@ -56,10 +62,7 @@ fn group(c: &mut Criterion, device: Device, sync: &dyn Fn()) {
 /// Registers this family's benchmarks.
 pub fn bench(c: &mut Criterion) {
     group(c, Device::Cpu, &|| {});
-    let gpu_ok = match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    };
+    let gpu_ok = fpvnet::testutil::gpu_wanted();
     if gpu_ok {
         let ctx = fpvnet::backend::gpu::context().unwrap();
         group(c, Device::Gpu, &|| ctx.sync().unwrap());

@@ -1,7 +1,7 @@
 //! Benchmarks of the `fps` kernel family, CPU and GPU: 1x4096->256 and 64x4096->256, against a
 //! naive scalar loop measured in the same run (the "3x faster than naive" target).
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use fpvnet::ops::fps::fps;
 use fpvnet::{Device, Tensor};
 use std::hint::black_box;
@@ -9,16 +9,10 @@ use std::hint::black_box;
 const N: usize = 4096;
 const M: usize = 256;
 
+/// `b` clouds of N points uniform in the unit cube (seeded, `fpvnet::testutil`).
 fn cloud(b: usize) -> Vec<f32> {
-    let mut s = 0x2545_F491_4F6C_DD1Du64;
-    (0..b * N * 3)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        })
-        .collect()
+    let mut r = fpvnet::testutil::Rng::from_state(0x2545_F491_4F6C_DD1D);
+    (0..b * N * 3).map(|_| r.unit()).collect()
 }
 
 /// The textbook loop: AoS points, one scalar pass per sample (what a first implementation does).
@@ -54,17 +48,18 @@ pub fn bench(c: &mut Criterion) {
     // The naive loop must agree with the op on distinct random points, or the ratio means nothing.
     let t1 = Tensor::from_vec(one.clone(), &[1, N, 3], Device::Cpu).unwrap();
     assert_eq!(naive(&one, N, M), fps(&t1, M, None).unwrap().to_vec_u32().unwrap());
+    // Elements: point-distance updates, N per sample per cloud.
+    g.throughput(Throughput::Elements((N * M) as u64));
     g.bench_function("cpu_naive_1x4096_256", |b| b.iter(|| black_box(naive(black_box(&one), N, M))));
     g.bench_function("cpu_1x4096_256", |b| b.iter(|| black_box(fps(&t1, M, None).unwrap())));
     let t64 = Tensor::from_vec(cloud(64), &[64, N, 3], Device::Cpu).unwrap();
+    g.throughput(Throughput::Elements((64 * N * M) as u64));
     g.bench_function("cpu_64x4096_256", |b| b.iter(|| black_box(fps(&t64, M, None).unwrap())));
-    let gpu_ok = match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    };
+    let gpu_ok = fpvnet::testutil::gpu_wanted();
     if gpu_ok {
         let ctx = fpvnet::backend::gpu::context().unwrap();
         for (name, t) in [("gpu_1x4096_256", &t1), ("gpu_64x4096_256", &t64)] {
+            g.throughput(Throughput::Elements((t.shape()[0] * N * M) as u64));
             let tg = t.to_device(Device::Gpu).unwrap();
             // Warm the pipeline cache outside the timing.
             fps(&tg, M, None).unwrap();

@@ -1,23 +1,16 @@
 //! Benchmarks of the `layer_norm` kernel family at the policy's size, 256 x 267 tokens x 128
 //! (target on the CPU: <= 0.5x torch CPU's 11.4 ms, i.e. <= 5.7 ms), CPU and GPU.
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use fpvnet::ops::layer_norm::{layer_norm, rms_norm};
 use fpvnet::{Device, Tensor};
 use std::hint::black_box;
 
 const SHAPE: [usize; 3] = [256, 267, 128];
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        })
-        .collect()
+    fpvnet::testutil::rand_vec(n, seed, -1.0, 1.0)
 }
 
 /// Registers this family's benchmarks.
@@ -27,13 +20,12 @@ pub fn bench(c: &mut Criterion) {
     let x = Tensor::from_vec(rand(n, 3), &SHAPE, Device::Cpu).unwrap();
     let w = Tensor::from_vec(rand(128, 5), &[128], Device::Cpu).unwrap();
     let b = Tensor::from_vec(rand(128, 6), &[128], Device::Cpu).unwrap();
+    // Bytes: x read and y written once.
+    g.throughput(Throughput::Bytes(2 * 4 * n as u64));
     g.bench_function("cpu_256x267x128_affine", |bb| bb.iter(|| black_box(layer_norm(&x, Some(&w), Some(&b), 1e-5).unwrap())));
     g.bench_function("cpu_256x267x128_plain", |bb| bb.iter(|| black_box(layer_norm(&x, None, None, 1e-5).unwrap())));
     g.bench_function("cpu_256x267x128_rms", |bb| bb.iter(|| black_box(rms_norm(&x, Some(&w), 1e-5).unwrap())));
-    let gpu_ok = match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    };
+    let gpu_ok = fpvnet::testutil::gpu_wanted();
     if gpu_ok {
         let ctx = fpvnet::backend::gpu::context().unwrap();
         let (xg, wg, bg) = (x.to_device(Device::Gpu).unwrap(), w.to_device(Device::Gpu).unwrap(), b.to_device(Device::Gpu).unwrap());

@@ -2,27 +2,14 @@
 
 use criterion::{Criterion, Throughput};
 use fpvnet::ops::matmul::matmul;
+use fpvnet::testutil::gpu_wanted;
 use fpvnet::{Device, Tensor};
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-        })
-        .collect()
+    fpvnet::testutil::rand_vec(n, seed, -1.0, 1.0)
 }
 
-/// Whether to time the GPU: a hardware adapter, or BENCH_GPU=1 (lavapipe is 50-75x slower).
-fn gpu_wanted() -> bool {
-    match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    }
-}
 
 /// Registers this family's benchmarks.
 pub fn bench(c: &mut Criterion) {

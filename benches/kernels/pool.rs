@@ -2,32 +2,17 @@
 //! padding 1 max pool on 3x64x64x64 (128x128 input) and on stage-1-sized 3x64x32x32, a 2x2 average
 //! pool, and the final global average pool (3x512x4x4).
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use std::hint::black_box;
 use fpvnet::ops::pool::{avg_pool2d, global_avg_pool, max_pool2d};
+use fpvnet::testutil::gpu_wanted;
 use fpvnet::{Device, Tensor};
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let v = (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        })
-        .collect();
-    Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+    fpvnet::testutil::rand_tensor(shape, seed, -0.5, 0.5)
 }
 
-/// Whether to time the GPU: a hardware adapter, or `BENCH_GPU=1` for a software one.
-fn gpu_wanted() -> bool {
-    match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    }
-}
 
 type Run = Box<dyn Fn(&Tensor) -> Tensor>;
 
@@ -43,6 +28,8 @@ pub fn bench(c: &mut Criterion) {
     let gpu = gpu_wanted();
     for (name, shape, run) in &cases {
         let x = rand(shape, 1);
+        // Bytes: the input read once (outputs are a quarter of it or less).
+        g.throughput(Throughput::Bytes(4 * shape.iter().product::<usize>() as u64));
         g.bench_function(format!("cpu/{name}"), |bn| bn.iter(|| black_box(run(&x))));
         if gpu {
             let ctx = fpvnet::backend::gpu::context().unwrap();

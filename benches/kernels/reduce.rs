@@ -2,23 +2,16 @@
 //! last axis (contiguous rows), mean over the token axis (strided columns), max with argmax over
 //! the last axis, and sum_all; CPU, and GPU on hardware (or `BENCH_GPU=1`).
 
-use criterion::Criterion;
+use criterion::{Criterion, Throughput};
 use fpvnet::ops::reduce::{max, mean, sum, sum_all};
 use fpvnet::{Device, Tensor};
 use std::hint::black_box;
 
 const SHAPE: [usize; 3] = [256, 267, 128];
 
+/// Seeded bench inputs (`fpvnet::testutil`).
 fn rand(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        })
-        .collect()
+    fpvnet::testutil::rand_vec(n, seed, -1.0, 1.0)
 }
 
 fn cases(g: &mut criterion::BenchmarkGroup<criterion::measurement::WallTime>, x: &Tensor, dev: &str, sync: &dyn Fn()) {
@@ -32,11 +25,10 @@ fn cases(g: &mut criterion::BenchmarkGroup<criterion::measurement::WallTime>, x:
 pub fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("reduce");
     let x = Tensor::from_vec(rand(SHAPE.iter().product(), 3), &SHAPE, Device::Cpu).unwrap();
+    // Bytes: the input read once.
+    g.throughput(Throughput::Bytes(4 * x.numel() as u64));
     cases(&mut g, &x, "cpu", &|| {});
-    let gpu_ok = match fpvnet::backend::gpu::context() {
-        Ok(ctx) => !ctx.is_software() || std::env::var("BENCH_GPU").as_deref() == Ok("1"),
-        Err(_) => false,
-    };
+    let gpu_ok = fpvnet::testutil::gpu_wanted();
     if gpu_ok {
         let ctx = fpvnet::backend::gpu::context().unwrap();
         let xg = x.to_device(Device::Gpu).unwrap();

@@ -3,40 +3,13 @@
 //! Every test calls [`gpu_available`] first: without an adapter it skips, unless
 //! `REQUIRE_GPU_ADAPTER=1` (set by `make test`), where a missing adapter fails the test.
 
-use fpvnet::backend::gpu;
 use fpvnet::{Device, Tensor};
 
-/// Whether to run GPU checks; panics when an adapter is required but missing.
-pub fn gpu_available() -> bool {
-    match gpu::context() {
-        Ok(_) => true,
-        Err(e) => {
-            if std::env::var("REQUIRE_GPU_ADAPTER").as_deref() == Ok("1") {
-                panic!("REQUIRE_GPU_ADAPTER=1 but no wgpu adapter: {e}");
-            }
-            eprintln!("skipping GPU parity test: {e}");
-            false
-        }
-    }
-}
-
-/// Deterministic pseudo-random values in [lo, hi) (xorshift; no dependency needed).
-pub fn rand_vec(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            lo + (hi - lo) * ((s >> 40) as f32 / (1u64 << 24) as f32)
-        })
-        .collect()
-}
+pub use fpvnet::testutil::{gpu_available, rand_vec};
 
 /// An f32 tensor of random values on the CPU.
 pub fn rand_tensor(shape: &[usize], seed: u64) -> Tensor {
-    let n = shape.iter().product();
-    Tensor::from_vec(rand_vec(n, seed, -1.0, 1.0), shape, Device::Cpu).unwrap()
+    fpvnet::testutil::rand_tensor(shape, seed, -1.0, 1.0)
 }
 
 /// Asserts |a - b| <= atol + rtol * |b| elementwise, naming the first failure.

@@ -358,14 +358,6 @@ mod tests {
     use super::*;
     use crate::sim::camera::Intrinsics;
 
-    fn rng(seed: &mut u64) -> f32 {
-        // xorshift: deterministic test data without a rand dependency.
-        *seed ^= *seed << 13;
-        *seed ^= *seed >> 7;
-        *seed ^= *seed << 17;
-        (*seed >> 40) as f32 / (1u64 << 24) as f32
-    }
-
     fn view(depth: Vec<f32>, w: usize, h: usize, fovy: f64, pose: Pose) -> CameraImage {
         CameraImage {
             name: "cam".into(),
@@ -420,10 +412,10 @@ mod tests {
         let inv = pose.inverse();
         let mut depth = vec![10.0f32; w * h];
         let mut expect = Vec::new();
-        let mut seed = 7u64;
+        let mut seed = crate::testutil::Rng::from_state(7);
         for _ in 0..50 {
-            let (u, v) = ((rng(&mut seed) * w as f32) as usize, (rng(&mut seed) * h as f32) as usize);
-            let d = 0.5 + 2.0 * rng(&mut seed);
+            let (u, v) = ((seed.unit() * w as f32) as usize, (seed.unit() * h as f32) as usize);
+            let d = 0.5 + 2.0 * seed.unit();
             if depth[v * w + u] < 10.0 {
                 continue;
             }
@@ -456,9 +448,9 @@ mod tests {
 
     #[test]
     fn fast_fps_equals_naive() {
-        let mut seed = 12345u64;
+        let mut seed = crate::testutil::Rng::from_state(12345);
         for (m, n) in [(1usize, 1usize), (10, 4), (500, 64), (3000, 700), (2000, 2000)] {
-            let mut pts: Vec<[f32; 3]> = (0..m).map(|_| [rng(&mut seed), rng(&mut seed) * 0.3, rng(&mut seed) * 2.0]).collect();
+            let mut pts: Vec<[f32; 3]> = (0..m).map(|_| [seed.unit(), seed.unit() * 0.3, seed.unit() * 2.0]).collect();
             // Duplicates and a flat slab exercise ties and degenerate cells.
             for i in (0..m).step_by(7) {
                 pts[i] = pts[i / 2];

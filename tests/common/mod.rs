@@ -8,17 +8,9 @@ use fpvnet::train::{load_run, train, TrainArgs, TrainSummary};
 use fpvnet::Device;
 use std::path::PathBuf;
 
-/// Deterministic values in [-scale, scale] (xorshift), the same for a given seed.
+/// Deterministic values in [-scale, scale) (`fpvnet::testutil`), the same for a given seed.
 pub fn rand(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            scale * (((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0)
-        })
-        .collect()
+    fpvnet::testutil::rand_vec(n, seed, -1.0, 1.0).into_iter().map(|v| scale * v).collect()
 }
 
 /// Two short episodes with 3 views of 32x32 and 80-point clouds.
@@ -67,19 +59,7 @@ pub fn text() -> Option<fpvnet::text::TextEncoder> {
     }
 }
 
-/// Median seconds of `runs` calls of `f` after one warm-up call.
-pub fn median_secs(runs: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t0 = std::time::Instant::now();
-            f();
-            t0.elapsed().as_secs_f64()
-        })
-        .collect();
-    t.sort_by(|a, b| a.total_cmp(b));
-    t[runs / 2]
-}
+pub use fpvnet::testutil::median_secs;
 
 /// A finished run of `train` on [`episodes`] (CPU, all of `cfg`'s epochs) in a fresh temporary
 /// folder, reloaded: its weights, its EMA weights and its normaliser.
