@@ -256,9 +256,7 @@ fn write_outputs(path: &str, outs: &[(String, Tensor)]) -> Result<(), Failure> {
         .collect::<Result<_, Failure>>()?;
     let bytes = safetensors::serialize(views, None).map_err(|e| Failure(format!("serialize: {e}"), 1))?;
     // Write next to the target and rename, so a failed run never leaves a half-written file.
-    let tmp = format!("{path}.tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| Failure(format!("writing {tmp}: {e}"), 1))?;
-    std::fs::rename(&tmp, path).map_err(|e| Failure(format!("renaming {tmp} to {path}: {e}"), 1))?;
+    fpvnet::fsio::atomic_write(std::path::Path::new(path), &bytes).map_err(|e| Failure(e.to_string(), 1))?;
     Ok(())
 }
 

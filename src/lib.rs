@@ -7,6 +7,7 @@ pub mod autograd;
 pub mod backend;
 pub mod data;
 pub mod eval;
+pub mod fsio;
 pub mod nn;
 pub mod diffusion;
 pub mod model;

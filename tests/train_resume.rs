@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{episodes, text};
+use common::{assert_same_checkpoints, episodes, metrics_of, text};
 use fpvnet::model::Config;
 use fpvnet::train::{load_run, train, TrainArgs};
 use fpvnet::Device;
@@ -51,12 +51,17 @@ fn resume_continues_and_other_configs_are_refused() {
     // A second fresh run into the same folder must not overwrite it.
     let e = train(args(tiny_config(), false, None), &text).unwrap_err().to_string();
     assert!(e.contains("--resume"), "{e}");
-    // Another config is refused with both names.
+    // Another model is refused, naming the field that differs (not only the config names).
     let mut other = tiny_config();
     other.name = "other".into();
     other.model.embed_dim = 16;
     let e = train(args(other, true, None), &text).unwrap_err().to_string();
-    assert!(e.contains("\"tiny\"") && e.contains("\"other\""), "{e}");
+    assert!(e.contains("model.embed_dim: 32 in the run, 16 now") && e.contains("1 field differ"), "{e}");
+    // So is another seed (a different run), naming it.
+    let mut seeded = tiny_config();
+    seeded.train.seed = 9;
+    let e = train(args(seeded, true, None), &text).unwrap_err().to_string();
+    assert!(e.contains("train.seed: 0 in the run, 9 now"), "{e}");
     // Resume: the step count goes on from the checkpoint and all 3 epochs finish.
     let second = train(args(tiny_config(), true, None), &text).unwrap();
     assert_eq!(second.epochs, 3, "{second:?}");
@@ -132,4 +137,126 @@ fn text_width_mismatch_is_refused_up_front() {
     let e = train(args, &text).unwrap_err().to_string();
     assert!(e.contains("text_dim = 512") && e.contains("gives 384"), "{e}");
     assert!(!dir.exists(), "nothing may be written for a refused config");
+}
+
+fn run_args(dir: &std::path::Path, cfg: Config, resume: bool, max_steps: Option<u64>) -> TrainArgs {
+    TrainArgs { config: cfg, episodes: episodes(), out: dir.to_path_buf(), device: Device::Cpu, resume, max_steps, progress: false }
+}
+
+fn fresh_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("fpvnet-train-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// Stopped at any step (mid-epoch, at an epoch's end, after a crash that logged steps past its
+/// checkpoint) and resumed, a run ends bit-identical to one never interrupted, with every step
+/// and every epoch end logged once.
+#[test]
+fn resume_is_bit_exact_and_logs_every_step_once() {
+    let Some(text) = text() else { return };
+    let reference = fresh_dir("exact-ref");
+    let s = train(run_args(&reference, tiny_config(), false, None), &text).unwrap();
+    assert_eq!((s.steps, s.epochs, s.new_steps), (9, 3, 9), "{s:?}");
+    let (ref_steps, ref_ends) = metrics_of(&reference);
+    assert_eq!(ref_steps.iter().map(|x| x.0).collect::<Vec<_>>(), (1..=9).collect::<Vec<u64>>());
+    assert_eq!(ref_ends, [1, 2, 3]);
+    for stops in [vec![1u64], vec![4], vec![3], vec![2, 5, 7], vec![8]] {
+        let dir = fresh_dir(&format!("exact-{stops:?}").replace([' ', ',', '[', ']'], "_"));
+        for (i, &m) in stops.iter().enumerate() {
+            let s = train(run_args(&dir, tiny_config(), i > 0, Some(m)), &text).unwrap();
+            // The summary counts finished epochs (a stop at step 3 has finished the first).
+            assert_eq!((s.steps, s.epochs), (m, (m / 3) as usize), "{s:?}");
+            // A crash after the checkpoint, before the next: steps logged that the checkpoint
+            // does not hold, and a torn last line. The resume must drop them.
+            let mut f = std::fs::OpenOptions::new().append(true).open(dir.join("metrics.jsonl")).unwrap();
+            use std::io::Write;
+            writeln!(f, "{{\"step\": {}, \"epoch\": 9, \"loss\": 123.0}}", m + 1).unwrap();
+            writeln!(f, "{{\"epoch_end\": 3, \"mean_loss\": 1.0}}").unwrap();
+            write!(f, "{{\"step\": {}, \"lo", m + 2).unwrap();
+        }
+        let s = train(run_args(&dir, tiny_config(), true, None), &text).unwrap();
+        assert_eq!((s.steps, s.epochs), (9, 3), "{stops:?}: {s:?}");
+        assert_same_checkpoints(&reference, &dir);
+        assert_eq!(metrics_of(&dir), (ref_steps.clone(), ref_ends.clone()), "{stops:?}: metrics differ from the uninterrupted run");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let _ = std::fs::remove_dir_all(&reference);
+}
+
+/// `--max-steps 0` and `--epochs 0` train and write nothing; a run already at its limit is left
+/// untouched; `--epochs N` on a finished run trains it longer.
+#[test]
+fn max_steps_and_epochs_limits() {
+    let Some(text) = text() else { return };
+    let dir = fresh_dir("limits");
+    let s = train(run_args(&dir, tiny_config(), false, Some(0)), &text).unwrap();
+    assert_eq!((s.steps, s.new_steps), (0, 0));
+    assert!(!dir.exists(), "--max-steps 0 must write nothing");
+    let mut zero = tiny_config();
+    zero.train.epochs = 0;
+    let s = train(run_args(&dir, zero, false, None), &text).unwrap();
+    assert_eq!((s.steps, s.new_steps), (0, 0));
+    assert!(!dir.exists(), "--epochs 0 must write nothing");
+    let s = train(run_args(&dir, tiny_config(), false, Some(5)), &text).unwrap();
+    assert_eq!((s.steps, s.new_steps), (5, 5));
+    let snapshot = |d: &std::path::Path| {
+        let mut v: Vec<(String, Vec<u8>)> =
+            std::fs::read_dir(d).unwrap().map(|e| e.unwrap().path()).map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap())).collect();
+        v.sort();
+        v
+    };
+    let before = snapshot(&dir);
+    for m in [5u64, 3, 0] {
+        let s = train(run_args(&dir, tiny_config(), true, Some(m)), &text).unwrap();
+        assert_eq!((s.steps, s.new_steps), (5, 0), "--max-steps {m} on a run at step 5");
+        assert!(snapshot(&dir) == before, "--max-steps {m} on a run at step 5 changed its files");
+    }
+    // Finish it, then extend it by one epoch: the step count goes on, config.toml records it.
+    let s = train(run_args(&dir, tiny_config(), true, None), &text).unwrap();
+    assert_eq!((s.steps, s.epochs), (9, 3));
+    let finished = snapshot(&dir);
+    let s = train(run_args(&dir, tiny_config(), true, None), &text).unwrap();
+    assert_eq!(s.new_steps, 0);
+    assert!(snapshot(&dir) == finished, "resuming a finished run changed it");
+    let mut longer = tiny_config();
+    longer.train.epochs = 4;
+    let s = train(run_args(&dir, longer, true, None), &text).unwrap();
+    assert_eq!((s.steps, s.epochs, s.new_steps), (12, 4, 3), "{s:?}");
+    assert!(std::fs::read_to_string(dir.join("config.toml")).unwrap().contains("epochs = 4"));
+    let (steps, ends) = metrics_of(&dir);
+    assert_eq!(steps.iter().map(|x| x.0).collect::<Vec<_>>(), (1..=12).collect::<Vec<u64>>());
+    assert_eq!(ends, [1, 2, 3, 4]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A resume on other demos (another sample count, so another epoch layout) is refused; a model
+/// that needs point clouds refuses demos without any; a run whose EMA weights are NaN does not load.
+#[test]
+fn resume_on_other_data_nan_weights_and_missing_points_are_refused() {
+    let Some(text) = text() else { return };
+    let dir = fresh_dir("otherdata");
+    train(run_args(&dir, tiny_config(), false, Some(2)), &text).unwrap();
+    let mut args = run_args(&dir, tiny_config(), true, None);
+    args.episodes.truncate(1);
+    let e = train(args, &text).unwrap_err().to_string();
+    assert!(e.contains("trained on 12 samples") && e.contains("holds 6"), "{e}");
+    let mut args = run_args(&fresh_dir("nopoints"), tiny_config(), false, None);
+    for ep in &mut args.episodes {
+        ep.num_points = 0;
+        ep.point_cloud.clear();
+    }
+    let e = train(args, &text).unwrap_err().to_string();
+    assert!(e.contains("reads point clouds") && e.contains("no obs/point_cloud"), "{e}");
+    // Poison one EMA weight: evaluation must refuse the run, naming the tensor.
+    let (model, _) = load_run(&dir, Device::Cpu, true).unwrap();
+    let p = model.store().trainable()[0].clone();
+    let mut v = p.value().to_vec_f32().unwrap();
+    v[0] = f32::NAN;
+    p.set(fpvnet::Tensor::from_vec(v, &p.shape(), Device::Cpu).unwrap()).unwrap();
+    let meta = fpvnet::nn::checkpoint::read_checkpoint_meta(&dir.join("ema.safetensors")).unwrap();
+    fpvnet::nn::checkpoint::save_checkpoint(&dir.join("ema.safetensors"), model.store(), &meta).unwrap();
+    let e = format!("{:#}", load_run(&dir, Device::Cpu, true).err().expect("NaN weights must not load"));
+    assert!(e.contains(p.name()) && e.contains("non-finite"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -279,10 +279,8 @@ impl DemoWriter {
         let DemoWriter { file, data, out, partial, .. } = self;
         drop(data);
         file.close().map_err(h5err(format!("close {ctx}")))?;
-        std::fs::rename(&partial, &out).map_err(|source| DataError::Io {
-            context: format!("rename {} to {}", partial.display(), out.display()),
-            source,
-        })?;
+        // Synced before the rename, so the finished name never points at unflushed data.
+        crate::fsio::persist(&partial, &out).map_err(|source| DataError::Io { context: "finishing the demo file".into(), source })?;
         Ok(out)
     }
 }
@@ -436,6 +434,15 @@ impl DemoFile {
         }
         let (actions, s) = self.read::<f32>(&g, &gk, "actions", &[None, Some(ACTION_DIM)], "[T, 7]")?;
         let t = s[0];
+        // Observations and actions must have one row per step: say so, rather than report the
+        // first observation read against the actions' T as a shape error of that observation.
+        let first_image = format!("{}_image", cameras[0]);
+        if let Some(n) = obs.dataset(&first_image).ok().and_then(|d| d.shape().first().copied()).filter(|&n| n != t) {
+            return Err(DataError::Invalid(format!(
+                "{}: {gk}/actions has {t} steps but {obs_key}/{first_image} has {n}; expected one action per observation",
+                self.path
+            )));
+        }
         let mut ep = Episode::new(&cameras, 0, 0);
         for (c, cam) in cameras.iter().enumerate() {
             let key = format!("{cam}_image");

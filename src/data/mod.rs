@@ -316,6 +316,24 @@ impl Episode {
                 )));
             }
         }
+        // A NaN or infinity in what the model reads would surface much later as a NaN loss.
+        let floats: [(&str, &[f32]); 6] = [
+            ("actions", &self.actions),
+            ("point_cloud", &self.point_cloud),
+            ("robot0_eef_pos", &self.eef_pos),
+            ("robot0_eef_quat", &self.eef_quat),
+            ("robot0_gripper_qpos", &self.gripper_qpos),
+            ("robot0_joint_pos", &self.joint_pos),
+        ];
+        for (key, v) in floats {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(DataError::Invalid(format!(
+                    "episode `{key}` holds {} at value {i} (step {}); expected finite numbers",
+                    v[i],
+                    i / (v.len() / t).max(1)
+                )));
+            }
+        }
         Ok(())
     }
 

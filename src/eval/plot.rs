@@ -38,9 +38,10 @@ pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
     let ys: Vec<f32> = values.iter().map(|&v| if log_y { v.max(1e-12).log10() } else { v }).collect();
     let (lo, hi) = ys.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &y| (a.min(y), b.max(y)));
     let pad = ((hi - lo) * 0.05).max(1e-3);
-    let tmp = png.with_extension("png.tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (800, 480)).into_drawing_area();
+    // Drawn to a temporary sibling and renamed (crate::fsio), so a crash leaves the old plot.
+    crate::fsio::atomic_write_with(png, |tmp| {
+        (|| -> Result<()> {
+        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
         let mut chart = ChartBuilder::on(&root);
@@ -54,9 +55,11 @@ pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
         }
         chart.draw_series(LineSeries::new(ys.iter().enumerate().map(|(i, &y)| (i as f32, y)), &BLUE)).map_err(err)?;
         root.present().map_err(err)?;
-    }
-    std::fs::rename(&tmp, png).map_err(|e| anyhow!("plot: renaming to {}: {e}", png.display()))?;
-    Ok(())
+        Ok(())
+        })()
+        .map_err(|e| std::io::Error::other(e.to_string()))
+    })
+    .map_err(|e| anyhow!("plot {}: {e}", png.display()))
 }
 
 /// A bar chart of success rates in [0, 1] with 95% interval whiskers, one bar per label.
@@ -64,10 +67,11 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
     if labels.is_empty() || labels.len() != rates.len() || rates.len() != intervals.len() {
         return Err(anyhow!("plot: {} labels, {} rates, {} intervals", labels.len(), rates.len(), intervals.len()));
     }
-    let tmp = png.with_extension("png.tmp.png");
-    {
+    // Drawn to a temporary sibling and renamed (crate::fsio), so a crash leaves the old plot.
+    crate::fsio::atomic_write_with(png, |tmp| {
+        (|| -> Result<()> {
         let width = (120 + 70 * labels.len()).max(480) as u32;
-        let root = BitMapBackend::new(&tmp, (width, 480)).into_drawing_area();
+        let root = BitMapBackend::new(tmp, (width, 480)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
         let mut chart = ChartBuilder::on(&root);
@@ -98,9 +102,11 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
             }
         }
         root.present().map_err(err)?;
-    }
-    std::fs::rename(&tmp, png).map_err(|e| anyhow!("plot: renaming to {}: {e}", png.display()))?;
-    Ok(())
+        Ok(())
+        })()
+        .map_err(|e| std::io::Error::other(e.to_string()))
+    })
+    .map_err(|e| anyhow!("plot {}: {e}", png.display()))
 }
 
 #[cfg(test)]

@@ -133,10 +133,10 @@ fn rollout(
 fn write_gif(frames: &[Vec<u8>], size: usize, path: &Path) -> Result<()> {
     use image::codecs::gif::{GifEncoder, Repeat};
     use image::{Delay, Frame, RgbaImage};
-    let tmp = path.with_extension("gif.partial");
+    // Encoded in memory, then written atomically (crate::fsio): no torn GIF after a crash.
+    let mut bytes = Vec::new();
     {
-        let f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(f), 10);
+        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
         enc.set_repeat(Repeat::Infinite)?;
         let delay = Delay::from_numer_denom_ms(100, 1);
         let fr: Vec<Frame> = frames
@@ -149,7 +149,7 @@ fn write_gif(frames: &[Vec<u8>], size: usize, path: &Path) -> Result<()> {
             .collect();
         enc.encode_frames(fr)?;
     }
-    std::fs::rename(&tmp, path)?;
+    crate::fsio::atomic_write(path, &bytes)?;
     Ok(())
 }
 

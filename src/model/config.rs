@@ -394,6 +394,11 @@ pub enum ConfigError {
 impl Config {
     /// Parses TOML text; `path` is only used in messages.
     pub fn from_toml(text: &str, path: &str) -> Result<Config, ConfigError> {
+        // Every field has a default, so an empty (e.g. zero-byte) file would silently be the
+        // paper-size model: refuse it.
+        if text.trim().is_empty() {
+            return Err(ConfigError::Parse { path: path.into(), message: "the file is empty; expected a TOML config with at least `name` (see configs/)".into() });
+        }
         let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), message: e.to_string() })?;
         cfg.validate(path)?;
         Ok(cfg)

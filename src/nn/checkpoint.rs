@@ -2,8 +2,8 @@
 //! (format, step, config) in the `__metadata__` header, and the optimiser state (AdamW moments
 //! and step counts, EMA shadows) in a companion file ([`optimizer_path`]).
 //!
-//! Writes are atomic: the bytes go to a temporary file in the same directory, are synced, then
-//! renamed over the target, so a crash leaves the old checkpoint or the new one, never half of one.
+//! Writes are atomic ([`crate::fsio::atomic_write`]): the bytes go to a temporary file in the same
+//! directory, are synced, then renamed over the target, so a crash leaves the old checkpoint or the new one, never half of one.
 //! Loads check every name, shape and dtype before touching the store and report all mismatches
 //! in one error; a truncated or corrupt file is an error, never a panic.
 
@@ -106,8 +106,9 @@ fn from_view(v: &TensorView<'_>, device: Device) -> crate::Result<Tensor> {
     }
 }
 
-/// Serialises `tensors` with `metadata` and writes them atomically to `path`.
-fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>, metadata: HashMap<String, String>) -> CkptResult<()> {
+/// Serialises `tensors` with `metadata` into safetensors bytes (`path` only names the file in
+/// errors).
+fn safetensors_bytes(path: &Path, tensors: Vec<(String, Tensor)>, metadata: HashMap<String, String>) -> CkptResult<Vec<u8>> {
     let mut owned = Vec::with_capacity(tensors.len());
     for (name, t) in &tensors {
         let (dt, bytes) = tensor_bytes(t)?;
@@ -121,35 +122,13 @@ fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>, metadata: Hash
                 .map_err(|e| CheckpointError::Corrupt { path: path.to_path_buf(), detail: format!("{n}: {e}") })
         })
         .collect::<CkptResult<_>>()?;
-    let bytes = safetensors::tensor::serialize(views, Some(metadata))
-        .map_err(|e| CheckpointError::Corrupt { path: path.to_path_buf(), detail: format!("serialize: {e}") })?;
-    atomic_write(path, &bytes)
+    safetensors::tensor::serialize(views, Some(metadata)).map_err(|e| CheckpointError::Corrupt { path: path.to_path_buf(), detail: format!("serialize: {e}") })
 }
 
-/// Writes `bytes` to a temporary sibling of `path`, syncs it, and renames it over `path`.
-pub fn atomic_write(path: &Path, bytes: &[u8]) -> CkptResult<()> {
-    use std::io::Write;
-    let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io)?;
-    let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, path)?;
-        // Persist the rename itself (best effort: not every platform opens directories).
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(io)
+/// Serialises `tensors` with `metadata` and writes them atomically to `path`.
+fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>, metadata: HashMap<String, String>) -> CkptResult<()> {
+    let bytes = safetensors_bytes(path, tensors, metadata)?;
+    crate::fsio::atomic_write(path, &bytes).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
 }
 
 fn read_file(path: &Path) -> CkptResult<Vec<u8>> {
@@ -177,6 +156,13 @@ fn parse<'a>(path: &Path, bytes: &'a [u8], format: &str) -> CkptResult<(SafeTens
 
 /// Saves every parameter and buffer of `store` to `path` (atomically) with `meta`.
 pub fn save_checkpoint(path: &Path, store: &ParamStore, meta: &CheckpointMeta) -> CkptResult<()> {
+    let bytes = checkpoint_bytes(path, store, meta)?;
+    crate::fsio::atomic_write(path, &bytes).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
+}
+
+/// The bytes [`save_checkpoint`] would write (for a checkpoint written as part of a file set,
+/// [`crate::fsio::write_set`]); `path` only names the file in errors.
+pub fn checkpoint_bytes(path: &Path, store: &ParamStore, meta: &CheckpointMeta) -> CkptResult<Vec<u8>> {
     let mut kinds = BTreeMap::new();
     let mut tensors = Vec::new();
     for p in store.all() {
@@ -188,7 +174,24 @@ pub fn save_checkpoint(path: &Path, store: &ParamStore, meta: &CheckpointMeta) -
     md.insert("step".to_string(), meta.step.to_string());
     md.insert("config".to_string(), meta.config.to_string());
     md.insert("kinds".to_string(), serde_json::to_string(&kinds).expect("a map of strings serialises"));
-    write_safetensors(path, tensors, md)
+    safetensors_bytes(path, tensors, md)
+}
+
+/// The metadata (step, config) of the checkpoint `path`, without loading its tensors.
+pub fn read_checkpoint_meta(path: &Path) -> CkptResult<CheckpointMeta> {
+    let bytes = read_file(path)?;
+    let (_, md) = parse(path, &bytes, FORMAT)?;
+    meta_of(path, &md)
+}
+
+fn meta_of(path: &Path, md: &HashMap<String, String>) -> CkptResult<CheckpointMeta> {
+    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_path_buf(), detail };
+    let step = md.get("step").map(|s| s.parse::<u64>()).transpose().map_err(|e| corrupt(format!("step: {e}")))?.unwrap_or(0);
+    let config = match md.get("config") {
+        Some(c) => serde_json::from_str(c).map_err(|e| corrupt(format!("config: {e}")))?,
+        None => serde_json::Value::Null,
+    };
+    Ok(CheckpointMeta { step, config })
 }
 
 /// Loads `path` into `store`: every entry of the store must be in the file with the same shape
@@ -197,15 +200,10 @@ pub fn save_checkpoint(path: &Path, store: &ParamStore, meta: &CheckpointMeta) -
 pub fn load_checkpoint(path: &Path, store: &ParamStore) -> CkptResult<CheckpointMeta> {
     let bytes = read_file(path)?;
     let (st, md) = parse(path, &bytes, FORMAT)?;
-    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_path_buf(), detail };
-    let step = md.get("step").map(|s| s.parse::<u64>()).transpose().map_err(|e| corrupt(format!("step: {e}")))?.unwrap_or(0);
-    let config = match md.get("config") {
-        Some(c) => serde_json::from_str(c).map_err(|e| corrupt(format!("config: {e}")))?,
-        None => serde_json::Value::Null,
-    };
+    let meta = meta_of(path, &md)?;
     let entries: Vec<(String, Param)> = store.all().into_iter().map(|p| (p.name().to_string(), p)).collect();
     load_entries(path, &st, &entries)?;
-    Ok(CheckpointMeta { step, config })
+    Ok(meta)
 }
 
 /// Loads `entries` (the name each has in the file, and the parameter it goes to) from `st`:
@@ -308,6 +306,12 @@ pub fn load_prefixed(path: &Path, store: &ParamStore, prefix: &str) -> CkptResul
 /// Saves the AdamW state (moments `adamw.m.<name>`, `adamw.v.<name>`, per-parameter step counts
 /// and hyper-parameters in the metadata) and, when given, the EMA shadows (`ema.<name>`).
 pub fn save_optimizer(path: &Path, opt: &AdamW, ema: Option<&Ema>) -> CkptResult<()> {
+    let bytes = optimizer_bytes(path, opt, ema)?;
+    crate::fsio::atomic_write(path, &bytes).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
+}
+
+/// The bytes [`save_optimizer`] would write; `path` only names the file in errors.
+pub fn optimizer_bytes(path: &Path, opt: &AdamW, ema: Option<&Ema>) -> CkptResult<Vec<u8>> {
     let mut tensors = Vec::new();
     let mut steps = BTreeMap::new();
     for (i, p) in opt.params().iter().enumerate() {
@@ -330,7 +334,7 @@ pub fn save_optimizer(path: &Path, opt: &AdamW, ema: Option<&Ema>) -> CkptResult
     if let Some(e) = ema {
         md.insert("ema_decay".to_string(), e.decay().to_string());
     }
-    write_safetensors(path, tensors, md)
+    safetensors_bytes(path, tensors, md)
 }
 
 /// Loads a file written by [`save_optimizer`] into `opt` (and `ema`): checks that every state

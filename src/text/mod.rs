@@ -321,8 +321,6 @@ fn write_atomic(path: &Path, disk: &DiskCache) -> Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(io)?;
     }
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
     let json = serde_json::to_string(disk).map_err(|e| TextError::Format { file: path.to_path_buf(), detail: e.to_string() })?;
-    std::fs::write(&tmp, json).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    crate::fsio::atomic_write(path, json.as_bytes()).map_err(io)
 }

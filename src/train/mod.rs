@@ -2,15 +2,16 @@
 //! likelihood) -> AdamW + EMA, with a progress bar, JSONL metrics, a loss plot and a checkpoint
 //! every epoch that `--resume` continues from.
 //!
-//! Run directory layout (all writes are atomic: temporary file, then rename):
-//! `config.toml`, `model.safetensors` (weights + buffers; metadata: config, normaliser, epoch),
-//! `model.optim.safetensors` (AdamW moments + EMA shadows), `ema.safetensors` (EMA weights, what
-//! `fpv eval` uses), `metrics.jsonl`, `loss.png`.
+//! Run directory layout (all writes are atomic: temporary file, then rename, [`crate::fsio`]):
+//! `config.toml`, `model.safetensors` (weights + buffers; metadata: config, normaliser, epoch,
+//! position in the epoch and noise stream), `model.optim.safetensors` (AdamW moments + EMA
+//! shadows), `ema.safetensors` (EMA weights, what `fpv eval` uses) — these three are one
+//! checkpoint set, replaced together ([`crate::fsio::write_set`]) — `metrics.jsonl`, `loss.png`.
 
 use crate::data::dataset::{epoch_batches, spawn_loader, Batch, Dataset, Normalizer, PROPRIO_DIM};
 use crate::data::Episode;
 use crate::model::{Config, Observation, Policy};
-use crate::nn::checkpoint::{load_checkpoint, load_optimizer, optimizer_path, save_checkpoint, save_optimizer, CheckpointMeta};
+use crate::nn::checkpoint::{checkpoint_bytes, load_checkpoint, load_optimizer, optimizer_bytes, optimizer_path, read_checkpoint_meta, CheckpointMeta};
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, Ema, LrSchedule};
 use crate::{Device, Tensor};
 use anyhow::{anyhow, bail, Context, Result};
@@ -27,6 +28,13 @@ pub const MODEL_FILE: &str = "model.safetensors";
 /// EMA weights file of a run (used for evaluation).
 pub const EMA_FILE: &str = "ema.safetensors";
 
+/// Optimiser companion file of a run (AdamW moments, EMA shadows).
+pub const OPTIM_FILE: &str = "model.optim.safetensors";
+/// The per-step log of a run.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+/// The files of one checkpoint, written together by [`crate::fsio::write_set`].
+pub const CHECKPOINT_SET: [&str; 3] = [MODEL_FILE, OPTIM_FILE, EMA_FILE];
+
 /// What `fpv train` was asked to do.
 #[derive(Clone, Debug)]
 pub struct TrainArgs {
@@ -38,21 +46,39 @@ pub struct TrainArgs {
     pub out: PathBuf,
     /// Compute device.
     pub device: Device,
-    /// Continue from the run directory's last checkpoint.
+    /// Continue from the run directory's last checkpoint (a run with none starts from step 0).
     pub resume: bool,
-    /// Stop after this many optimiser steps in total (for tests and quick runs).
+    /// Stop once this many optimiser steps are done in total (0: train nothing).
     pub max_steps: Option<u64>,
     /// Show a progress bar.
     pub progress: bool,
 }
 
-/// What a run's checkpoint metadata carries besides the step.
+/// What a run's checkpoint metadata carries besides the step. The optional fields are absent in
+/// checkpoints written before exact resume existed (such a run resumes, but not bit-exactly).
 #[derive(serde::Serialize, serde::Deserialize)]
 struct RunMeta {
     config_toml: String,
     normalizer: Normalizer,
+    /// Epochs finished.
     epoch: usize,
     text_encoder: String,
+    /// Samples in the training data (with the batch size, the batches per epoch: a resumed run
+    /// must see the same data to continue its epoch where it stopped).
+    #[serde(default)]
+    samples: Option<usize>,
+    /// 32-bit words drawn so far from the noise generator (sigmas and noise), so a resumed run
+    /// continues its stream.
+    #[serde(default)]
+    rng_words: Option<u64>,
+    /// Sum and count of the losses of the unfinished epoch (for its `epoch_end` mean).
+    #[serde(default)]
+    epoch_loss: Option<(f64, usize)>,
+    /// Points per stored cloud and image side of the training demos (what `fpv eval` must feed).
+    #[serde(default)]
+    data_points: Option<usize>,
+    #[serde(default)]
+    data_image_size: Option<usize>,
 }
 
 /// The summary `train` returns.
@@ -60,12 +86,16 @@ struct RunMeta {
 pub struct TrainSummary {
     /// Optimiser steps taken in total.
     pub steps: u64,
+    /// Optimiser steps taken by this call (0: the run was already at its limit; nothing written).
+    pub new_steps: u64,
     /// Epochs finished in total.
     pub epochs: usize,
     /// Mean loss of the first epoch run in this call.
     pub first_loss: f32,
     /// Mean loss of the last epoch run in this call.
     pub last_loss: f32,
+    /// Whether a Ctrl-C ([`STOP`]) ended the call early.
+    pub interrupted: bool,
 }
 
 /// Turns a host batch into model inputs on `device`: the observation (with `b.frames` frames per
@@ -97,21 +127,133 @@ pub fn embed_instructions(episodes: &[Episode], encoder: &crate::text::TextEncod
 /// Set by the Ctrl-C handler: the loop finishes the current step, checkpoints, and returns.
 pub static STOP: AtomicBool = AtomicBool::new(false);
 
-fn append_jsonl(path: &Path, v: &serde_json::Value) -> Result<()> {
-    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("opening {}", path.display()))?;
-    writeln!(f, "{v}")?;
+/// The training noise generator with a count of the 32-bit words drawn from it, so that a
+/// resumed run can continue the stream: ChaCha's output is one word sequence, and `next_u64`
+/// takes two words, `fill_bytes` a word per started 4 bytes, whatever the position.
+struct CountingRng {
+    inner: rand::rngs::StdRng,
+    words: u64,
+}
+
+impl CountingRng {
+    /// The stream of `seed`, after `words` words.
+    fn at(seed: u64, words: u64) -> CountingRng {
+        use rand::RngCore;
+        let mut inner = rand::rngs::StdRng::seed_from_u64(seed);
+        for _ in 0..words {
+            inner.next_u32();
+        }
+        CountingRng { inner, words }
+    }
+}
+
+impl rand::RngCore for CountingRng {
+    fn next_u32(&mut self) -> u32 {
+        self.words += 1;
+        self.inner.next_u32()
+    }
+    fn next_u64(&mut self) -> u64 {
+        self.words += 2;
+        self.inner.next_u64()
+    }
+    fn fill_bytes(&mut self, dest: &mut [u8]) {
+        self.words += dest.len().div_ceil(4) as u64;
+        self.inner.fill_bytes(dest)
+    }
+}
+
+/// The config fields that may differ when a run is resumed: its length (`train.epochs`; the
+/// learning-rate schedule is recomputed for the new total, see the README), its name, and the
+/// pretrained-weights path (read only when a run starts; the checkpoint holds every weight).
+const RESUMABLE_FIELDS: [&str; 3] = ["name", "train.epochs", "model.sugar_weights"];
+
+fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, x) in t {
+                flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, x, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+/// The fields in which `now` differs from the config a run was trained with (`run`) that a
+/// resume cannot accept, each as `field: <run's value> in the run, <value> now`.
+pub fn resume_differences(run: &Config, now: &Config) -> Vec<String> {
+    let table = |c: &Config| {
+        let mut m = std::collections::BTreeMap::new();
+        if let Ok(v) = toml::Value::try_from(c) {
+            flatten("", &v, &mut m);
+        }
+        m
+    };
+    let (a, b) = (table(run), table(now));
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let unset = "(unset)".to_string();
+    keys.into_iter()
+        .filter(|k| !RESUMABLE_FIELDS.contains(&k.as_str()) && a.get(*k) != b.get(*k))
+        .map(|k| format!("{k}: {} in the run, {} now", a.get(k).unwrap_or(&unset), b.get(k).unwrap_or(&unset)))
+        .collect()
+}
+
+/// Whether `cfg`'s network reads point clouds.
+fn reads_points(cfg: &Config) -> bool {
+    use crate::model::config::{Architecture, Variant};
+    match cfg.model.architecture {
+        Architecture::FpvNet => cfg.model.variant != Variant::RgbOnly,
+        Architecture::Dp3 => true,
+        Architecture::BcTransformer => false,
+    }
+}
+
+/// Rewrites `metrics.jsonl` to what a checkpoint at `step` had logged: step lines up to `step`
+/// and the `epoch_end` lines of the epochs it finished (`per_epoch` steps each). Lines logged
+/// after that checkpoint (a crash or kill came before the next) and a torn last line go.
+fn truncate_metrics(path: &Path, step: u64, per_epoch: u64) -> Result<()> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+        Err(e) => return Err(anyhow!("reading {}: {e}", path.display())),
+    };
+    let mut kept = String::new();
+    let mut seen = Vec::new();
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else { continue };
+        let keep = if let Some(s) = v.get("step").and_then(|x| x.as_u64()) {
+            let ok = s <= step && !seen.contains(&s);
+            if ok {
+                seen.push(s);
+            }
+            ok
+        } else if let Some(e) = v.get("epoch_end").and_then(|x| x.as_u64()) {
+            e * per_epoch <= step
+        } else {
+            false
+        };
+        if keep {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    crate::fsio::atomic_write(path, kept.as_bytes())?;
     Ok(())
 }
 
+/// The checkpoint set of a run: weights, optimiser (with EMA shadows) and EMA weights, written
+/// together (a crash leaves the previous set or this one).
 fn save_run(model: &Policy, opt: &AdamW, ema: &mut Ema, out: &Path, meta: &RunMeta) -> Result<()> {
     let cm = CheckpointMeta { step: opt.steps(), config: serde_json::to_value(meta)? };
-    save_checkpoint(&out.join(MODEL_FILE), model.store(), &cm)?;
-    save_optimizer(&optimizer_path(&out.join(MODEL_FILE)), opt, Some(ema))?;
+    let weights = checkpoint_bytes(&out.join(MODEL_FILE), model.store(), &cm)?;
+    let optim = optimizer_bytes(&out.join(OPTIM_FILE), opt, Some(ema))?;
     ema.swap()?;
-    let r = save_checkpoint(&out.join(EMA_FILE), model.store(), &cm);
+    let averaged = checkpoint_bytes(&out.join(EMA_FILE), model.store(), &cm);
     ema.swap()?;
-    r?;
-    Ok(())
+    let averaged = averaged?;
+    crate::fsio::write_set(out, &[(MODEL_FILE, &weights), (OPTIM_FILE, &optim), (EMA_FILE, &averaged)])
+        .with_context(|| format!("writing the checkpoint of step {} in {} (the previous checkpoint is kept)", opt.steps(), out.display()))
 }
 
 /// Builds the network a checkpoint will be loaded into: the checkpoint holds every weight, so
@@ -131,16 +273,71 @@ pub fn load_run(dir: &Path, device: Device, ema: bool) -> Result<(Policy, Normal
 /// [`load_run`], plus the fingerprint of the text encoder the run was trained with (compare it
 /// with [`TextEncoder::fingerprint`](crate::text::TextEncoder::fingerprint) before evaluating).
 pub fn load_run_with_text(dir: &Path, device: Device, ema: bool) -> Result<(Policy, Normalizer, String)> {
+    let r = open_run(dir, device, ema)?;
+    Ok((r.model, r.normalizer, r.text_encoder))
+}
+
+/// A run loaded for evaluation: [`open_run`].
+pub struct LoadedRun {
+    /// The network with the run's weights.
+    pub model: Policy,
+    /// The normaliser fitted on its training data.
+    pub normalizer: Normalizer,
+    /// Fingerprint of the text encoder it was trained with.
+    pub text_encoder: String,
+    /// Points per stored cloud of its training demos (`None` for runs older than this field).
+    pub data_points: Option<usize>,
+    /// Image side of its training demos (`None` for older runs).
+    pub data_image_size: Option<usize>,
+    /// Optimiser steps it was trained for.
+    pub step: u64,
+}
+
+/// Loads a run directory (EMA weights when `ema`) and checks that every weight is finite: a
+/// diverged run is an error naming the tensor, not a policy that fails every episode.
+pub fn open_run(dir: &Path, device: Device, ema: bool) -> Result<LoadedRun> {
     let cfg_path = dir.join("config.toml");
     let cfg = Config::load(&cfg_path)?;
     let model = model_for_checkpoint(&cfg, device)?;
     let file = dir.join(if ema { EMA_FILE } else { MODEL_FILE });
     let meta = load_checkpoint(&file, model.store())?;
     let rm: RunMeta = serde_json::from_value(meta.config).map_err(|e| anyhow!("{}: bad run metadata: {e}", file.display()))?;
-    Ok((model, rm.normalizer, rm.text_encoder))
+    for p in model.store().all() {
+        if p.dtype() == crate::DType::F32 {
+            let v = p.value().to_vec_f32()?;
+            let bad = v.iter().filter(|x| !x.is_finite()).count();
+            if bad > 0 {
+                bail!(
+                    "{}: tensor {} holds {bad} non-finite values (NaN or infinity) of {}; expected finite weights (the run diverged: train it again from an earlier checkpoint or with a lower lr)",
+                    file.display(),
+                    p.name(),
+                    v.len()
+                );
+            }
+        }
+    }
+    Ok(LoadedRun {
+        model,
+        normalizer: rm.normalizer,
+        text_encoder: rm.text_encoder,
+        data_points: rm.data_points,
+        data_image_size: rm.data_image_size,
+        step: meta.step,
+    })
+}
+
+/// Batches per epoch for `samples` samples (the last partial batch is dropped, as in training).
+fn batches_per_epoch(samples: usize, batch_size: usize) -> u64 {
+    epoch_batches(samples, batch_size, 0, 0, true).len() as u64
 }
 
 /// Trains; returns when the epochs (or `max_steps`) are done, or on Ctrl-C after a checkpoint.
+///
+/// A run resumed from any checkpoint (one per epoch, one on Ctrl-C or at `max_steps`) continues
+/// exactly: same batches from the same position in the epoch, same noise stream, same schedule
+/// position, same optimiser and EMA state, so its weights are bit-identical to a run that was
+/// never interrupted, and `metrics.jsonl` is cut back to the checkpoint first, so that every
+/// step is logged once.
 pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSummary> {
     let cfg = &args.config;
     if text.dim() != cfg.model.text_dim {
@@ -153,73 +350,149 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             text.dim()
         );
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let cfg_path = args.out.join("config.toml");
-    let cfg_text = cfg.to_toml();
-    if args.resume {
-        let prev = std::fs::read_to_string(&cfg_path).with_context(|| format!("--resume: no run in {} ({} missing)", args.out.display(), cfg_path.display()))?;
-        let prev = Config::from_toml(&prev, &cfg_path.display().to_string())?;
-        if &prev != cfg {
+    let Some(first) = args.episodes.first() else { bail!("no episodes to train on") };
+    if reads_points(cfg) && first.num_points == 0 {
+        bail!(
+            "config {:?} (model.variant / architecture {:?}) reads point clouds, but the demos have none (no obs/point_cloud in the HDF5 files); collect them with `fpv collect` or use an rgb_only config",
+            cfg.name,
+            cfg.model.architecture
+        );
+    }
+    let samples: usize = args.episodes.iter().map(|e| e.len()).sum();
+    let per_epoch = batches_per_epoch(samples, cfg.train.batch_size);
+    if per_epoch == 0 {
+        bail!("the demos hold no samples to train on");
+    }
+    let total_steps = per_epoch.checked_mul(cfg.train.epochs as u64).ok_or_else(|| anyhow!("train.epochs = {} is too large", cfg.train.epochs))?;
+    let target = total_steps.min(args.max_steps.unwrap_or(u64::MAX));
+    let out = &args.out;
+    let cfg_path = out.join("config.toml");
+    let metrics = out.join(METRICS_FILE);
+    let summary = |steps: u64, new_steps: u64| TrainSummary {
+        steps,
+        new_steps,
+        epochs: (steps / per_epoch) as usize,
+        first_loss: f32::NAN,
+        last_loss: f32::NAN,
+        interrupted: STOP.load(Ordering::Relaxed),
+    };
+    // Finish or drop a checkpoint set that a crash interrupted before anything reads it.
+    if out.is_dir() {
+        crate::fsio::recover_set(out, &CHECKPOINT_SET).with_context(|| format!("recovering the checkpoint in {}", out.display()))?;
+    }
+    let have_ckpt = out.join(MODEL_FILE).exists();
+    if !args.resume && have_ckpt {
+        bail!("{} already holds a run; pass --resume to continue it or choose another --out", out.display());
+    }
+    if args.resume && cfg_path.exists() {
+        let prev = Config::load(&cfg_path)?;
+        let diffs = resume_differences(&prev, cfg);
+        if !diffs.is_empty() {
             bail!(
-                "--resume: the run in {} was trained with config {:?}, not {:?}; use a new --out or the same config",
-                args.out.display(),
-                prev.name,
-                cfg.name
+                "--resume: the run in {} was trained with another config ({} field{} differ: {}); only train.epochs (and --epochs / --max-steps) may change; use a new --out for a new run",
+                out.display(),
+                diffs.len(),
+                if diffs.len() == 1 { "" } else { "s" },
+                diffs.join("; ")
             );
         }
-    } else if args.out.join(MODEL_FILE).exists() {
-        bail!("{} already holds a run; pass --resume to continue it or choose another --out", args.out.display());
     }
-    crate::nn::checkpoint::atomic_write(&cfg_path, cfg_text.as_bytes())?;
+    // The checkpoint to continue from: its metadata says where the run stands.
+    let resume_from: Option<(u64, RunMeta)> = if args.resume && have_ckpt {
+        let meta = read_checkpoint_meta(&out.join(MODEL_FILE))?;
+        let rm: RunMeta = serde_json::from_value(meta.config).map_err(|e| anyhow!("{}: bad run metadata: {e}", out.join(MODEL_FILE).display()))?;
+        if let Some(n) = rm.samples.filter(|&n| n != samples) {
+            bail!(
+                "--resume: the run in {} was trained on {n} samples, but --data now holds {samples}; resume with the same demo files (or start a new run)",
+                out.display()
+            );
+        }
+        Some((meta.step, rm))
+    } else {
+        None
+    };
+    let start_step = resume_from.as_ref().map_or(0, |(s, _)| *s);
+    if start_step >= target {
+        // Nothing to train: the run (if any) is left exactly as it is.
+        return Ok(summary(start_step, 0));
+    }
+    if args.resume && !have_ckpt && args.progress {
+        eprintln!("--resume: no checkpoint in {} yet; starting the run from step 0", out.display());
+    }
 
-    let model = if args.resume { model_for_checkpoint(cfg, args.device)? } else { Policy::new(cfg, args.device)? };
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let cfg_text = cfg.to_toml();
+    crate::fsio::atomic_write(&cfg_path, cfg_text.as_bytes())?;
+    truncate_metrics(&metrics, start_step, per_epoch)?;
+
+    let model = if resume_from.is_some() { model_for_checkpoint(cfg, args.device)? } else { Policy::new(cfg, args.device)? };
     let embeddings = embed_instructions(&args.episodes, text)?;
-    let mut normalizer = Normalizer::fit(&args.episodes)?;
-    let mut start_epoch = 0;
     let trainable = model.store().trainable();
     let mut opt = AdamW::new(
         trainable.clone(),
         AdamWConfig { lr: cfg.train.lr, weight_decay: cfg.train.weight_decay, ..AdamWConfig::default() },
     );
-    if args.resume {
-        let meta = load_checkpoint(&args.out.join(MODEL_FILE), model.store())?;
-        let rm: RunMeta = serde_json::from_value(meta.config)?;
-        normalizer = rm.normalizer;
-        start_epoch = rm.epoch;
-    }
+    let (normalizer, mut rng, mut epoch_loss) = match &resume_from {
+        Some((step, rm)) => {
+            load_checkpoint(&out.join(MODEL_FILE), model.store())?;
+            // Checkpoints from before the word count continue with the old reseeding (not exact).
+            let rng = match rm.rng_words {
+                Some(w) => CountingRng::at(cfg.train.seed, w),
+                None => CountingRng::at(cfg.train.seed ^ step, 0),
+            };
+            (rm.normalizer.clone(), rng, rm.epoch_loss.unwrap_or((0.0, 0)))
+        }
+        None => (Normalizer::fit(&args.episodes)?, CountingRng::at(cfg.train.seed, 0), (0.0, 0)),
+    };
     let mut ema = Ema::new(&trainable, cfg.train.ema_decay);
-    if args.resume {
-        load_optimizer(&optimizer_path(&args.out.join(MODEL_FILE)), &mut opt, Some(&mut ema))?;
+    if resume_from.is_some() {
+        load_optimizer(&optimizer_path(&out.join(MODEL_FILE)), &mut opt, Some(&mut ema))?;
     }
     // Each sample: the frames the model sees, each with the actions one `sample` call returns.
     let (horizon, context) = (model.actions_per_call(), model.context());
     let data = Arc::new(Dataset::new(args.episodes.clone(), normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?);
-    let per_epoch = epoch_batches(data.len(), cfg.train.batch_size, cfg.train.seed, 0, true).len() as u64;
-    let total_steps = per_epoch * cfg.train.epochs as u64;
     let schedule = if cfg.train.warmup_steps > 0 {
         LrSchedule::WarmupCosine { lr: cfg.train.lr, warmup_steps: cfg.train.warmup_steps as u64, total_steps, min_lr: cfg.train.lr * 0.1 }
     } else {
         LrSchedule::Constant { lr: cfg.train.lr }
     };
-    let metrics = args.out.join("metrics.jsonl");
-    let meta = |epoch| RunMeta { config_toml: cfg_text.clone(), normalizer: normalizer.clone(), epoch, text_encoder: text.fingerprint().to_string() };
-    let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.train.seed ^ opt.steps());
-    let bar = if args.progress { indicatif::ProgressBar::new(total_steps) } else { indicatif::ProgressBar::hidden() };
+    let meta = |epoch: usize, rng_words: u64, epoch_loss: (f64, usize)| RunMeta {
+        config_toml: cfg_text.clone(),
+        normalizer: normalizer.clone(),
+        epoch,
+        text_encoder: text.fingerprint().to_string(),
+        samples: Some(samples),
+        rng_words: Some(rng_words),
+        epoch_loss: Some(epoch_loss),
+        data_points: Some(first.num_points),
+        data_image_size: Some(first.height),
+    };
+    let bar = if args.progress { indicatif::ProgressBar::new(target) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  epoch {prefix}  {msg}  [{elapsed} < {eta}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    bar.set_position(opt.steps());
+    bar.set_position(start_step);
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&metrics).with_context(|| format!("opening {}", metrics.display()))?;
     let (mut first_loss, mut last_loss) = (f32::NAN, f32::NAN);
-    let mut epochs_done = start_epoch;
-    'epochs: for epoch in start_epoch..cfg.train.epochs {
+    let mut last_ckpt = resume_from.as_ref().map(|(s, _)| *s);
+    let mut interrupted = false;
+    while opt.steps() < target && !interrupted {
+        let step0 = opt.steps();
+        let epoch = (step0 / per_epoch) as usize;
+        let skip = (step0 % per_epoch) as usize;
         bar.set_prefix(format!("{}/{}", epoch + 1, cfg.train.epochs));
-        let batches = epoch_batches(data.len(), cfg.train.batch_size, cfg.train.seed, epoch as u64, true);
+        let mut batches = epoch_batches(data.len(), cfg.train.batch_size, cfg.train.seed, epoch as u64, true);
+        // The batches still to run: those after the checkpoint's position, up to the target.
+        let todo = ((target - step0) as usize).min(batches.len() - skip);
+        batches = batches.into_iter().skip(skip).take(todo).collect();
         let rx = spawn_loader(data.clone(), batches);
-        let (mut sum, mut n) = (0f64, 0usize);
         let t_epoch = Instant::now();
-        let mut stopped = false;
         for batch in rx {
+            if STOP.load(Ordering::Relaxed) {
+                interrupted = true;
+                break;
+            }
             let batch = batch?;
             let t0 = Instant::now();
             let (obs, actions) = batch_to_observation(&batch, args.device)?;
@@ -227,12 +500,11 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             let lv = loss.item()?;
             if !lv.is_finite() {
                 bar.abandon();
-                bail!(
-                    "loss became {lv} at step {} (epoch {}); stopping. The last good checkpoint is in {} (epoch {epochs_done})",
-                    opt.steps() + 1,
-                    epoch + 1,
-                    args.out.display()
-                );
+                let last = match last_ckpt {
+                    Some(s) => format!("the last good checkpoint (step {s}) is in {}", out.display()),
+                    None => "no checkpoint was written yet".to_string(),
+                };
+                bail!("loss became {lv} at step {} (epoch {}); stopping. {last}", opt.steps() + 1, epoch + 1);
             }
             let mut grads = crate::autograd::backward(&loss)?;
             if let Some(max) = cfg.train.grad_clip {
@@ -241,34 +513,47 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             opt.set_lr(schedule.lr_at(opt.steps()));
             opt.step(&grads)?;
             ema.update()?;
-            sum += lv as f64;
-            n += 1;
+            epoch_loss = (epoch_loss.0 + lv as f64, epoch_loss.1 + 1);
             let sps = batch.size as f64 / t0.elapsed().as_secs_f64();
             bar.inc(1);
             bar.set_message(format!("loss {lv:.4}  {sps:.1} samples/s"));
-            append_jsonl(&metrics, &serde_json::json!({"step": opt.steps(), "epoch": epoch + 1, "loss": lv, "lr": schedule.lr_at(opt.steps()), "samples_per_s": sps}))?;
-            if args.max_steps.is_some_and(|m| opt.steps() >= m) || STOP.load(Ordering::Relaxed) {
-                stopped = true;
+            let line = serde_json::json!({"step": opt.steps(), "epoch": epoch + 1, "loss": lv, "lr": schedule.lr_at(opt.steps()), "samples_per_s": sps});
+            log.write_all(format!("{line}\n").as_bytes()).with_context(|| format!("appending to {}", metrics.display()))?;
+            crate::fsio::fault_point(&format!("train:step-{}", opt.steps()));
+            if STOP.load(Ordering::Relaxed) {
+                interrupted = true;
                 break;
             }
         }
-        let mean = (sum / n.max(1) as f64) as f32;
-        if first_loss.is_nan() {
-            first_loss = mean;
+        let step = opt.steps();
+        if step == step0 {
+            break; // interrupted before any step of this call
         }
-        last_loss = mean;
-        // An epoch cut short by Ctrl-C or max_steps is not counted, so --resume repeats it.
-        let finished = if stopped { epoch } else { epoch + 1 };
-        save_run(&model, &opt, &mut ema, &args.out, &meta(finished))?;
-        append_jsonl(&metrics, &serde_json::json!({"epoch_end": epoch + 1, "mean_loss": mean, "seconds": t_epoch.elapsed().as_secs_f64()}))?;
-        epochs_done = finished;
-        if stopped {
-            break 'epochs;
+        let epoch_done = step % per_epoch == 0;
+        if epoch_done {
+            let mean = (epoch_loss.0 / epoch_loss.1.max(1) as f64) as f32;
+            if first_loss.is_nan() {
+                first_loss = mean;
+            }
+            last_loss = mean;
+            let line = serde_json::json!({"epoch_end": epoch + 1, "mean_loss": mean, "seconds": t_epoch.elapsed().as_secs_f64()});
+            log.write_all(format!("{line}\n").as_bytes()).with_context(|| format!("appending to {}", metrics.display()))?;
+            epoch_loss = (0.0, 0);
+        } else {
+            last_loss = (epoch_loss.0 / epoch_loss.1.max(1) as f64) as f32;
+            if first_loss.is_nan() {
+                first_loss = last_loss;
+            }
         }
+        // The log reaches the disk before the checkpoint that it must not run behind.
+        log.sync_data().with_context(|| format!("syncing {}", metrics.display()))?;
+        save_run(&model, &opt, &mut ema, out, &meta((step / per_epoch) as usize, rng.words, epoch_loss))?;
+        last_ckpt = Some(step);
     }
     bar.finish_and_clear();
-    plot_loss(&metrics, &args.out.join("loss.png")).ok();
-    Ok(TrainSummary { steps: opt.steps(), epochs: epochs_done, first_loss, last_loss })
+    plot_loss(&metrics, &out.join("loss.png")).ok();
+    let steps = opt.steps();
+    Ok(TrainSummary { first_loss, last_loss, interrupted, ..summary(steps, steps - start_step) })
 }
 
 /// Draws the per-step loss of `metrics.jsonl` into a PNG (log-scale y), without text so that no

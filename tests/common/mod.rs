@@ -116,3 +116,66 @@ pub fn train_and_reload(cfg: &Config, text: &fpvnet::text::TextEncoder, tag: &st
     let (ema, _) = load_run(&dir, Device::Cpu, true).unwrap();
     ReloadedRun { dir, summary, model, ema, norm }
 }
+
+/// Every tensor of a safetensors file (dtype, shape and raw bytes by name) and its `step`
+/// metadata: what "bit-identical checkpoints" compares (the metadata map's order is not fixed,
+/// so whole files are not compared byte by byte).
+pub fn tensors_of(path: &std::path::Path) -> (Option<String>, std::collections::BTreeMap<String, (String, Vec<usize>, Vec<u8>)>) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let step = meta.metadata().as_ref().and_then(|m| m.get("step").or_else(|| m.get("steps")).cloned());
+    let map = st.tensors().into_iter().map(|(n, v)| (n, (format!("{:?}", v.dtype()), v.shape().to_vec(), v.data().to_vec()))).collect();
+    (step, map)
+}
+
+/// The `(step, loss bits)` lines and the `epoch_end` numbers of a run's `metrics.jsonl`, in order.
+pub fn metrics_of(dir: &std::path::Path) -> (Vec<(u64, u64)>, Vec<u64>) {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
+    let (mut steps, mut ends) = (Vec::new(), Vec::new());
+    for l in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap_or_else(|e| panic!("metrics line {l:?}: {e}"));
+        if let Some(s) = v.get("step").and_then(|x| x.as_u64()) {
+            steps.push((s, v["loss"].as_f64().unwrap().to_bits()));
+        } else if let Some(e) = v.get("epoch_end").and_then(|x| x.as_u64()) {
+            ends.push(e);
+        }
+    }
+    (steps, ends)
+}
+
+/// Asserts that the checkpoint sets of two run folders hold bit-identical tensors and steps.
+pub fn assert_same_checkpoints(a: &std::path::Path, b: &std::path::Path) {
+    for f in fpvnet::train::CHECKPOINT_SET {
+        let (sa, ta) = tensors_of(&a.join(f));
+        let (sb, tb) = tensors_of(&b.join(f));
+        assert_eq!(sa, sb, "{f}: step differs between {} and {}", a.display(), b.display());
+        assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>(), "{f}: tensor names differ");
+        for (name, x) in &ta {
+            assert!(x == &tb[name], "{f}: tensor {name} differs between {} and {}", a.display(), b.display());
+        }
+    }
+}
+
+/// A tiny FPV-Net config for tests that run the `fpv` binary (32 px images, 64 points, 1 block).
+pub const TINY_CLI_CONFIG: &str = r#"
+name = "tiny_cli"
+[model]
+variant = "cond_on_rgb"
+image_tokens = "local8x8"
+num_points = 64
+num_groups = 8
+group_size = 8
+point_mlp = [16, 32]
+embed_dim = 32
+blocks = 1
+heads = 2
+image_size = 32
+resnet_width = 4
+cond_layers = 1
+[train]
+batch_size = 32
+epochs = 3
+lr = 1e-3
+warmup_steps = 2
+"#;

@@ -50,6 +50,9 @@ pub struct CollectArgs {
     /// Give up after this many attempts per task (default: 2 x demos + 10).
     #[arg(long)]
     pub max_attempts: Option<usize>,
+    /// Replace an existing output file (without it, an existing `.hdf5` is never overwritten).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// A `--crop` value: a box, or none.
@@ -61,7 +64,17 @@ pub fn parse_crop(s: &str) -> Result<Crop, String> {
     match s {
         "kitchen" => Ok(Crop(Some(KITCHEN_WORKSPACE))),
         "none" => Ok(Crop(None)),
-        _ => s.parse::<Aabb>().map(|b| Crop(Some(b))),
+        _ => {
+            let b = s.parse::<Aabb>()?;
+            // NaN compares false, so `min > max` lets it through: check finiteness and volume.
+            if b.min.iter().chain(&b.max).any(|x| !x.is_finite()) {
+                return Err(format!("crop box `{s}`: expected six finite numbers, found a NaN or infinity"));
+            }
+            if (0..3).any(|k| b.min[k] >= b.max[k]) {
+                return Err(format!("crop box `{s}`: expected each minimum below its maximum, found an empty box"));
+            }
+            Ok(Crop(Some(b)))
+        }
     }
 }
 
@@ -107,20 +120,60 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     if args.image_size == 0 || args.points == 0 {
         bail!("--image-size and --points must be at least 1 (got {} and {})", args.image_size, args.points);
     }
-    match (&args.task, &args.group) {
+    if args.max_attempts == Some(0) {
+        bail!("--max-attempts must be at least 1 (got 0)");
+    }
+    // Attempt i uses seed + i: the whole range must fit in a u64 (no silent wrap-around).
+    let attempts = max_attempts(args)?;
+    if args.seed.checked_add(attempts as u64 - 1).is_none() {
+        bail!("--seed {} with up to {attempts} attempts: the last attempt's seed would pass {} (u64::MAX); use a smaller --seed or --max-attempts", args.seed, u64::MAX);
+    }
+    // Every output is checked before anything is collected.
+    let outs: Vec<(&str, PathBuf)> = match (&args.task, &args.group) {
         (Some(task), None) => {
             task_by_name(task)?;
-            collect_task(task, &args.out, args)
+            if args.out.is_dir() {
+                bail!("--out {} is a folder; with --task, --out is the .hdf5 file to write (use --group for a folder)", args.out.display());
+            }
+            vec![(task.as_str(), args.out.clone())]
         }
         (None, Some(group)) => {
-            let tasks = tasks_in_group(group)?;
-            std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-            for t in tasks {
-                collect_task(t.name, &args.out.join(format!("{}.hdf5", t.name)), args)?;
+            if args.out.exists() && !args.out.is_dir() {
+                bail!("--out {} is a file; with --group, --out is the folder for one .hdf5 per task", args.out.display());
             }
-            Ok(())
+            tasks_in_group(group)?.into_iter().map(|t| (t.name, args.out.join(format!("{}.hdf5", t.name)))).collect()
         }
         _ => bail!("give exactly one of --task NAME or --group G"),
+    };
+    for (_, out) in &outs {
+        if out.exists() && !args.force {
+            bail!("{} already exists; pass --force to replace it (or choose another --out)", out.display());
+        }
+        if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+            if parent.exists() && !parent.is_dir() {
+                bail!("cannot write {}: {} is not a folder", out.display(), parent.display());
+            }
+        }
+    }
+    if args.group.is_some() {
+        std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    }
+    for (task, out) in &outs {
+        collect_task(task, out, args)?;
+    }
+    Ok(())
+}
+
+/// The attempt limit per task: `--max-attempts`, else 2 x demos + 10 (an error when that
+/// overflows, e.g. for `--demos 9223372036854775808`).
+fn max_attempts(args: &CollectArgs) -> Result<usize> {
+    match args.max_attempts {
+        Some(n) => Ok(n),
+        None => args
+            .demos
+            .checked_mul(2)
+            .and_then(|n| n.checked_add(10))
+            .ok_or_else(|| anyhow::anyhow!("--demos {}: too many (the default attempt limit 2 x demos + 10 overflows); pass a smaller --demos", args.demos)),
     }
 }
 
@@ -137,14 +190,32 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
         num_points: pc.num_points,
         control_freq: CONTROL_HZ,
     };
+    if args.resume && partial_path(out).exists() {
+        // Refuse another seed before the writer touches the file (resume drops a torn demo).
+        let stored = fpvnet::data::hdf5::DemoFile::open(&partial_path(out)).and_then(|f| f.env_args());
+        if let Ok(stored) = stored {
+            if stored.seed != args.seed {
+                bail!(
+                    "--resume: {} was collected with --seed {}, not {}; resume with --seed {} (or delete it to start over)",
+                    partial_path(out).display(),
+                    stored.seed,
+                    args.seed,
+                    stored.seed
+                );
+            }
+        }
+    }
     let mut writer = if args.resume {
         DemoWriter::resume(out, &env_args)?
     } else {
         DemoWriter::create(out, &env_args)?
     };
     // A resumed run continues after the last seed it stored, so no scene is used twice.
-    let first_seed = writer.last_seed().map_or(args.seed, |s| s + 1);
-    let max_attempts = args.max_attempts.unwrap_or(2 * args.demos + 10);
+    let first_seed = match writer.last_seed() {
+        Some(s) => s.checked_add(1).ok_or_else(|| anyhow::anyhow!("{}: its last demo used seed {s} (u64::MAX); no seed is left to continue with", partial_path(out).display()))?,
+        None => args.seed,
+    };
+    let max_attempts = max_attempts(args)?;
     let bar = ProgressBar::new(args.demos as u64);
     bar.set_style(
         ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} demos {msg} ({elapsed})")
@@ -167,20 +238,25 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
             for ep in rx {
                 writer.write_demo(&ep)?;
                 wbar.inc(1);
+                fpvnet::fsio::fault_point("collect:demo");
             }
             Ok(writer)
         });
         let mut failure = None;
         while kept < args.demos {
             if attempts >= max_attempts {
-                failure = Some(anyhow::anyhow!(
-                    "{task}: only {kept} of {} demos succeeded in {attempts} attempts; the finished ones are in {}",
-                    args.demos,
-                    partial_path(out).display()
-                ));
+                let kept_where = if kept == 0 {
+                    "none was kept, so no file was written".to_string()
+                } else {
+                    format!("the finished ones are in {} (continue with --resume)", partial_path(out).display())
+                };
+                failure = Some(anyhow::anyhow!("{task}: only {kept} of {} demos succeeded in {attempts} attempts; {kept_where}", args.demos));
                 break;
             }
-            let seed = first_seed + attempts as u64;
+            let Some(seed) = first_seed.checked_add(attempts as u64) else {
+                failure = Some(anyhow::anyhow!("{task}: the next attempt's seed would pass u64::MAX (after seed {})", first_seed.saturating_add(attempts as u64).saturating_sub(1)));
+                break;
+            };
             attempts += 1;
             let (ep, len) = match run_episode(task, seed, &args.split, &cams, &pc) {
                 Ok(r) => r,
@@ -218,6 +294,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     let writer = written?;
     bar.finish();
     let n = writer.num_demos();
+    fpvnet::fsio::fault_point("collect:finish");
     let path = writer.finish()?;
     let secs = start.elapsed().as_secs_f64();
     println!(
@@ -247,6 +324,11 @@ pub fn run_episode(
     ep.seed = Some(seed);
     loop {
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
+        // A cloud of zeros means that no depth pixel fell inside the crop box: refuse rather
+        // than store clouds that carry nothing.
+        if ep.len() == 0 && obs.point_cloud.iter().all(|&x| x == 0.0) {
+            bail!("{task} seed {seed}: no point of the scene lies inside the crop box {:?}; expected a box that overlaps the kitchen (the default `kitchen` is {:?})", pc.crop, KITCHEN_WORKSPACE);
+        }
         let state = env.state();
         let proprio = proprio(&env);
         let action = expert.act(&env);

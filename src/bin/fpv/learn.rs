@@ -7,7 +7,7 @@ use fpvnet::data::Episode;
 use fpvnet::eval::rollout::{evaluate, EvalArgs};
 use fpvnet::model::Config;
 use fpvnet::sim::tasks::{all_tasks, task_by_name, tasks_in_group, TaskSpec};
-use fpvnet::train::{load_run_with_text, train, TrainArgs, STOP};
+use fpvnet::train::{open_run, train, TrainArgs, STOP};
 use fpvnet::Device;
 use std::path::{Path, PathBuf};
 
@@ -23,16 +23,16 @@ pub struct TrainCmd {
     /// Run directory (checkpoints, metrics, plots).
     #[arg(long)]
     pub out: PathBuf,
-    /// cpu, gpu or auto (a hardware GPU if there is one).
-    #[arg(long, default_value = "auto")]
-    pub device: String,
-    /// Continue the run in --out from its last checkpoint.
+    /// cpu, gpu or auto (a hardware GPU if there is one); default: $FPV_DEVICE, else auto.
+    #[arg(long)]
+    pub device: Option<String>,
+    /// Continue the run in --out from its last checkpoint (or start it, if it has none yet).
     #[arg(long)]
     pub resume: bool,
-    /// Override the config's epochs.
+    /// Override the config's epochs (with --resume: train a finished run longer).
     #[arg(long)]
     pub epochs: Option<usize>,
-    /// Stop after this many optimiser steps in total.
+    /// Stop once this many optimiser steps are done in total (0 trains nothing).
     #[arg(long)]
     pub max_steps: Option<u64>,
 }
@@ -55,15 +55,16 @@ pub struct EvalCmd {
     /// Scene seed of the first episode (episode i uses seed + i).
     #[arg(long, default_value_t = 1_000_000)]
     pub seed: u64,
-    /// Rendered view size (the demos' image size).
-    #[arg(long, default_value_t = 128)]
-    pub render_size: usize,
-    /// Points in the fused cloud before the model's own FPS (the demos' size).
-    #[arg(long, default_value_t = 4096)]
-    pub points: usize,
-    /// cpu, gpu or auto.
-    #[arg(long, default_value = "auto")]
-    pub device: String,
+    /// Rendered view size (default: the training demos' image size).
+    #[arg(long)]
+    pub render_size: Option<usize>,
+    /// Points in the fused cloud before the model's own FPS (default and only accepted value: the
+    /// training demos' size).
+    #[arg(long)]
+    pub points: Option<usize>,
+    /// cpu, gpu or auto; default: $FPV_DEVICE, else auto.
+    #[arg(long)]
+    pub device: Option<String>,
     /// Skip the GIF of each task's first episode.
     #[arg(long)]
     pub no_gif: bool,
@@ -72,8 +73,34 @@ pub struct EvalCmd {
     pub out: Option<PathBuf>,
 }
 
-/// All `.hdf5` files named or inside the named folders, sorted.
+/// The device `--device` names, else `FPV_DEVICE`, else `auto`; an unknown name is an error that
+/// says where it came from.
+pub fn resolve_device(flag: Option<&str>) -> Result<Device> {
+    match flag {
+        Some(name) => Device::from_name(name).with_context(|| format!("--device {name}")),
+        None => {
+            let env = std::env::var("FPV_DEVICE").unwrap_or_default();
+            Device::from_name(&env).with_context(|| format!("FPV_DEVICE={env}"))
+        }
+    }
+}
+
+/// All `.hdf5` files named or inside the named folders, sorted; a file named twice (directly,
+/// through a folder, or by another spelling of its path) is an error, not counted twice.
 fn demo_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let files = demo_files_listed(paths)?;
+    let mut seen: Vec<(PathBuf, &PathBuf)> = Vec::new();
+    for f in &files {
+        let canon = std::fs::canonicalize(f).with_context(|| format!("--data {}", f.display()))?;
+        if let Some((_, first)) = seen.iter().find(|(c, _)| *c == canon) {
+            bail!("--data names {} more than once (also as {}); each demo file must be given once", f.display(), first.display());
+        }
+        seen.push((canon, f));
+    }
+    Ok(files)
+}
+
+fn demo_files_listed(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in paths {
         if p.is_dir() {
@@ -121,29 +148,44 @@ fn install_ctrlc() {
     });
 }
 
-/// Runs `fpv train`.
+/// Runs `fpv train`. A Ctrl-C checkpoints, then exits with code 130 (so that a wrapper can tell
+/// an interrupted run from a finished one).
 pub fn run_train(a: &TrainCmd) -> Result<()> {
     let mut config = Config::load(&a.config)?;
     if let Some(e) = a.epochs {
         config.train.epochs = e;
     }
-    let device = Device::from_name(&a.device)?;
+    let device = resolve_device(a.device.as_deref())?;
     let episodes = load_episodes(&a.data)?;
-    let steps: usize = episodes.iter().map(|e| e.len()).sum();
-    eprintln!("training `{}` on {} ({} demos, {steps} steps) -> {}", config.name, device.describe(), episodes.len(), a.out.display());
+    let samples: usize = episodes.iter().map(|e| e.len()).sum();
+    eprintln!("training `{}` on {} ({} demos, {samples} samples) -> {}", config.name, device.describe(), episodes.len(), a.out.display());
     let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
     install_ctrlc();
     let s = train(TrainArgs { config, episodes, out: a.out.clone(), device, resume: a.resume, max_steps: a.max_steps, progress: true }, &text)?;
-    println!(
-        "trained {} steps, {} epochs; mean loss first epoch {:.4}, last epoch {:.4}; checkpoint in {}",
-        s.steps,
-        s.epochs,
-        s.first_loss,
-        s.last_loss,
-        a.out.display()
-    );
-    if STOP.load(std::sync::atomic::Ordering::Relaxed) {
-        println!("stopped early: continue with `fpv train ... --out {} --resume`", a.out.display());
+    if s.new_steps == 0 {
+        let limit = match a.max_steps {
+            Some(m) if m <= s.steps => format!("--max-steps {m}"),
+            _ => format!("train.epochs = {}", s.epochs.max(a.epochs.unwrap_or(0))),
+        };
+        if a.out.join(fpvnet::train::MODEL_FILE).exists() {
+            println!("nothing to train: the run in {} is at step {} ({} epochs), which already reaches {limit}; nothing was written (raise --max-steps or --epochs to train it longer)", a.out.display(), s.steps, s.epochs);
+        } else {
+            println!("nothing to train: {limit} allows no step; nothing was written");
+        }
+    } else {
+        println!(
+            "trained {} steps ({} in this run), {} epochs; mean loss first epoch {:.4}, last epoch {:.4}; checkpoint in {}",
+            s.steps,
+            s.new_steps,
+            s.epochs,
+            s.first_loss,
+            s.last_loss,
+            a.out.display()
+        );
+    }
+    if s.interrupted || STOP.load(std::sync::atomic::Ordering::Relaxed) {
+        println!("interrupted: continue with `fpv train ... --out {} --resume`", a.out.display());
+        std::process::exit(130);
     }
     Ok(())
 }
@@ -180,9 +222,7 @@ pub fn parse_tasks(list: &str) -> Result<Vec<&'static TaskSpec>> {
 }
 
 fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    fpvnet::fsio::atomic_write(path, text.as_bytes())?;
     Ok(())
 }
 
@@ -193,10 +233,25 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let device = Device::from_name(&a.device)?;
-    let (model, norm, trained_text) = load_run_with_text(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
-    if a.render_size % model.cfg().model.image_size != 0 {
-        bail!("--render-size {} is not a multiple of the model's image size {}", a.render_size, model.cfg().model.image_size);
+    if a.seed.checked_add(a.episodes as u64 - 1).is_none() {
+        bail!("--seed {} with --episodes {}: the last episode's seed would pass {} (u64::MAX); use a smaller --seed", a.seed, a.episodes, u64::MAX);
+    }
+    let device = resolve_device(a.device.as_deref())?;
+    let run = open_run(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
+    let (model, norm, trained_text) = (run.model, run.normalizer, run.text_encoder);
+    // The demos' cloud size and image size are what the model was trained on: default to them,
+    // refuse other cloud sizes (FPS from another count changes the point density it sees).
+    let points = match (a.points, run.data_points) {
+        (Some(p), Some(d)) if p != d => bail!("--points {p}: the run was trained on demos with {d} points per cloud; evaluate with --points {d} (or leave it out)"),
+        (Some(p), _) => p,
+        (None, d) => d.unwrap_or(4096),
+    };
+    if points < model.cfg().model.num_points {
+        bail!("--points {points} is below the model's model.num_points = {}", model.cfg().model.num_points);
+    }
+    let render_size = a.render_size.or(run.data_image_size).unwrap_or(128);
+    if render_size == 0 || render_size % model.cfg().model.image_size != 0 {
+        bail!("--render-size {render_size} is not a multiple of the model's image size {}", model.cfg().model.image_size);
     }
     let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
     if text.dim() != model.cfg().model.text_dim {
@@ -223,13 +278,14 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         episodes: a.episodes,
         split,
         seed: a.seed,
-        render_size: a.render_size,
-        num_points: a.points,
+        render_size,
+        num_points: points,
         gif_dir: (!a.no_gif).then(|| out.clone()),
         device,
     };
     let report = evaluate(&model, &norm, &text, &args, true)?;
     print!("{}", report.table());
+    fpvnet::fsio::fault_point("eval:results");
     write_atomic(&out.join("results.md"), &report.markdown())?;
     write_atomic(&out.join("results.json"), &serde_json::to_string_pretty(&report.json())?)?;
     let (rows, _, _) = report.rows();

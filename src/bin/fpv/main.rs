@@ -62,6 +62,13 @@ const SIM_COMMANDS: [&str; 7] = ["collect", "render", "replay", "tasks", "expert
 
 fn main() {
     let cli = Cli::parse();
+    // An unknown FPV_DEVICE is an error for every command, not only for those that compute.
+    if let Ok(v) = std::env::var("FPV_DEVICE") {
+        if !matches!(v.trim().to_ascii_lowercase().as_str(), "cpu" | "gpu" | "auto" | "") {
+            eprintln!("error: FPV_DEVICE={v:?}: expected one of cpu, gpu, auto (or unset)");
+            std::process::exit(2);
+        }
+    }
     let result: anyhow::Result<()> = match cli.command {
         Command::Device => {
             let dev = fpvnet::Device::from_env();
@@ -102,7 +109,22 @@ fn main() {
         }
     };
     if let Err(e) = result {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_chain(&e));
         std::process::exit(1);
     }
+}
+
+/// The error and its causes joined by ": ", leaving out a cause whose text the message already
+/// holds (error types that print their source in their own message would repeat it, e.g. "No
+/// such file or directory (os error 2)" twice).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut msg = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !msg.contains(&c) {
+            msg.push_str(": ");
+            msg.push_str(&c);
+        }
+    }
+    msg
 }

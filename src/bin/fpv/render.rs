@@ -58,9 +58,11 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     for v in &obs.views {
         save_rgb(v, &args.out.join(format!("{}.png", v.name)))?;
-        depth_image(v).save(args.out.join(format!("{}_depth.png", v.name)))?;
+        let p = args.out.join(format!("{}_depth.png", v.name));
+        fpvnet::fsio::atomic_write_with(&p, |tmp| depth_image(v).save(tmp).map_err(std::io::Error::other))?;
     }
-    point_cloud_image(&obs.point_cloud, 256).save(args.out.join("point_cloud.png"))?;
+    let p = args.out.join("point_cloud.png");
+    fpvnet::fsio::atomic_write_with(&p, |tmp| point_cloud_image(&obs.point_cloud, 256).save(tmp).map_err(std::io::Error::other))?;
     println!("{}: {}", args.task, env.instruction());
     // Bounds of the stored cloud, to help choose a --crop box.
     let axis = |k: usize| {
@@ -80,7 +82,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
 pub fn save_rgb(v: &CameraImage, path: &Path) -> Result<()> {
     let img = RgbImage::from_raw(v.width as u32, v.height as u32, v.rgb.clone())
         .with_context(|| format!("{}: {} RGB bytes for {}x{}", v.name, v.rgb.len(), v.width, v.height))?;
-    img.save(path).with_context(|| format!("writing {}", path.display()))
+    fpvnet::fsio::atomic_write_with(path, |tmp| img.save(tmp).map_err(std::io::Error::other)).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Depth as grey: near is white, far is dark, pixels with no surface are black; the range is the

@@ -72,12 +72,15 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let f = std::fs::File::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     // Speed 10 of 30: NeuQuant palette quality is plenty for 128x128 previews and 3x faster than 1.
-    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(f), 10);
-    enc.set_repeat(Repeat::Infinite)?;
+    let mut bytes = Vec::new();
     let n = frames.len();
-    enc.encode_frames(frames).with_context(|| format!("writing {}", args.out.display()))?;
+    {
+        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
+        enc.set_repeat(Repeat::Infinite)?;
+        enc.encode_frames(frames).with_context(|| format!("encoding {}", args.out.display()))?;
+    }
+    fpvnet::fsio::atomic_write(&args.out, &bytes)?;
     println!("demo {} ({} steps, \"{}\"): {n} frames of {} -> {}", args.demo, t, demo.lang, args.camera, args.out.display());
     Ok(())
 }

@@ -1,0 +1,296 @@
+//! Fault injection on the `fpv` binary: `fpv collect`, `fpv train` and `fpv eval` are killed
+//! (SIGKILL, SIGINT) at chosen points — before the first checkpoint, mid-epoch, inside each phase
+//! of a checkpoint write, between demos, before results are written — and a size-limited file
+//! (RLIMIT_FSIZE, the "disk full" case) makes a checkpoint write fail. After each fault the
+//! command is resumed or rerun and its files are compared with an uninterrupted run: checkpoints
+//! bit for bit, metrics line for line (every step exactly once), demo files and results exactly.
+//!
+//! The points are reached deterministically through the `FPV_FAULT_PAUSE` hook
+//! (`fpvnet::fsio::fault_point`): the process stops there and creates a marker file; the test
+//! then kills it. Everything is tiny (2 demos at 32 px, a 1-block model), so the suite takes a
+//! few minutes on 2 cores.
+
+mod common;
+
+use common::{assert_same_checkpoints, metrics_of};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::sync::OnceLock;
+
+const CONFIG: &str = common::TINY_CLI_CONFIG;
+
+fn fpv() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_fpv"));
+    c.env("FPV_DEVICE", "cpu").env_remove("FPV_FAULT_PAUSE").env_remove("FPV_FAULT_MARKER");
+    c
+}
+
+fn root() -> &'static Path {
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    ROOT.get_or_init(|| {
+        let d = std::env::temp_dir().join(format!("fpvnet-faults-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    })
+}
+
+fn run_ok(mut c: Command) -> String {
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{c:?} failed ({}):\n{}", o.status, String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn collect_cmd(out: &Path, demos: usize) -> Command {
+    let mut c = fpv();
+    c.args(["collect", "--task", "CloseDrawer", "--demos", &demos.to_string(), "--image-size", "32", "--points", "64", "--seed", "0", "--out"]).arg(out);
+    c
+}
+
+/// The reference demo file (2 demos, collected once, never interrupted).
+fn demos() -> &'static Path {
+    static DATA: OnceLock<PathBuf> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let dir = root().join("data");
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("CloseDrawer.hdf5");
+        run_ok(collect_cmd(&f, 2));
+        f
+    })
+}
+
+fn config() -> &'static Path {
+    static CFG: OnceLock<PathBuf> = OnceLock::new();
+    CFG.get_or_init(|| {
+        let p = root().join("faults.toml");
+        std::fs::write(&p, CONFIG).unwrap();
+        p
+    })
+}
+
+fn train_cmd(out: &Path, resume: bool) -> Command {
+    let mut c = fpv();
+    c.arg("train").arg("--config").arg(config()).arg("--data").arg(demos()).arg("--out").arg(out);
+    if resume {
+        c.arg("--resume");
+    }
+    c
+}
+
+/// Starts `c` with the fault hook at `point` and returns it paused there (the marker exists).
+fn paused_at(mut c: Command, point: &str) -> (Child, PathBuf) {
+    let marker = root().join(format!("marker-{}", point.replace([':', '#'], "_")));
+    let _ = std::fs::remove_file(&marker);
+    c.env("FPV_FAULT_PAUSE", point).env("FPV_FAULT_MARKER", &marker).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped());
+    let mut child = c.spawn().unwrap();
+    while !marker.exists() {
+        if let Some(status) = child.try_wait().unwrap() {
+            let mut err = String::new();
+            use std::io::Read;
+            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+            panic!("{c:?} ended ({status}) before reaching the fault point {point}:\n{err}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    (child, marker)
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Fault {
+    Kill,
+    Interrupt,
+}
+
+/// Injects `fault` into a process paused at its fault point and returns how it ended.
+fn inject(mut child: Child, marker: &Path, fault: Fault) -> ExitStatus {
+    match fault {
+        Fault::Kill => {
+            child.kill().unwrap();
+        }
+        Fault::Interrupt => {
+            let s = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+            assert!(s.success(), "kill -INT failed");
+        }
+    }
+    // Let an interrupted process go on from the pause (to checkpoint and stop, or to die).
+    std::fs::remove_file(marker).unwrap();
+    child.wait().unwrap()
+}
+
+fn listing(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    v.sort();
+    v
+}
+
+/// The uninterrupted training run everything is compared with.
+fn reference_run() -> &'static Path {
+    static RUN: OnceLock<PathBuf> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let out = root().join("ref-run");
+        run_ok(train_cmd(&out, false));
+        out
+    })
+}
+
+fn steps_per_epoch() -> u64 {
+    let (steps, ends) = metrics_of(reference_run());
+    assert_eq!(ends, [1, 2, 3]);
+    let n = steps.len() as u64 / 3;
+    assert!(n >= 3, "the fault points need at least 3 steps per epoch, found {n}");
+    n
+}
+
+/// Resumes `out` to the end and checks it against the reference: same checkpoints bit for bit,
+/// same metrics (each step once), same files (no temporary or staged file left).
+fn resume_and_compare(out: &Path, what: &str) {
+    let stdout = run_ok(train_cmd(out, true));
+    assert!(stdout.contains("trained"), "{what}: {stdout}");
+    assert_same_checkpoints(reference_run(), out);
+    assert_eq!(metrics_of(out), metrics_of(reference_run()), "{what}: metrics.jsonl differs from the uninterrupted run");
+    assert_eq!(listing(out), listing(reference_run()), "{what}: the run folder holds other files");
+}
+
+#[test]
+fn train_survives_kills_interrupts_and_a_full_disk() {
+    if common::text().is_none() {
+        return;
+    }
+    let per_epoch = steps_per_epoch();
+    let mut injected = 0;
+    // (fault point, fault): before the first checkpoint, mid-epoch after one, inside each phase
+    // of the second checkpoint's write, and at an epoch's last step.
+    let cases: Vec<(String, Fault)> = vec![
+        ("train:step-2".into(), Fault::Kill),
+        ("train:step-2".into(), Fault::Interrupt),
+        (format!("train:step-{}", per_epoch + 2), Fault::Kill),
+        (format!("train:step-{}", per_epoch + 2), Fault::Interrupt),
+        (format!("train:step-{}", per_epoch), Fault::Kill),
+        ("set:staged#2".into(), Fault::Kill),
+        ("set:committed#2".into(), Fault::Kill),
+        ("set:renamed-one#2".into(), Fault::Kill),
+        ("set:committed#1".into(), Fault::Interrupt),
+        ("set:staged#1".into(), Fault::Kill),
+    ];
+    for (i, (point, fault)) in cases.iter().enumerate() {
+        let out = root().join(format!("train-fault-{i}"));
+        let (child, marker) = paused_at(train_cmd(&out, false), point);
+        let status = inject(child, &marker, *fault);
+        injected += 1;
+        match fault {
+            // Ctrl-C: the step finishes, a checkpoint is written, the exit code says "interrupted".
+            Fault::Interrupt => assert_eq!(status.code(), Some(130), "{point}: SIGINT must exit 130, got {status}"),
+            Fault::Kill => assert!(!status.success(), "{point}: a killed run cannot succeed"),
+        }
+        resume_and_compare(&out, &format!("{point} {fault:?}"));
+    }
+    // Killed twice in one run (mid-epoch, then inside the next checkpoint), resumed each time.
+    let out = root().join("train-fault-twice");
+    let (child, marker) = paused_at(train_cmd(&out, false), &format!("train:step-{}", per_epoch + 1));
+    inject(child, &marker, Fault::Kill);
+    let (child, marker) = paused_at(train_cmd(&out, true), "set:committed#1");
+    inject(child, &marker, Fault::Kill);
+    injected += 2;
+    resume_and_compare(&out, "killed twice");
+
+    // Disk full: a file-size limit below a checkpoint's size makes the second checkpoint's write
+    // fail (SIGXFSZ kills the process; with it ignored, the write fails with EFBIG and fpv
+    // reports it). Either way the first checkpoint stays whole and loadable, and the run resumes
+    // to the reference result.
+    for ignore_signal in [false, true] {
+        let out = root().join(format!("train-diskfull-{ignore_signal}"));
+        let mut first = train_cmd(&out, false);
+        first.args(["--max-steps", &per_epoch.to_string()]);
+        run_ok(first);
+        let before: Vec<_> = fpvnet::train::CHECKPOINT_SET.iter().map(|f| std::fs::read(out.join(f)).unwrap()).collect();
+        let smallest = before.iter().map(|b| b.len()).min().unwrap();
+        let limit_kib = (smallest / 1024 / 2).max(1);
+        let c = train_cmd(&out, true);
+        let mut args: Vec<String> = vec![c.get_program().to_string_lossy().into_owned()];
+        args.extend(c.get_args().map(|a| a.to_string_lossy().into_owned()));
+        let trap = if ignore_signal { "trap '' XFSZ; " } else { "" };
+        let o = Command::new("bash")
+            .arg("-c")
+            .arg(format!("{trap}ulimit -f {limit_kib}; exec \"$@\""))
+            .arg("fpv")
+            .args(&args)
+            .env("FPV_DEVICE", "cpu")
+            .output()
+            .unwrap();
+        injected += 1;
+        assert!(!o.status.success(), "a checkpoint write past the file-size limit must fail");
+        let err = String::from_utf8_lossy(&o.stderr);
+        if ignore_signal {
+            assert_eq!(o.status.code(), Some(1), "{err}");
+            assert!(err.contains("File too large") && err.contains("previous checkpoint is kept"), "{err}");
+            assert!(listing(&out).iter().all(|f| !f.starts_with('.')), "staged files left: {:?}", listing(&out));
+        }
+        let after: Vec<_> = fpvnet::train::CHECKPOINT_SET.iter().map(|f| std::fs::read(out.join(f)).unwrap()).collect();
+        assert!(before == after, "the previous checkpoint changed after a failed write");
+        fpvnet::train::load_run(&out, fpvnet::Device::Cpu, true).expect("the previous checkpoint must load");
+        resume_and_compare(&out, &format!("disk full (SIGXFSZ ignored: {ignore_signal})"));
+    }
+    eprintln!("train: {injected} faults injected, every run resumed bit-identical");
+}
+
+#[test]
+fn collect_survives_kills_and_interrupts() {
+    let reference = demos();
+    let want = std::fs::read(reference).unwrap();
+    let read_all = |p: &Path| {
+        let f = fpvnet::data::hdf5::DemoFile::open(p).unwrap();
+        (0..f.len()).map(|i| f.read_demo(i).unwrap()).collect::<Vec<_>>()
+    };
+    let want_eps = read_all(reference);
+    let mut injected = 0;
+    for (i, (point, fault)) in [("collect:demo#1", Fault::Kill), ("collect:demo#1", Fault::Interrupt), ("collect:finish", Fault::Kill), ("collect:finish", Fault::Interrupt)].iter().enumerate() {
+        let out = root().join(format!("collect-fault-{i}/CloseDrawer.hdf5"));
+        std::fs::create_dir_all(out.parent().unwrap()).unwrap();
+        let (child, marker) = paused_at(collect_cmd(&out, 2), point);
+        let status = inject(child, &marker, *fault);
+        injected += 1;
+        assert!(!status.success(), "{point}: an interrupted collection must not succeed ({status})");
+        assert!(!out.exists(), "{point}: the final file must not exist before the collection finished");
+        let mut resume = collect_cmd(&out, 2);
+        resume.arg("--resume");
+        run_ok(resume);
+        let eps = read_all(&out);
+        assert_eq!(eps.len(), want_eps.len());
+        for (a, b) in eps.iter().zip(&want_eps) {
+            assert!(a == b, "{point}: a resumed demo differs from the uninterrupted one");
+        }
+        assert_eq!(std::fs::read(&out).unwrap(), want, "{point}: the resumed file is not byte-identical");
+        assert_eq!(listing(out.parent().unwrap()), ["CloseDrawer.hdf5"], "{point}: files left behind");
+    }
+    eprintln!("collect: {injected} faults injected, every file resumed byte-identical");
+}
+
+#[test]
+fn eval_survives_kills_and_interrupts() {
+    if common::text().is_none() {
+        return;
+    }
+    let run = reference_run();
+    let eval_cmd = |out: &Path| {
+        let mut c = fpv();
+        c.arg("eval").arg("--run").arg(run).args(["--tasks", "CloseDrawer", "--episodes", "1", "--split", "eval", "--no-gif", "--out"]).arg(out);
+        c
+    };
+    let reference = root().join("eval-ref");
+    run_ok(eval_cmd(&reference));
+    let want = std::fs::read(reference.join("results.json")).unwrap();
+    let mut injected = 0;
+    for (i, fault) in [Fault::Kill, Fault::Interrupt].into_iter().enumerate() {
+        let out = root().join(format!("eval-fault-{i}"));
+        let (child, marker) = paused_at(eval_cmd(&out), "eval:results");
+        let status = inject(child, &marker, fault);
+        injected += 1;
+        assert!(!status.success(), "{fault:?}: {status}");
+        let left = if out.exists() { listing(&out) } else { Vec::new() };
+        assert!(left.is_empty(), "{fault:?}: an interrupted eval left {left:?}");
+        run_ok(eval_cmd(&out));
+        assert_eq!(std::fs::read(out.join("results.json")).unwrap(), want, "{fault:?}: results differ from the uninterrupted eval");
+        assert_eq!(listing(&out), listing(&reference));
+    }
+    eprintln!("eval: {injected} faults injected, results identical after a rerun");
+}
