@@ -4,6 +4,10 @@
 //! full disk leaves the old file or the new one, never a mix. [`write_set`] does the same for a
 //! group of files that must change together (a checkpoint), with a commit record written last.
 //!
+//! `FPV_FSYNC=0` skips the syncs: a killed process still leaves whole files (the rename is what
+//! makes a write atomic), but a power loss may not. The tests set it, because on a machine busy
+//! writing other files one sync can wait for a minute.
+//!
 //! [`fault_point`] is a test hook: with `FPV_FAULT_PAUSE=<name>` and `FPV_FAULT_MARKER=<file>` in
 //! the environment the process creates the marker at the named point and waits until it is
 //! deleted, so a test can kill it there deterministically (`tests/faults.rs`).
@@ -35,9 +39,26 @@ pub fn temp_path(path: &Path) -> PathBuf {
     parent_dir(path).join(name)
 }
 
+/// Whether writes are synced to the disk (`FPV_FSYNC=0` turns it off; see the module doc).
+fn fsync_on() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("FPV_FSYNC").map_or(true, |v| v.trim() != "0"))
+}
+
+/// Syncs the file `f` to the disk (unless `FPV_FSYNC=0`).
+pub fn sync_file(f: &std::fs::File) -> std::io::Result<()> {
+    if fsync_on() {
+        f.sync_all()?;
+    }
+    Ok(())
+}
+
 /// Syncs the directory `dir` so that a rename inside it survives a power loss (best effort: not
 /// every platform can open a directory).
 fn sync_dir(dir: &Path) {
+    if !fsync_on() {
+        return;
+    }
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
@@ -74,7 +95,9 @@ where
 /// fsync of the directory. For files that are built in place under a temporary name (the HDF5
 /// `.partial` of a collection).
 pub fn persist(tmp: &Path, path: &Path) -> std::io::Result<()> {
-    std::fs::OpenOptions::new().read(true).write(true).open(tmp).and_then(|f| f.sync_all()).map_err(|e| ctx(e, "syncing", tmp))?;
+    if fsync_on() {
+        std::fs::OpenOptions::new().read(true).write(true).open(tmp).and_then(|f| f.sync_all()).map_err(|e| ctx(e, "syncing", tmp))?;
+    }
     std::fs::rename(tmp, path).map_err(|e| ctx(e, &format!("renaming {} to", tmp.display()), path))?;
     sync_dir(parent_dir(path));
     Ok(())
@@ -97,7 +120,7 @@ pub fn write_set(dir: &Path, files: &[(&str, &[u8])]) -> std::io::Result<()> {
         for (name, bytes) in files {
             let p = staged(dir, name);
             let mut f = std::fs::File::create(&p).map_err(|e| ctx(e, "creating", &p))?;
-            f.write_all(bytes).and_then(|()| f.sync_all()).map_err(|e| ctx(e, "writing", &p))?;
+            f.write_all(bytes).and_then(|()| sync_file(&f)).map_err(|e| ctx(e, "writing", &p))?;
         }
         fault_point("set:staged");
         let names: Vec<&str> = files.iter().map(|(n, _)| *n).collect();

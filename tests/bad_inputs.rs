@@ -14,7 +14,10 @@ use std::process::Command;
 
 fn fpv() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_fpv"));
-    c.env("FPV_DEVICE", "cpu").env_remove("FPV_FAULT_PAUSE");
+    // One compute thread and no fsync: on a loaded 2-core machine both cost minutes (see
+    // fpvnet::fsio); neither changes what is tested (kills, not power loss; every run of a test
+    // uses the same thread count).
+    c.env("FPV_DEVICE", "cpu").env("RAYON_NUM_THREADS", "1").env("FPV_FSYNC", "0").env_remove("FPV_FAULT_PAUSE");
     c
 }
 

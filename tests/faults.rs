@@ -21,7 +21,10 @@ const CONFIG: &str = common::TINY_CLI_CONFIG;
 
 fn fpv() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_fpv"));
-    c.env("FPV_DEVICE", "cpu").env_remove("FPV_FAULT_PAUSE").env_remove("FPV_FAULT_MARKER");
+    // One compute thread and no fsync: on a loaded 2-core machine both cost minutes (see
+    // fpvnet::fsio); neither changes what is tested (kills, not power loss; every run of a test
+    // uses the same thread count).
+    c.env("FPV_DEVICE", "cpu").env("RAYON_NUM_THREADS", "1").env("FPV_FSYNC", "0").env_remove("FPV_FAULT_PAUSE").env_remove("FPV_FAULT_MARKER");
     c
 }
 
@@ -215,6 +218,8 @@ fn train_survives_kills_interrupts_and_a_full_disk() {
             .arg("fpv")
             .args(&args)
             .env("FPV_DEVICE", "cpu")
+            .env("RAYON_NUM_THREADS", "1")
+            .env("FPV_FSYNC", "0")
             .output()
             .unwrap();
         injected += 1;

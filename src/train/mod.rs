@@ -546,7 +546,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             }
         }
         // The log reaches the disk before the checkpoint that it must not run behind.
-        log.sync_data().with_context(|| format!("syncing {}", metrics.display()))?;
+        crate::fsio::sync_file(&log).with_context(|| format!("syncing {}", metrics.display()))?;
         save_run(&model, &opt, &mut ema, out, &meta((step / per_epoch) as usize, rng.words, epoch_loss))?;
         last_ckpt = Some(step);
     }

@@ -174,7 +174,7 @@ image_size = 32
 resnet_width = 4
 cond_layers = 1
 [train]
-batch_size = 32
+batch_size = 16
 epochs = 3
 lr = 1e-3
 warmup_steps = 2
