@@ -3,7 +3,8 @@
 //! of a checkpoint write, between demos, before results are written — and a size-limited file
 //! (RLIMIT_FSIZE, the "disk full" case) makes a checkpoint write fail. After each fault the
 //! command is resumed or rerun and its files are compared with an uninterrupted run: checkpoints
-//! bit for bit, metrics line for line (every step exactly once), demo files and results exactly.
+//! bit for bit, metrics line for line (every step exactly once), demo files demo for demo (every
+//! dataset and attribute equal), results byte for byte.
 //!
 //! The points are reached deterministically through the `FPV_FAULT_PAUSE` hook
 //! (`fpvnet::fsio::fault_point`): the process stops there and creates a marker file; the test
@@ -241,7 +242,6 @@ fn train_survives_kills_interrupts_and_a_full_disk() {
 #[test]
 fn collect_survives_kills_and_interrupts() {
     let reference = demos();
-    let want = std::fs::read(reference).unwrap();
     let read_all = |p: &Path| {
         let f = fpvnet::data::hdf5::DemoFile::open(p).unwrap();
         (0..f.len()).map(|i| f.read_demo(i).unwrap()).collect::<Vec<_>>()
@@ -264,10 +264,11 @@ fn collect_survives_kills_and_interrupts() {
         for (a, b) in eps.iter().zip(&want_eps) {
             assert!(a == b, "{point}: a resumed demo differs from the uninterrupted one");
         }
-        assert_eq!(std::fs::read(&out).unwrap(), want, "{point}: the resumed file is not byte-identical");
+        // (Not compared byte for byte: reopening an HDF5 file read-write rewrites some of its
+        // internal metadata, so a resumed file has the same content in other bytes.)
         assert_eq!(listing(out.parent().unwrap()), ["CloseDrawer.hdf5"], "{point}: files left behind");
     }
-    eprintln!("collect: {injected} faults injected, every file resumed byte-identical");
+    eprintln!("collect: {injected} faults injected, every file resumed with the same demos");
 }
 
 #[test]
