@@ -7,7 +7,7 @@ FEATURES := --features fpvnet/sim
 # files, Mesa EGL for headless MuJoCo rendering. Not vulkan-validationlayers: it rejects naga's SPIR-V.
 APT_PACKAGES := mesa-vulkan-drivers libvulkan1 libhdf5-dev pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core
 
-.PHONY: setup apt build test test-core demo bench clean-runs
+.PHONY: setup apt build test test-core test-robomimic demo bench clean-runs
 
 setup: .setup-apt.stamp
 	bash scripts/fetch_mujoco.sh
@@ -31,6 +31,11 @@ build: setup
 test: setup
 	source scripts/lavapipe_env.sh && REQUIRE_GPU_ADAPTER=1 REQUIRE_MODEL=1 \
 	  $(CARGO) test --release $(FEATURES) --workspace --lib --bins --tests
+
+# robomimic 0.3.0 from PyPI (in .venv-robomimic/, made once) loads a freshly collected demo file
+# with its own SequenceDataset and every sample matches our reader (scripts/robomimic_check.sh).
+test-robomimic: setup
+	bash scripts/robomimic_check.sh
 
 # The compute core alone (no MuJoCo, no HDF5).
 test-core: .setup-apt.stamp

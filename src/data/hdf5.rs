@@ -14,7 +14,16 @@
 //! data/demo_<i>/rewards                 [T]           f64
 //! data/demo_<i>/dones                   [T]           i64
 //! data/demo_<i>.attrs: num_samples (i64), model_file (MJCF), lang (instruction)
+//! data/demo_<i>/next_obs/<key>          like obs/<key>, shifted one step (virtual, see below)
+//! mask/train, mask/valid                [n]           fixed-length ASCII demo names
 //! ```
+//!
+//! `next_obs` is what robomimic's `SequenceDataset` reads by default (`load_next_obs=True`):
+//! step t holds obs t + 1, the last step repeats obs T - 1 (robomimic's own conversion scripts do
+//! the same). Each `next_obs/<key>` is an HDF5 virtual dataset mapping onto `obs/<key>` of the
+//! same file, so it costs a few hundred bytes instead of a second copy of every image. `mask/`
+//! holds robomimic's filter keys: a deterministic split by demo index ([`valid_demos`]).
+//! `env_args` carries robomimic's `env_name`, `type` and `env_kwargs` as well as our fields.
 //!
 //! Strings are variable-length UTF-8 (`VarLenUnicode`) so that h5py returns `str`. Rewards and
 //! dones use robomimic's dtypes (float64, int64); the reader converts whatever numeric type it
@@ -24,15 +33,36 @@
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use hdf5::types::{IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
+use hdf5::types::{FixedAscii, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
 use hdf5::{Dataset, File, Group, H5Type, Location};
 use ndarray::{ArrayViewD, IxDyn};
 
-use super::{DataError, EnvArgs, Episode, Result, ACTION_DIM, POINT_DIM};
+use super::{DataError, EnvArgs, Episode, KeyMap, QuatOrder, Result, ACTION_DIM, POINT_DIM};
 
 /// gzip level of every dataset: level 1 compresses a 128x128 step in ~half the time of level 4
 /// for a file only ~3% larger (measured on collected PnP demos).
 const GZIP_LEVEL: u8 = 1;
+
+/// Fraction of demos `mask/valid` gets unless [`DemoWriter::set_valid_fraction`] says otherwise
+/// (robomimic's `split_train_val_from_hdf5` default).
+pub const DEFAULT_VALID_FRACTION: f64 = 0.1;
+
+/// `env_args["type"]`: robomimic's `EnvType.ROBOSUITE_TYPE`. The files follow robosuite's layout
+/// (MuJoCo states, `model_file`, `robot0_*` keys) and robomimic knows no other MuJoCo type; our
+/// kitchen is not a robosuite environment, so robomimic rollouts of it cannot be created.
+pub const ROBOMIMIC_ENV_TYPE: i64 = 1;
+
+/// Longest demo name a mask stores (`demo_` + 27 digits).
+type MaskName = FixedAscii<32>;
+
+/// Which of `num_demos` demos go to `mask/valid`: demo i when `floor((i + 1) f) > floor(i f)`,
+/// i.e. every (1/f)-th demo. Deterministic, spread over the collection, and a demo's side never
+/// changes when more demos are appended (so a resumed collection keeps its split).
+pub fn valid_demos(num_demos: usize, fraction: f64) -> Vec<bool> {
+    // The epsilon keeps 10 x 0.1 at 1 despite binary rounding.
+    let count = |n: usize| (n as f64 * fraction + 1e-9).floor() as i64;
+    (0..num_demos).map(|i| count(i + 1) > count(i)).collect()
+}
 
 fn h5err(context: impl Into<String>) -> impl FnOnce(hdf5::Error) -> DataError {
     let context = context.into();
@@ -113,6 +143,46 @@ fn put<T: H5Type>(
     Ok(())
 }
 
+/// Creates `next_obs/<key>` for every dataset in `obs/` of the demo at `demo_path` (absolute,
+/// e.g. `/data/demo_0`) as a virtual dataset of the same file: rows 0..T-1 map onto obs rows
+/// 1..T, row T-1 onto obs row T-1 again.
+fn write_next_obs(g: &Group, demo_path: &str, t: usize, ctx: &str) -> Result<()> {
+    let obs = g.group("obs").map_err(h5err(format!("{ctx}: open obs")))?;
+    let next = g.create_group("next_obs").map_err(h5err(format!("{ctx}: create group next_obs")))?;
+    for key in obs.member_names().map_err(h5err(format!("{ctx}: list obs")))? {
+        let src = obs.dataset(&key).map_err(h5err(format!("{ctx}: open obs/{key}")))?;
+        let shape = src.shape();
+        let dtype = src.dtype().map_err(h5err(format!("{ctx}: dtype of obs/{key}")))?;
+        let rows = |r: std::ops::Range<usize>| -> hdf5::Hyperslab {
+            let mut dims = vec![hdf5::SliceOrIndex::SliceCount { start: r.start, step: 1, count: r.len(), block: 1 }];
+            dims.extend(shape[1..].iter().map(|&n| hdf5::SliceOrIndex::SliceCount { start: 0, step: 1, count: n, block: 1 }));
+            dims.into()
+        };
+        let src_path = format!("{demo_path}/obs/{key}");
+        let mut b = next.new_dataset_builder().empty_as(&dtype).shape(shape.clone());
+        if t > 1 {
+            b = b.virtual_map(".", &src_path, shape.clone(), rows(1..t), shape.clone(), rows(0..t - 1));
+        }
+        b = b.virtual_map(".", &src_path, shape.clone(), rows(t - 1..t), shape.clone(), rows(t - 1..t));
+        b.create(key.as_str()).map_err(h5err(format!("{ctx}: create virtual dataset next_obs/{key}")))?;
+    }
+    Ok(())
+}
+
+/// Writes `names` as a fixed-length ASCII dataset `mask/<key>` (what robomimic's
+/// `create_hdf5_filter_key` writes with `np.array(names, dtype="S")`).
+fn write_mask(mask: &Group, key: &str, names: &[String], ctx: &str) -> Result<()> {
+    let v: Vec<MaskName> = names
+        .iter()
+        .map(|n| MaskName::from_ascii(n.as_bytes()).map_err(|e| DataError::Invalid(format!("{ctx}: demo name `{n}` does not fit a mask: {e}"))))
+        .collect::<Result<_>>()?;
+    mask.new_dataset_builder()
+        .with_data(&v[..])
+        .create(key)
+        .map_err(h5err(format!("{ctx}: write mask/{key}")))?;
+    Ok(())
+}
+
 /// Writes demonstrations one at a time into `<out>.partial`, renamed to `out` by [`finish`].
 ///
 /// [`finish`]: DemoWriter::finish
@@ -125,6 +195,7 @@ pub struct DemoWriter {
     total: usize,
     env: EnvArgs,
     last_seed: Option<u64>,
+    valid_fraction: f64,
 }
 
 impl DemoWriter {
@@ -149,7 +220,7 @@ impl DemoWriter {
         let data = file.create_group("data").map_err(h5err(format!("{ctx}: create group `data`")))?;
         write_str_attr(&data, "env_args", &serde_json::to_string(&env_args_json(env))?, &ctx)?;
         file.flush().map_err(h5err(format!("flush {ctx}")))?;
-        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: 0, total: 0, env: env.clone(), last_seed: None })
+        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: 0, total: 0, env: env.clone(), last_seed: None, valid_fraction: DEFAULT_VALID_FRACTION })
     }
 
     /// Continues `<out>.partial` from an interrupted run: keeps its finished demos, drops a demo
@@ -202,7 +273,7 @@ impl DemoWriter {
                 )));
             }
         }
-        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: names.len(), total, env: stored, last_seed })
+        Ok(DemoWriter { file, data, out: out.to_path_buf(), partial, num_demos: names.len(), total, env: stored, last_seed, valid_fraction: DEFAULT_VALID_FRACTION })
     }
 
     /// Demos written so far (including those found by [`DemoWriter::resume`]).
@@ -213,6 +284,16 @@ impl DemoWriter {
     /// The largest per-demo `seed` found by [`DemoWriter::resume`] (a resumed run continues after it).
     pub fn last_seed(&self) -> Option<u64> {
         self.last_seed
+    }
+
+    /// Sets the fraction of demos [`finish`](DemoWriter::finish) lists in `mask/valid` (the rest
+    /// go to `mask/train`); see [`valid_demos`]. Must be in [0, 1).
+    pub fn set_valid_fraction(&mut self, fraction: f64) -> Result<()> {
+        if !(0.0..1.0).contains(&fraction) {
+            return Err(DataError::Invalid(format!("the validation fraction must be in [0, 1), found {fraction}")));
+        }
+        self.valid_fraction = fraction;
+        Ok(())
     }
 
     /// The set-up this file is being collected with.
@@ -256,6 +337,7 @@ impl DemoWriter {
         let dones: Vec<i64> = ep.dones.iter().map(|&d| d as i64).collect();
         put(&g, "rewards", &rewards, &[t], &[t], &ctx)?;
         put(&g, "dones", &dones, &[t], &[t], &ctx)?;
+        write_next_obs(&g, &format!("/data/{name}"), t, &ctx)?;
         write_str_attr(&g, "model_file", &ep.model_file, &ctx)?;
         write_str_attr(&g, "lang", &ep.lang, &ctx)?;
         if let Some(seed) = ep.seed {
@@ -269,13 +351,25 @@ impl DemoWriter {
         Ok(i)
     }
 
-    /// Writes `data.attrs["total"]`, closes the file and renames `<out>.partial` to `out`.
+    /// Writes `data.attrs["total"]` and the `mask/train` / `mask/valid` split, closes the file
+    /// and renames `<out>.partial` to `out`.
     pub fn finish(self) -> Result<PathBuf> {
         let ctx = self.partial.display().to_string();
         if self.data.attr_names().map(|n| n.iter().any(|x| x == "total")).unwrap_or(false) {
             self.data.delete_attr("total").map_err(h5err(format!("{ctx}: replace data.attrs[total]")))?;
         }
         write_i64_attr(&self.data, "total", self.total as i64, &ctx)?;
+        if self.file.link_exists("mask") {
+            self.file.unlink("mask").map_err(h5err(format!("{ctx}: replace mask/")))?;
+        }
+        let mask = self.file.create_group("mask").map_err(h5err(format!("{ctx}: create group mask")))?;
+        let (mut train, mut valid) = (Vec::new(), Vec::new());
+        for (i, v) in valid_demos(self.num_demos, self.valid_fraction).into_iter().enumerate() {
+            if v { &mut valid } else { &mut train }.push(format!("demo_{i}"));
+        }
+        write_mask(&mask, "train", &train, &ctx)?;
+        write_mask(&mask, "valid", &valid, &ctx)?;
+        drop(mask);
         let DemoWriter { file, data, out, partial, .. } = self;
         drop(data);
         file.close().map_err(h5err(format!("close {ctx}")))?;
@@ -287,11 +381,13 @@ impl DemoWriter {
     }
 }
 
-/// `env_args` as stored: our fields, plus robomimic's `env_name` / `env_kwargs` for its tools.
+/// `env_args` as stored: our fields, plus robomimic's `env_name`, `type` and `env_kwargs` (what
+/// `FileUtils.get_env_metadata_from_dataset` returns and `EnvUtils` reads).
 fn env_args_json(env: &EnvArgs) -> serde_json::Value {
     let mut v = serde_json::to_value(env).unwrap_or_default();
     if let Some(m) = v.as_object_mut() {
         m.insert("env_name".into(), env.task.clone().into());
+        m.insert("type".into(), ROBOMIMIC_ENV_TYPE.into());
         m.insert(
             "env_kwargs".into(),
             serde_json::json!({
@@ -424,45 +520,61 @@ impl DemoFile {
         Ok(cams)
     }
 
-    /// Reads demo `index` whole. Depth and point cloud are optional (RoboCasa files lack them):
-    /// absent ones come back empty; everything else of the layout is required.
+    /// Reads demo `index` whole with our key names; the cameras are `env_args`' camera names
+    /// when each has `<camera>_image`, else every `<name>_image` key, sorted. Depth and point cloud are optional (RoboCasa files lack them): absent ones come
+    /// back empty; everything else of the layout is required.
     pub fn read_demo(&self, index: usize) -> Result<Episode> {
+        self.read_demo_with(index, &KeyMap { images: Vec::new(), ..KeyMap::default() })
+    }
+
+    /// Reads demo `index` whole, finding each array where `keys` says (`keys.images` empty: the
+    /// cameras found as in [`DemoFile::read_demo`]). The camera names of the episode are the
+    /// image keys without their `_image` suffix; the quaternion comes back w-x-y-z.
+    pub fn read_demo_with(&self, index: usize, keys: &KeyMap) -> Result<Episode> {
         let (g, gk) = self.demo_group(index)?;
         let obs_key = format!("{gk}/obs");
         let obs = g.group("obs").map_err(|_| self.missing(&obs_key, "observation group"))?;
-        let cameras = self.cameras(&obs)?;
-        if cameras.is_empty() {
+        let image_keys: Vec<String> = if keys.images.is_empty() {
+            self.cameras(&obs)?.into_iter().map(|c| format!("{c}_image")).collect()
+        } else {
+            keys.images.clone()
+        };
+        if image_keys.is_empty() {
             return Err(self.missing(&format!("{obs_key}/<camera>_image"), "at least one camera image"));
         }
-        let (actions, s) = self.read::<f32>(&g, &gk, "actions", &[None, Some(ACTION_DIM)], "[T, 7]")?;
-        let t = s[0];
+        let cameras: Vec<String> = image_keys.iter().map(|k| k.strip_suffix("_image").unwrap_or(k).to_string()).collect();
+        let (actions, t) = self.read_actions(&g, &gk, &keys.actions)?;
         let mut ep = Episode::new(&cameras, 0, 0);
-        for (c, cam) in cameras.iter().enumerate() {
-            let key = format!("{cam}_image");
-            self.expect_u8(&obs, &obs_key, &key)?;
-            let (img, s) = self.read::<u8>(&obs, &obs_key, &key, &[Some(t), None, None, Some(3)], "[T, H, W, 3]")?;
+        for (c, key) in image_keys.iter().enumerate() {
+            self.expect_u8(&obs, &obs_key, key)?;
+            let (img, s) = self.read::<u8>(&obs, &obs_key, key, &[Some(t), None, None, Some(3)], "[T, H, W, 3]")?;
             if c == 0 {
                 ep.height = s[1];
                 ep.width = s[2];
             } else if (s[1], s[2]) != (ep.height, ep.width) {
-                return Err(self.shape(&obs_key, &key, &format!("[{t}, {}, {}, 3] like the first camera", ep.height, ep.width), s));
+                return Err(self.shape(&obs_key, key, &format!("[{t}, {}, {}, 3] like the first camera", ep.height, ep.width), s));
             }
             ep.images[c] = img;
-            let dkey = format!("{cam}_depth");
+            let dkey = format!("{}_depth", cameras[c]);
             if obs.link_exists(&dkey) {
                 let (d, _) = self.read::<f32>(&obs, &obs_key, &dkey, &[Some(t), Some(ep.height), Some(ep.width), Some(1)], &format!("[{t}, {}, {}, 1]", ep.height, ep.width))?;
                 ep.depths[c] = d;
             }
         }
-        if obs.link_exists("point_cloud") {
-            let (pc, s) = self.read::<f32>(&obs, &obs_key, "point_cloud", &[Some(t), None, Some(POINT_DIM)], "[T, N, 6]")?;
+        if !keys.point_cloud.is_empty() && obs.link_exists(&keys.point_cloud) {
+            let (pc, s) = self.read::<f32>(&obs, &obs_key, &keys.point_cloud, &[Some(t), None, Some(POINT_DIM)], "[T, N, 6]")?;
             ep.num_points = s[1];
             ep.point_cloud = pc;
         }
-        ep.eef_pos = self.read::<f32>(&obs, &obs_key, "robot0_eef_pos", &[Some(t), Some(3)], "[T, 3]")?.0;
-        ep.eef_quat = self.read::<f32>(&obs, &obs_key, "robot0_eef_quat", &[Some(t), Some(4)], "[T, 4]")?.0;
-        ep.gripper_qpos = self.read::<f32>(&obs, &obs_key, "robot0_gripper_qpos", &[Some(t), Some(2)], "[T, 2]")?.0;
-        let (jp, s) = self.read::<f32>(&obs, &obs_key, "robot0_joint_pos", &[Some(t), None], "[T, J]")?;
+        ep.eef_pos = self.read::<f32>(&obs, &obs_key, &keys.eef_pos, &[Some(t), Some(3)], "[T, 3]")?.0;
+        ep.eef_quat = self.read::<f32>(&obs, &obs_key, &keys.eef_quat, &[Some(t), Some(4)], "[T, 4]")?.0;
+        if keys.eef_quat_order == QuatOrder::Xyzw {
+            for q in ep.eef_quat.chunks_exact_mut(4) {
+                q.rotate_right(1);
+            }
+        }
+        ep.gripper_qpos = self.read::<f32>(&obs, &obs_key, &keys.gripper_qpos, &[Some(t), Some(2)], "[T, 2]")?.0;
+        let (jp, s) = self.read::<f32>(&obs, &obs_key, &keys.joint_pos, &[Some(t), None], "[T, J]")?;
         ep.joint_dim = s[1];
         ep.joint_pos = jp;
         let (states, s) = self.read::<f64>(&g, &gk, "states", &[Some(t), None], "[T, S]")?;
@@ -472,12 +584,89 @@ impl DemoFile {
         ep.dones = self.read::<i64>(&g, &gk, "dones", &[Some(t)], "[T]")?.0.into_iter().map(|d| d != 0).collect();
         ep.actions = actions;
         ep.model_file = read_str_attr(&g, "model_file", &self.path, &gk)?;
-        // robomimic files have no instruction; RoboCasa's keep it in ep_meta. Empty is allowed.
-        ep.lang = read_str_attr(&g, "lang", &self.path, &gk).unwrap_or_default();
+        ep.lang = self.instruction(&g, &gk);
         ep.seed = g.attr("seed").ok().and_then(|a| a.read_scalar::<i64>().ok()).map(|s| s as u64);
         self.check_num_samples(&g, &gk, t)?;
         ep.validate()?;
         Ok(ep)
+    }
+
+    /// The instruction: our `lang` attribute, else RoboCasa's `ep_meta` JSON `lang`, else empty
+    /// (robomimic files have none).
+    fn instruction(&self, g: &Group, gk: &str) -> String {
+        if let Ok(lang) = read_str_attr(g, "lang", &self.path, gk) {
+            return lang;
+        }
+        read_str_attr(g, "ep_meta", &self.path, gk)
+            .ok()
+            .and_then(|m| serde_json::from_str::<serde_json::Value>(&m).ok())
+            .and_then(|m| m.get("lang").and_then(|l| l.as_str()).map(String::from))
+            .unwrap_or_default()
+    }
+
+    /// Reads the action datasets `keys` (`[T, k]` or `[T]` each) and joins them column-wise
+    /// into `[T, 7]`; returns the rows and T.
+    fn read_actions(&self, g: &Group, gk: &str, keys: &[String]) -> Result<(Vec<f32>, usize)> {
+        if keys.is_empty() {
+            return Err(DataError::Invalid(format!("{}: data.keys.actions names no dataset; expected e.g. [\"actions\"]", self.path)));
+        }
+        let mut parts: Vec<(Vec<f32>, Vec<usize>)> = Vec::new();
+        for key in keys {
+            let t = parts.first().map(|p| p.1[0]);
+            let dims = if self.dataset(g, gk, key)?.shape().len() == 1 { vec![t] } else { vec![t, None] };
+            parts.push(self.read::<f32>(g, gk, key, &dims, "[T, k] (or [T]) with the T of the first action key")?);
+        }
+        let t = parts[0].1[0];
+        let widths: Vec<usize> = parts.iter().map(|(_, s)| s.get(1).copied().unwrap_or(1)).collect();
+        let total: usize = widths.iter().sum();
+        if total != ACTION_DIM {
+            let found: Vec<String> = keys.iter().zip(&widths).map(|(k, w)| format!("{gk}/{k} ({w})")).collect();
+            return Err(DataError::Invalid(format!(
+                "{}: the action keys give {total} columns, expected {ACTION_DIM} (delta position 3, delta axis-angle 3, gripper 1): {}",
+                self.path,
+                found.join(" + ")
+            )));
+        }
+        let mut out = Vec::with_capacity(t * ACTION_DIM);
+        for r in 0..t {
+            for ((v, _), &w) in parts.iter().zip(&widths) {
+                out.extend_from_slice(&v[r * w..(r + 1) * w]);
+            }
+        }
+        Ok((out, t))
+    }
+
+    /// The demo indices listed in `mask/<key>` (robomimic's filter keys, e.g. `train`), in file
+    /// order; `None` when the file has no such mask (files written before masks existed).
+    pub fn mask(&self, key: &str) -> Result<Option<Vec<usize>>> {
+        let path = format!("mask/{key}");
+        if !self.file.link_exists("mask") || !self.file.group("mask").map(|m| m.link_exists(key)).unwrap_or(false) {
+            return Ok(None);
+        }
+        let ds = self.file.dataset(&path).map_err(h5err(format!("{}: open {path}", self.path)))?;
+        // robomimic writes fixed-length byte strings; other tools write variable-length ones.
+        let names: Vec<String> = if let Ok(v) = ds.read_raw::<MaskName>() {
+            v.iter().map(|n| n.as_str().to_string()).collect()
+        } else if let Ok(v) = ds.read_raw::<VarLenUnicode>() {
+            v.iter().map(|n| n.as_str().to_string()).collect()
+        } else {
+            ds.read_raw::<VarLenAscii>()
+                .map_err(h5err(format!("{}: {path} is not a list of demo names (strings)", self.path)))?
+                .iter()
+                .map(|n| n.as_str().to_string())
+                .collect()
+        };
+        let mut idx: Vec<usize> = names
+            .iter()
+            .map(|n| {
+                self.demos.iter().position(|d| d == n).ok_or_else(|| {
+                    DataError::Invalid(format!("{}: {path} lists `{n}`, which is not a demo of data/ ({} demos)", self.path, self.demos.len()))
+                })
+            })
+            .collect::<Result<_>>()?;
+        idx.sort_unstable();
+        idx.dedup();
+        Ok(Some(idx))
     }
 
     /// Reads only what a replay needs: states, MJCF and instruction.
@@ -485,7 +674,7 @@ impl DemoFile {
         let (g, gk) = self.demo_group(index)?;
         let (states, s) = self.read::<f64>(&g, &gk, "states", &[None, None], "[T, S]")?;
         let model_file = read_str_attr(&g, "model_file", &self.path, &gk)?;
-        let lang = read_str_attr(&g, "lang", &self.path, &gk).unwrap_or_default();
+        let lang = self.instruction(&g, &gk);
         Ok(ReplayData { states, state_dim: s[1], model_file, lang })
     }
 
@@ -632,6 +821,166 @@ mod tests {
 
         let err = f.read_demo(2).unwrap_err().to_string();
         assert!(err.contains("out of range") && err.contains("2 demos"), "{err}");
+
+        // What robomimic's loaders read by default: env_args["type"], next_obs, mask/.
+        assert_eq!(json["type"], ROBOMIMIC_ENV_TYPE);
+        assert_eq!(json["env_name"], "OpenDrawer");
+        let obs_keys = h.group("data/demo_0/obs").unwrap().member_names().unwrap();
+        assert_eq!(h.group("data/demo_0/next_obs").unwrap().member_names().unwrap(), obs_keys);
+        for key in &obs_keys {
+            let (o, n) = (h.dataset(&format!("data/demo_0/obs/{key}")).unwrap(), h.dataset(&format!("data/demo_0/next_obs/{key}")).unwrap());
+            assert_eq!(o.shape(), n.shape(), "{key}");
+            assert_eq!(o.dtype().unwrap().to_descriptor().unwrap(), n.dtype().unwrap().to_descriptor().unwrap(), "{key}");
+        }
+        // Shifted by one step, the last step repeated: obs rows 1, 2, 2.
+        let rows = |k: &str| h.dataset(k).unwrap().read_raw::<f32>().unwrap();
+        let (o, n) = (rows("data/demo_0/obs/robot0_eef_pos"), rows("data/demo_0/next_obs/robot0_eef_pos"));
+        assert_eq!(n, [&o[3..6], &o[6..9], &o[6..9]].concat());
+        let img = |k: &str| h.dataset(k).unwrap().read_raw::<u8>().unwrap();
+        let (o, n) = (img("data/demo_1/obs/eye_in_hand_image"), img("data/demo_1/next_obs/eye_in_hand_image"));
+        assert_eq!(n, [&o[60..], &o[60..]].concat(), "2-step demo: next_obs is obs row 1 twice");
+        assert!(o[..60] != o[60..], "the fixture's rows differ, so the shift is visible");
+        // Two demos at 10%: no validation demo, both train (robomimic's int(0.1 n) split agrees).
+        assert_eq!(f.mask("train").unwrap(), Some(vec![0, 1]));
+        assert_eq!(f.mask("valid").unwrap(), Some(vec![]));
+        assert_eq!(f.mask("nope").unwrap(), None);
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn validation_split_is_every_tenth_demo_and_stable() {
+        let idx = |n, f| valid_demos(n, f).iter().enumerate().filter(|(_, v)| **v).map(|(i, _)| i).collect::<Vec<_>>();
+        assert_eq!(idx(25, 0.1), [9, 19]);
+        assert_eq!(idx(100, 0.1).len(), 10);
+        assert_eq!(idx(9, 0.1), Vec::<usize>::new());
+        assert_eq!(idx(6, 0.5), [1, 3, 5]);
+        assert_eq!(idx(5, 0.0), Vec::<usize>::new());
+        // Appending demos never moves an existing demo to the other side.
+        assert_eq!(valid_demos(30, 0.2)[..17], valid_demos(17, 0.2)[..]);
+    }
+
+    #[test]
+    fn finish_writes_the_configured_split_and_rejects_bad_fractions() {
+        let out = tmp("split");
+        let mut w = DemoWriter::create(&out, &env()).unwrap();
+        assert!(w.set_valid_fraction(1.0).unwrap_err().to_string().contains("[0, 1)"));
+        assert!(w.set_valid_fraction(-0.1).is_err());
+        w.set_valid_fraction(0.5).unwrap();
+        for k in 0..4 {
+            w.write_demo(&episode(1 + k, k as u8)).unwrap();
+        }
+        w.finish().unwrap();
+        let f = DemoFile::open(&out).unwrap();
+        assert_eq!(f.mask("train").unwrap(), Some(vec![0, 2]));
+        assert_eq!(f.mask("valid").unwrap(), Some(vec![1, 3]));
+        // A 1-step demo maps its only next_obs row onto its only obs row.
+        let h = File::open(&out).unwrap();
+        let a = h.dataset("data/demo_0/obs/point_cloud").unwrap().read_raw::<f32>().unwrap();
+        assert_eq!(h.dataset("data/demo_0/next_obs/point_cloud").unwrap().read_raw::<f32>().unwrap(), a);
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+
+    /// A file of this writer with `next_obs` and `mask/` deleted (what files written before they
+    /// existed look like) still reads, and has no mask.
+    #[test]
+    fn reads_files_without_next_obs_and_mask() {
+        let out = tmp("old");
+        let mut w = DemoWriter::create(&out, &env()).unwrap();
+        let a = episode(3, 7);
+        w.write_demo(&a).unwrap();
+        w.finish().unwrap();
+        {
+            let h = File::open_rw(&out).unwrap();
+            h.group("data/demo_0").unwrap().unlink("next_obs").unwrap();
+            h.unlink("mask").unwrap();
+        }
+        let h = File::open(&out).unwrap();
+        assert!(!h.link_exists("mask") && !h.group("data/demo_0").unwrap().link_exists("next_obs"));
+        drop(h);
+        let f = DemoFile::open(&out).unwrap();
+        assert_eq!(f.read_demo(0).unwrap(), a);
+        assert_eq!(f.read_demo_with(0, &KeyMap::default()).unwrap(), a);
+        assert_eq!(f.mask("train").unwrap(), None);
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+
+    /// Masks as other tools write them: shorter fixed-length strings (h5py's `dtype="S"`) and
+    /// variable-length ones; a name that is no demo is an error naming it.
+    #[test]
+    fn reads_masks_of_other_writers() {
+        let out = tmp("masks");
+        let mut w = DemoWriter::create(&out, &env()).unwrap();
+        for k in 0..3 {
+            w.write_demo(&episode(2, k)).unwrap();
+        }
+        w.finish().unwrap();
+        {
+            let h = File::open_rw(&out).unwrap();
+            let m = h.group("mask").unwrap();
+            let short: Vec<FixedAscii<6>> = ["demo_2", "demo_0"].iter().map(|s| FixedAscii::from_ascii(s.as_bytes()).unwrap()).collect();
+            m.new_dataset_builder().with_data(&short[..]).create("short").unwrap();
+            let vl: Vec<VarLenUnicode> = ["demo_1"].iter().map(|s| VarLenUnicode::from_str(s).unwrap()).collect();
+            m.new_dataset_builder().with_data(&vl[..]).create("vlen").unwrap();
+            let bad: Vec<MaskName> = vec![MaskName::from_ascii(b"demo_9").unwrap()];
+            m.new_dataset_builder().with_data(&bad[..]).create("bad").unwrap();
+        }
+        let f = DemoFile::open(&out).unwrap();
+        assert_eq!(f.mask("short").unwrap(), Some(vec![0, 2]));
+        assert_eq!(f.mask("vlen").unwrap(), Some(vec![1]));
+        let err = f.mask("bad").unwrap_err().to_string();
+        assert!(err.contains("mask/bad") && err.contains("demo_9") && err.contains("3 demos"), "{err}");
+        std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    }
+
+    /// A demo in RoboCasa's naming (its cameras, 12-wide `actions` with the arm's part in
+    /// `action_dict/`, x-y-z-w quaternions, the instruction in `ep_meta`) reads through
+    /// [`KeyMap::robocasa`]; a key map whose actions are not 7 wide is refused.
+    #[test]
+    fn reads_robocasa_names_through_the_key_map() {
+        let out = tmp("robocasa");
+        let t = 2;
+        {
+            let h = File::create(&out).unwrap();
+            let data = h.create_group("data").unwrap();
+            write_str_attr(&data, "env_args", r#"{"env_name": "OpenDrawer", "type": 1, "env_kwargs": {}}"#, "t").unwrap();
+            let g = data.create_group("demo_0").unwrap();
+            let obs = g.create_group("obs").unwrap();
+            let ad = g.create_group("action_dict").unwrap();
+            put(&g, "actions", &vec![9.0f64; t * 12], &[t, 12], &[t, 12], "t").unwrap();
+            put(&ad, "rel_pos", &[0.1f32, 0.2, 0.3, 1.1, 1.2, 1.3], &[t, 3], &[t, 3], "t").unwrap();
+            put(&ad, "rel_rot_axis_angle", &[0.4f32, 0.5, 0.6, 1.4, 1.5, 1.6], &[t, 3], &[t, 3], "t").unwrap();
+            put(&ad, "gripper", &[-1.0f32, 1.0], &[t, 1], &[t, 1], "t").unwrap();
+            for (c, cam) in ["robot0_agentview_left", "robot0_agentview_right", "robot0_eye_in_hand"].iter().enumerate() {
+                put(&obs, &format!("{cam}_image"), &vec![c as u8; t * 4 * 4 * 3], &[t, 4, 4, 3], &[1, 4, 4, 3], "t").unwrap();
+            }
+            put(&obs, "robot0_eef_pos", &vec![0.5f64; t * 3], &[t, 3], &[t, 3], "t").unwrap();
+            put(&obs, "robot0_eef_quat", &[0.1f64, 0.2, 0.3, 0.9, 0.0, 0.0, 0.0, 1.0], &[t, 4], &[t, 4], "t").unwrap();
+            put(&obs, "robot0_gripper_qpos", &vec![0.02f64; t * 2], &[t, 2], &[t, 2], "t").unwrap();
+            put(&obs, "robot0_joint_pos", &vec![0.0f64; t * 7], &[t, 7], &[t, 7], "t").unwrap();
+            put(&g, "states", &vec![0.0f64; t * 5], &[t, 5], &[t, 5], "t").unwrap();
+            put(&g, "rewards", &vec![0.0f64; t], &[t], &[t], "t").unwrap();
+            put(&g, "dones", &vec![0i64; t], &[t], &[t], "t").unwrap();
+            write_str_attr(&g, "model_file", "<mujoco/>", "t").unwrap();
+            write_str_attr(&g, "ep_meta", r#"{"lang": "open the left drawer", "layout_id": 3}"#, "t").unwrap();
+            write_i64_attr(&g, "num_samples", t as i64, "t").unwrap();
+        }
+        let f = DemoFile::open(&out).unwrap();
+        let ep = f.read_demo_with(0, &KeyMap::robocasa()).unwrap();
+        assert_eq!(ep.cameras, ["robot0_agentview_left", "robot0_agentview_right", "robot0_eye_in_hand"]);
+        assert_eq!(ep.images[2][0], 2);
+        assert_eq!(ep.actions, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, -1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.0]);
+        assert_eq!(ep.eef_quat, [0.9, 0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0], "x-y-z-w becomes w-x-y-z");
+        assert_eq!(ep.lang, "open the left drawer");
+        assert_eq!(ep.num_points, 0);
+        // Our names are not there.
+        let err = f.read_demo_with(0, &KeyMap::default()).unwrap_err().to_string();
+        assert!(err.contains("data/demo_0/actions") && err.contains("12 columns") && err.contains("expected 7"), "{err}");
+        let keys = KeyMap { actions: vec!["action_dict/rel_pos".into()], ..KeyMap::robocasa() };
+        let err = f.read_demo_with(0, &keys).unwrap_err().to_string();
+        assert!(err.contains("3 columns") && err.contains("action_dict/rel_pos (3)"), "{err}");
+        let keys = KeyMap { actions: KeyMap::robocasa().actions, ..KeyMap::default() };
+        let err = f.read_demo_with(0, &keys).unwrap_err().to_string();
+        assert!(err.contains("missing") && err.contains("left_agentview_image"), "{err}");
         std::fs::remove_dir_all(out.parent().unwrap()).ok();
     }
 

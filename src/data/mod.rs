@@ -96,6 +96,95 @@ pub struct EnvArgs {
     pub control_freq: f64,
 }
 
+/// Component order of a stored quaternion.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum QuatOrder {
+    /// w, x, y, z: MuJoCo's order, which `fpv collect` stores.
+    #[default]
+    Wxyz,
+    /// x, y, z, w: robosuite's order (robomimic and RoboCasa datasets).
+    Xyzw,
+}
+
+/// Where a demo's arrays are found (the `[data.keys]` section of a config). Observation keys are
+/// relative to `data/demo_<i>/obs/`, action keys to `data/demo_<i>/`. The defaults are the names
+/// `fpv collect` writes; [`KeyMap::robocasa`] gives RoboCasa's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct KeyMap {
+    /// RGB image keys `[T, H, W, 3]` u8, one per policy view, in the order the model sees them.
+    /// A depth map is read from the same key with `_image` replaced by `_depth` when it exists.
+    pub images: Vec<String>,
+    /// The fused point cloud `[T, N, 6]`; optional (RoboCasa's datasets have none).
+    pub point_cloud: String,
+    /// End-effector position `[T, 3]`.
+    pub eef_pos: String,
+    /// End-effector quaternion `[T, 4]`.
+    pub eef_quat: String,
+    /// Component order of `eef_quat` in the file; converted to w-x-y-z (ours) on reading.
+    pub eef_quat_order: QuatOrder,
+    /// Gripper finger positions `[T, 2]`.
+    pub gripper_qpos: String,
+    /// Arm joint positions `[T, J]`; optional for training.
+    pub joint_pos: String,
+    /// Action datasets `[T, k]`, concatenated along the last axis into the 7 action columns
+    /// (delta position 3, delta axis-angle 3, gripper 1).
+    pub actions: Vec<String>,
+}
+
+impl Default for KeyMap {
+    fn default() -> Self {
+        KeyMap {
+            images: CAMERA_NAMES.iter().map(|c| format!("{c}_image")).collect(),
+            point_cloud: "point_cloud".into(),
+            eef_pos: "robot0_eef_pos".into(),
+            eef_quat: "robot0_eef_quat".into(),
+            eef_quat_order: QuatOrder::Wxyz,
+            gripper_qpos: "robot0_gripper_qpos".into(),
+            joint_pos: "robot0_joint_pos".into(),
+            actions: vec!["actions".into()],
+        }
+    }
+}
+
+impl KeyMap {
+    /// RoboCasa's naming (its v0.1 datasets, PandaOmron): the left, right and wrist cameras, the
+    /// arm's relative actions from `action_dict/` (its 12-wide `actions` also holds the mobile
+    /// base), and robosuite's x-y-z-w quaternion.
+    pub fn robocasa() -> KeyMap {
+        KeyMap {
+            images: ["robot0_agentview_left_image", "robot0_agentview_right_image", "robot0_eye_in_hand_image"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            eef_quat_order: QuatOrder::Xyzw,
+            actions: ["action_dict/rel_pos", "action_dict/rel_rot_axis_angle", "action_dict/gripper"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            ..KeyMap::default()
+        }
+    }
+}
+
+/// How `fpv train` reads demo files (the `[data]` section of a config).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Train on the demos listed in `mask/<filter_key>` of each file that has that mask (every
+    /// demo of a file without it); `""` trains on every demo.
+    pub filter_key: String,
+    /// Where the arrays are.
+    pub keys: KeyMap,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig { filter_key: "train".into(), keys: KeyMap::default() }
+    }
+}
+
 /// Proprioception at one step as the simulator reports it (world frame; MuJoCo's w-x-y-z quaternion).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Proprio {

@@ -360,6 +360,8 @@ pub struct Config {
     pub dp3: Dp3Config,
     /// Sizes of the BC-Transformer baseline (read when `model.architecture = "bc_transformer"`).
     pub bct: BctConfig,
+    /// How demo files are read: the `mask/` filter key and the key map (`[data]`, `[data.keys]`).
+    pub data: crate::data::DataConfig,
 }
 
 /// A config that cannot be read or does not describe a buildable model.

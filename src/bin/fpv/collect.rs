@@ -50,6 +50,9 @@ pub struct CollectArgs {
     /// Give up after this many attempts per task (default: 2 x demos + 10).
     #[arg(long)]
     pub max_attempts: Option<usize>,
+    /// Fraction of demos listed in `mask/valid` (every 1/f-th one); the rest go to `mask/train`.
+    #[arg(long, default_value_t = fpvnet::data::hdf5::DEFAULT_VALID_FRACTION)]
+    pub valid_fraction: f64,
 }
 
 /// A `--crop` value: a box, or none.
@@ -104,6 +107,9 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     if args.demos == 0 {
         bail!("--demos must be at least 1");
     }
+    if !(0.0..1.0).contains(&args.valid_fraction) {
+        bail!("--valid-fraction must be in [0, 1), got {}", args.valid_fraction);
+    }
     if args.image_size == 0 || args.points == 0 {
         bail!("--image-size and --points must be at least 1 (got {} and {})", args.image_size, args.points);
     }
@@ -142,6 +148,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     } else {
         DemoWriter::create(out, &env_args)?
     };
+    writer.set_valid_fraction(args.valid_fraction)?;
     // A resumed run continues after the last seed it stored, so no scene is used twice.
     let first_seed = writer.last_seed().map_or(args.seed, |s| s + 1);
     let max_attempts = args.max_attempts.unwrap_or(2 * args.demos + 10);

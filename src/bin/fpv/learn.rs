@@ -5,7 +5,8 @@ use clap::Args;
 use fpvnet::data::hdf5::DemoFile;
 use fpvnet::data::Episode;
 use fpvnet::eval::rollout::{evaluate, EvalArgs};
-use fpvnet::model::Config;
+use fpvnet::model::config::Architecture;
+use fpvnet::model::{Config, Variant};
 use fpvnet::sim::tasks::{all_tasks, task_by_name, tasks_in_group, TaskSpec};
 use fpvnet::train::{load_run_with_text, train, TrainArgs, STOP};
 use fpvnet::Device;
@@ -96,13 +97,44 @@ fn demo_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// Reads every demo of every file.
-pub fn load_episodes(paths: &[PathBuf]) -> Result<Vec<Episode>> {
+/// Reads the demos of every file through the config's key map (`[data.keys]`): those in
+/// `mask/<filter_key>` when a file has that mask, else all of them. A model that needs point
+/// clouds is refused on demos without one (RoboCasa's datasets have none), naming the key.
+pub fn load_episodes(paths: &[PathBuf], config: &Config) -> Result<Vec<Episode>> {
+    let data = &config.data;
+    let m = &config.model;
+    let needs_points = match m.architecture {
+        Architecture::FpvNet => m.variant != Variant::RgbOnly,
+        Architecture::Dp3 => true,
+        Architecture::BcTransformer => false,
+    };
     let mut eps = Vec::new();
     for f in demo_files(paths)? {
         let file = DemoFile::open(&f)?;
-        for i in 0..file.len() {
-            eps.push(file.read_demo(i).with_context(|| format!("{} demo {i}", f.display()))?);
+        let mask = if data.filter_key.is_empty() { None } else { file.mask(&data.filter_key)? };
+        let ids: Vec<usize> = match mask {
+            Some(ids) => {
+                eprintln!("{}: {} of {} demos (mask/{})", f.display(), ids.len(), file.len(), data.filter_key);
+                ids
+            }
+            None => (0..file.len()).collect(),
+        };
+        for i in ids {
+            let ep = file.read_demo_with(i, &data.keys).with_context(|| format!("{} demo {i}", f.display()))?;
+            if needs_points && ep.num_points == 0 {
+                bail!(
+                    "{}: data/{}/obs/{} is missing, but config {:?} ({:?}, {:?}) needs point clouds (RoboCasa's datasets have none): \
+                     train a model without points (model.variant = \"rgb_only\" or model.architecture = \"bc_transformer\"), \
+                     or set [data.keys] point_cloud to a [T, N, 6] dataset",
+                    f.display(),
+                    file.demo_names()[i],
+                    data.keys.point_cloud,
+                    config.name,
+                    m.architecture,
+                    m.variant
+                );
+            }
+            eps.push(ep);
         }
     }
     if eps.is_empty() {
@@ -128,7 +160,7 @@ pub fn run_train(a: &TrainCmd) -> Result<()> {
         config.train.epochs = e;
     }
     let device = Device::from_name(&a.device)?;
-    let episodes = load_episodes(&a.data)?;
+    let episodes = load_episodes(&a.data, &config)?;
     let steps: usize = episodes.iter().map(|e| e.len()).sum();
     eprintln!("training `{}` on {} ({} demos, {steps} steps) -> {}", config.name, device.describe(), episodes.len(), a.out.display());
     let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
