@@ -27,10 +27,12 @@ build: setup
 	$(CARGO) build --release $(FEATURES) --workspace --bins --examples
 
 # All tests, with every GPU kernel checked against its CPU twin on lavapipe; a missing adapter
-# fails the GPU tests instead of skipping them.
+# fails the GPU tests instead of skipping them. Then the robomimic check (about 4 min to make its
+# venv the first time, under 3 min a run on a loaded 2-core machine).
 test: setup
 	source scripts/lavapipe_env.sh && REQUIRE_GPU_ADAPTER=1 REQUIRE_MODEL=1 \
 	  $(CARGO) test --release $(FEATURES) --workspace --lib --bins --tests
+	bash scripts/robomimic_check.sh
 
 # robomimic 0.3.0 from PyPI (in .venv-robomimic/, made once) loads a freshly collected demo file
 # with its own SequenceDataset and every sample matches our reader (scripts/robomimic_check.sh).
