@@ -137,8 +137,13 @@ fn robocasa_named_file_trains_through_the_key_map() {
     let stored = std::fs::read_to_string(out.join("config.toml")).unwrap();
     assert!(stored.contains("robot0_agentview_left_image") && stored.contains("xyzw"), "the run keeps its key map: {stored}");
 
-    // The same file with a point-cloud model: refused before training, naming the key.
-    let (ok, text) = run(fpv().args(["train", "--config", &config("tiny.toml"), "--device", "cpu", "--max-steps", "1"]).args([
+    // The same file and key map with a point-cloud model (the tiny FPV-Net): refused before
+    // training, naming the key.
+    let rc = std::fs::read_to_string(config("robocasa_rgb_tiny.toml")).unwrap();
+    let tiny = std::fs::read_to_string(config("tiny.toml")).unwrap() + &rc[rc.find("[data]").unwrap()..];
+    let tiny_cfg = dir.join("tiny_robocasa.toml");
+    std::fs::write(&tiny_cfg, tiny).unwrap();
+    let (ok, text) = run(fpv().args(["train", "--config", tiny_cfg.to_str().unwrap(), "--device", "cpu", "--max-steps", "1"]).args([
         "--data",
         file.to_str().unwrap(),
         "--out",
