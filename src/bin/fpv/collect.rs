@@ -68,6 +68,9 @@ pub struct CollectArgs {
     /// Replace an existing output file (without it, an existing `.hdf5` is never overwritten).
     #[arg(long)]
     pub force: bool,
+    /// Fraction of demos listed in `mask/valid` (every 1/f-th one); the rest go to `mask/train`.
+    #[arg(long, default_value_t = fpvnet::data::hdf5::DEFAULT_VALID_FRACTION)]
+    pub valid_fraction: f64,
 }
 
 /// How the scripted expert acts and what a demonstration records.
@@ -167,6 +170,9 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     if args.demos == 0 {
         bail!("--demos must be at least 1");
     }
+    if !(0.0..1.0).contains(&args.valid_fraction) {
+        bail!("--valid-fraction must be in [0, 1), got {}", args.valid_fraction);
+    }
     if args.image_size == 0 || args.points == 0 {
         bail!("--image-size and --points must be at least 1 (got {} and {})", args.image_size, args.points);
     }
@@ -260,6 +266,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     } else {
         DemoWriter::create(out, &env_args)?
     };
+    writer.set_valid_fraction(args.valid_fraction)?;
     // A resumed run continues after the last seed it stored, so no scene is used twice.
     let first_seed = match writer.last_seed() {
         Some(s) => s.checked_add(1).ok_or_else(|| anyhow::anyhow!("{}: its last demo used seed {s} (u64::MAX); no seed is left to continue with", partial_path(out).display()))?,
