@@ -6,8 +6,10 @@ FEATURES := --features fpvnet/sim
 # Debian packages: lavapipe (software Vulkan) + loader for the GPU tests, HDF5 for the demo
 # files, Mesa EGL for headless MuJoCo rendering. Not vulkan-validationlayers: it rejects naga's SPIR-V.
 APT_PACKAGES := mesa-vulkan-drivers libvulkan1 libhdf5-dev pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core
+# A one-node SLURM on localhost for tests/slurm.rs (scripts/slurm_start.sh installs them too).
+APT_PACKAGES += slurm-wlm munge
 
-.PHONY: setup apt build test test-core demo bench clean-runs
+.PHONY: setup apt build test test-core test-study test-slurm demo bench clean-runs
 
 setup: .setup-apt.stamp
 	bash scripts/fetch_mujoco.sh
@@ -31,6 +33,15 @@ build: setup
 test: setup
 	source scripts/lavapipe_env.sh && REQUIRE_GPU_ADAPTER=1 REQUIRE_MODEL=1 \
 	  $(CARGO) test --release $(FEATURES) --workspace --lib --bins --tests
+
+# `fpv study` end to end on studies/smoke.toml (resume after a kill, refusal, shards + merge).
+test-study: setup
+	REQUIRE_MODEL=1 $(CARGO) test --release $(FEATURES) --test study
+
+# The scheduler test alone: a one-node SLURM on localhost (needs root), eval shards via
+# `sbatch --wait`, merged == unsharded. Part of `make test` as well.
+test-slurm: setup
+	REQUIRE_MODEL=1 $(CARGO) test --release $(FEATURES) --test slurm
 
 # The compute core alone (no MuJoCo, no HDF5).
 test-core: .setup-apt.stamp

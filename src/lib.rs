@@ -17,5 +17,6 @@ pub mod sim;
 pub mod tensor;
 pub mod text;
 pub mod train;
+pub mod study;
 
 pub use tensor::{DType, Device, Error, Result, Tensor};

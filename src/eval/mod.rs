@@ -36,6 +36,24 @@ pub struct TaskResult {
     pub mean_steps: f64,
 }
 
+/// One evaluated episode: what eval and study shards exchange, so that a table merged from
+/// shards is computed from exactly the numbers an unsharded run sees.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    /// Task name.
+    pub task: String,
+    /// Training group of the task.
+    pub group: String,
+    /// Episode index within the task (its scene seed is the first seed + this).
+    pub episode: usize,
+    /// Scene seed of the episode.
+    pub seed: u64,
+    /// Whether the success predicate was met.
+    pub success: bool,
+    /// Control steps taken.
+    pub steps: usize,
+}
+
 impl TaskResult {
     /// Success rate in [0, 1].
     pub fn rate(&self) -> f64 {
@@ -76,6 +94,30 @@ fn row(name: &str, k: usize, n: usize) -> Row {
 }
 
 impl Report {
+    /// The report of `episodes` of the tasks `(task, group)` in that order; episodes are summed in
+    /// (task, episode) order whatever order they come in, so any split into shards gives the same
+    /// numbers, bit for bit.
+    pub fn from_episodes(model: &str, split: &str, seed: u64, tasks: &[(String, String)], episodes: &[EpisodeResult]) -> Report {
+        let mut sorted: Vec<&EpisodeResult> = episodes.iter().collect();
+        let pos = |t: &str| tasks.iter().position(|(n, _)| n == t).unwrap_or(usize::MAX);
+        sorted.sort_by_key(|e| (pos(&e.task), e.episode));
+        let mut out: Vec<TaskResult> = tasks
+            .iter()
+            .map(|(t, g)| TaskResult { task: t.clone(), group: g.clone(), episodes: 0, successes: 0, mean_steps: 0.0 })
+            .collect();
+        for e in sorted {
+            if let Some(r) = out.iter_mut().find(|r| r.task == e.task) {
+                r.episodes += 1;
+                r.successes += e.success as usize;
+                r.mean_steps += e.steps as f64;
+            }
+        }
+        for r in &mut out {
+            r.mean_steps /= r.episodes.max(1) as f64;
+        }
+        Report { model: model.into(), split: split.into(), seed, tasks: out }
+    }
+
     /// Rows: each task, then each group (in order of first appearance), then the average.
     pub fn rows(&self) -> (Vec<Row>, Vec<Row>, Row) {
         let tasks: Vec<Row> = self.tasks.iter().map(|t| row(&t.task, t.successes, t.episodes)).collect();

@@ -5,7 +5,7 @@
 //! (`Policy::actions_per_call()`). Episodes run in parallel on rayon's threads, each with its own
 //! scene and renderer.
 
-use super::{Report, TaskResult};
+use super::{EpisodeResult, Report};
 use crate::data::dataset::{image_to_chw, Normalizer, PROPRIO_DIM};
 use crate::model::{Observation, Policy};
 use crate::sim::camera::CameraConfig;
@@ -40,13 +40,6 @@ pub struct EvalArgs {
     pub gif_dir: Option<PathBuf>,
     /// Device the policy runs on.
     pub device: Device,
-}
-
-/// One finished episode.
-struct Outcome {
-    task: usize,
-    success: bool,
-    steps: usize,
 }
 
 /// One observed step, model-ready (normalised) in host memory.
@@ -153,9 +146,29 @@ fn write_gif(frames: &[Vec<u8>], size: usize, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Every (task index, episode index) pair of `args`, task-major: the order shards split.
+pub fn all_jobs(args: &EvalArgs) -> Vec<(usize, usize)> {
+    (0..args.tasks.len()).flat_map(|t| (0..args.episodes).map(move |e| (t, e))).collect()
+}
+
 /// Runs every task's episodes (in parallel) and returns the report.
 pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &EvalArgs, progress: bool) -> Result<Report> {
-    let jobs: Vec<(usize, usize)> = (0..args.tasks.len()).flat_map(|t| (0..args.episodes).map(move |e| (t, e))).collect();
+    let episodes = evaluate_jobs(model, norm, text, args, &all_jobs(args), progress)?;
+    let tasks: Vec<(String, String)> = args.tasks.iter().map(|s| (s.name.to_string(), s.group.to_string())).collect();
+    Ok(Report::from_episodes(&model.cfg().name, &args.split.to_string(), args.seed, &tasks, &episodes))
+}
+
+/// Runs the episodes `jobs` (task index into `args.tasks`, episode index; scene seed
+/// `args.seed + episode` however the jobs are split) in parallel and returns one result each,
+/// in the order of `jobs`.
+pub fn evaluate_jobs(
+    model: &Policy,
+    norm: &Normalizer,
+    text: &TextEncoder,
+    args: &EvalArgs,
+    jobs: &[(usize, usize)],
+    progress: bool,
+) -> Result<Vec<EpisodeResult>> {
     let bar = if progress { indicatif::ProgressBar::new(jobs.len() as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} episodes  {msg}  [{elapsed} < {eta}]")
@@ -164,35 +177,24 @@ pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &Ev
     if let Some(d) = &args.gif_dir {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let outcomes: Vec<Result<Outcome>> = jobs
+    if let Some(&(t, e)) = jobs.iter().find(|&&(t, e)| t >= args.tasks.len() || e >= args.episodes) {
+        anyhow::bail!("episode job (task {t}, episode {e}) is outside {} tasks x {} episodes", args.tasks.len(), args.episodes);
+    }
+    let outcomes: Vec<Result<EpisodeResult>> = jobs
         .par_iter()
         .map(|&(t, e)| {
             let spec = args.tasks[t];
+            let seed = args.seed + e as u64;
             let mut frames = (e == 0 && args.gif_dir.is_some()).then(Vec::new);
-            let (success, steps) = rollout(model, norm, text, spec, args.seed + e as u64, args, frames.as_mut())?;
+            let (success, steps) = rollout(model, norm, text, spec, seed, args, frames.as_mut())?;
             if let (Some(f), Some(d)) = (frames, &args.gif_dir) {
                 write_gif(&f, args.render_size, &d.join(format!("{}.gif", spec.name)))?;
             }
             bar.inc(1);
-            bar.set_message(format!("{} seed {}: {}", spec.name, args.seed + e as u64, if success { "success" } else { "fail" }));
-            Ok(Outcome { task: t, success, steps })
+            bar.set_message(format!("{} seed {seed}: {}", spec.name, if success { "success" } else { "fail" }));
+            Ok(EpisodeResult { task: spec.name.into(), group: spec.group.into(), episode: e, seed, success, steps })
         })
         .collect();
     bar.finish_and_clear();
-    let mut tasks: Vec<TaskResult> = args
-        .tasks
-        .iter()
-        .map(|s| TaskResult { task: s.name.into(), group: s.group.into(), episodes: 0, successes: 0, mean_steps: 0.0 })
-        .collect();
-    for o in outcomes {
-        let o = o?;
-        let r = &mut tasks[o.task];
-        r.episodes += 1;
-        r.successes += o.success as usize;
-        r.mean_steps += o.steps as f64;
-    }
-    for r in &mut tasks {
-        r.mean_steps /= r.episodes.max(1) as f64;
-    }
-    Ok(Report { model: model.cfg().name.clone(), split: args.split.to_string(), seed: args.seed, tasks })
+    outcomes.into_iter().collect()
 }

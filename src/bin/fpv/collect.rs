@@ -50,6 +50,10 @@ pub struct CollectArgs {
     /// Give up after this many attempts per task (default: 2 x demos + 10).
     #[arg(long)]
     pub max_attempts: Option<usize>,
+    /// With --group: collect only shard I/N of its tasks (0-based; task j goes to shard j % N);
+    /// `--shard` alone takes I/N from SLURM or Kubernetes (see README).
+    #[arg(long, num_args = 0..=1, default_missing_value = "env")]
+    pub shard: Option<String>,
 }
 
 /// A `--crop` value: a box, or none.
@@ -110,10 +114,14 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     match (&args.task, &args.group) {
         (Some(task), None) => {
             task_by_name(task)?;
+            if let Some(s) = args.shard.as_deref().map(fpvnet::study::Shard::from_arg).transpose()?.filter(|s| s.count > 1) {
+                bail!("--shard {s} splits a --group's tasks among shards; with --task there is one task to collect");
+            }
             collect_task(task, &args.out, args)
         }
         (None, Some(group)) => {
-            let tasks = tasks_in_group(group)?;
+            let shard = args.shard.as_deref().map(fpvnet::study::Shard::from_arg).transpose()?.unwrap_or(fpvnet::study::Shard::ALL);
+            let tasks: Vec<_> = tasks_in_group(group)?.into_iter().enumerate().filter(|(j, _)| shard.owns(*j)).map(|(_, t)| t).collect();
             std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
             for t in tasks {
                 collect_task(t.name, &args.out.join(format!("{}.hdf5", t.name)), args)?;

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use fpvnet::data::hdf5::DemoFile;
 use fpvnet::data::Episode;
-use fpvnet::eval::rollout::{evaluate, EvalArgs};
+use fpvnet::eval::rollout::EvalArgs;
 use fpvnet::model::Config;
 use fpvnet::sim::tasks::{all_tasks, task_by_name, tasks_in_group, TaskSpec};
 use fpvnet::train::{load_run_with_text, train, TrainArgs, STOP};
@@ -70,6 +70,13 @@ pub struct EvalCmd {
     /// Where the table, JSON, chart and GIFs go (default: RUN/eval-<split>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Run only shard I/N of the episodes (0-based; episode seeds do not change) into
+    /// OUT/shard-I-of-N.json; `--shard` alone takes I/N from SLURM or Kubernetes (see README).
+    #[arg(long, num_args = 0..=1, default_missing_value = "env")]
+    pub shard: Option<String>,
+    /// Combine OUT/shard-*-of-N.json (same run and arguments) into the tables instead of running.
+    #[arg(long, conflicts_with = "shard")]
+    pub merge: bool,
 }
 
 /// All `.hdf5` files named or inside the named folders, sorted.
@@ -228,10 +235,16 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         gif_dir: (!a.no_gif).then(|| out.clone()),
         device,
     };
-    let report = evaluate(&model, &norm, &text, &args, true)?;
+    // Sharded runs write their share and stop here; --merge reads the shards instead of running.
+    let Some((report, episodes)) = crate::study::eval_episodes(a.shard.as_deref(), a.merge, &a.run, &model, &norm, &text, &args, &out)? else {
+        return Ok(());
+    };
     print!("{}", report.table());
     write_atomic(&out.join("results.md"), &report.markdown())?;
-    write_atomic(&out.join("results.json"), &serde_json::to_string_pretty(&report.json())?)?;
+    let mut json = report.json();
+    json["run"] = serde_json::json!(episodes.run);
+    json["episodes"] = serde_json::to_value(&episodes.episodes)?;
+    write_atomic(&out.join("results.json"), &serde_json::to_string_pretty(&json)?)?;
     let (rows, _, _) = report.rows();
     let labels: Vec<String> = rows.iter().map(|r| r.name.clone()).collect();
     let rates: Vec<f64> = rows.iter().map(|r| r.rate).collect();

@@ -15,6 +15,8 @@ mod render;
 mod replay;
 #[cfg(feature = "sim")]
 mod sim_cmds;
+#[cfg(feature = "sim")]
+mod study;
 
 #[derive(Parser)]
 #[command(name = "fpv", version, about = "FPV-Net: point cloud + RGB imitation learning")]
@@ -50,6 +52,9 @@ enum Command {
     /// Evaluate a trained policy by rollouts and write the success table and chart.
     #[cfg(feature = "sim")]
     Eval(learn::EvalCmd),
+    /// Run a study plan's grid of (variant, seed) cells and write the comparison table and chart.
+    #[cfg(feature = "sim")]
+    Study(study::StudyCmd),
     /// Any other name: without the simulator, explains how to get the simulator's commands.
     #[cfg(not(feature = "sim"))]
     #[command(external_subcommand)]
@@ -58,7 +63,7 @@ enum Command {
 
 /// The subcommands that need MuJoCo (the `sim` feature).
 #[cfg(not(feature = "sim"))]
-const SIM_COMMANDS: [&str; 7] = ["collect", "render", "replay", "tasks", "expert", "train", "eval"];
+const SIM_COMMANDS: [&str; 8] = ["collect", "render", "replay", "tasks", "expert", "train", "eval", "study"];
 
 fn main() {
     let cli = Cli::parse();
@@ -88,6 +93,8 @@ fn main() {
         Command::Train(a) => learn::run_train(&a),
         #[cfg(feature = "sim")]
         Command::Eval(a) => learn::run_eval(&a),
+        #[cfg(feature = "sim")]
+        Command::Study(a) => study::run(&a),
         #[cfg(not(feature = "sim"))]
         Command::WithoutSim(args) => {
             let name = args.first().map(String::as_str).unwrap_or("");

@@ -1,0 +1,217 @@
+//! Shard files and `--merge`: each shard writes what it ran with the fingerprint of the plan (study)
+//! or of the run and its evaluation settings (eval); merging refuses shards of different plans or
+//! runs, a missing or repeated shard, and an item run twice or never.
+
+use super::plan::ResolvedPlan;
+use super::report::CellResult;
+use super::shard::Shard;
+use crate::eval::EpisodeResult;
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// What one `fpv study --shard I/N` ran.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StudyShardFile {
+    /// The plan's fingerprint.
+    pub fingerprint: String,
+    /// The plan itself (to name the fields that differ).
+    pub plan: ResolvedPlan,
+    /// Which shard.
+    pub shard: Shard,
+    /// Its finished cells.
+    pub cells: Vec<CellResult>,
+}
+
+/// What one `fpv eval --shard I/N` ran (and, with `Shard::ALL`, an unsharded eval).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalShardFile {
+    /// Fingerprint of the evaluated run (its config and EMA weights).
+    pub run: String,
+    /// Model name.
+    pub model: String,
+    /// (task, group) in order.
+    pub tasks: Vec<(String, String)>,
+    /// Episodes per task.
+    pub episodes_per_task: usize,
+    /// Split.
+    pub split: String,
+    /// Seed of episode 0.
+    pub seed: u64,
+    /// Render size.
+    pub render_size: usize,
+    /// Points per cloud.
+    pub points: usize,
+    /// Which shard.
+    pub shard: Shard,
+    /// Its episodes.
+    pub episodes: Vec<EpisodeResult>,
+}
+
+/// `DIR/shard-*-of-*.json`, sorted.
+pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {} for shard files", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let n = p.file_name().and_then(|s| s.to_str()).unwrap_or("");
+            n.starts_with("shard-") && n.ends_with(".json")
+        })
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!("{} holds no shard-I-of-N.json files; run the shards (--shard I/N) first", dir.display());
+    }
+    Ok(v)
+}
+
+fn read<T: for<'de> Deserialize<'de>>(p: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text).map_err(|e| anyhow!("{}: not a shard file of this kind: {e}", p.display()))
+}
+
+fn check_shards(shards: &[(PathBuf, Shard)]) -> Result<()> {
+    if shards.is_empty() {
+        bail!("no shard files to merge");
+    }
+    let n = shards[0].1.count;
+    for (p, s) in shards {
+        if s.count != n {
+            bail!("{} is shard {s} but {} is shard {}: the shards come from splits into different counts", p.display(), shards[0].0.display(), shards[0].1);
+        }
+    }
+    for i in 0..n {
+        let have: Vec<&PathBuf> = shards.iter().filter(|(_, s)| s.index == i).map(|(p, _)| p).collect();
+        match have.len() {
+            0 => bail!("shard {i}/{n} is missing (found {} of {n} shard files); run it, then merge again", shards.len()),
+            1 => {}
+            _ => bail!("shard {i}/{n} appears {} times: {:?}", have.len(), have),
+        }
+    }
+    Ok(())
+}
+
+/// Reads and checks the study shard files; returns their cells. `plan` is the plan given to
+/// `--merge`, which every shard must have run.
+pub fn merge_study(files: &[PathBuf], plan: &ResolvedPlan) -> Result<Vec<CellResult>> {
+    let shards: Vec<(PathBuf, StudyShardFile)> = files.iter().map(|p| read(p).map(|s| (p.clone(), s))).collect::<Result<_>>()?;
+    for (p, s) in &shards {
+        if s.fingerprint != plan.fingerprint() || &s.plan != plan {
+            let diff = plan_diff(&s.plan, plan);
+            bail!("{} was run with another plan (fingerprint {} vs {} now); differing fields: {diff}", p.display(), s.fingerprint, plan.fingerprint());
+        }
+    }
+    check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>())?;
+    let mut cells: Vec<CellResult> = Vec::new();
+    for (p, s) in shards {
+        for c in s.cells {
+            if cells.iter().any(|x| x.variant == c.variant && x.seed == c.seed && x.unit == c.unit) {
+                bail!("{}: cell {} seed {} {} is in two shards", p.display(), c.variant, c.seed, c.unit);
+            }
+            cells.push(c);
+        }
+    }
+    Ok(cells)
+}
+
+/// The fields in which two plans differ, `key: a -> b`, comma-separated.
+pub fn plan_diff(a: &ResolvedPlan, b: &ResolvedPlan) -> String {
+    let (x, y) = (a.fields(), b.fields());
+    let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+    let v: Vec<String> = keys
+        .into_iter()
+        .filter(|k| x.get(*k).map(|v| &v.0) != y.get(*k).map(|v| &v.0))
+        .map(|k| {
+            let s = |m: &std::collections::BTreeMap<String, (String, super::plan::Scope)>| m.get(k).map(|v| v.0.clone()).unwrap_or_else(|| "(absent)".into());
+            format!("{k}: {} -> {}", s(&x), s(&y))
+        })
+        .collect();
+    if v.is_empty() {
+        "none (the fingerprints differ in an unnamed way)".into()
+    } else {
+        v.join(", ")
+    }
+}
+
+/// Reads and checks eval shard files; returns the merged file (shard `0/1`, episodes in
+/// (task, episode) order).
+pub fn merge_eval(files: &[PathBuf]) -> Result<EvalShardFile> {
+    let shards: Vec<(PathBuf, EvalShardFile)> = files.iter().map(|p| read(p).map(|s| (p.clone(), s))).collect::<Result<_>>()?;
+    if shards.is_empty() {
+        bail!("no shard files to merge");
+    }
+    let (p0, first) = &shards[0];
+    for (p, s) in &shards[1..] {
+        let same = |what: &str, a: String, b: String| -> Result<()> {
+            if a != b {
+                bail!("{} and {} are shards of different evaluations: {what} {a} vs {b}", p0.display(), p.display());
+            }
+            Ok(())
+        };
+        same("run fingerprint", first.run.clone(), s.run.clone())?;
+        same("tasks", format!("{:?}", first.tasks), format!("{:?}", s.tasks))?;
+        same("episodes per task", first.episodes_per_task.to_string(), s.episodes_per_task.to_string())?;
+        same("split", first.split.clone(), s.split.clone())?;
+        same("seed", first.seed.to_string(), s.seed.to_string())?;
+        same("render size", first.render_size.to_string(), s.render_size.to_string())?;
+        same("points", first.points.to_string(), s.points.to_string())?;
+    }
+    check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>())?;
+    let mut out = first.clone();
+    out.shard = Shard::ALL;
+    out.episodes = shards.iter().flat_map(|(_, s)| s.episodes.iter().cloned()).collect();
+    let pos = |t: &str| out.tasks.iter().position(|x| x.0 == t).unwrap_or(usize::MAX);
+    out.episodes.sort_by_key(|e| (pos(&e.task), e.episode));
+    for (ti, (t, _)) in out.tasks.iter().enumerate() {
+        for e in 0..out.episodes_per_task {
+            let n = out.episodes.iter().filter(|x| pos(&x.task) == ti && x.episode == e).count();
+            if n != 1 {
+                bail!("{t} episode {e} was run {n} times across the shards (expected once)");
+            }
+        }
+    }
+    if out.episodes.len() != out.tasks.len() * out.episodes_per_task {
+        bail!("the shards hold {} episodes, expected {} tasks x {}", out.episodes.len(), out.tasks.len(), out.episodes_per_task);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file(i: usize, n: usize, run: &str) -> EvalShardFile {
+        let tasks = vec![("A".to_string(), "G".to_string()), ("B".to_string(), "G".to_string())];
+        let shard = Shard::new(i, n).unwrap();
+        let episodes = (0..2 * 3)
+            .filter(|&j| shard.owns(j))
+            .map(|j| EpisodeResult { task: tasks[j / 3].0.clone(), group: "G".into(), episode: j % 3, seed: 10 + (j % 3) as u64, success: j % 2 == 0, steps: j })
+            .collect();
+        EvalShardFile { run: run.into(), model: "m".into(), tasks, episodes_per_task: 3, split: "eval".into(), seed: 10, render_size: 64, points: 256, shard, episodes }
+    }
+
+    #[test]
+    fn merges_eval_shards_and_refuses_mismatches() {
+        let dir = std::env::temp_dir().join(format!("fpvnet-merge-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let put = |f: &EvalShardFile, name: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, serde_json::to_string(f).unwrap()).unwrap();
+            p
+        };
+        let a = put(&file(0, 2, "r"), "shard-0-of-2.json");
+        let b = put(&file(1, 2, "r"), "shard-1-of-2.json");
+        let m = merge_eval(&[b.clone(), a.clone()]).unwrap();
+        let whole = file(0, 1, "r");
+        assert_eq!(m.episodes, whole.episodes);
+        assert_eq!(m.shard, Shard::ALL);
+        let e = merge_eval(&[a.clone()]).unwrap_err().to_string();
+        assert!(e.contains("shard 1/2 is missing"), "{e}");
+        let c = put(&file(1, 2, "other"), "shard-x.json");
+        let e = merge_eval(&[a.clone(), c]).unwrap_err().to_string();
+        assert!(e.contains("run fingerprint"), "{e}");
+        assert_eq!(shard_files(&dir).unwrap().len(), 3);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
