@@ -68,14 +68,15 @@ impl PaperNumbers {
         toml::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))
     }
 
-    /// The paper's rate for a group of `tasks` (explicit group number, or the mean of its tasks'
-    /// numbers when the paper has them all) and where it comes from.
+    /// The paper's rate for the plan's `tasks` of a group and where it comes from: the mean of
+    /// those tasks' numbers when the paper has them all (right also for a plan with part of a
+    /// group), else the paper's number for the whole group.
     fn group(&self, key: &str, group: &str, tasks: &[&str]) -> Option<(f64, String)> {
         let m = self.models.get(key)?;
-        if let Some(&v) = m.groups.get(group) {
-            return Some((v, m.groups_source.clone().unwrap_or_else(|| m.source.clone())));
+        if let Some(v) = mean_of(m, tasks) {
+            return Some((v, format!("{}, mean of the plan's tasks of the group", m.source)));
         }
-        mean_of(m, tasks).map(|v| (v, format!("{}, mean of the group's tasks", m.source)))
+        m.groups.get(group).map(|&v| (v, format!("{} (the whole group)", m.groups_source.clone().unwrap_or_else(|| m.source.clone()))))
     }
 }
 
@@ -433,7 +434,7 @@ mod tests {
         assert_eq!(v.average.ci95, wilson(5, 8));
         assert_eq!((v.tasks[0].successes, v.tasks[0].episodes, v.tasks[0].paper), (2, 4, Some(0.5)));
         assert!((v.groups[0].paper.unwrap() - 0.7).abs() < 1e-12, "{:?}", v.groups[0]);
-        assert!(v.groups[0].paper_source.as_deref().unwrap().contains("mean of the group's tasks"));
+        assert!(v.groups[0].paper_source.as_deref().unwrap().contains("mean of the plan's tasks"));
         let md = r.markdown();
         assert!(md.contains("| a | 62.5% [") && md.contains("(paper 70.0%)"), "{md}");
         // A missing cell is named.
