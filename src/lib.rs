@@ -20,5 +20,6 @@ pub mod tensor;
 pub mod testutil;
 pub mod text;
 pub mod train;
+pub mod study;
 
 pub use tensor::{DType, Device, Error, Result, Tensor};

@@ -39,26 +39,40 @@ pub struct TaskResult {
     pub details: Vec<EpisodeResult>,
 }
 
-/// One episode, with where a failure stopped (measured by a noise-free shadow of the task's
-/// scripted expert that follows the states the policy reaches but never acts).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// One evaluated episode: what eval and study shards exchange, so that a table merged from
+/// shards is computed from exactly the numbers an unsharded run sees.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeResult {
-    /// Scene seed.
+    /// Task name.
+    pub task: String,
+    /// Training group of the task.
+    pub group: String,
+    /// Episode index within the task (its scene seed is the first seed + this).
+    pub episode: usize,
+    /// Scene seed of the episode.
     pub seed: u64,
-    /// Whether the success predicate held.
+    /// Whether the success predicate was met.
     pub success: bool,
     /// Control steps taken.
     pub steps: usize,
-    /// The expert script's stage at the end (0-based; `stages` when the script had finished).
+    /// Where a failure stopped, measured by a noise-free shadow of the task's scripted expert
+    /// that follows the states the policy reaches but never acts: the script's stage at the end
+    /// (0-based; `stages` when it had finished). Fields below default to 0 / none in shards
+    /// written before they existed.
+    #[serde(default)]
     pub stage: usize,
     /// Stages in the expert's script.
+    #[serde(default)]
     pub stages: usize,
     /// Distance (m) from the hand to that stage's target at the end (None when finished).
+    #[serde(default)]
     pub target_dist: Option<f64>,
-    /// Root mean square difference between the policy's motion commands and the expert's, in
-    /// action units ([-1, 1] per component), over the episode.
+    /// Root mean square difference between the policy's motion commands and the (default-gain)
+    /// expert's, in action units ([-1, 1] per component), over the episode.
+    #[serde(default)]
     pub action_rmse: f64,
     /// Fraction of steps whose gripper command (open / close) agreed with the expert's.
+    #[serde(default)]
     pub gripper_agreement: f64,
 }
 
@@ -102,6 +116,31 @@ fn row(name: &str, k: usize, n: usize) -> Row {
 }
 
 impl Report {
+    /// The report of `episodes` of the tasks `(task, group)` in that order; episodes are summed in
+    /// (task, episode) order whatever order they come in, so any split into shards gives the same
+    /// numbers, bit for bit.
+    pub fn from_episodes(model: &str, split: &str, seed: u64, tasks: &[(String, String)], episodes: &[EpisodeResult]) -> Report {
+        let mut sorted: Vec<&EpisodeResult> = episodes.iter().collect();
+        let pos = |t: &str| tasks.iter().position(|(n, _)| n == t).unwrap_or(usize::MAX);
+        sorted.sort_by_key(|e| (pos(&e.task), e.episode));
+        let mut out: Vec<TaskResult> = tasks
+            .iter()
+            .map(|(t, g)| TaskResult { task: t.clone(), group: g.clone(), episodes: 0, successes: 0, mean_steps: 0.0, details: Vec::new() })
+            .collect();
+        for e in sorted {
+            if let Some(r) = out.iter_mut().find(|r| r.task == e.task) {
+                r.episodes += 1;
+                r.successes += e.success as usize;
+                r.mean_steps += e.steps as f64;
+                r.details.push(e.clone());
+            }
+        }
+        for r in &mut out {
+            r.mean_steps /= r.episodes.max(1) as f64;
+        }
+        Report { model: model.into(), split: split.into(), seed, tasks: out }
+    }
+
     /// Rows: each task, then each group (in order of first appearance), then the average.
     pub fn rows(&self) -> (Vec<Row>, Vec<Row>, Row) {
         let tasks: Vec<Row> = self.tasks.iter().map(|t| row(&t.task, t.successes, t.episodes)).collect();

@@ -11,7 +11,7 @@
 //! target, and how far the policy's actions were from the expert's on the way
 //! ([`EpisodeResult`]).
 
-use super::{EpisodeResult, Report, TaskResult};
+use super::{EpisodeResult, Report};
 use crate::data::dataset::{image_to_chw, Normalizer, PROPRIO_DIM};
 use crate::model::{Observation, Policy};
 use crate::sim::camera::CameraConfig;
@@ -53,12 +53,6 @@ pub struct EvalArgs {
     pub execute: Option<usize>,
 }
 
-/// One finished episode.
-struct Outcome {
-    task: usize,
-    episode: EpisodeResult,
-}
-
 /// One observed step, model-ready (normalised) in host memory.
 #[derive(Clone)]
 struct Frame {
@@ -80,16 +74,17 @@ fn ring_observation(ring: &VecDeque<Frame>, lang: &[f32], views: usize, s: usize
     })
 }
 
-/// Runs one episode; `frames` collects the left agent view at every control step when given.
+/// Runs episode `episode` (scene seed `args.seed + episode`); `frames` collects the left agent view at every control step when given.
 fn rollout(
     model: &Policy,
     norm: &Normalizer,
     text: &TextEncoder,
     spec: &TaskSpec,
-    seed: u64,
+    episode: usize,
     args: &EvalArgs,
     mut frames: Option<&mut Vec<Vec<u8>>>,
 ) -> Result<EpisodeResult> {
+    let seed = args.seed + episode as u64;
     let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
     let cams = CameraConfig::square(args.render_size);
     let pc = PointCloudConfig { num_points: args.num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
@@ -167,6 +162,9 @@ fn rollout(
                     (0..3).map(|i| (p[i] - hand[i]).powi(2)).sum::<f64>().sqrt()
                 });
                 return Ok(EpisodeResult {
+                    task: spec.name.into(),
+                    group: spec.group.into(),
+                    episode,
                     seed,
                     success: r.success,
                     steps: env.t(),
@@ -210,9 +208,29 @@ fn failure_gif(task: &str, seed: u64) -> String {
     format!("{task}-fail-seed{seed}.gif")
 }
 
+/// Every (task index, episode index) pair of `args`, task-major: the order shards split.
+pub fn all_jobs(args: &EvalArgs) -> Vec<(usize, usize)> {
+    (0..args.tasks.len()).flat_map(|t| (0..args.episodes).map(move |e| (t, e))).collect()
+}
+
 /// Runs every task's episodes (in parallel) and returns the report.
 pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &EvalArgs, progress: bool) -> Result<Report> {
-    let jobs: Vec<(usize, usize)> = (0..args.tasks.len()).flat_map(|t| (0..args.episodes).map(move |e| (t, e))).collect();
+    let episodes = evaluate_jobs(model, norm, text, args, &all_jobs(args), progress)?;
+    let tasks: Vec<(String, String)> = args.tasks.iter().map(|s| (s.name.to_string(), s.group.to_string())).collect();
+    Ok(Report::from_episodes(&model.cfg().name, &args.split.to_string(), args.seed, &tasks, &episodes))
+}
+
+/// Runs the episodes `jobs` (task index into `args.tasks`, episode index; scene seed
+/// `args.seed + episode` however the jobs are split) in parallel and returns one result each,
+/// in the order of `jobs`.
+pub fn evaluate_jobs(
+    model: &Policy,
+    norm: &Normalizer,
+    text: &TextEncoder,
+    args: &EvalArgs,
+    jobs: &[(usize, usize)],
+    progress: bool,
+) -> Result<Vec<EpisodeResult>> {
     let bar = if progress { indicatif::ProgressBar::new(jobs.len() as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} episodes  {msg}  [{elapsed} < {eta}]")
@@ -221,12 +239,15 @@ pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &Ev
     if let Some(d) = &args.gif_dir {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let outcomes: Vec<Result<Outcome>> = jobs
+    if let Some(&(t, e)) = jobs.iter().find(|&&(t, e)| t >= args.tasks.len() || e >= args.episodes) {
+        anyhow::bail!("episode job (task {t}, episode {e}) is outside {} tasks x {} episodes", args.tasks.len(), args.episodes);
+    }
+    let outcomes: Vec<Result<EpisodeResult>> = jobs
         .par_iter()
         .map(|&(t, e)| {
             let spec = args.tasks[t];
             let mut frames = args.gif_dir.is_some().then(Vec::new);
-            let ep = rollout(model, norm, text, spec, args.seed + e as u64, args, frames.as_mut())?;
+            let ep = rollout(model, norm, text, spec, e, args, frames.as_mut())?;
             // Every failure's GIF is written as it happens; all but each task's first are pruned
             // below, so no episode's frames wait in memory for the others.
             if let (Some(f), Some(d)) = (frames, &args.gif_dir) {
@@ -239,31 +260,19 @@ pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &Ev
             }
             bar.inc(1);
             bar.set_message(format!("{} seed {}: {}", spec.name, ep.seed, if ep.success { "success" } else { "fail" }));
-            Ok(Outcome { task: t, episode: ep })
+            Ok(ep)
         })
         .collect();
     bar.finish_and_clear();
-    let mut tasks: Vec<TaskResult> = args
-        .tasks
-        .iter()
-        .map(|s| TaskResult { task: s.name.into(), group: s.group.into(), episodes: 0, successes: 0, mean_steps: 0.0, details: Vec::new() })
-        .collect();
-    for o in outcomes {
-        let o = o?;
-        let r = &mut tasks[o.task];
-        r.episodes += 1;
-        r.successes += o.episode.success as usize;
-        r.mean_steps += o.episode.steps as f64;
-        r.details.push(o.episode);
-    }
-    for r in &mut tasks {
-        r.mean_steps /= r.episodes.max(1) as f64;
-        if let Some(d) = &args.gif_dir {
-            let first_fail = r.details.iter().find(|e| !e.success).map(|e| e.seed);
-            for e in r.details.iter().filter(|e| !e.success && Some(e.seed) != first_fail) {
-                let _ = std::fs::remove_file(d.join(failure_gif(&r.task, e.seed)));
+    let episodes: Vec<EpisodeResult> = outcomes.into_iter().collect::<Result<_>>()?;
+    if let Some(d) = &args.gif_dir {
+        for spec in &args.tasks {
+            let fails = episodes.iter().filter(|e| e.task == spec.name && !e.success);
+            let first = fails.clone().min_by_key(|e| e.episode).map(|e| e.episode);
+            for e in fails.filter(|e| Some(e.episode) != first) {
+                let _ = std::fs::remove_file(d.join(failure_gif(&e.task, e.seed)));
             }
         }
     }
-    Ok(Report { model: model.cfg().name.clone(), split: args.split.to_string(), seed: args.seed, tasks })
+    Ok(episodes)
 }

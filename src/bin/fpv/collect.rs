@@ -71,6 +71,10 @@ pub struct CollectArgs {
     /// Fraction of demos listed in `mask/valid` (every 1/f-th one); the rest go to `mask/train`.
     #[arg(long, default_value_t = fpvnet::data::hdf5::DEFAULT_VALID_FRACTION)]
     pub valid_fraction: f64,
+    /// With --group: collect only shard I/N of its tasks (0-based; task j goes to shard j % N);
+    /// `--shard` alone takes I/N from SLURM or Kubernetes (see README).
+    #[arg(long, num_args = 0..=1, default_missing_value = "env")]
+    pub shard: Option<String>,
 }
 
 /// How the scripted expert acts and what a demonstration records.
@@ -188,6 +192,9 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     let outs: Vec<(&str, PathBuf)> = match (&args.task, &args.group) {
         (Some(task), None) => {
             task_by_name(task)?;
+            if let Some(s) = args.shard.as_deref().map(fpvnet::study::Shard::from_arg).transpose()?.filter(|s| s.count > 1) {
+                bail!("--shard {s} splits a --group's tasks among shards; with --task there is one task to collect");
+            }
             if args.out.is_dir() {
                 bail!("--out {} is a folder; with --task, --out is the .hdf5 file to write (use --group for a folder)", args.out.display());
             }
@@ -197,7 +204,13 @@ pub fn run(args: &CollectArgs) -> Result<()> {
             if args.out.exists() && !args.out.is_dir() {
                 bail!("--out {} is a file; with --group, --out is the folder for one .hdf5 per task", args.out.display());
             }
-            tasks_in_group(group)?.into_iter().map(|t| (t.name, args.out.join(format!("{}.hdf5", t.name)))).collect()
+            let shard = args.shard.as_deref().map(fpvnet::study::Shard::from_arg).transpose()?.unwrap_or(fpvnet::study::Shard::ALL);
+            tasks_in_group(group)?
+                .into_iter()
+                .enumerate()
+                .filter(|(j, _)| shard.owns(*j))
+                .map(|(_, t)| (t.name, args.out.join(format!("{}.hdf5", t.name))))
+                .collect()
         }
         _ => bail!("give exactly one of --task NAME or --group G"),
     };

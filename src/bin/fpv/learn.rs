@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use fpvnet::data::hdf5::DemoFile;
 use fpvnet::data::Episode;
-use fpvnet::eval::rollout::{evaluate, EvalArgs};
+use fpvnet::eval::rollout::EvalArgs;
 use fpvnet::model::config::Architecture;
 use fpvnet::model::{Config, Variant};
 use fpvnet::sim::tasks::{all_tasks, task_by_name, tasks_in_group, TaskSpec};
@@ -76,6 +76,13 @@ pub struct EvalCmd {
     /// Where the table, JSON, chart and GIFs go (default: RUN/eval-<split>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Run only shard I/N of the episodes (0-based; episode seeds do not change) into
+    /// OUT/shard-I-of-N.json; `--shard` alone takes I/N from SLURM or Kubernetes (see README).
+    #[arg(long, num_args = 0..=1, default_missing_value = "env")]
+    pub shard: Option<String>,
+    /// Combine OUT/shard-*-of-N.json (same run and arguments) into the tables instead of running.
+    #[arg(long, conflicts_with = "shard")]
+    pub merge: bool,
 }
 
 /// The device `--device` names, else `FPV_DEVICE`, else `auto`; an unknown name is an error that
@@ -325,7 +332,10 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         device,
         execute: a.execute,
     };
-    let report = evaluate(&model, &norm, &text, &args, true)?;
+    // Sharded runs write their share and stop here; --merge reads the shards instead of running.
+    let Some((report, episodes)) = crate::study::eval_episodes(a.shard.as_deref(), a.merge, &a.run, &model, &norm, &text, &args, &out)? else {
+        return Ok(());
+    };
     print!("{}", report.table());
     let failures = report.failures();
     if !failures.is_empty() {
@@ -334,7 +344,10 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let md = if failures.is_empty() { report.markdown() } else { format!("{}\n## Failures\n\n```\n{failures}```\n", report.markdown()) };
     fpvnet::fsio::fault_point("eval:results");
     write_atomic(&out.join("results.md"), &md)?;
-    write_atomic(&out.join("results.json"), &serde_json::to_string_pretty(&report.json())?)?;
+    let mut json = report.json();
+    json["run"] = serde_json::json!(episodes.run);
+    json["episodes"] = serde_json::to_value(&episodes.episodes)?;
+    write_atomic(&out.join("results.json"), &serde_json::to_string_pretty(&json)?)?;
     let (rows, _, _) = report.rows();
     let labels: Vec<String> = rows.iter().map(|r| r.name.clone()).collect();
     let rates: Vec<f64> = rows.iter().map(|r| r.rate).collect();
