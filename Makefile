@@ -7,7 +7,7 @@ FEATURES := --features fpvnet/sim
 # files, Mesa EGL for headless MuJoCo rendering. Not vulkan-validationlayers: it rejects naga's SPIR-V.
 APT_PACKAGES := mesa-vulkan-drivers libvulkan1 libhdf5-dev pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core
 
-.PHONY: setup apt build test test-core demo bench clean-runs
+.PHONY: setup apt build test test-core demo bench bench-vs-torch clean-runs
 
 setup: .setup-apt.stamp
 	bash scripts/fetch_mujoco.sh
@@ -38,6 +38,11 @@ test-core: .setup-apt.stamp
 
 bench: setup
 	$(CARGO) bench --bench kernels
+
+# The policy on fpvnet's CPU backend vs the same networks in PyTorch eager, one run, with ratios
+# (benches/reference/; makes .venv-torch/ from PyPI on first use). BENCH_THREADS=1 on a shared box.
+bench-vs-torch:
+	FEATURES="$(FEATURES)" bash benches/reference/run.sh
 
 # The demo builds only the `fpv` binary (scripts/demo.sh), not the examples.
 demo: setup

@@ -1,6 +1,6 @@
 //! Policy benchmarks (criterion): inference latency for one observation (encoders + 4 DDIM
 //! steps) for the `tiny` and paper-size `fpv_mlp` configs, and the training step (forward,
-//! backward, AdamW) of `tiny` at batch 32, on the CPU (and a hardware GPU when one exists, or
+//! backward, AdamW) of `tiny` at batch 32 and `fpv_mlp` at batch 8, on the CPU (and a hardware GPU when one exists, or
 //! BENCH_GPU=1 for a software adapter). The point-only variant of `tiny` is timed too, to show
 //! what the image encoder costs.
 
@@ -72,14 +72,17 @@ fn train_step(c: &mut Criterion) {
     let mut g = c.benchmark_group("policy_train_step");
     g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(5));
     for dev in devices() {
-        for (label, variant) in [("tiny", Variant::CondOnRgb), ("tiny_pc_only", Variant::PcOnly)] {
-            let mut cfg = load("tiny");
+        // `make bench-vs-torch` compares these ids with benches/reference/fpvnet_torch.py.
+        for (label, name, variant, b) in
+            [("tiny", "tiny", Variant::CondOnRgb, 32), ("tiny_pc_only", "tiny", Variant::PcOnly, 32), ("fpv_mlp", "fpv_mlp", Variant::CondOnRgb, 8)]
+        {
+            let mut cfg = load(name);
             cfg.model.variant = variant;
             let model = Policy::new(&cfg, dev).unwrap();
-            let (o, a) = obs(&cfg, 32, dev);
+            let (o, a) = obs(&cfg, b, dev);
             let mut opt = AdamW::new(model.store().trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });
             let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-            g.bench_function(format!("{label}/{dev:?}/b32"), |bch| {
+            g.bench_function(format!("{label}/{dev:?}/b{b}"), |bch| {
                 bch.iter(|| {
                     let loss = model.loss(&o, &a, &mut rng).unwrap();
                     let grads = backward(&loss).unwrap();
