@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use fpvnet::sim::camera::{body_pose, CameraConfig};
-use fpvnet::sim::pointcloud::{downsample, fuse, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
+use fpvnet::sim::pointcloud::{downsample, downsample_presampled, fuse, voxel_presample, Observer, PointCloudConfig, KITCHEN_WORKSPACE, PRESAMPLE};
 use fpvnet::sim::{Env, Expert, Split};
 
 fn task() -> String {
@@ -101,8 +101,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// Times each stage separately over `n` steps and prints medians as a markdown table.
 fn table(rig: &mut Rig, n: usize) {
     // Per stage: (wall, cpu) samples.
-    let mut st: Vec<(Vec<f64>, Vec<f64>)> = vec![(vec![], vec![]); 5];
+    let mut st: Vec<(Vec<f64>, Vec<f64>)> = vec![(vec![], vec![]); 6];
     let mut fused_pts = vec![];
+    let mut cand_pts = vec![];
     for _ in 0..n {
         let t0 = Stamp::now();
         let views = rig.observer.cameras.render(rig.env.data_mut()).expect("render");
@@ -110,7 +111,8 @@ fn table(rig: &mut Rig, n: usize) {
         let base = body_pose(rig.env.data(), "robot0_base").expect("robot0_base");
         let fused = fuse(&views, &base, Some(&KITCHEN_WORKSPACE));
         let t2 = Stamp::now();
-        let pc = downsample(&fused, 4096);
+        // What the observer stores: the voxel pre-filter, then FPS on the candidates.
+        let pc = downsample_presampled(&fused, 4096, PRESAMPLE);
         let t3 = Stamp::now();
         let a = rig.expert.action(&rig.env);
         if rig.env.step(&a).done {
@@ -118,9 +120,14 @@ fn table(rig: &mut Rig, n: usize) {
             rig.expert = Expert::new(&rig.env, 0);
         }
         let t4 = Stamp::now();
-        std::hint::black_box(pc);
+        // For comparison only, outside the step total: FPS over every cropped point.
+        let exact = downsample(&fused, 4096);
+        let t5 = Stamp::now();
+        std::hint::black_box((pc, exact));
         fused_pts.push(fused.len() as f64);
-        for (k, (a, b)) in [(t0, t1), (t1, t2), (t2, t3), (t3, t4), (t0, t4)].iter().enumerate() {
+        let xyz: Vec<[f32; 3]> = fused.iter().map(|p| [p[0], p[1], p[2]]).collect();
+        cand_pts.push(voxel_presample(&xyz, 4096, PRESAMPLE).len() as f64);
+        for (k, (a, b)) in [(t0, t1), (t1, t2), (t2, t3), (t3, t4), (t0, t4), (t4, t5)].iter().enumerate() {
             let (w, c) = b.since(a);
             st[k].0.push(w);
             st[k].1.push(c);
@@ -140,7 +147,7 @@ fn table(rig: &mut Rig, n: usize) {
     let names = [
         "render 3 cameras (RGB + depth)".to_string(),
         format!("fuse to base frame + workspace crop ({:.0} points)", median(fused_pts)),
-        "FPS to 4096".to_string(),
+        format!("voxel pre-filter ({:.0} candidates) + FPS to 4096", median(cand_pts)),
         "expert + controller + 25 physics substeps".to_string(),
     ];
     for (k, name) in names.iter().enumerate() {
@@ -149,6 +156,8 @@ fn table(rig: &mut Rig, n: usize) {
     }
     let (w, c) = row(4);
     println!("| **control step total** | **{w:.2}** ({:.0} steps/s) | **{c:.2}** ({:.0} steps/s) |", 1e3 / w, 1e3 / c);
+    let (w, c) = row(5);
+    println!("| (not in the step: FPS to 4096 over every cropped point, `presample = 0`) | {w:.2} | {c:.2} |");
     println!();
 }
 

@@ -4,6 +4,14 @@
 //! Semantics of the FPS match DESIGN.md §3 (and `fpvnet::ops::fps`): start at index 0, each next
 //! point is the one farthest (squared Euclidean) from the chosen set, ties go to the lowest index.
 //! Index order of the fused cloud is camera order, then row-major pixel order.
+//!
+//! FPS runs over candidates: with `PointCloudConfig::presample = k > 0` (the default, 3) a voxel
+//! pre-filter first keeps the lowest-index point of each occupied cube, the cube side chosen so
+//! that about `k * num_points` candidates remain ([`voxel_presample`]); FPS then runs exactly, on
+//! the candidates in their fused order. Point 0 always survives the filter, so the FPS still starts
+//! at fused point 0, and every stored point is a real back-projected pixel. The filter costs the
+//! cloud at most one cube diagonal of coverage; it makes the FPS of a 128 px, 3-camera kitchen
+//! step (~38k cropped points) about 3x cheaper. `presample = 0` gives FPS over every point.
 
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
@@ -62,11 +70,17 @@ pub struct PointCloudConfig {
     pub crop: Option<Aabb>,
     /// Body whose frame the cloud is expressed in.
     pub base_body: String,
+    /// Voxel pre-filter before FPS: keep about `presample * num_points` candidates (0: FPS over
+    /// every cropped point; see the module doc).
+    pub presample: usize,
 }
+
+/// The default [`PointCloudConfig::presample`]: FPS over about 3x as many candidates as it keeps.
+pub const PRESAMPLE: usize = 3;
 
 impl Default for PointCloudConfig {
     fn default() -> Self {
-        PointCloudConfig { num_points: 4096, crop: None, base_body: "robot0_base".into() }
+        PointCloudConfig { num_points: 4096, crop: None, base_body: "robot0_base".into(), presample: PRESAMPLE }
     }
 }
 
@@ -287,29 +301,112 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
     out
 }
 
-/// Down-samples to exactly `n` points, flat `[n * 6]`.
+/// Voxel pre-filter: indices (increasing) of the lowest-index point of each occupied cube of side
+/// `cell` metres, the grid anchored at the cloud's lower corner. Non-finite points are dropped.
+pub fn voxel_filter(xyz: &[[f32; 3]], cell: f32) -> Vec<u32> {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in xyz.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    if !(lo[0] <= hi[0]) {
+        return Vec::new();
+    }
+    // A dense occupancy bitmap over the cloud's box: one bit a cell, at most 2^27 cells (16 MiB);
+    // a coarser cell where the box would need more.
+    let need = |c: f32| -> [usize; 3] { std::array::from_fn(|k| ((hi[k] - lo[k]) / c) as usize + 1) };
+    let mut cell = cell.max(1e-6);
+    while need(cell).iter().map(|&g| g as f64).product::<f64>() > (1u64 << 27) as f64 {
+        cell *= 1.25;
+    }
+    let g = need(cell);
+    let inv = 1.0 / cell;
+    let mut bits = vec![0u64; (g[0] * g[1] * g[2]).div_ceil(64)];
+    let mut out = Vec::new();
+    for (i, p) in xyz.iter().enumerate() {
+        if !p.iter().all(|v| v.is_finite()) {
+            continue;
+        }
+        let ix: [usize; 3] = std::array::from_fn(|k| (((p[k] - lo[k]) * inv) as usize).min(g[k] - 1));
+        let c = (ix[2] * g[1] + ix[1]) * g[0] + ix[0];
+        let (w, b) = (c / 64, 1u64 << (c % 64));
+        if bits[w] & b == 0 {
+            bits[w] |= b;
+            out.push(i as u32);
+        }
+    }
+    out
+}
+
+/// The FPS candidates for keeping `n` of `xyz`: every index when `factor` is 0 or the cloud has at
+/// most `factor * n * 4 / 3` points, else [`voxel_filter`] at the cube side that leaves about
+/// `factor * n` (at least `n`) candidates, increasing, always with index 0 when point 0 is finite.
+///
+/// The side comes from a few secant steps on count ~ side^-2 (points lie on surfaces), starting
+/// at 2 cm; the result is a pure function of the input, so observations stay deterministic.
+pub fn voxel_presample(xyz: &[[f32; 3]], n: usize, factor: usize) -> Vec<u32> {
+    let m = xyz.len();
+    let target = factor.saturating_mul(n);
+    let all = || (0..m as u32).collect::<Vec<u32>>();
+    if factor == 0 || n == 0 || m <= target + target / 3 {
+        return all();
+    }
+    let mut cell = 0.02f32;
+    let mut best: Option<Vec<u32>> = None;
+    for _ in 0..6 {
+        let kept = voxel_filter(xyz, cell);
+        let c = kept.len();
+        let good = c >= n;
+        if good && (c as f64) <= 1.5 * target as f64 && (c as f64) >= target as f64 / 1.5 {
+            return kept;
+        }
+        if good && best.as_ref().map_or(true, |b| c.abs_diff(target) < b.len().abs_diff(target)) {
+            best = Some(kept);
+        }
+        // count ~ side^-2 on surfaces; halve the side at most once per step when nothing is hit.
+        let ratio = (c.max(1) as f32 / target as f32).sqrt().clamp(0.5, 4.0);
+        cell *= ratio;
+    }
+    best.unwrap_or_else(all)
+}
+
+/// Down-samples to exactly `n` points, flat `[n * 6]`: FPS over every point.
 ///
 /// FPS picks `min(n, M)` points; when fewer than `n` are valid the picks are repeated cyclically
 /// (pick 0, 1, ..., M-1, 0, 1, ...) so every step stores the same shape and the duplicates carry
 /// no new geometry. With no valid point at all the result is `n` zeros.
 pub fn downsample(points: &[Point], n: usize) -> Vec<f32> {
+    downsample_presampled(points, n, 0)
+}
+
+/// [`downsample`] with FPS over the [`voxel_presample`] candidates (`factor` 0: every point).
+pub fn downsample_presampled(points: &[Point], n: usize, factor: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(n * POINT_DIM);
-    if points.is_empty() {
+    let xyz: Vec<[f32; 3]> = points.iter().map(|p| [p[0], p[1], p[2]]).collect();
+    let cand = voxel_presample(&xyz, n, factor);
+    if cand.is_empty() {
         out.resize(n * POINT_DIM, 0.0);
         return out;
     }
-    let xyz: Vec<[f32; 3]> = points.iter().map(|p| [p[0], p[1], p[2]]).collect();
-    let idx = farthest_point_sampling(&xyz, n);
+    let idx = if cand.len() == xyz.len() {
+        farthest_point_sampling(&xyz, n)
+    } else {
+        let sub: Vec<[f32; 3]> = cand.iter().map(|&i| xyz[i as usize]).collect();
+        farthest_point_sampling(&sub, n).into_iter().map(|j| cand[j] as usize).collect()
+    };
     for k in 0..n {
         out.extend_from_slice(&points[idx[k % idx.len()]]);
     }
     out
 }
 
-/// The stored observation: fuse, crop, FPS to `config.num_points`; flat `[N * 6]`.
+/// The stored observation: fuse, crop, pre-filter, FPS to `config.num_points`; flat `[N * 6]`.
 pub fn point_cloud(views: &[CameraImage], base: &Pose, config: &PointCloudConfig) -> Vec<f32> {
     let fused = fuse(views, base, config.crop.as_ref());
-    downsample(&fused, config.num_points)
+    downsample_presampled(&fused, config.num_points, config.presample)
 }
 
 /// Cameras plus point-cloud settings: one call per control step gives every stored observation
