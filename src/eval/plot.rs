@@ -1,6 +1,7 @@
 //! PNG plots (plotters): the training loss curve and per-task success bar charts. Text is drawn
 //! with DejaVu Sans when the system has it (Debian `fonts-dejavu-core`); without a font the plot
-//! is still drawn, without labels.
+//! is still drawn, without labels. plotters draws into an RGB buffer and `image` 0.25 encodes it
+//! (plotters' own encoder would build a second, older `image` with its PNG and JPEG codecs).
 
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
@@ -30,6 +31,14 @@ fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("plot: {e:?}")
 }
 
+/// Writes an RGB8 buffer as a PNG to a temporary file, then renames it to `png`.
+fn write_png(buf: &[u8], (w, h): (u32, u32), png: &Path) -> Result<()> {
+    let tmp = png.with_extension("png.tmp");
+    image::save_buffer_with_format(&tmp, buf, w, h, image::ExtendedColorType::Rgb8, image::ImageFormat::Png)
+        .map_err(|e| anyhow!("plot: writing {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, png).map_err(|e| anyhow!("plot: renaming to {}: {e}", png.display()))
+}
+
 /// A line plot of `values` against their index (log10 y when `log_y`), written to `png`.
 pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
     if values.is_empty() {
@@ -38,9 +47,10 @@ pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
     let ys: Vec<f32> = values.iter().map(|&v| if log_y { v.max(1e-12).log10() } else { v }).collect();
     let (lo, hi) = ys.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &y| (a.min(y), b.max(y)));
     let pad = ((hi - lo) * 0.05).max(1e-3);
-    let tmp = png.with_extension("png.tmp.png");
+    let size = (800u32, 480u32);
+    let mut buf = vec![0u8; size.0 as usize * size.1 as usize * 3];
     {
-        let root = BitMapBackend::new(&tmp, (800, 480)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
         let mut chart = ChartBuilder::on(&root);
@@ -55,8 +65,7 @@ pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
         chart.draw_series(LineSeries::new(ys.iter().enumerate().map(|(i, &y)| (i as f32, y)), &BLUE)).map_err(err)?;
         root.present().map_err(err)?;
     }
-    std::fs::rename(&tmp, png).map_err(|e| anyhow!("plot: renaming to {}: {e}", png.display()))?;
-    Ok(())
+    write_png(&buf, size, png)
 }
 
 /// A bar chart of success rates in [0, 1] with 95% interval whiskers, one bar per label.
@@ -64,10 +73,10 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
     if labels.is_empty() || labels.len() != rates.len() || rates.len() != intervals.len() {
         return Err(anyhow!("plot: {} labels, {} rates, {} intervals", labels.len(), rates.len(), intervals.len()));
     }
-    let tmp = png.with_extension("png.tmp.png");
+    let size = ((120 + 70 * labels.len()).max(480) as u32, 480u32);
+    let mut buf = vec![0u8; size.0 as usize * size.1 as usize * 3];
     {
-        let width = (120 + 70 * labels.len()).max(480) as u32;
-        let root = BitMapBackend::new(&tmp, (width, 480)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
         let mut chart = ChartBuilder::on(&root);
@@ -99,8 +108,7 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
         }
         root.present().map_err(err)?;
     }
-    std::fs::rename(&tmp, png).map_err(|e| anyhow!("plot: renaming to {}: {e}", png.display()))?;
-    Ok(())
+    write_png(&buf, size, png)
 }
 
 #[cfg(test)]
