@@ -9,7 +9,7 @@ APT_PACKAGES := mesa-vulkan-drivers libvulkan1 libhdf5-dev pkg-config libegl1 li
 # A one-node SLURM on localhost for tests/slurm.rs (scripts/slurm_start.sh installs them too).
 APT_PACKAGES += slurm-wlm munge
 
-.PHONY: setup apt build test test-core test-robomimic test-study test-slurm demo bench clean-runs
+.PHONY: setup apt build test test-core test-robomimic test-study test-slurm demo bench bench-vs-torch clean-runs
 
 setup: .setup-apt.stamp
 	bash scripts/fetch_mujoco.sh
@@ -56,6 +56,11 @@ test-core: .setup-apt.stamp
 
 bench: setup
 	$(CARGO) bench --bench kernels
+
+# The policy on fpvnet's CPU backend vs the same networks in PyTorch eager, one run, with ratios
+# (benches/reference/; makes .venv-torch/ from PyPI on first use). BENCH_THREADS=1 on a shared box.
+bench-vs-torch:
+	FEATURES="$(FEATURES)" bash benches/reference/run.sh
 
 # The demo builds only the `fpv` binary (scripts/demo.sh), not the examples.
 demo: setup
