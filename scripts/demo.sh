@@ -10,6 +10,8 @@ DEMOS=${DEMO_DEMOS:-30}
 STEPS=${DEMO_STEPS:-2000}
 EPISODES=${DEMO_EPISODES:-10}
 DIR=${DEMO_DIR:-runs/demo}
+# Actions executed per 10-action chunk before observing again (EXPERIMENTS.md R0: 5 beat 10).
+EXECUTE="--execute ${DEMO_EXECUTE:-5}"
 t_build=$(date +%s)
 # A plain `cargo build` elsewhere rebuilds target/release/fpv without the simulator: build it with
 # the simulator and run a private copy.
@@ -23,7 +25,8 @@ mkdir -p "$DIR"
 start=$(date +%s)
 echo "== 1/3 collect: $DEMOS expert demos per $GROUP task (train split)"
 if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
-  $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --out "$DIR/data"
+  # The gentle expert (EXPERIMENTS.md R0b/R2): tracking gain 0.3, motion commands capped at 0.4.
+  $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --out "$DIR/data" --expert-gain 0.3 --expert-max-action 0.4
 else
   echo "   (reusing $DIR/data)"
 fi

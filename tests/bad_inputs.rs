@@ -115,7 +115,13 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
     let mut cases: Vec<Case> = Vec::new();
     let new_out = root.join("new.hdf5");
     let collect = |extra: &[&str]| {
-        let mut v = vec!["collect", "--task", "CloseDrawer", "--demos", "1", "--image-size", "32", "--points", "64"];
+        let mut v = vec!["collect", "--task", "CloseDrawer"];
+        // A base flag that the case sets itself is left out (clap refuses a repeated flag).
+        for (flag, value) in [("--demos", "1"), ("--image-size", "32"), ("--points", "64")] {
+            if !extra.contains(&flag) {
+                v.extend([flag, value]);
+            }
+        }
         v.extend_from_slice(extra);
         v.iter().map(|s| s.to_string()).collect::<Vec<_>>()
     };
@@ -135,7 +141,7 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
     add_collect("collect --demos 2^63 (overflows the attempt limit)", &["--demos", "9223372036854775808"], 1, &["--demos 9223372036854775808", "overflows"]);
     add_collect("collect --demos abc", &["--demos", "abc"], 2, &["invalid value 'abc'", "--demos"]);
     add_collect("collect --seed u64::MAX (seeds would wrap)", &["--seed", "18446744073709551615"], 1, &["--seed 18446744073709551615", "u64::MAX"]);
-    add_collect("collect --seed -1", &["--seed", "-1"], 2, &["--seed"]);
+    add_collect("collect --seed -1", &["--seed", "-1"], 2, &["unexpected argument '-1'"]);
     add_collect("collect --max-attempts 0", &["--max-attempts", "0"], 1, &["--max-attempts must be at least 1 (got 0)"]);
     add_collect("collect --image-size 0", &["--image-size", "0"], 1, &["at least 1", "got 0"]);
     add_collect("collect --split nope", &["--split", "nope"], 1, &["nope"]);
@@ -218,9 +224,9 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
         ("demo file zero-byte", demo("zero.hdf5", &|p| std::fs::write(p, b"").unwrap()), vec!["zero.hdf5", "as HDF5"]),
         ("demo file truncated", demo("cut.hdf5", &|p| std::fs::write(p, &good_bytes[..good_bytes.len() / 2]).unwrap()), vec!["cut.hdf5"]),
         ("demo file wrong type (text)", demo("text.hdf5", &|p| std::fs::write(p, b"not an hdf5 file\n").unwrap()), vec!["text.hdf5", "as HDF5"]),
-        ("demo file missing obs/point_cloud", demo("nopc.hdf5", &|p| edit_demo(p, "obs/point_cloud", None)), vec!["reads point clouds", "no obs/point_cloud"]),
+        ("demo file missing obs/point_cloud", demo("nopc.hdf5", &|p| edit_demo(p, "obs/point_cloud", None)), vec!["obs/point_cloud is missing", "needs point clouds"]),
         ("demo file missing actions", demo("noact.hdf5", &|p| edit_demo(p, "actions", None)), vec!["noact.hdf5", "actions", "missing"]),
-        ("demo file actions [T, 6]", demo("act6.hdf5", &|p| edit_demo(p, "actions", Some((&[tt, 6], false)))), vec!["act6.hdf5", "actions", "[T, 7]"]),
+        ("demo file actions [T, 6]", demo("act6.hdf5", &|p| edit_demo(p, "actions", Some((&[tt, 6], false)))), vec!["act6.hdf5", "actions", "6 columns, expected 7"]),
         ("demo file actions shorter than observations", demo("short.hdf5", &|p| edit_demo(p, "actions", Some((&[ttt, 7], false)))), vec!["short.hdf5", "steps but", "expected one action per observation"]),
         ("demo file NaN action", demo("nan.hdf5", &|p| edit_demo(p, "actions", Some((&[tt, 7], true)))), vec!["nan.hdf5", "actions", "NaN", "expected finite numbers"]),
         ("demo file NaN point", demo("nanpc.hdf5", &|p| edit_demo(p, "obs/point_cloud", Some((&[tt, 64, 6], true)))), vec!["nanpc.hdf5", "point_cloud", "NaN", "expected finite numbers"]),
@@ -245,7 +251,7 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
         ("train --data a file and its folder", train(&cfg, &[&data_dir, &alias], &[]), 1, vec!["more than once"], vec![]),
         ("train --device quantum", train(&cfg, &[&good], &["--device", "quantum"]), 1, vec!["--device quantum", "expected one of cpu, gpu, auto", "\"quantum\""], vec![]),
         ("train FPV_DEVICE=quantum", train(&cfg, &[&good], &[]), 2, vec!["FPV_DEVICE=\"quantum\"", "expected one of cpu, gpu, auto"], vec![("FPV_DEVICE", "quantum")]),
-        ("train --max-steps -1", train(&cfg, &[&good], &["--max-steps", "-1"]), 2, vec!["--max-steps"], vec![]),
+        ("train --max-steps -1", train(&cfg, &[&good], &["--max-steps", "-1"]), 2, vec!["unexpected argument '-1'"], vec![]),
         ("train --epochs x", train(&cfg, &[&good], &["--epochs", "x"]), 2, vec!["invalid value 'x'", "--epochs"], vec![]),
     ];
     for (what, args, code, expect, env) in train_cases {
@@ -287,7 +293,14 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
     // --- eval: run folders with each corruption, and the arguments.
     let eval_out = root.join("eval-out");
     let eval = |run: &Path, extra: &[&str]| {
-        let mut v = vec!["eval".to_string(), "--run".into(), s(run), "--tasks".into(), "CloseDrawer".into(), "--episodes".into(), "1".into(), "--no-gif".into(), "--out".into(), s(&eval_out)];
+        let mut v = vec!["eval".to_string(), "--run".into(), s(run)];
+        // A base flag that the case sets itself is left out (clap refuses a repeated flag).
+        for (flag, value) in [("--tasks", "CloseDrawer"), ("--episodes", "1")] {
+            if !extra.contains(&flag) {
+                v.extend([flag.to_string(), value.to_string()]);
+            }
+        }
+        v.extend(["--no-gif".to_string(), "--out".into(), s(&eval_out)]);
         v.extend(extra.iter().map(|x| x.to_string()));
         v
     };
@@ -338,7 +351,7 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
         ("eval --tasks Nope", vec!["--tasks", "Nope"], 1, vec!["\"Nope\" is neither a task nor a group"]),
         ("eval --split nope", vec!["--split", "nope"], 1, vec!["nope"]),
         ("eval --device quantum", vec!["--device", "quantum"], 1, vec!["--device quantum", "expected one of cpu, gpu, auto"]),
-        ("eval --episodes -3", vec!["--episodes", "-3"], 2, vec!["--episodes"]),
+        ("eval --episodes -3", vec!["--episodes", "-3"], 2, vec!["unexpected argument '-3'"]),
     ];
     for (what, extra, code, expect) in eval_arg_cases {
         let mut c = case(what, &[], code, &[]);

@@ -33,7 +33,7 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
 /// Writes `text` to a temporary file next to `path`, then renames it (a reader never sees half a file).
 pub fn write_atomic(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
     use anyhow::Context;
-    crate::nn::checkpoint::atomic_write(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+    crate::fsio::atomic_write(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

@@ -59,6 +59,7 @@ pub fn text() -> Option<fpvnet::text::TextEncoder> {
     }
 }
 
+#[allow(unused_imports)]
 pub use fpvnet::testutil::median_secs;
 
 /// A finished run of `train` on [`episodes`] (CPU, all of `cfg`'s epochs) in a fresh temporary

@@ -184,7 +184,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         Some(s) => s,
         None => {
             let files: Vec<PathBuf> = unit.tasks.iter().map(|t| data_path(out, t)).collect();
-            let episodes = load_episodes(&files)?;
+            let episodes = load_episodes(&files, &cfg)?;
             let max_steps = plan.steps;
             if let Some(s) = plan.steps {
                 // Steps become epochs so that the learning-rate schedule spans the training.
@@ -220,6 +220,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         num_points: plan.points,
         gif_dir: gifs.then(|| dir.join("gifs")),
         device,
+        execute: None,
     };
     let t0 = Instant::now();
     let episodes = evaluate_jobs(&model, &norm, text, &args, &all_jobs(&args), true).with_context(|| format!("evaluating cell {}", cell.label()))?;

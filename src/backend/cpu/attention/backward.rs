@@ -50,7 +50,7 @@ pub fn attention_backward(
 /// [`attention_backward`] with up to `want` row chunks per head (at least 8 rows each); `fast`
 /// allows the AVX2 path (taken when D % 8 == 0 and the CPU has AVX2 + FMA).
 #[allow(clippy::too_many_arguments)]
-fn backward_chunked(
+pub(super) fn backward_chunked(
     sh: &AttnShape,
     q: &[f32],
     k: &[f32],

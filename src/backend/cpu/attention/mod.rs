@@ -75,6 +75,8 @@ fn attention_gemm(sh: &AttnShape, scale: f32, q: &[f32], k: &[f32], v: &[f32], m
 #[cfg(test)]
 mod tests {
     use super::*;
+    use super::backward::backward_chunked;
+    use super::softmax::exp_le0;
 
     fn vals(n: usize, seed: u32) -> Vec<f32> {
         crate::testutil::rand_vec(n, seed as u64, -1.0, 1.0)

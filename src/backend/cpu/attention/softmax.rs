@@ -109,7 +109,7 @@ fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
 /// it vectorises: x = n ln2 + r with |r| <= ln2/2, e^r = 1 + r + r^2 P(r) with Cephes' degree-5
 /// minimax P (relative error ~1e-7), 2^n by building the exponent bits.
 #[inline(always)]
-fn exp_le0<const FMA: bool>(x: f32) -> f32 {
+pub(super) fn exp_le0<const FMA: bool>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;

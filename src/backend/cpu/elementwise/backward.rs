@@ -187,7 +187,7 @@ pub fn binary_backward(
     unsafe { assume_init(out) }
 }
 
-fn offset_of(mut i: usize, axes: &[(usize, usize)]) -> usize {
+pub(super) fn offset_of(mut i: usize, axes: &[(usize, usize)]) -> usize {
     let mut off = 0;
     for &(e, s) in axes.iter().rev() {
         off += (i % e) * s;

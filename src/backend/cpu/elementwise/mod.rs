@@ -200,6 +200,7 @@ fn binary_row(o: &mut Out, a: &[f32], ia: usize, b: &[f32], ib: usize, op: Binar
 #[cfg(test)]
 mod tests {
     use super::*;
+    use super::backward::offset_of;
 
     #[test]
     fn erf_matches_known_values() {
