@@ -130,7 +130,7 @@ fn robocasa_named_file_trains_through_the_key_map() {
     ]));
     assert!(ok, "fpv train failed: {text}");
     // mask/train holds demo_0 (7 steps) and demo_2 (9 steps): 2 demos, 16 steps.
-    assert!(text.contains("2 of 3 demos (mask/train)") && text.contains("2 demos, 16 steps"), "{text}");
+    assert!(text.contains("2 of 3 demos (mask/train)") && text.contains("2 demos, 16 samples"), "{text}");
     let l = losses(&out);
     assert_eq!(l.len(), 2, "two optimiser steps: {l:?}");
     assert!(l.iter().all(|v| v.is_finite() && *v > 0.0), "{l:?}");

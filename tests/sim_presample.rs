@@ -5,13 +5,6 @@
 
 use fpvnet::sim::pointcloud::{downsample, downsample_presampled, voxel_filter, voxel_presample, Point};
 
-fn rng(seed: &mut u64) -> f32 {
-    // xorshift: deterministic test data without a rand dependency.
-    *seed ^= *seed << 13;
-    *seed ^= *seed >> 7;
-    *seed ^= *seed << 17;
-    (*seed >> 40) as f32 / (1u64 << 24) as f32
-}
 
 #[test]
 fn voxel_filter_keeps_the_first_point_of_each_cube() {
@@ -33,11 +26,11 @@ fn covering_radius(all: &[[f32; 3]], picked: &[[f32; 3]]) -> f32 {
 #[test]
 fn presampled_fps_starts_at_zero_and_covers_like_exact_fps() {
     // A dense "kitchen": a 1.2 x 0.8 m counter sampled at 4 mm plus a 0.3 m box face, 72k points.
-    let mut seed = 99u64;
+    let mut rng = fpvnet::testutil::Rng::from_state(99);
     let mut pts: Vec<Point> = Vec::new();
     for i in 0..300 {
         for j in 0..200 {
-            pts.push([i as f32 * 0.004, j as f32 * 0.004, 0.01 * rng(&mut seed), 0.5, 0.5, 0.5]);
+            pts.push([i as f32 * 0.004, j as f32 * 0.004, 0.01 * rng.unit(), 0.5, 0.5, 0.5]);
         }
     }
     for i in 0..110 {

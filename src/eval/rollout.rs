@@ -159,7 +159,7 @@ fn rollout(
                 let (stage, stages) = shadow.progress();
                 let (hand, _) = env.eef_pose();
                 let target_dist = shadow.current_target(&env).map(|(p, _)| {
-                    (0..3).map(|i| (p[i] - hand[i]).powi(2)).sum::<f64>().sqrt()
+                    round6((0..3).map(|i| (p[i] - hand[i]).powi(2)).sum::<f64>().sqrt())
                 });
                 return Ok(EpisodeResult {
                     task: spec.name.into(),
@@ -171,12 +171,18 @@ fn rollout(
                     stage: stage.min(stages),
                     stages,
                     target_dist,
-                    action_rmse: (sq_err / (6 * n_act.max(1)) as f64).sqrt(),
-                    gripper_agreement: grip_agree as f64 / n_act.max(1) as f64,
+                    action_rmse: round6((sq_err / (6 * n_act.max(1)) as f64).sqrt()),
+                    gripper_agreement: round6(grip_agree as f64 / n_act.max(1) as f64),
                 });
             }
         }
     }
+}
+
+/// `x` to 6 decimals: a diagnostic value that survives a JSON round trip (shard files, then the
+/// merge) bit for bit, as serde_json parses a short decimal exactly but not every 17-digit one.
+fn round6(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
 }
 
 /// Writes RGB frames (`size` x `size`) as a looping GIF at the control rate / 2.

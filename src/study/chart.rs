@@ -76,6 +76,6 @@ pub fn grouped_bars_png(report: &StudyReport, png: &Path) -> Result<()> {
         }
         root.present().map_err(err)?;
     }
-    std::fs::rename(&tmp, png).map_err(|e| anyhow!("plot: renaming to {}: {e}", png.display()))?;
+    crate::fsio::persist(&tmp, png).map_err(|e| anyhow!("plot: {e}"))?;
     Ok(())
 }
