@@ -13,7 +13,7 @@ pub mod diffusion;
 pub mod model;
 pub mod ops;
 pub mod optim;
-#[cfg(feature = "sim")]
+pub mod plot;
 pub mod sim;
 pub mod tensor;
 #[cfg(any(test, feature = "testutil"))]

@@ -175,3 +175,39 @@ fn every_task_collects_two_demos() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--jobs` changes how many episodes run at once, never what is collected: the same seeds give
+/// the same demos in the same order, step for step (actions, clouds, proprioception, images).
+#[test]
+fn collect_output_does_not_depend_on_jobs() {
+    let dir = tmpdir("jobs");
+    let mut files = Vec::new();
+    for jobs in ["1", "3"] {
+        let out = dir.join(format!("jobs{jobs}.hdf5"));
+        let text = run_ok(fpv().args(["collect", "--task", TASK, "--demos", "3", "--seed", "11", "--jobs", jobs]).args([
+            "--image-size",
+            &SIZE.to_string(),
+            "--points",
+            &POINTS.to_string(),
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        assert!(text.contains("3 demos"), "--jobs {jobs}: {text}");
+        files.push(fpvnet::data::hdf5::DemoFile::open(&out).unwrap());
+    }
+    assert_eq!(files[0].len(), files[1].len());
+    assert_eq!(files[0].mask("train").unwrap(), files[1].mask("train").unwrap());
+    for i in 0..files[0].len() {
+        let (a, b) = (files[0].read_demo(i).unwrap(), files[1].read_demo(i).unwrap());
+        assert_eq!(a.seed, b.seed, "demo {i}");
+        assert_eq!(a.lang, b.lang, "demo {i}");
+        assert_eq!(a.actions, b.actions, "demo {i}: actions");
+        assert_eq!(a.point_cloud, b.point_cloud, "demo {i}: point clouds");
+        assert_eq!(a.eef_pos, b.eef_pos, "demo {i}: proprioception");
+        assert_eq!(a.images, b.images, "demo {i}: images");
+    }
+    let bad = fpv().args(["collect", "--task", TASK, "--demos", "1", "--jobs", "0", "--out"]).arg(dir.join("zero.hdf5")).output().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--jobs 0: expected at least 1"), "{}", String::from_utf8_lossy(&bad.stderr));
+    std::fs::remove_dir_all(&dir).ok();
+}

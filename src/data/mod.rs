@@ -10,14 +10,9 @@ pub mod hdf5;
 
 use serde::{Deserialize, Serialize};
 
-/// Camera names of the kitchen, in the order they are stored and fed to the policy.
-pub const CAMERA_NAMES: [&str; 3] = ["left_agentview", "right_agentview", "eye_in_hand"];
-
-/// Width of one action: delta position (3), delta axis-angle (3), gripper (1).
-pub const ACTION_DIM: usize = 7;
-
-/// Channels per point of a stored point cloud: xyz in the robot base frame, then rgb in [0, 1].
-pub const POINT_DIM: usize = 6;
+/// The kitchen's camera set and the point and action widths (defined by the simulator, in its
+/// always-compiled [`crate::sim::spec`]).
+pub use crate::sim::spec::{ACTION_DIM, CAMERA_NAMES, POINT_DIM};
 
 /// Errors of the dataset code; messages say what was expected and what was found.
 #[derive(Debug, thiserror::Error)]

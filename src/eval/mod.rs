@@ -2,7 +2,6 @@
 //! 95% Wilson intervals per task and per group, as a table (stdout), Markdown, JSON and a bar
 //! chart PNG, plus a GIF of the first episode of each task.
 
-pub mod plot;
 #[cfg(feature = "sim")]
 pub mod rollout;
 

@@ -12,8 +12,8 @@
 //! ([`EpisodeResult`]).
 
 use super::{EpisodeResult, Report};
-use crate::data::dataset::{image_to_chw, Normalizer, PROPRIO_DIM};
-use crate::model::{Observation, Policy};
+use crate::data::dataset::{image_to_chw, Normalizer};
+use crate::model::{Frame, History, Policy};
 use crate::sim::camera::CameraConfig;
 use crate::sim::env::Env;
 use crate::sim::Expert;
@@ -21,11 +21,10 @@ use crate::sim::pointcloud::{Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use crate::sim::tasks::TaskSpec;
 use crate::sim::Split;
 use crate::text::TextEncoder;
-use crate::{Device, Tensor};
+use crate::Device;
 use anyhow::{Context, Result};
 use rand::SeedableRng;
 use rayon::prelude::*;
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 /// What to evaluate.
@@ -53,27 +52,6 @@ pub struct EvalArgs {
     pub execute: Option<usize>,
 }
 
-/// One observed step, model-ready (normalised) in host memory.
-#[derive(Clone)]
-struct Frame {
-    points: Vec<f32>,
-    images: Vec<f32>,
-    proprio: Vec<f32>,
-}
-
-/// The observation of the frames in `ring` (oldest first; `Observation`'s history layout).
-fn ring_observation(ring: &VecDeque<Frame>, lang: &[f32], views: usize, s: usize, device: Device) -> Result<Observation> {
-    let c = ring.len();
-    let cat = |f: fn(&Frame) -> &Vec<f32>| ring.iter().flat_map(|fr| f(fr).iter().copied()).collect::<Vec<f32>>();
-    let n = ring.front().map(|f| f.points.len() / 6).unwrap_or(0);
-    Ok(Observation {
-        points: Some(Tensor::from_vec(cat(|f| &f.points), &[c, n, 6], device)?),
-        images: Some(Tensor::from_vec(cat(|f| &f.images), &[c, views, 3, s, s], device)?),
-        lang: Tensor::from_vec(lang.to_vec(), &[1, lang.len()], device)?,
-        proprio: Tensor::from_vec(cat(|f| &f.proprio), &[c, PROPRIO_DIM], device)?,
-    })
-}
-
 /// Runs episode `episode` (scene seed `args.seed + episode`); `frames` collects the left agent view at every control step when given.
 fn rollout(
     model: &Policy,
@@ -95,7 +73,7 @@ fn rollout(
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
     let (context, chunk_len) = (model.context(), model.actions_per_call());
     let per_call = args.execute.unwrap_or(chunk_len).clamp(1, chunk_len);
-    let mut ring: VecDeque<Frame> = VecDeque::with_capacity(context);
+    let mut history = History::new(context);
     let mut shadow = Expert::new(&env, seed).with_noise(0.0);
     // FPV_EVAL_TRACE=1 prints every control step: hand, the policy's and the expert's command.
     let trace = std::env::var_os("FPV_EVAL_TRACE").is_some();
@@ -114,15 +92,8 @@ fn rollout(
         norm.normalize_proprio(&mut prop);
         let views = o.views.len();
         let frame = Frame { points: o.point_cloud, images, proprio: prop };
-        // At the episode start the first observation fills the whole context.
-        while ring.len() + 1 < context {
-            ring.push_back(frame.clone());
-        }
-        ring.push_back(frame);
-        if ring.len() > context {
-            ring.pop_front();
-        }
-        let obs = ring_observation(&ring, &lang, views, s, args.device)?;
+        history.push(frame);
+        let obs = history.observation(&lang, views, s, args.device)?;
         let chunk = model.sample(&obs, &mut rng)?.to_vec_f32()?;
         for (k, a) in chunk.chunks_exact(m.action_dim).take(per_call).enumerate() {
             if k > 0 {

@@ -38,7 +38,7 @@
 //! `gmm.{mean,scale,logits}`.
 
 use super::config::{Architecture, Config};
-use super::fpvnet::Observation;
+use super::observation::Observation;
 use super::image::FilmResNet18;
 use crate::nn::{Builder, Conv2d, Init, LayerNorm, Linear, Param, ParamStore, TransformerBlock};
 use crate::ops::{elementwise as ew, layout, matmul, reduce, softmax};

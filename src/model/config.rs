@@ -94,6 +94,12 @@ pub struct ModelConfig {
     pub point_channels: usize,
     /// Hidden widths of the MLP point encoder.
     pub point_mlp: Vec<usize>,
+    /// Fourier frequencies of the point-patch position embedding (`point_encoder = "mlp"`): 0
+    /// (the paper) feeds the centre's raw xyz to the position MLP; L > 0 feeds
+    /// `[xyz, sin(2^k pi xyz), cos(2^k pi xyz)]` for k < L (periods 2 m down to 2^(1-L) m), so
+    /// the MLP can resolve centimetres without learning large first-layer weights (NeRF's
+    /// positional encoding). See EXPERIMENTS.md R0e.
+    pub point_pos_frequencies: usize,
     /// Token width of the policy transformer.
     pub embed_dim: usize,
     /// DiT blocks.
@@ -118,7 +124,8 @@ pub struct ModelConfig {
     pub action_dim: usize,
     /// Action chunk length H (all executed).
     pub horizon: usize,
-    /// Observation horizon.
+    /// Observation horizon: 1 (FPV-Net and DP3 see the current frame; the BC-Transformer's frame
+    /// history is `bct.context`). Kept so that older config files still read.
     pub obs_horizon: usize,
     /// Transformer blocks of the SUGAR encoder (`point_encoder = "sugar"`; 12 in the paper).
     pub sugar_layers: usize,
@@ -147,6 +154,7 @@ impl Default for ModelConfig {
             group_size: 32,
             point_channels: 3,
             point_mlp: vec![64, 128, 256],
+            point_pos_frequencies: 0,
             embed_dim: 128,
             blocks: 6,
             heads: 4,
@@ -416,9 +424,23 @@ impl Config {
         Config::from_toml(&text, &p)
     }
 
-    /// The TOML text of this config (stored next to checkpoints).
+    /// The TOML text of this config (stored next to checkpoints): one config per architecture,
+    /// so the `[dp3]` and `[bct]` sections appear only for their architecture and the SUGAR
+    /// fields only with `point_encoder = "sugar"` (what is left out reads back as its default).
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("a Config always serialises")
+        let mut v = toml::Table::try_from(self).expect("a Config always serialises");
+        if self.model.architecture != Architecture::Dp3 {
+            v.remove("dp3");
+        }
+        if self.model.architecture != Architecture::BcTransformer {
+            v.remove("bct");
+        }
+        if self.model.point_encoder != PointEncoder::Sugar {
+            if let Some(toml::Value::Table(m)) = v.get_mut("model") {
+                m.retain(|k, _| !k.starts_with("sugar_"));
+            }
+        }
+        toml::to_string(&v).expect("a Config always serialises")
     }
 
     /// Checks that the sizes fit together.
@@ -437,6 +459,12 @@ impl Config {
         if m.point_channels != 3 && m.point_channels != 6 {
             return bad(format!("model.point_channels must be 3 (xyz) or 6 (xyz+rgb), found {}", m.point_channels));
         }
+        if m.point_pos_frequencies > 16 {
+            return bad(format!("model.point_pos_frequencies must be at most 16 (periods down to 2^-15 m), found {}", m.point_pos_frequencies));
+        }
+        if m.point_pos_frequencies > 0 && m.point_encoder != PointEncoder::Mlp {
+            return bad(format!("model.point_pos_frequencies applies to point_encoder = \"mlp\" only; found {} with point_encoder = {:?}", m.point_pos_frequencies, m.point_encoder));
+        }
         if m.point_encoder == PointEncoder::Sugar {
             if m.sugar_width == 0 || m.sugar_heads == 0 || m.sugar_width % m.sugar_heads != 0 {
                 return bad(format!("model.sugar_width ({}) must be a positive multiple of model.sugar_heads ({})", m.sugar_width, m.sugar_heads));
@@ -451,6 +479,9 @@ impl Config {
         // ResNet-18 halves the resolution 5 times (stem conv, max-pool, stages 2-4).
         if m.image_size % 32 != 0 || m.image_size == 0 {
             return bad(format!("model.image_size must be a multiple of 32 (ResNet-18 downsamples by 32), found {}", m.image_size));
+        }
+        if m.obs_horizon != 1 {
+            return bad(format!("model.obs_horizon must be 1 (the policies see the current frame; the BC-Transformer's history is bct.context), found {}", m.obs_horizon));
         }
         if m.horizon == 0 || m.action_dim == 0 {
             return bad(format!("model.horizon ({}) and model.action_dim ({}) must be positive", m.horizon, m.action_dim));
@@ -497,6 +528,15 @@ mod tests {
         let c = Config::from_toml("name = \"t\"\n[model]\nembed_dim = 64\nvariant = \"pc_only\"\n", "<t>").unwrap();
         assert_eq!((c.model.embed_dim, c.model.variant, c.model.blocks), (64, Variant::PcOnly, 6));
         assert_eq!(Config::from_toml(&c.to_toml(), "<rt>").unwrap(), c);
+        // One config per architecture: the other architectures' sections are not written.
+        let text = c.to_toml();
+        assert!(!text.contains("[dp3]") && !text.contains("[bct]") && !text.contains("sugar_"), "{text}");
+        let d = Config::from_toml("name = \"d\"\n[model]\narchitecture = \"dp3\"\n[dp3]\nkernel = 3\n", "<d>").unwrap();
+        let text = d.to_toml();
+        assert!(text.contains("[dp3]") && !text.contains("[bct]"), "{text}");
+        assert_eq!(Config::from_toml(&text, "<rt>").unwrap(), d);
+        let e = Config::from_toml("[model]\nobs_horizon = 2\n", "h.toml").unwrap_err().to_string();
+        assert!(e.contains("obs_horizon must be 1") && e.contains("found 2"), "{e}");
     }
 
     #[test]

@@ -40,7 +40,7 @@
 //! `block0`, `block1` (each `conv`, `norm`), `film` and, when the widths differ, `residual`.
 
 use super::config::{Architecture, Config, DiffusionConfig, Dp3Config};
-use super::fpvnet::Observation;
+use super::observation::Observation;
 use crate::diffusion::Edm;
 use crate::nn::{sinusoidal_embedding, Builder, Conv1d, GroupNorm, LayerNorm, Linear, ParamStore};
 use crate::ops::{elementwise as ew, fps, layout, reduce};

@@ -19,54 +19,8 @@ use super::sugar::SugarEncoder;
 use crate::diffusion::Edm;
 use crate::nn::{sinusoidal_embedding, Builder, DitBlock, Init, LayerNorm, Linear, Param, ParamStore, TransformerBlock};
 use crate::ops::{elementwise as ew, layout, reduce};
+pub use super::observation::Observation;
 use crate::{Device, Error, Result, Tensor};
-
-/// One batch of observations (time step k), already normalised.
-///
-/// **Frame history** (the BC-Transformer, `model.architecture = "bc_transformer"`): a sample may
-/// carry the C most recent frames instead of one. Then `points`, `images` and `proprio` have
-/// `B * C` rows, sample-major and oldest frame first (row `b * C + i` is frame `i` of sample `b`),
-/// while `lang` keeps one row per sample (the instruction does not change within an episode); C
-/// is `proprio` rows / `lang` rows ([`Observation::frames`]). FPV-Net and DP3 take C = 1 only and
-/// reject anything else ([`Observation::expect_single_frame`]).
-#[derive(Clone, Debug)]
-pub struct Observation {
-    /// Fused point cloud `[B, N, C]` (xyz in the robot base frame, then rgb), if the model uses it
-    /// (`[B * frames, N, C]` with history).
-    pub points: Option<Tensor>,
-    /// RGB views `[B, V, 3, S, S]`, if the model uses them (`[B * frames, V, 3, S, S]` with history).
-    pub images: Option<Tensor>,
-    /// Frozen text embedding of the instruction `[B, text_dim]` (one row per sample, always).
-    pub lang: Tensor,
-    /// Proprioception `[B, proprio_dim]` (`[B * frames, proprio_dim]` with history).
-    pub proprio: Tensor,
-}
-
-impl Observation {
-    /// Frames per sample: `proprio` rows per `lang` row (1 for a single-step observation); an
-    /// error when `proprio` is not a whole number of frames per sample.
-    pub fn frames(&self) -> Result<usize> {
-        let (rows, bsz) = (self.proprio.shape().first().copied().unwrap_or(0), self.lang.shape().first().copied().unwrap_or(0));
-        if bsz == 0 || rows % bsz != 0 || rows == 0 {
-            return Err(Error::shape(
-                "observation",
-                format!("expected proprio [B * frames, P] for lang [B, T] with B, frames >= 1; found proprio {:?}, lang {:?}", self.proprio.shape(), self.lang.shape()),
-            ));
-        }
-        Ok(rows / bsz)
-    }
-
-    /// Errors (naming `model`) unless the observation holds one frame per sample.
-    pub fn expect_single_frame(&self, model: &'static str) -> Result<()> {
-        match self.frames()? {
-            1 => Ok(()),
-            c => Err(Error::invalid(
-                model,
-                format!("{model} takes one frame per sample, found a {c}-frame history (proprio {:?}, lang {:?}); only bc_transformer uses frame history", self.proprio.shape(), self.lang.shape()),
-            )),
-        }
-    }
-}
 
 /// Makes the condition vector from a modality's tokens: a CLS token through a small transformer,
 /// or a max-pool over the tokens.

@@ -77,6 +77,8 @@ pub struct PointEncoder {
     pos1: Linear,
     pos2: Linear,
     grouping: Grouping,
+    /// Fourier frequencies of the position embedding (0: raw xyz).
+    frequencies: usize,
     /// Token width.
     pub dim: usize,
 }
@@ -94,9 +96,10 @@ impl PointEncoder {
         Ok(PointEncoder {
             layers,
             out: Linear::new(&b.pp("psi_out"), cin, dim, true)?,
-            pos1: Linear::new(&b.pp("pos.0"), 3, dim, true)?,
+            pos1: Linear::new(&b.pp("pos.0"), 3 + 6 * cfg.point_pos_frequencies, dim, true)?,
             pos2: Linear::new(&b.pp("pos.2"), dim, dim, true)?,
             grouping: Grouping::new(cfg),
+            frequencies: cfg.point_pos_frequencies,
             dim,
         })
     }
@@ -113,9 +116,30 @@ impl PointEncoder {
         let w = h.shape()[1];
         let pooled = reduce::max(&layout::reshape(&h, &[bsz * g, k, w])?, 1, false)?.0; // [B G, W]
         let psi = layout::reshape(&self.out.forward(&pooled)?, &[bsz, g, self.dim])?;
-        let pos = self.pos2.forward(&ew::gelu(&self.pos1.forward(&centres)?)?)?;
+        let pos = self.pos2.forward(&ew::gelu(&self.pos1.forward(&fourier_features(&centres, self.frequencies)?)?)?)?;
         ew::add(&psi, &pos)
     }
+}
+
+/// `xyz [..., 3]` -> `[..., 3 + 6 L]`: the coordinates, then `sin(2^k pi x)` for the 3 L
+/// (coordinate, k) pairs (coordinate-major), then the matching cosines; `xyz` itself when L = 0.
+/// The input is data (patch centres), so no gradient flows through it.
+pub fn fourier_features(xyz: &Tensor, frequencies: usize) -> Result<Tensor> {
+    if frequencies == 0 {
+        return Ok(xyz.clone());
+    }
+    let s = xyz.shape().to_vec();
+    let rows: usize = s[..s.len() - 1].iter().product();
+    let dev = xyz.device();
+    let x = layout::reshape(&xyz.detach(), &[rows, 3, 1])?;
+    let f: Vec<f32> = (0..frequencies).map(|k| std::f32::consts::PI * (1u32 << k) as f32).collect();
+    let arg = layout::reshape(&ew::mul(&x, &Tensor::from_vec(f, &[1, 1, frequencies], dev)?)?, &[rows, 3 * frequencies])?;
+    let shifted = ew::add(&arg, &Tensor::from_vec(vec![std::f32::consts::FRAC_PI_2], &[1, 1], dev)?)?;
+    let sc = ew::unary(&layout::concat(&[&arg, &shifted], 1)?, ew::Unary::Sin)?;
+    let out = layout::concat(&[&layout::reshape(&xyz.detach(), &[rows, 3])?, &sc], 1)?;
+    let mut shape = s;
+    *shape.last_mut().unwrap() = 3 + 6 * frequencies;
+    layout::reshape(&out, &shape)
 }
 
 #[cfg(test)]
@@ -139,5 +163,28 @@ mod tests {
             assert_eq!(&gv[m * 18..m * 18 + 4], &[0.0, 0.0, 0.0, cv[m * 3]], "patch {m}");
         }
         assert!(g.group("t", &Tensor::zeros(&[1, 30, 2], Device::Cpu).unwrap()).unwrap_err().to_string().contains("C >= 6"));
+    }
+
+    #[test]
+    fn fourier_features_are_sines_and_cosines_of_the_scaled_coordinates() {
+        let xyz = [0.3f32, -0.7, 1.1, 0.05, 0.0, -0.25];
+        let t = Tensor::from_vec(xyz.to_vec(), &[1, 2, 3], Device::Cpu).unwrap();
+        assert_eq!(fourier_features(&t, 0).unwrap().to_vec_f32().unwrap(), xyz.to_vec());
+        let l = 4;
+        let f = fourier_features(&t, l).unwrap();
+        assert_eq!(f.shape(), &[1, 2, 3 + 6 * l]);
+        let v = f.to_vec_f32().unwrap();
+        let w = 3 + 6 * l;
+        for r in 0..2 {
+            for d in 0..3 {
+                let x = xyz[r * 3 + d];
+                assert_eq!(v[r * w + d], x);
+                for k in 0..l {
+                    let a = std::f32::consts::PI * (1 << k) as f32 * x;
+                    let (s, c) = (v[r * w + 3 + d * l + k], v[r * w + 3 + 3 * l + d * l + k]);
+                    assert!((s - a.sin()).abs() < 1e-5 && (c - a.cos()).abs() < 1e-5, "row {r} coord {d} k {k}: {s} {c} vs {a}");
+                }
+            }
+        }
     }
 }

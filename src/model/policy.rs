@@ -6,7 +6,8 @@
 use super::bct::BcTransformer;
 use super::config::{Architecture, Config};
 use super::dp3::Dp3;
-use super::fpvnet::{FpvNet, Observation};
+use super::fpvnet::FpvNet;
+use super::observation::Observation;
 use crate::diffusion::Edm;
 use crate::nn::ParamStore;
 use crate::{Device, Result, Tensor};

@@ -7,7 +7,7 @@ mod layers;
 mod param;
 mod transformer;
 
-pub use checkpoint::{load_checkpoint, load_optimizer, optimizer_path, save_checkpoint, save_optimizer, CheckpointError, CheckpointMeta};
+pub use checkpoint::{load_checkpoint, save_checkpoint, CheckpointError, CheckpointMeta};
 pub use init::{Builder, Init, Rng};
 pub use layers::{conv1d, Conv1d};
 pub use layers::{sinusoidal_embedding, Activation, BatchNorm2d, Conv2d, Dropout, GroupNorm, LayerNorm, Linear, Mlp, RmsNorm};

@@ -3,11 +3,13 @@
 //! replaces each [`Param`](crate::nn::Param)'s tensor; nothing is read back to the host.
 
 mod adamw;
+mod checkpoint;
 mod clip;
 mod ema;
 mod schedule;
 
 pub use adamw::{AdamW, AdamWConfig, AdamWState};
+pub use checkpoint::{load_optimizer, optimizer_bytes, optimizer_path, save_optimizer, OPTIM_FORMAT};
 pub use clip::{clip_factor, clip_grad_norm, global_grad_norm};
 pub use ema::Ema;
 pub use schedule::LrSchedule;

@@ -15,7 +15,7 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 
-use crate::data::CAMERA_NAMES;
+use super::spec::CAMERA_NAMES;
 
 /// Errors of camera set-up and rendering.
 #[derive(Debug, thiserror::Error)]

@@ -17,7 +17,7 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 
 use super::camera::{CameraConfig, CameraError, CameraImage, Cameras, Pose};
-use crate::data::POINT_DIM;
+use super::spec::POINT_DIM;
 
 /// An axis-aligned box in the robot base frame (metres).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -3,7 +3,7 @@
 //! across the bar where the paper has one.
 
 use super::report::StudyReport;
-use crate::eval::plot::{err, have_font};
+use crate::plot::{err, have_font};
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
 use std::path::Path;

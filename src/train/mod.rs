@@ -8,10 +8,11 @@
 //! shadows), `ema.safetensors` (EMA weights, what `fpv eval` uses) — these three are one
 //! checkpoint set, replaced together ([`crate::fsio::write_set`]) — `metrics.jsonl`, `loss.png`.
 
-use crate::data::dataset::{epoch_batches, spawn_loader, Batch, Dataset, Normalizer, PROPRIO_DIM};
-use crate::data::Episode;
+use crate::data::dataset::{epoch_batches, spawn_loader, Batch, Dataset, Normalizer};
+use crate::data::{Episode, ACTION_DIM};
 use crate::model::{Config, Observation, Policy};
-use crate::nn::checkpoint::{checkpoint_bytes, load_checkpoint, load_optimizer, optimizer_bytes, optimizer_path, read_checkpoint_meta, CheckpointMeta};
+use crate::nn::checkpoint::{checkpoint_bytes, load_checkpoint, read_checkpoint_meta, CheckpointMeta};
+use crate::optim::{load_optimizer, optimizer_bytes, optimizer_path};
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, Ema, LrSchedule};
 use crate::{Device, Tensor};
 use anyhow::{anyhow, bail, Context, Result};
@@ -99,17 +100,11 @@ pub struct TrainSummary {
 }
 
 /// Turns a host batch into model inputs on `device`: the observation (with `b.frames` frames per
-/// sample, laid out as `Observation` documents) and the actions `[B, frames * H, 7]` (the chunk
-/// `[B, H, 7]` for one frame, the per-frame actions `[B, C, 7]` for the BC-Transformer's H = 1).
+/// sample, laid out as `Observation` documents) and the actions `[B, frames * H, ACTION_DIM]` (the
+/// chunk `[B, H, 7]` for one frame, the per-frame actions `[B, C, 7]` for the BC-Transformer's H = 1).
 pub fn batch_to_observation(b: &Batch, device: Device) -> crate::Result<(Observation, Tensor)> {
-    let rows = b.size * b.frames;
-    let obs = Observation {
-        points: Some(Tensor::from_vec(b.points.clone(), &[rows, b.num_points, 6], device)?),
-        images: Some(Tensor::from_vec(b.images.clone(), &[rows, b.views, 3, b.image_size, b.image_size], device)?),
-        lang: Tensor::from_vec(b.lang.clone(), &[b.size, b.text_dim], device)?,
-        proprio: Tensor::from_vec(b.proprio.clone(), &[rows, PROPRIO_DIM], device)?,
-    };
-    let actions = Tensor::from_vec(b.actions.clone(), &[b.size, b.frames * b.horizon, 7], device)?;
+    let obs = Observation::from_host(b.size, b.frames, b.points.clone(), b.num_points, b.images.clone(), b.views, b.image_size, b.lang.clone(), b.proprio.clone(), device)?;
+    let actions = Tensor::from_vec(b.actions.clone(), &[b.size, b.frames * b.horizon, ACTION_DIM], device)?;
     Ok((obs, actions))
 }
 
@@ -573,5 +568,5 @@ pub fn plot_loss(metrics: &Path, png: &Path) -> Result<()> {
         .filter_map(|v| v.get("loss").and_then(|x| x.as_f64()).map(|x| x as f32))
         .filter(|x| x.is_finite() && *x > 0.0)
         .collect();
-    crate::eval::plot::line_png(&losses, png, true)
+    crate::plot::line_png(&losses, png, true)
 }

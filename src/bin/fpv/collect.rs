@@ -75,6 +75,10 @@ pub struct CollectArgs {
     /// `--shard` alone takes I/N from SLURM or Kubernetes (see README).
     #[arg(long, num_args = 0..=1, default_missing_value = "env")]
     pub shard: Option<String>,
+    /// Episodes simulated at once (default: every core). The demos, their order and the file's
+    /// contents do not depend on it: attempts run in waves of N seeds and are kept in seed order.
+    #[arg(long)]
+    pub jobs: Option<usize>,
 }
 
 /// How the scripted expert acts and what a demonstration records.
@@ -91,6 +95,15 @@ pub struct ExpertStyle {
 }
 
 impl CollectArgs {
+    /// Episodes to simulate at once: `--jobs`, else every core.
+    pub fn jobs(&self) -> Result<usize> {
+        match self.jobs {
+            Some(0) => bail!("--jobs 0: expected at least 1 episode at a time"),
+            Some(n) => Ok(n),
+            None => Ok(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+        }
+    }
+
     /// The expert settings these arguments ask for, checked.
     pub fn expert_style(&self) -> Result<ExpertStyle> {
         let ok = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
@@ -287,6 +300,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
     };
     let max_attempts = max_attempts(args)?;
     let style = args.expert_style()?;
+    let jobs = args.jobs()?;
     let bar = ProgressBar::new(args.demos as u64);
     bar.set_style(
         ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} demos {msg} ({elapsed})")
@@ -314,7 +328,10 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
             Ok(writer)
         });
         let mut failure = None;
-        while kept < args.demos {
+        // Waves of `jobs` seeds run at once; their results are taken in seed order and the
+        // wave's tail is dropped once enough demos are kept, so the outcome is that of one
+        // attempt after another, whatever `jobs` is.
+        'waves: while kept < args.demos {
             if attempts >= max_attempts {
                 let kept_where = if kept == 0 {
                     "none was kept, so no file was written".to_string()
@@ -324,25 +341,42 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
                 failure = Some(anyhow::anyhow!("{task}: only {kept} of {} demos succeeded in {attempts} attempts; {kept_where}", args.demos));
                 break;
             }
-            let Some(seed) = first_seed.checked_add(attempts as u64) else {
+            let wave: Vec<u64> = (0..jobs.min(max_attempts - attempts).min(args.demos - kept).max(1))
+                .map_while(|k| first_seed.checked_add((attempts + k) as u64))
+                .collect();
+            if wave.is_empty() {
                 failure = Some(anyhow::anyhow!("{task}: the next attempt's seed would pass u64::MAX (after seed {})", first_seed.saturating_add(attempts as u64).saturating_sub(1)));
                 break;
+            }
+            let results: Vec<Result<(Option<Episode>, usize)>> = if wave.len() == 1 {
+                vec![run_episode(task, wave[0], &args.split, &cams, &pc, &style)]
+            } else {
+                let (cams, pc, style) = (&cams, &pc, &style);
+                std::thread::scope(|s| {
+                    let hs: Vec<_> = wave.iter().map(|&seed| s.spawn(move || run_episode(task, seed, &args.split, cams, pc, style))).collect();
+                    hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("{task}: an episode thread panicked")))).collect()
+                })
             };
-            attempts += 1;
-            let (ep, len) = match run_episode(task, seed, &args.split, &cams, &pc, &style) {
-                Ok(r) => r,
-                Err(e) => {
-                    failure = Some(e);
+            for r in results {
+                if kept >= args.demos {
                     break;
                 }
-            };
-            steps += len;
-            if let Some(ep) = ep {
-                // A send fails only when the writer thread stopped on an error; join reports it.
-                if tx.send(ep).is_err() {
-                    break;
+                attempts += 1;
+                let (ep, len) = match r {
+                    Ok(r) => r,
+                    Err(e) => {
+                        failure = Some(e);
+                        break 'waves;
+                    }
+                };
+                steps += len;
+                if let Some(ep) = ep {
+                    // A send fails only when the writer thread stopped on an error; join reports it.
+                    if tx.send(ep).is_err() {
+                        break 'waves;
+                    }
+                    kept += 1;
                 }
-                kept += 1;
             }
             bar.set_message(format!("{attempts} attempts, {:.0} steps/s", steps as f64 / start.elapsed().as_secs_f64()));
         }

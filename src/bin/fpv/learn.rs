@@ -352,7 +352,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let labels: Vec<String> = rows.iter().map(|r| r.name.clone()).collect();
     let rates: Vec<f64> = rows.iter().map(|r| r.rate).collect();
     let cis: Vec<(f64, f64)> = rows.iter().map(|r| r.ci95).collect();
-    fpvnet::eval::plot::bars_png(&labels, &rates, &cis, &format!("{} ({} split)", model.cfg().name, a.split), &out.join("success.png"))?;
+    fpvnet::plot::bars_png(&labels, &rates, &cis, &format!("{} ({} split)", model.cfg().name, a.split), &out.join("success.png"))?;
     println!("results: {}/results.md, results.json, success.png", out.display());
     Ok(())
 }

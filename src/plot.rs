@@ -1,4 +1,5 @@
-//! PNG plots (plotters): the training loss curve and per-task success bar charts. Text is drawn
+//! PNG plots (plotters): the training loss curve and per-task success bar charts (used by `train`,
+//! `eval` and `study`, so it sits beside `fsio` below them all). Text is drawn
 //! with DejaVu Sans when the system has it (Debian `fonts-dejavu-core`); without a font the plot
 //! is still drawn, without labels.
 
