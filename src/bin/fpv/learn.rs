@@ -333,10 +333,15 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         execute: a.execute,
     };
     // Sharded runs write their share and stop here; --merge reads the shards instead of running.
+    let t0 = std::time::Instant::now();
     let Some((report, episodes)) = crate::study::eval_episodes(a.shard.as_deref(), a.merge, &a.run, &model, &norm, &text, &args, &out)? else {
         return Ok(());
     };
     print!("{}", report.table());
+    if !a.merge {
+        let (n, secs) = (episodes.episodes.len(), t0.elapsed().as_secs_f64());
+        println!("{n} episodes in {secs:.0} s ({:.1} episodes/min on {} threads)", n as f64 * 60.0 / secs.max(1e-9), rayon::current_num_threads());
+    }
     let failures = report.failures();
     if !failures.is_empty() {
         print!("where the failures stopped (the scripted expert's stage on the policy's states):\n{failures}");
