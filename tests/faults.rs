@@ -300,3 +300,33 @@ fn eval_survives_kills_and_interrupts() {
     }
     eprintln!("eval: {injected} faults injected, results identical after a rerun");
 }
+
+/// `fpv train --eval-every K` stops at every multiple of K to roll the EMA policy out, then
+/// resumes: the weights and the loss log are those of the uninterrupted run, and OUT/evals.jsonl
+/// holds one line per evaluation (at each multiple of K and at the end).
+#[test]
+fn training_with_evaluations_trains_the_same_weights() {
+    if common::text().is_none() {
+        return;
+    }
+    let k = steps_per_epoch();
+    let out = root().join("eval-every");
+    let mut c = train_cmd(&out, false);
+    c.args(["--eval-every", &k.to_string(), "--eval-episodes", "1", "--eval-execute", "10"]);
+    let stdout = run_ok(c);
+    assert_same_checkpoints(reference_run(), &out);
+    assert_eq!(metrics_of(&out), metrics_of(reference_run()), "metrics.jsonl differs from the run without evaluations");
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(out.join("evals.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let steps: Vec<u64> = lines.iter().map(|l| l["step"].as_u64().unwrap()).collect();
+    let total = metrics_of(reference_run()).0.len() as u64;
+    assert_eq!(steps, (1..=total / k).map(|i| i * k).collect::<Vec<_>>(), "evaluation steps");
+    for l in &lines {
+        let rate = l["success"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate) && l["tasks"]["CloseDrawer"].as_f64() == Some(rate), "{l}");
+        assert_eq!(l["split"], "eval");
+    }
+    assert_eq!(stdout.matches("eval at step").count(), lines.len(), "{stdout}");
+    let bad = fpv().args(["train", "--config"]).arg(config()).arg("--data").arg(demos()).arg("--out").arg(root().join("eval-zero")).args(["--eval-every", "0"]).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--eval-every 0"), "{}", String::from_utf8_lossy(&bad.stderr));
+}

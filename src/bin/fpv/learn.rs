@@ -36,6 +36,112 @@ pub struct TrainCmd {
     /// Stop once this many optimiser steps are done in total (0 trains nothing).
     #[arg(long)]
     pub max_steps: Option<u64>,
+    /// Every this many optimiser steps (and at the end), checkpoint and roll out the EMA policy
+    /// on a few episodes: the success rate is printed and appended to OUT/evals.jsonl beside the
+    /// loss. Training is unchanged (it resumes exactly after each evaluation).
+    #[arg(long)]
+    pub eval_every: Option<u64>,
+    /// Tasks of those evaluations (task or group names; default: the training demos' tasks).
+    #[arg(long)]
+    pub eval_tasks: Option<String>,
+    /// Episodes per task of those evaluations.
+    #[arg(long, default_value_t = 5)]
+    pub eval_episodes: usize,
+    /// Scene split of those evaluations.
+    #[arg(long, default_value = "eval")]
+    pub eval_split: String,
+    /// Scene seed of their first episode.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub eval_seed: u64,
+    /// Actions executed per sampled chunk in those evaluations (default: all).
+    #[arg(long)]
+    pub eval_execute: Option<usize>,
+}
+
+/// The evaluations `fpv train --eval-every` runs between stretches of training.
+struct TrainingEval {
+    every: u64,
+    tasks: Vec<&'static TaskSpec>,
+    episodes: usize,
+    split: fpvnet::sim::Split,
+    seed: u64,
+    execute: Option<usize>,
+    render_size: usize,
+    num_points: usize,
+}
+
+impl TrainingEval {
+    fn new(a: &TrainCmd, every: u64, episodes: &[Episode]) -> Result<TrainingEval> {
+        let tasks = match &a.eval_tasks {
+            Some(t) => parse_tasks(t)?,
+            None => {
+                let mut names = Vec::new();
+                for f in demo_files(&a.data)? {
+                    let task = DemoFile::open(&f)?.env_args().map(|e| e.task).map_err(|_| {
+                        anyhow::anyhow!("--eval-every: {} does not name its task in env_args (not written by `fpv collect`); pass --eval-tasks", f.display())
+                    })?;
+                    if !names.contains(&task) {
+                        names.push(task);
+                    }
+                }
+                parse_tasks(&names.join(","))?
+            }
+        };
+        if a.eval_episodes == 0 {
+            bail!("--eval-episodes must be at least 1");
+        }
+        let first = &episodes[0];
+        Ok(TrainingEval {
+            every,
+            tasks,
+            episodes: a.eval_episodes,
+            split: a.eval_split.parse()?,
+            seed: a.eval_seed,
+            execute: a.eval_execute,
+            render_size: first.height,
+            num_points: first.num_points,
+        })
+    }
+
+    /// Rolls out the run's EMA policy; prints the result and appends it to OUT/evals.jsonl.
+    fn run(&self, out: &Path, device: Device, text: &fpvnet::text::TextEncoder, step: u64, loss: f32) -> Result<()> {
+        let run = open_run(out, device, true).with_context(|| format!("loading the run in {} to evaluate it", out.display()))?;
+        let args = EvalArgs {
+            tasks: self.tasks.clone(),
+            episodes: self.episodes,
+            split: self.split,
+            seed: self.seed,
+            render_size: self.render_size,
+            num_points: self.num_points,
+            gif_dir: None,
+            device,
+            execute: self.execute,
+        };
+        let t0 = std::time::Instant::now();
+        let report = fpvnet::eval::rollout::evaluate(&run.model, &run.normalizer, text, &args, false)?;
+        let (tasks, _, avg) = report.rows();
+        let per_task: serde_json::Map<String, serde_json::Value> = tasks.iter().map(|r| (r.name.clone(), serde_json::json!(r.rate))).collect();
+        println!(
+            "eval at step {step}: {}/{} = {:.0}% ({:.0}-{:.0}%) on {} ({} split, seeds from {}), loss {loss:.4}, {:.0} s",
+            avg.successes,
+            avg.episodes,
+            100.0 * avg.rate,
+            100.0 * avg.ci95.0,
+            100.0 * avg.ci95.1,
+            tasks.iter().map(|r| format!("{} {:.0}%", r.name, 100.0 * r.rate)).collect::<Vec<_>>().join(", "),
+            self.split,
+            self.seed,
+            t0.elapsed().as_secs_f64()
+        );
+        let line = serde_json::json!({
+            "step": step, "loss": loss, "split": self.split.to_string(), "seed": self.seed, "episodes_per_task": self.episodes,
+            "execute": self.execute, "success": avg.rate, "ci95": [avg.ci95.0, avg.ci95.1], "tasks": per_task,
+        });
+        let path = out.join("evals.jsonl");
+        let mut text = std::fs::read_to_string(&path).unwrap_or_default();
+        text.push_str(&format!("{line}\n"));
+        write_atomic(&path, &text)
+    }
 }
 
 /// `fpv eval`.
@@ -203,8 +309,45 @@ pub fn run_train(a: &TrainCmd) -> Result<()> {
     let samples: usize = episodes.iter().map(|e| e.len()).sum();
     eprintln!("training `{}` on {} ({} demos, {samples} samples) -> {}", config.name, device.describe(), episodes.len(), a.out.display());
     let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
+    let evals = match a.eval_every {
+        Some(0) => bail!("--eval-every 0: expected a number of steps >= 1 (leave it out to evaluate never)"),
+        Some(k) => Some(TrainingEval::new(a, k, &episodes)?),
+        None => None,
+    };
     install_ctrlc();
-    let s = train(TrainArgs { config, episodes, out: a.out.clone(), device, resume: a.resume, max_steps: a.max_steps, progress: true }, &text)?;
+    let s = match &evals {
+        None => train(TrainArgs { config, episodes, out: a.out.clone(), device, resume: a.resume, max_steps: a.max_steps, progress: true }, &text)?,
+        Some(ev) => {
+            // Train to the next multiple of `every`, evaluate, resume; exact resume makes the
+            // weights those of one uninterrupted run.
+            let (mut resume, mut target) = (a.resume, ev.every);
+            let mut total: Option<fpvnet::train::TrainSummary> = None;
+            loop {
+                let max = a.max_steps.map_or(target, |m| m.min(target));
+                let s = train(TrainArgs { config: config.clone(), episodes: episodes.clone(), out: a.out.clone(), device, resume, max_steps: Some(max), progress: true }, &text)?;
+                resume = true;
+                let mut t = total.take().unwrap_or(fpvnet::train::TrainSummary { new_steps: 0, ..s.clone() });
+                if t.new_steps == 0 {
+                    t.first_loss = s.first_loss;
+                }
+                t.new_steps += s.new_steps;
+                (t.steps, t.epochs, t.last_loss, t.interrupted) = (s.steps, s.epochs, s.last_loss, s.interrupted);
+                total = Some(t);
+                if s.interrupted || STOP.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
+                if s.new_steps > 0 {
+                    ev.run(&a.out, device, &text, s.steps, s.last_loss)?;
+                }
+                // Done: the epochs ran out before the target, or --max-steps is reached.
+                if s.steps < max || a.max_steps.is_some_and(|m| s.steps >= m) {
+                    break;
+                }
+                target = (s.steps / ev.every + 1) * ev.every;
+            }
+            total.expect("the loop trains at least once")
+        }
+    };
     if s.new_steps == 0 {
         let limit = match a.max_steps {
             Some(m) if m <= s.steps => format!("--max-steps {m}"),
