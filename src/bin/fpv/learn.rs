@@ -58,6 +58,122 @@ pub struct TrainCmd {
     pub eval_execute: Option<usize>,
 }
 
+/// `fpv fit`.
+#[derive(Args, Debug)]
+pub struct FitCmd {
+    /// Run directory written by `fpv train`.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// HDF5 demo files, or folders of them (the run's own demos answer "did it fit them").
+    #[arg(long, num_args = 1.., required = true)]
+    pub data: Vec<PathBuf>,
+    /// cpu, gpu or auto; default: $FPV_DEVICE, else auto.
+    #[arg(long)]
+    pub device: Option<String>,
+    /// Seed of the sampler's noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also rebuild each demo's kitchen from its seed the way `fpv eval` does and compare the
+    /// first observation with the stored one (the pipelines of collect and eval must agree).
+    #[arg(long)]
+    pub first_frames: bool,
+}
+
+/// Largest absolute difference of two equally long sequences (infinity when the lengths differ).
+fn max_diff(a: impl ExactSizeIterator<Item = f32>, b: impl ExactSizeIterator<Item = f32>) -> f32 {
+    if a.len() != b.len() {
+        return f32::INFINITY;
+    }
+    a.zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+}
+
+/// `fpv fit --first-frames`: each demo's first observation against a fresh render of its scene.
+fn check_first_frames(paths: &[PathBuf]) -> Result<()> {
+    use fpvnet::sim::camera::CameraConfig;
+    use fpvnet::sim::pointcloud::{Observer, PointCloudConfig, KITCHEN_WORKSPACE};
+    println!("{:<28} {:>12} {:>12} {:>14} {:>12}", "demo (task, seed)", "|d eef| m", "|d quat|", "|d rgb| (0-255)", "|d points| m");
+    for f in demo_files(paths)? {
+        let file = DemoFile::open(&f)?;
+        let env_args = file.env_args()?;
+        for i in 0..file.len() {
+            let ep = file.read_demo(i)?;
+            let seed = ep.seed.with_context(|| format!("{} demo {i} stores no seed", f.display()))?;
+            let mut env = fpvnet::sim::Env::new(&env_args.task, seed, env_args.split.parse()?)?;
+            let cams = CameraConfig::square(ep.height);
+            let pc = PointCloudConfig { num_points: ep.num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
+            let mut observer = Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")?;
+            let o = observer.observe(env.data_mut())?;
+            let p = env.proprio();
+            let d_eef = max_diff(p.eef_pos.iter().map(|&x| x as f32), ep.eef_pos[..3].iter().copied());
+            let d_quat = max_diff(p.eef_quat.iter().map(|&x| x as f32), ep.eef_quat[..4].iter().copied());
+            let mut d_rgb = 0f32;
+            for (c, v) in o.views.iter().enumerate() {
+                let stored = &ep.images[c][..v.rgb.len().min(ep.images[c].len())];
+                d_rgb = d_rgb.max(max_diff(v.rgb.iter().map(|&x| x as f32), stored.iter().map(|&x| x as f32)));
+            }
+            let n = ep.num_points * fpvnet::data::POINT_DIM;
+            let d_pts = max_diff(o.point_cloud.iter().copied(), ep.point_cloud[..n].iter().copied());
+            println!("{:<28} {d_eef:>12.2e} {d_quat:>12.2e} {d_rgb:>14.0} {d_pts:>12.2e}", format!("{} {}", env_args.task, seed));
+        }
+    }
+    Ok(())
+}
+
+/// Runs `fpv fit`: the EMA policy samples a chunk on every recorded observation of the demos and
+/// its first action is compared with the recorded one, in the action's own units (1 = the
+/// controller's full 5 cm or 0.5 rad per step). Open loop, so a large error here is a fit
+/// problem, and a small one with failing rollouts points at closed-loop drift.
+pub fn run_fit(a: &FitCmd) -> Result<()> {
+    use rand::SeedableRng;
+    if a.first_frames {
+        check_first_frames(&a.data)?;
+    }
+    let device = resolve_device(a.device.as_deref())?;
+    let run = open_run(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
+    let cfg = run.model.cfg().clone();
+    let episodes = load_episodes(&a.data, &cfg)?;
+    let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
+    let emb = fpvnet::train::embed_instructions(&episodes, &text)?;
+    let lens: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
+    let data = fpvnet::data::dataset::Dataset::new(episodes, run.normalizer.clone(), emb, run.model.actions_per_call(), cfg.model.image_size, run.model.context())?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
+    let dim = cfg.model.action_dim;
+    // Per sample: max |error| over the 3 position components, and the gripper's |error|.
+    let (mut pos_err, mut grip_err) = (Vec::with_capacity(data.len()), Vec::with_capacity(data.len()));
+    let ids: Vec<usize> = (0..data.len()).collect();
+    for chunk in ids.chunks(32) {
+        let b = data.batch(chunk)?;
+        let (obs, actions) = fpvnet::train::batch_to_observation(&b, device)?;
+        let pred = run.model.sample(&obs, &mut rng)?.to_vec_f32()?;
+        let rec = actions.to_vec_f32()?;
+        let (ph, rh) = (pred.len() / chunk.len(), rec.len() / chunk.len());
+        for i in 0..chunk.len() {
+            let mut p = pred[i * ph..i * ph + dim].to_vec();
+            let mut r = rec[i * rh..i * rh + dim].to_vec();
+            run.normalizer.denormalize_action(&mut p);
+            run.normalizer.denormalize_action(&mut r);
+            pos_err.push((0..3).map(|d| (p[d].clamp(-1.0, 1.0) - r[d]).abs()).fold(0f32, f32::max));
+            grip_err.push((p[dim - 1].clamp(-1.0, 1.0) - r[dim - 1]).abs());
+        }
+    }
+    let report = |name: &str, e: &[f32], g: &[f32]| {
+        let mean = e.iter().sum::<f32>() / e.len().max(1) as f32;
+        let big = e.iter().filter(|&&x| x > 0.1).count();
+        let gmean = g.iter().sum::<f32>() / g.len().max(1) as f32;
+        println!("{name:<12} {:>6} {:>10.3} {:>10.3} {:>11.0}% {:>10.3}", e.len(), mean, e.iter().copied().fold(0f32, f32::max), 100.0 * big as f32 / e.len().max(1) as f32, gmean);
+    };
+    println!("open-loop fit of `{}` on {} demos ({} samples): first action of each sampled chunk vs the recorded one", cfg.name, lens.len(), data.len());
+    println!("{:<12} {:>6} {:>10} {:>10} {:>12} {:>10}", "demo", "steps", "mean |dp|", "max |dp|", "|dp| > 0.1", "|dgrip|");
+    let mut at = 0;
+    for (i, n) in lens.iter().enumerate() {
+        report(&format!("demo {i}"), &pos_err[at..at + n], &grip_err[at..at + n]);
+        at += n;
+    }
+    report("all", &pos_err, &grip_err);
+    println!("(|dp|: the largest of the 3 position components' errors, in action units: 0.1 = 5 mm of commanded motion)");
+    Ok(())
+}
+
 /// The evaluations `fpv train --eval-every` runs between stretches of training.
 struct TrainingEval {
     every: u64,

@@ -52,6 +52,9 @@ enum Command {
     /// Evaluate a trained policy by rollouts and write the success table and chart.
     #[cfg(feature = "sim")]
     Eval(learn::EvalCmd),
+    /// Compare a trained policy's actions with its demos' on the demos' own observations (open loop).
+    #[cfg(feature = "sim")]
+    Fit(learn::FitCmd),
     /// Run a study plan's grid of (variant, seed) cells and write the comparison table and chart.
     #[cfg(feature = "sim")]
     Study(study::StudyCmd),
@@ -63,7 +66,7 @@ enum Command {
 
 /// The subcommands that need MuJoCo (the `sim` feature).
 #[cfg(not(feature = "sim"))]
-const SIM_COMMANDS: [&str; 8] = ["collect", "render", "replay", "tasks", "expert", "train", "eval", "study"];
+const SIM_COMMANDS: [&str; 9] = ["collect", "render", "replay", "tasks", "expert", "train", "eval", "fit", "study"];
 
 fn main() {
     let cli = Cli::parse();
@@ -98,6 +101,8 @@ fn main() {
         Command::Expert(a) => sim_cmds::expert(&a),
         #[cfg(feature = "sim")]
         Command::Train(a) => learn::run_train(&a),
+        #[cfg(feature = "sim")]
+        Command::Fit(a) => learn::run_fit(&a),
         #[cfg(feature = "sim")]
         Command::Eval(a) => learn::run_eval(&a),
         #[cfg(feature = "sim")]
