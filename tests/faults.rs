@@ -330,3 +330,22 @@ fn training_with_evaluations_trains_the_same_weights() {
     let bad = fpv().args(["train", "--config"]).arg(config()).arg("--data").arg(demos()).arg("--out").arg(root().join("eval-zero")).args(["--eval-every", "0"]).output().unwrap();
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--eval-every 0"), "{}", String::from_utf8_lossy(&bad.stderr));
 }
+
+/// `fpv fit --first-frames`: the eval's rebuild of each demo's kitchen gives exactly the stored
+/// first observation, and the open-loop table covers every demo.
+#[test]
+fn fit_compares_first_frames_and_reports_every_demo() {
+    if common::text().is_none() {
+        return;
+    }
+    let mut c = fpv();
+    c.arg("fit").arg("--run").arg(reference_run()).arg("--data").arg(demos()).arg("--first-frames");
+    let out = run_ok(c);
+    let frames: Vec<&str> = out.lines().filter(|l| l.starts_with("CloseDrawer ")).collect();
+    assert_eq!(frames.len(), 2, "{out}");
+    for l in frames {
+        let v: Vec<f64> = l.split_whitespace().skip(2).map(|x| x.parse().unwrap()).collect();
+        assert_eq!(v, [0.0; 4], "the first observation differs from the stored one: {l}");
+    }
+    assert!(out.contains("demo 0") && out.contains("demo 1") && out.lines().any(|l| l.starts_with("all ")), "{out}");
+}
