@@ -52,6 +52,15 @@ pub struct EvalArgs {
     pub execute: Option<usize>,
 }
 
+/// The renderer and cloud builder every evaluation observes with: square views of `render_size`
+/// pixels and clouds of `num_points` points inside the kitchen workspace (`fpv fit
+/// --first-frames` uses it too, so its comparison is the eval's own pipeline).
+pub fn observer(env: &Env, render_size: usize, num_points: usize) -> Result<Observer> {
+    let cams = CameraConfig::square(render_size);
+    let pc = PointCloudConfig { num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
+    Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")
+}
+
 /// Runs episode `episode` (scene seed `args.seed + episode`); `frames` collects the left agent view at every control step when given.
 fn rollout(
     model: &Policy,
@@ -64,9 +73,7 @@ fn rollout(
 ) -> Result<EpisodeResult> {
     let seed = args.seed + episode as u64;
     let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
-    let cams = CameraConfig::square(args.render_size);
-    let pc = PointCloudConfig { num_points: args.num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
-    let mut observer = Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")?;
+    let mut observer = observer(&env, args.render_size, args.num_points)?;
     let lang = norm.normalize_lang(&text.encode(env.instruction())?)?;
     let m = &model.cfg().model;
     let s = m.image_size;

@@ -75,10 +75,11 @@ impl Observation {
         if size == 0 || lang.len() % size != 0 {
             return Err(Error::shape("observation", format!("expected {size} >= 1 language embeddings of equal width, found {} values", lang.len())));
         }
+        let text_dim = lang.len() / size;
         Ok(Observation {
             points: Some(Tensor::from_vec(points, &[rows, num_points, POINT_DIM], device)?),
             images: Some(Tensor::from_vec(images, &[rows, views, 3, image_size, image_size], device)?),
-            lang: Tensor::from_vec(lang.clone(), &[size, lang.len() / size], device)?,
+            lang: Tensor::from_vec(lang, &[size, text_dim], device)?,
             proprio: Tensor::from_vec(proprio, &[rows, PROPRIO_DIM], device)?,
         })
     }

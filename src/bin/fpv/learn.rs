@@ -89,8 +89,6 @@ fn max_diff(a: impl ExactSizeIterator<Item = f32>, b: impl ExactSizeIterator<Ite
 
 /// `fpv fit --first-frames`: each demo's first observation against a fresh render of its scene.
 fn check_first_frames(paths: &[PathBuf]) -> Result<()> {
-    use fpvnet::sim::camera::CameraConfig;
-    use fpvnet::sim::pointcloud::{Observer, PointCloudConfig, KITCHEN_WORKSPACE};
     println!("{:<28} {:>12} {:>12} {:>14} {:>12}", "demo (task, seed)", "|d eef| m", "|d quat|", "|d rgb| (0-255)", "|d points| m");
     for f in demo_files(paths)? {
         let file = DemoFile::open(&f)?;
@@ -99,9 +97,7 @@ fn check_first_frames(paths: &[PathBuf]) -> Result<()> {
             let ep = file.read_demo(i)?;
             let seed = ep.seed.with_context(|| format!("{} demo {i} stores no seed", f.display()))?;
             let mut env = fpvnet::sim::Env::new(&env_args.task, seed, env_args.split.parse()?)?;
-            let cams = CameraConfig::square(ep.height);
-            let pc = PointCloudConfig { num_points: ep.num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
-            let mut observer = Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")?;
+            let mut observer = fpvnet::eval::rollout::observer(&env, ep.height, ep.num_points)?;
             let o = observer.observe(env.data_mut())?;
             let p = env.proprio();
             let d_eef = max_diff(p.eef_pos.iter().map(|&x| x as f32), ep.eef_pos[..3].iter().copied());
