@@ -7,7 +7,7 @@
 //! frame-stack padding). Each frame gets its own action chunk, so the BC-Transformer (H = 1) gets
 //! the per-frame actions a_{t-C+1..=t}. With C = 1 a sample is exactly the single-step one.
 
-use super::{DataError, Episode, Result, ACTION_DIM, POINT_DIM};
+use super::{DataError, Episode, Result, ACTION_DIM, POINT_DIM, ROBOT_BASE_POS};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::sync::mpsc::{sync_channel, Receiver};
@@ -69,11 +69,46 @@ fn mean_std(rows: impl Iterator<Item = Vec<f32>>, dim: usize) -> (Vec<f32>, Vec<
 
 /// The proprioception vector of step `t`.
 pub fn proprio_row(ep: &Episode, t: usize) -> Vec<f32> {
+    proprio_vector(&ep.eef_pos[t * 3..t * 3 + 3], &ep.eef_quat[t * 4..t * 4 + 4], &ep.gripper_qpos[t * 2..t * 2 + 2])
+}
+
+/// The proprioception vector (unnormalised, [`PROPRIO_DIM`] wide) of a hand at `eef_pos` (world)
+/// with orientation `eef_quat` and finger joints `gripper_qpos`: the one layout that the dataset
+/// and the rollouts feed the policy.
+pub fn proprio_vector(eef_pos: &[f32], eef_quat: &[f32], gripper_qpos: &[f32]) -> Vec<f32> {
     let mut v = Vec::with_capacity(PROPRIO_DIM);
-    v.extend_from_slice(&ep.eef_pos[t * 3..t * 3 + 3]);
-    v.extend_from_slice(&ep.eef_quat[t * 4..t * 4 + 4]);
-    v.extend_from_slice(&ep.gripper_qpos[t * 2..t * 2 + 2]);
+    v.extend_from_slice(eef_pos);
+    v.extend_from_slice(eef_quat);
+    v.extend_from_slice(gripper_qpos);
+    debug_assert_eq!(v.len(), PROPRIO_DIM);
     v
+}
+
+/// The origin of the point coordinates the policy sees (`model.point_frame`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointFrame {
+    /// The robot base, as the cloud is stored (the paper).
+    #[default]
+    Base,
+    /// The hand: every point minus the end effector's position, axes still the base's. A point
+    /// token then says where a surface is *relative to the hand*, which is what a delta action
+    /// must be computed from (EXPERIMENTS.md, session 5).
+    Eef,
+}
+
+/// Moves the xyz of every point of `cloud` (stored in the base frame, [`POINT_DIM`] channels per
+/// point) into `frame`, given the hand's world position `eef_pos`.
+pub fn to_point_frame(cloud: &mut [f32], frame: PointFrame, eef_pos: &[f32]) {
+    if frame == PointFrame::Base {
+        return;
+    }
+    let o: [f32; 3] = std::array::from_fn(|k| eef_pos[k] - ROBOT_BASE_POS[k] as f32);
+    for p in cloud.chunks_exact_mut(POINT_DIM) {
+        for k in 0..3 {
+            p[k] -= o[k];
+        }
+    }
 }
 
 impl Normalizer {
@@ -317,6 +352,8 @@ pub struct Dataset {
     pub context: usize,
     /// Training-time augmentation applied by [`Dataset::batch`] (off unless set).
     pub augment: Augment,
+    /// The origin of the points in a batch ([`PointFrame::Base`] unless set).
+    pub point_frame: PointFrame,
 }
 
 impl Dataset {
@@ -352,7 +389,7 @@ impl Dataset {
         }
         image_to_chw(&vec![0; first.height * first.width * 3], first.height, first.width, image_size)?;
         let index = episodes.iter().enumerate().flat_map(|(i, e)| (0..e.len()).map(move |t| (i, t))).collect();
-        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context, augment: Augment::default() })
+        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context, augment: Augment::default(), point_frame: PointFrame::Base })
     }
 
     /// Number of samples (one per step of every episode).
@@ -398,7 +435,9 @@ impl Dataset {
             b.lang.extend(self.normalizer.normalize_lang(&self.embeddings[&ep.lang])?);
             for i in 0..self.context {
                 let t = (end + i + 1).saturating_sub(self.context);
+                let at = b.points.len();
                 b.points.extend_from_slice(&ep.point_cloud[t * n * POINT_DIM..(t + 1) * n * POINT_DIM]);
+                to_point_frame(&mut b.points[at..], self.point_frame, &ep.eef_pos[t * 3..t * 3 + 3]);
                 for v in 0..views {
                     let img = ep.image(v, t).ok_or_else(|| DataError::Invalid(format!("episode {e} step {t}: no image for view {v}")))?;
                     b.images.extend(image_to_chw(img, ep.height, ep.width, s)?);
@@ -424,6 +463,12 @@ impl Dataset {
         augment.validate(self.image_size)?;
         self.augment = augment;
         Ok(self)
+    }
+
+    /// The same dataset with its points moved into `frame` (see [`to_point_frame`]).
+    pub fn with_point_frame(mut self, frame: PointFrame) -> Dataset {
+        self.point_frame = frame;
+        self
     }
 }
 
@@ -513,6 +558,27 @@ mod tests {
         assert_eq!(b.images.len(), 3 * 2 * 2);
         assert_eq!(b.lang, vec![0.5, 0.25]);
         assert_eq!(b.points, vec![1.0; 12]);
+    }
+
+    #[test]
+    fn eef_point_frame_subtracts_the_hand_in_the_base_frame() {
+        let eps = vec![episode(3, "x")];
+        let norm = Normalizer::fit(&eps).unwrap();
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let ds = Dataset::new(eps, norm, emb, 4, 2, 1).unwrap();
+        let base = ds.batch(&[2]).unwrap();
+        let ds = ds.with_point_frame(PointFrame::Eef);
+        let eef = ds.batch(&[2]).unwrap();
+        // Step 2: the hand is at world (2, 0, 0), i.e. at (2, 0, 0) - ROBOT_BASE_POS in the cloud's frame.
+        for (p, q) in eef.points.chunks(POINT_DIM).zip(base.points.chunks(POINT_DIM)) {
+            for k in 0..3 {
+                let hand = [2.0, 0.0, 0.0][k] - ROBOT_BASE_POS[k] as f32;
+                assert!((p[k] - (q[k] - hand)).abs() < 1e-6, "{p:?} vs {q:?}");
+            }
+            assert_eq!(p[3..], q[3..], "colours are not moved");
+        }
+        assert_ne!(eef.points, base.points);
+        assert_eq!((eef.proprio, eef.actions), (base.proprio, base.actions));
     }
 
     #[test]

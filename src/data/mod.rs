@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 /// The kitchen's camera set and the point and action widths (defined by the simulator, in its
 /// always-compiled [`crate::sim::spec`]).
-pub use crate::sim::spec::{ACTION_DIM, CAMERA_NAMES, POINT_DIM};
+pub use crate::sim::spec::{ACTION_DIM, CAMERA_NAMES, POINT_DIM, ROBOT_BASE_POS};
 
 /// Errors of the dataset code; messages say what was expected and what was found.
 #[derive(Debug, thiserror::Error)]

@@ -1,6 +1,7 @@
 //! Closed-loop rollouts of a trained policy in the kitchen: every 10-step action chunk comes from
 //! 4 DDIM steps on the current observation (EMA weights), and all of it is executed (DESIGN.md §4).
-//! Models with frame history (the BC-Transformer) see the last `Policy::context()` observations,
+//! The policy acts through `model::agent::Agent`, which owns the frame history: models with frame
+//! history (the BC-Transformer) see the last `Policy::context()` observations,
 //! the first one repeated at the episode start, and act one step per call
 //! (`Policy::actions_per_call()`). Episodes run in parallel on rayon's threads, each with its own
 //! scene and renderer.
@@ -12,8 +13,9 @@
 //! ([`EpisodeResult`]).
 
 use super::{EpisodeResult, Report};
-use crate::data::dataset::{image_to_chw, Normalizer};
-use crate::model::{Frame, History, Policy};
+use crate::data::dataset::Normalizer;
+use crate::model::agent::{Agent, RawObservation, View};
+use crate::model::Policy;
 use crate::sim::camera::CameraConfig;
 use crate::sim::env::Env;
 use crate::sim::Expert;
@@ -74,45 +76,33 @@ fn rollout(
     let seed = args.seed + episode as u64;
     let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
     let mut observer = observer(&env, args.render_size, args.num_points)?;
-    let lang = norm.normalize_lang(&text.encode(env.instruction())?)?;
-    let m = &model.cfg().model;
-    let s = m.image_size;
+    let mut agent = Agent::new(model, norm, &text.encode(env.instruction())?, args.device)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
-    let (context, chunk_len) = (model.context(), model.actions_per_call());
+    let chunk_len = model.actions_per_call();
     let per_call = args.execute.unwrap_or(chunk_len).clamp(1, chunk_len);
-    let mut history = History::new(context);
     let mut shadow = Expert::new(&env, seed).with_noise(0.0);
     // FPV_EVAL_TRACE=1 prints every control step: hand, the policy's and the expert's command.
     let trace = std::env::var_os("FPV_EVAL_TRACE").is_some();
     let (mut sq_err, mut grip_agree, mut n_act) = (0f64, 0usize, 0usize);
     loop {
         let o = observer.observe(env.data_mut()).with_context(|| format!("{} seed {seed}: rendering", spec.name))?;
-        let mut images = Vec::with_capacity(o.views.len() * 3 * s * s);
-        for v in &o.views {
-            images.extend(image_to_chw(&v.rgb, v.height, v.width, s)?);
-        }
         if let Some(f) = frames.as_deref_mut() {
             f.push(o.views[0].rgb.clone());
         }
         let p = env.proprio();
-        let mut prop: Vec<f32> = p.eef_pos.iter().chain(&p.eef_quat).chain(&p.gripper_qpos).map(|&x| x as f32).collect();
-        norm.normalize_proprio(&mut prop);
-        let views = o.views.len();
-        let frame = Frame { points: o.point_cloud, images, proprio: prop };
-        history.push(frame);
-        let obs = history.observation(&lang, views, s, args.device)?;
-        let chunk = model.sample(&obs, &mut rng)?.to_vec_f32()?;
-        for (k, a) in chunk.chunks_exact(m.action_dim).take(per_call).enumerate() {
+        let raw = RawObservation {
+            points: o.point_cloud,
+            views: o.views.iter().map(|v| View { rgb: &v.rgb, height: v.height, width: v.width }).collect(),
+            eef_pos: p.eef_pos.map(|x| x as f32),
+            eef_quat: p.eef_quat.map(|x| x as f32),
+            gripper_qpos: p.gripper_qpos.map(|x| x as f32),
+        };
+        let chunk = agent.act(raw, &mut rng)?;
+        for (k, &act) in chunk.iter().take(per_call).enumerate() {
             if k > 0 {
                 if let Some(f) = frames.as_deref_mut() {
                     f.push(observer.cameras.render_one(env.data_mut(), 0).with_context(|| format!("{} seed {seed}: rendering", spec.name))?.rgb);
                 }
-            }
-            let mut a = a.to_vec();
-            norm.denormalize_action(&mut a);
-            let mut act = [0f32; 7];
-            for (d, v) in act.iter_mut().zip(&a) {
-                *d = v.clamp(-1.0, 1.0);
             }
             let want = shadow.actions(&env).clean;
             if trace {

@@ -1,6 +1,7 @@
 //! Model, diffusion and training hyperparameters. Every field defaults to the paper's value
 //! (DESIGN.md §4, the paper's hyperparameter table); `configs/*.toml` override only what differs.
 
+pub use crate::data::dataset::PointFrame;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -100,6 +101,11 @@ pub struct ModelConfig {
     /// the MLP can resolve centimetres without learning large first-layer weights (NeRF's
     /// positional encoding). See EXPERIMENTS.md R0e.
     pub point_pos_frequencies: usize,
+    /// Origin of the point coordinates every point encoder sees: `"base"` (the robot base, the
+    /// paper) or `"eef"` (the hand: each point minus the end effector's position, so point
+    /// tokens say where surfaces are relative to the hand). Applied to the stored clouds by the
+    /// dataset and to live ones by the rollout ([`crate::data::dataset::to_point_frame`]).
+    pub point_frame: PointFrame,
     /// Token width of the policy transformer.
     pub embed_dim: usize,
     /// DiT blocks.
@@ -155,6 +161,7 @@ impl Default for ModelConfig {
             point_channels: 3,
             point_mlp: vec![64, 128, 256],
             point_pos_frequencies: 0,
+            point_frame: PointFrame::Base,
             embed_dim: 128,
             blocks: 6,
             heads: 4,

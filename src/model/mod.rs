@@ -1,5 +1,6 @@
 //! FPV-Net and its comparison models: configs, encoders, fusion and the diffusion policy.
 
+pub mod agent;
 pub mod bct;
 pub mod config;
 pub mod dp3;

@@ -26,8 +26,9 @@ pub const HOME_SEED: [f64; ARM_DOF] = [0.0, -0.35, 0.0, -1.9, 0.0, -0.9, 0.0];
 
 /// Append the robot's MJCF (pedestal, arm, hand, fingers, eye-in-hand camera) to `x`.
 pub fn write_robot(x: &mut String) {
-    let _ = writeln!(x, r#"<geom name="robot0_pedestal" type="cylinder" pos="0 -0.2 0.4" size="0.09 0.4" rgba="0.3 0.3 0.32 1"/>"#);
-    let _ = writeln!(x, r#"<body name="robot0_base" pos="0 -0.2 0.8">"#);
+    let [bx, by, bz] = super::spec::ROBOT_BASE_POS;
+    let _ = writeln!(x, r#"<geom name="robot0_pedestal" type="cylinder" pos="{bx} {by} {}" size="0.09 {}" rgba="0.3 0.3 0.32 1"/>"#, bz / 2.0, bz / 2.0);
+    let _ = writeln!(x, r#"<body name="robot0_base" pos="{bx} {by} {bz}">"#);
     let _ = writeln!(x, r#"<geom class="arm" type="cylinder" pos="0 0 0.05" size="0.08 0.05" rgba="0.3 0.3 0.32 1"/>"#);
     // (pos offset along z, axis, range, capsule length, radius) per link; gravcomp cancels
     // gravity so the position servos track without sag.

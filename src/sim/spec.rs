@@ -11,3 +11,8 @@ pub const ACTION_DIM: usize = 7;
 
 /// Channels per point of a stored point cloud: xyz in the robot base frame, then rgb in [0, 1].
 pub const POINT_DIM: usize = 6;
+
+/// Where the robot base (the frame of the stored point clouds) stands in the world, unrotated:
+/// a point `p` of a cloud is at world `p + ROBOT_BASE_POS`. Proprioception is in world
+/// coordinates, so the hand is at `eef_pos - ROBOT_BASE_POS` in a cloud's frame.
+pub const ROBOT_BASE_POS: [f64; 3] = [0.0, -0.2, 0.8];

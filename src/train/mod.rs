@@ -451,7 +451,8 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     let (horizon, context) = (model.actions_per_call(), model.context());
     let data = Arc::new(
         Dataset::new(args.episodes.clone(), normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
-            .with_augment(cfg.train.augment)?,
+            .with_augment(cfg.train.augment)?
+            .with_point_frame(cfg.model.point_frame),
     );
     let schedule = if cfg.train.warmup_steps > 0 {
         LrSchedule::WarmupCosine { lr: cfg.train.lr, warmup_steps: cfg.train.warmup_steps as u64, total_steps, min_lr: cfg.train.lr * 0.1 }
