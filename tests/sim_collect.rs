@@ -211,3 +211,45 @@ fn collect_output_does_not_depend_on_jobs() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--jobs 0: expected at least 1"), "{}", String::from_utf8_lossy(&bad.stderr));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--noise-seed` perturbs the same kitchens differently: the first observation of each demo is
+/// the same scene, the paths differ; the file records its noise seed, and resuming a file with
+/// another noise seed is refused before anything is written.
+#[test]
+fn noise_seed_gives_other_demos_of_the_same_kitchens() {
+    let dir = tmpdir("noise-seed");
+    let mut files = Vec::new();
+    for ns in ["0", "1"] {
+        let out = dir.join(format!("noise{ns}.hdf5"));
+        let text = run_ok(fpv().args(["collect", "--task", TASK, "--demos", "1", "--seed", "5", "--noise-seed", ns]).args([
+            "--image-size",
+            &SIZE.to_string(),
+            "--points",
+            &POINTS.to_string(),
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        assert!(text.contains("1 demos"), "--noise-seed {ns}: {text}");
+        let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+        assert_eq!(f.env_args().unwrap().noise_seed, ns.parse::<u64>().unwrap());
+        files.push(f);
+    }
+    let (a, b) = (files[0].read_demo(0).unwrap(), files[1].read_demo(0).unwrap());
+    assert_eq!((a.seed, &a.lang), (b.seed, &b.lang));
+    let n = POINTS * fpvnet::data::POINT_DIM;
+    assert_eq!(a.point_cloud[..n], b.point_cloud[..n], "the first observation is the same kitchen and state");
+    assert_eq!(a.eef_pos[..3], b.eef_pos[..3]);
+    assert_ne!(a.eef_pos, b.eef_pos, "other noise moves the hand along another path");
+    // Resuming with another noise seed would mix two noise streams in one file.
+    let out = dir.join("noise1.hdf5");
+    std::fs::rename(&out, dir.join("noise1.hdf5.partial")).unwrap();
+    let bad = fpv()
+        .args(["collect", "--task", TASK, "--demos", "2", "--seed", "5", "--noise-seed", "2", "--resume"])
+        .args(["--image-size", &SIZE.to_string(), "--points", &POINTS.to_string(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success(), "{err}");
+    assert!(err.contains("noise_seed"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -757,6 +757,7 @@ mod tests {
             image_width: 5,
             num_points: 8,
             control_freq: 20.0,
+            noise_seed: 0,
         }
     }
 

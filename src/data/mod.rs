@@ -89,6 +89,12 @@ pub struct EnvArgs {
     pub num_points: usize,
     /// Control rate in Hz.
     pub control_freq: f64,
+    /// `fpv collect --noise-seed`: 0 (files before it have no such key) draws each attempt's
+    /// expert noise from its scene seed; another value draws other noise in the same kitchens,
+    /// so several files of one task and seed range hold differently perturbed demos of each
+    /// kitchen.
+    #[serde(default)]
+    pub noise_seed: u64,
 }
 
 /// Component order of a stored quaternion.

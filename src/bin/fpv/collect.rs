@@ -57,6 +57,11 @@ pub struct CollectArgs {
     /// Std of the expert's action noise on the motion components, in action units.
     #[arg(long, default_value_t = 0.04)]
     pub noise: f64,
+    /// Which noise the expert draws: 0 (the default) from each attempt's scene seed; another
+    /// value gives other noise in the same kitchens, so files collected with --noise-seed 0, 1, ...
+    /// and one --seed hold several differently perturbed demos of each kitchen (DART coverage).
+    #[arg(long, default_value_t = 0)]
+    pub noise_seed: u64,
     /// The expert's tracking gain: the fraction of the remaining error to each target that one
     /// step asks for (lower: slower, smoother, longer demos).
     #[arg(long, default_value_t = fpvnet::sim::expert::DEFAULT_GAIN)]
@@ -92,6 +97,20 @@ pub struct ExpertStyle {
     pub max_action: f64,
     /// Record the clean command (DART) instead of the executed one.
     pub record_clean: bool,
+    /// `--noise-seed` (0: the noise follows the scene seed).
+    pub noise_seed: u64,
+}
+
+impl ExpertStyle {
+    /// The seed of the expert's noise in the attempt of scene seed `seed`: the scene seed itself
+    /// for noise seed 0 (files collected before `--noise-seed` existed), a well-mixed other one
+    /// otherwise.
+    pub fn noise_rng_seed(&self, seed: u64) -> u64 {
+        match self.noise_seed {
+            0 => seed,
+            n => seed ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15).rotate_left(17),
+        }
+    }
 }
 
 impl CollectArgs {
@@ -115,7 +134,7 @@ impl CollectArgs {
                 self.expert_max_action
             );
         }
-        Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean" })
+        Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean", noise_seed: self.noise_seed })
     }
 }
 
@@ -271,6 +290,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
         image_width: cams.width,
         num_points: pc.num_points,
         control_freq: CONTROL_HZ,
+        noise_seed: args.noise_seed,
     };
     if args.resume && partial_path(out).exists() {
         // Refuse another seed before the writer touches the file (resume drops a torn demo).
@@ -423,7 +443,7 @@ pub fn run_episode(
     let mut env = make_env(task, seed, split)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
     let mut observer = Observer::new(env.model(), cams, pc).context("opening the headless renderer")?;
-    let mut expert = ExpertPolicy(Expert::new(&env, env.seed()).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action));
+    let mut expert = ExpertPolicy(Expert::new(&env, style.noise_rng_seed(env.seed())).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action));
     let mut ep = Episode::new(&cams.names, cams.height, cams.width);
     ep.model_file = env.mjcf().to_string();
     ep.lang = env.instruction().to_string();
