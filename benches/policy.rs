@@ -13,7 +13,9 @@ use rand::SeedableRng;
 use std::time::Duration;
 
 fn load(name: &str) -> Config {
-    Config::load(std::path::Path::new(&format!("{}/configs/{name}.toml", env!("CARGO_MANIFEST_DIR")))).unwrap()
+    // FPV_REPO_ROOT: the bench binary copied to another machine (scripts/gpu_check.sh --bundle).
+    let root = std::env::var("FPV_REPO_ROOT").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string());
+    Config::load(std::path::Path::new(&format!("{root}/configs/{name}.toml"))).unwrap()
 }
 
 fn obs(c: &Config, b: usize, dev: Device) -> (Observation, Tensor) {

@@ -7,6 +7,15 @@ use fpvnet::{Device, Tensor};
 
 pub use fpvnet::testutil::{gpu_available, rand_vec};
 
+/// The repository root: `FPV_REPO_ROOT` when set (the test binary copied to another machine by
+/// `scripts/gpu_check.sh --make-bundle`, run from a checkout there), else where it was built.
+pub fn repo_root() -> std::path::PathBuf {
+    match std::env::var_os("FPV_REPO_ROOT") {
+        Some(r) => r.into(),
+        None => std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".."),
+    }
+}
+
 /// An f32 tensor of random values on the CPU.
 pub fn rand_tensor(shape: &[usize], seed: u64) -> Tensor {
     fpvnet::testutil::rand_tensor(shape, seed, -1.0, 1.0)

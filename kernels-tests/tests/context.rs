@@ -30,3 +30,14 @@ fn empty_tensors_round_trip() {
     let u = Tensor::from_u32(vec![], &[2, 0], Device::Gpu).unwrap();
     assert!(u.to_vec_u32().unwrap().is_empty());
 }
+
+/// Names the adapter the tests run on (`scripts/gpu_check.sh` reports this line).
+#[test]
+fn adapter_is_named() {
+    if !gpu_available() {
+        return;
+    }
+    let ctx = fpvnet::backend::gpu::context().unwrap();
+    println!("gpu adapter: {}{}", ctx.describe(), if ctx.is_software() { " [software]" } else { "" });
+    assert!(!ctx.describe().trim().is_empty());
+}

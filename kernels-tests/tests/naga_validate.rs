@@ -2,10 +2,9 @@
 //! needed); every uniform struct matches its Rust twin; every shader family has its paired files.
 
 use fpvnet::backend::gpu;
-use std::path::Path;
 
 fn shader_dir() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("shaders")
+    kernels_tests::repo_root().join("shaders")
 }
 
 fn parse_and_validate(name: &str, src: &str) -> naga::Module {
@@ -102,7 +101,7 @@ fn every_uniform_matches_its_rust_struct() {
 
 #[test]
 fn every_family_is_paired_by_name() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = kernels_tests::repo_root();
     let mut missing = Vec::new();
     for entry in std::fs::read_dir(shader_dir()).unwrap() {
         let path = entry.unwrap().path();

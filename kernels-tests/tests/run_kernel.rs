@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+    kernels_tests::repo_root()
 }
 
 /// The example binary, built on first use (the Makefile builds it before the tests).
