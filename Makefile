@@ -9,7 +9,7 @@ APT_PACKAGES := mesa-vulkan-drivers libvulkan1 libhdf5-dev pkg-config libegl1 li
 # A one-node SLURM on localhost for tests/slurm.rs (scripts/slurm_start.sh installs them too).
 APT_PACKAGES += slurm-wlm munge
 
-.PHONY: setup apt build test test-core test-robomimic test-study test-slurm demo bench bench-vs-torch clean-runs
+.PHONY: setup apt build test test-core test-robomimic test-study test-slurm demo bench bench-vs-torch gpu-check clean-runs
 
 setup: .setup-apt.stamp
 	bash scripts/fetch_mujoco.sh
@@ -61,6 +61,12 @@ bench: setup
 # (benches/reference/; makes .venv-torch/ from PyPI on first use). BENCH_THREADS=1 on a shared box.
 bench-vs-torch:
 	FEATURES="$(FEATURES)" bash benches/reference/run.sh
+
+# Parity tests on this machine's adapter and the benches on CPU and GPU, one Markdown table
+# (scripts/gpu_check.sh --help: --software for lavapipe, --make-bundle/--bundle for a machine
+# without Rust).
+gpu-check: .setup-apt.stamp
+	bash scripts/gpu_check.sh $(GPU_CHECK_ARGS)
 
 # The demo builds only the `fpv` binary (scripts/demo.sh), not the examples.
 demo: setup

@@ -59,6 +59,25 @@ pub struct Expert {
     max_action: f64,
 }
 
+/// How the expert approaches a part it grasps (`fpv collect --expert-approach`; Drawer tasks only
+/// so far, every other task always uses waypoints).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Approach {
+    /// A waypoint above the part, then straight down once within its tolerance: the command
+    /// jumps at that switch, so what the expert does 2 cm from the waypoint depends on a hidden
+    /// stage (the demos before 2026-12-16 evening).
+    #[default]
+    Waypoints,
+    /// One stage whose target is the part raised by [`FUNNEL_SLOPE`] times the hand's horizontal
+    /// distance from it (at most the waypoint height): the command is one continuous function of
+    /// the hand's position, so a hand a few cm off sideways stays above the part and is led in,
+    /// rather than descending beside it.
+    Funnel,
+}
+
+/// Height gained per metre of horizontal distance by the [`Approach::Funnel`] target.
+pub const FUNNEL_SLOPE: f64 = 1.5;
+
 /// Default tracking gain of [`Expert::with_gain`].
 pub const DEFAULT_GAIN: f64 = 0.8;
 
@@ -126,7 +145,7 @@ impl Lever {
 impl Expert {
     /// The expert for `env`'s task, built from the episode's initial state; `seed` drives the noise.
     pub fn new(env: &Env, seed: u64) -> Expert {
-        let stages = build(env);
+        let stages = build(env, Approach::Waypoints);
         Expert {
             stages,
             idx: 0,
@@ -152,6 +171,15 @@ impl Expert {
     /// limit: 5 cm and 0.5 rad per step).
     pub fn with_max_action(mut self, max_action: f64) -> Expert {
         self.max_action = max_action.clamp(0.01, 1.0);
+        self
+    }
+
+    /// Rebuild the script for `env` with another [`Approach`] (the default is waypoints).
+    pub fn with_approach(mut self, env: &Env, approach: Approach) -> Expert {
+        self.stages = build(env, approach);
+        self.idx = 0;
+        self.steps_in_stage = 0;
+        self.frozen = None;
         self
     }
 
@@ -440,7 +468,7 @@ fn lever_stages(lv: Lever, opening: f64, goal: f64, lead: f64, done_at: CondFn, 
     out.push(s);
 }
 
-fn build(env: &Env) -> Vec<Stage> {
+fn build(env: &Env, approach: Approach) -> Vec<Stage> {
     use TaskKind::*;
     let lay = env.layout().clone();
     let ep = env.episode().clone();
@@ -559,8 +587,21 @@ fn build(env: &Env) -> Vec<Stage> {
             } else {
                 Rc::new(move |e: &Env| e.joint_qpos(&j) < 0.015 * tr)
             };
-            out.push(mv(above.clone(), g_open, 0.015));
-            out.push(mv(at.clone(), g_open, 0.006));
+            match approach {
+                Approach::Waypoints => {
+                    out.push(mv(above.clone(), g_open, 0.015));
+                    out.push(mv(at.clone(), g_open, 0.006));
+                }
+                Approach::Funnel => {
+                    let hs = d.handle_site.clone();
+                    let funnel: TargetFn = Rc::new(move |e: &Env| {
+                        let (p, (h, _)) = (e.site_pos(&hs), e.eef_pose());
+                        let xy = ((h[0] - p[0]).powi(2) + (h[1] - p[1]).powi(2)).sqrt();
+                        ([p[0], p[1], p[2] + (FUNNEL_SLOPE * xy).min(0.07)], 0.0)
+                    });
+                    out.push(mv(funnel, g_open, 0.006));
+                }
+            }
             out.push(wait(at.clone(), CLOSE, 8));
             out.push(until(pull, CLOSE, done, 120));
             out.push(wait(at, OPEN, 6));

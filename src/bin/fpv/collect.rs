@@ -13,6 +13,7 @@ use fpvnet::data::{EnvArgs, Episode, Frame, Proprio, Step};
 use fpvnet::sim::camera::CameraConfig;
 use fpvnet::sim::pointcloud::{Aabb, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use fpvnet::sim::{task_by_name, tasks_in_group, Env, Expert, Split, CONTROL_HZ};
+use fpvnet::sim::expert::Approach;
 
 /// Arguments of `fpv collect`.
 #[derive(Args, Debug, Clone)]
@@ -70,6 +71,11 @@ pub struct CollectArgs {
     /// 0.5 rad per step).
     #[arg(long, default_value_t = 1.0)]
     pub expert_max_action: f64,
+    /// How the expert approaches the handle (Drawer tasks; others always use waypoints):
+    /// `waypoints` (a point above it, then down) or `funnel` (one target that descends as the
+    /// hand comes over the handle: a continuous command, see `sim::expert::Approach`).
+    #[arg(long, default_value = "waypoints", value_parser = ["waypoints", "funnel"])]
+    pub expert_approach: String,
     /// Replace an existing output file (without it, an existing `.hdf5` is never overwritten).
     #[arg(long)]
     pub force: bool,
@@ -99,6 +105,8 @@ pub struct ExpertStyle {
     pub record_clean: bool,
     /// `--noise-seed` (0: the noise follows the scene seed).
     pub noise_seed: u64,
+    /// `--expert-approach`.
+    pub approach: Approach,
 }
 
 impl ExpertStyle {
@@ -134,7 +142,9 @@ impl CollectArgs {
                 self.expert_max_action
             );
         }
-        Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean", noise_seed: self.noise_seed })
+        Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean", noise_seed: self.noise_seed,
+            approach: if self.expert_approach == "funnel" { Approach::Funnel } else { Approach::Waypoints },
+        })
     }
 }
 
@@ -443,7 +453,7 @@ pub fn run_episode(
     let mut env = make_env(task, seed, split)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
     let mut observer = Observer::new(env.model(), cams, pc).context("opening the headless renderer")?;
-    let mut expert = ExpertPolicy(Expert::new(&env, style.noise_rng_seed(env.seed())).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action));
+    let mut expert = ExpertPolicy(Expert::new(&env, style.noise_rng_seed(env.seed())).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action).with_approach(&env, style.approach));
     let mut ep = Episode::new(&cams.names, cams.height, cams.width);
     ep.model_file = env.mjcf().to_string();
     ep.lang = env.instruction().to_string();
