@@ -240,6 +240,7 @@ fn noise_seed_gives_other_demos_of_the_same_kitchens() {
     assert_eq!(a.point_cloud[..n], b.point_cloud[..n], "the first observation is the same kitchen and state");
     assert_eq!(a.eef_pos[..3], b.eef_pos[..3]);
     assert_ne!(a.eef_pos, b.eef_pos, "other noise moves the hand along another path");
+    drop(files); // HDF5 locks open files
     // Resuming with another noise seed would mix two noise streams in one file.
     let out = dir.join("noise1.hdf5");
     std::fs::rename(&out, dir.join("noise1.hdf5.partial")).unwrap();

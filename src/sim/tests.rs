@@ -202,3 +202,36 @@ fn expert_gain_and_cap_shape_the_command() {
     assert!(fast[..3].iter().any(|x| x.abs() > 0.4), "the first reach is fast by default: {fast:?}");
     assert_eq!(fast[6], slow[6]);
 }
+
+#[test]
+fn funnel_approach_keeps_the_hand_above_the_handle_until_over_it_and_succeeds() {
+    use super::expert::{Approach, FUNNEL_SLOPE};
+    for task in ["OpenDrawer", "CloseDrawer"] {
+        for seed in 0..3u64 {
+            let mut env = Env::new(task, seed, Split::Train).unwrap();
+            let handle = env.layout().drawers[env.episode().part].handle_site.clone();
+            let mut expert = Expert::new(&env, seed).with_noise(0.0).with_gain(0.3).with_max_action(0.4).with_approach(&env, Approach::Funnel);
+            let (mut success, mut closed) = (false, false);
+            for _ in 0..400 {
+                let a = expert.actions(&env);
+                closed |= a.clean[6] > 0.0;
+                if !closed {
+                    // Before the grasp, a hand beside the handle is never lower than the funnel
+                    // allows (minus what one capped step and the 6 mm tolerance can take).
+                    let (h, p) = (env.eef_pose().0, env.site_pos(&handle));
+                    let xy = ((h[0] - p[0]).powi(2) + (h[1] - p[1]).powi(2)).sqrt();
+                    if xy > 0.03 {
+                        let floor = p[2] + (FUNNEL_SLOPE * xy).min(0.07) - 0.03;
+                        assert!(h[2] >= floor, "{task} seed {seed} t={}: hand z {:.3} below {floor:.3} at {xy:.3} m beside the handle", env.t(), h[2]);
+                    }
+                }
+                let r = env.step(&a.executed);
+                if r.done {
+                    success = r.success;
+                    break;
+                }
+            }
+            assert!(success, "{task} seed {seed}: the funnel expert failed");
+        }
+    }
+}
