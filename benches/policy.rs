@@ -75,7 +75,7 @@ fn train_step(c: &mut Criterion) {
             [("tiny", "tiny", Variant::CondOnRgb, 32), ("tiny_pc_only", "tiny", Variant::PcOnly, 32), ("fpv_mlp", "fpv_mlp", Variant::CondOnRgb, 8)]
         {
             let mut cfg = load(name);
-            cfg.model.variant = variant;
+            cfg.fpvnet.variant = variant;
             let model = Policy::new(&cfg, dev).unwrap();
             let (o, a) = obs(&cfg, b, dev);
             let mut opt = AdamW::new(model.store().trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });

@@ -272,7 +272,7 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
     let mut c = case("train a new run into a finished one", &[], 1, &["already holds a run", "--resume"]);
     c.args = on_run(&[], &cfg);
     cases.push(c);
-    let mut c = case("train --resume with another model", &[], 1, &["model.embed_dim: 32 in the run, 16 now"]);
+    let mut c = case("train --resume with another model", &[], 1, &["fpvnet.embed_dim: 32 in the run, 16 now"]);
     c.args = on_run(&["--resume"], &other_model);
     cases.push(c);
     let mut c = case("train --resume with another seed", &[], 1, &["train.seed: 0 in the run, 7 now"]);

@@ -31,8 +31,8 @@ fn tensor(shape: &[usize], seed: u64, scale: f32) -> Tensor {
 fn small() -> Config {
     let mut c = config_file("bct_tiny");
     c.model.image_size = 32;
-    c.model.resnet_width = 4;
     let b = &mut c.bct;
+    b.resnet_width = 4;
     b.context = 3;
     b.layers = 2;
     b.width = 16;

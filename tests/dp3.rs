@@ -23,12 +23,9 @@ fn config_file(name: &str) -> Config {
 /// dp3_tiny shrunk further, with three UNet levels so that H = 10 is padded to 12.
 fn small() -> Config {
     let mut c = config_file("dp3_tiny");
-    let m = &mut c.model;
-    m.num_points = 48;
-    m.num_groups = 8;
-    m.group_size = 8;
-    m.point_mlp = vec![16, 32];
+    c.model.num_points = 48;
     let d = &mut c.dp3;
+    d.point_mlp = vec![16, 32];
     d.down_dims = vec![16, 32, 64];
     d.groups = 4;
     d.kernel = 3;

@@ -153,7 +153,7 @@ fn robocasa_named_file_trains_through_the_key_map() {
     assert!(text.contains("obs/point_cloud") && text.contains("needs point clouds") && text.contains("rgb_only"), "{text}");
     // Our default names are not in a RoboCasa file: the error says which key is missing.
     let cfg = dir.join("default_keys.toml");
-    std::fs::write(&cfg, "name = \"ours\"\n[model]\nvariant = \"rgb_only\"\nimage_size = 64\nresnet_width = 8\nembed_dim = 32\nblocks = 1\n").unwrap();
+    std::fs::write(&cfg, "name = \"ours\"\n[model]\nimage_size = 64\n[fpvnet]\nvariant = \"rgb_only\"\nresnet_width = 8\nembed_dim = 32\nblocks = 1\n").unwrap();
     let (ok, text) = run(fpv().args(["train", "--config", cfg.to_str().unwrap(), "--device", "cpu", "--max-steps", "1"]).args([
         "--data",
         file.to_str().unwrap(),
@@ -205,7 +205,7 @@ fn collected_file_has_robomimic_groups_and_still_trains_without_them() {
     let cfg = dir.join("small.toml");
     std::fs::write(
         &cfg,
-        "name = \"small\"\n[model]\nimage_size = 32\nnum_points = 256\nnum_groups = 16\ngroup_size = 8\npoint_mlp = [16, 32]\nembed_dim = 32\nblocks = 1\nresnet_width = 8\ncond_layers = 1\n[train]\nbatch_size = 8\n",
+        "name = \"small\"\n[model]\nimage_size = 32\nnum_points = 256\n[fpvnet]\nnum_groups = 16\ngroup_size = 8\npoint_mlp = [16, 32]\nembed_dim = 32\nblocks = 1\nresnet_width = 8\ncond_layers = 1\n[train]\nbatch_size = 8\n",
     )
     .unwrap();
     let out = dir.join("run");

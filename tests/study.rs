@@ -137,7 +137,7 @@ fn study_runs_resumes_refuses_shards_and_merges() {
     assert!(!ok && text.contains("episodes: 2 -> 3"), "{text}");
     let wider = edited_plan(&root, "wider.toml", &|t| t.replacen("embed_dim = 32", "embed_dim = 16", 1));
     let (ok, text) = output(&mut study(&wider, &out));
-    assert!(!ok && text.contains("variants.fpv.config.model.embed_dim: 32 -> 16"), "{text}");
+    assert!(!ok && text.contains("variants.fpv.config.fpvnet.embed_dim: 32 -> 16"), "{text}");
     // A misspelt task is refused before anything runs, with the valid names.
     let bad_task = edited_plan(&root, "bad.toml", &|t| t.replace("tasks = [\"CloseDrawer\"]", "tasks = [\"CloseDrawr\"]"));
     let (ok, text) = output(&mut study(&bad_task, &out));

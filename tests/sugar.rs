@@ -4,7 +4,7 @@
 
 use fpvnet::autograd::{backward, no_grad};
 use fpvnet::model::sugar::SugarEncoder;
-use fpvnet::model::{Config, ModelConfig, PointEncoderKind};
+use fpvnet::model::{Config, FpvNetConfig, ModelConfig, PointEncoderKind};
 use fpvnet::nn::{Builder, ParamStore};
 use fpvnet::ops::{elementwise as ew, reduce};
 use fpvnet::optim::{AdamW, AdamWConfig};
@@ -13,25 +13,33 @@ use std::path::PathBuf;
 
 mod common;
 
-/// A tiny SUGAR config: 128 points, 16 groups of 8, 2 blocks of width 32 with 2 heads.
-fn tiny() -> ModelConfig {
-    ModelConfig {
+/// A tiny SUGAR config: 16 groups of 8, 2 blocks of width 32 with 2 heads (on 128 points, [`points`]).
+fn tiny() -> FpvNetConfig {
+    FpvNetConfig {
         point_encoder: PointEncoderKind::Sugar,
-        num_points: 128,
         num_groups: 16,
         group_size: 8,
         embed_dim: 24,
         sugar_layers: 2,
         sugar_width: 32,
         sugar_heads: 2,
-        ..ModelConfig::default()
+        ..FpvNetConfig::default()
     }
 }
 
-fn build(m: &ModelConfig, seed: u64) -> fpvnet::Result<(ParamStore, SugarEncoder)> {
+/// The shared sizes of the tiny tests: clouds down-sampled to 128 points.
+fn points() -> ModelConfig {
+    ModelConfig { num_points: 128, ..ModelConfig::default() }
+}
+
+fn build(f: &FpvNetConfig, seed: u64) -> fpvnet::Result<(ParamStore, SugarEncoder)> {
+    build_with(&points(), f, seed)
+}
+
+fn build_with(m: &ModelConfig, f: &FpvNetConfig, seed: u64) -> fpvnet::Result<(ParamStore, SugarEncoder)> {
     let store = ParamStore::new();
     let b = Builder::new(&store, Device::Cpu, seed);
-    let enc = SugarEncoder::new(&b.pp("point_encoder"), m, m.embed_dim)?;
+    let enc = SugarEncoder::new(&b.pp("point_encoder"), m, f, f.embed_dim)?;
     Ok((store, enc))
 }
 
@@ -107,7 +115,7 @@ fn saved_weights_load_into_a_differently_seeded_model_bit_for_bit() {
 
     let (_, fresh) = build(&m, 2).unwrap();
     assert_ne!(bits(&no_grad(|| fresh.forward(&x, false)).unwrap()), bits(&want), "seeds 1 and 2 must differ");
-    let (_, b) = build(&ModelConfig { sugar_weights: Some(path.display().to_string()), ..m.clone() }, 2).unwrap();
+    let (_, b) = build(&FpvNetConfig { sugar_weights: Some(path.display().to_string()), ..m.clone() }, 2).unwrap();
     assert_eq!(bits(&no_grad(|| b.forward(&x, false)).unwrap()), bits(&want));
     // load_weights on a built encoder does the same.
     fresh.load_weights(&path).unwrap();
@@ -129,19 +137,19 @@ fn mismatched_weight_files_are_refused_naming_the_tensors() {
     let path = dir.join("two_blocks.safetensors");
     let m = tiny();
     build(&m, 1).unwrap().1.save_weights(&path).unwrap();
-    let with = |m: ModelConfig| ModelConfig { sugar_weights: Some(path.display().to_string()), ..m };
+    let with = |m: FpvNetConfig| FpvNetConfig { sugar_weights: Some(path.display().to_string()), ..m };
 
     // A third block: its tensors are missing from the file.
-    let e = build(&with(ModelConfig { sugar_layers: 3, ..m.clone() }), 2).unwrap_err().to_string();
+    let e = build(&with(FpvNetConfig { sugar_layers: 3, ..m.clone() }), 2).unwrap_err().to_string();
     assert!(e.contains("blocks.2.attn.qkv.weight: missing from the file") && e.contains("12 problems"), "{e}");
     // One block: the file's second block is unexpected.
-    let e = build(&with(ModelConfig { sugar_layers: 1, ..m.clone() }), 2).unwrap_err().to_string();
+    let e = build(&with(FpvNetConfig { sugar_layers: 1, ..m.clone() }), 2).unwrap_err().to_string();
     assert!(e.contains("blocks.1.norm1.weight: in the file but not in the model"), "{e}");
     // xyz + rgb input: the first layer's shape differs, and nothing else.
-    let e = build(&with(ModelConfig { point_channels: 6, ..m.clone() }), 2).unwrap_err().to_string();
+    let e = build(&with(FpvNetConfig { point_channels: 6, ..m.clone() }), 2).unwrap_err().to_string();
     assert!(e.contains("encoder.first_conv.0.weight: shape [128, 3] in file, model expects [128, 6]") && e.contains("(1 problems)"), "{e}");
     // A missing file names the path.
-    let e = build(&ModelConfig { sugar_weights: Some(dir.join("nope.safetensors").display().to_string()), ..m.clone() }, 2).unwrap_err().to_string();
+    let e = build(&FpvNetConfig { sugar_weights: Some(dir.join("nope.safetensors").display().to_string()), ..m.clone() }, 2).unwrap_err().to_string();
     assert!(e.contains("nope.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -152,7 +160,7 @@ fn snapshot(store: &ParamStore) -> Vec<(String, Vec<u32>)> {
 }
 
 /// Takes `steps` AdamW steps on `sum(tokens^2)` in training mode; returns the store before and after.
-fn train_steps(m: &ModelConfig, steps: usize) -> (ParamStore, Vec<(String, Vec<u32>)>, Vec<(String, Vec<u32>)>) {
+fn train_steps(m: &FpvNetConfig, steps: usize) -> (ParamStore, Vec<(String, Vec<u32>)>, Vec<(String, Vec<u32>)>) {
     let (store, enc) = build(m, 3).unwrap();
     let before = snapshot(&store);
     let mut opt = AdamW::new(store.trainable(), AdamWConfig { lr: 1e-2, ..AdamWConfig::default() });
@@ -167,7 +175,7 @@ fn train_steps(m: &ModelConfig, steps: usize) -> (ParamStore, Vec<(String, Vec<u
 
 #[test]
 fn frozen_layers_are_not_trained_and_frozen_batch_norms_keep_their_statistics() {
-    let m = ModelConfig { sugar_frozen_layers: 1, ..tiny() };
+    let m = FpvNetConfig { sugar_frozen_layers: 1, ..tiny() };
     let (store, before, after) = train_steps(&m, 3);
     let frozen = |n: &str| n.starts_with("point_encoder.encoder.") || n.starts_with("point_encoder.pos_embed.") || n.starts_with("point_encoder.blocks.0.");
     let trainable: Vec<String> = store.trainable().iter().map(|p| p.name().to_string()).collect();
@@ -192,14 +200,14 @@ fn frozen_layers_are_not_trained_and_frozen_batch_norms_keep_their_statistics() 
 
 #[test]
 fn config_validation_names_the_sugar_problem() {
-    let e = Config::from_toml("[model]\npoint_encoder = \"sugar\"\nsugar_frozen_layers = 13\n", "s.toml").unwrap_err().to_string();
+    let e = Config::from_toml("[fpvnet]\npoint_encoder = \"sugar\"\nsugar_frozen_layers = 13\n", "s.toml").unwrap_err().to_string();
     assert!(e.contains("s.toml") && e.contains("sugar_frozen_layers (13)") && e.contains("sugar_layers (12)"), "{e}");
-    let e = Config::from_toml("[model]\npoint_encoder = \"sugar\"\nsugar_width = 100\n", "w.toml").unwrap_err().to_string();
+    let e = Config::from_toml("[fpvnet]\npoint_encoder = \"sugar\"\nsugar_width = 100\n", "w.toml").unwrap_err().to_string();
     assert!(e.contains("sugar_width (100)") && e.contains("sugar_heads (6)"), "{e}");
     // The sugar fields do not matter to the MLP encoder.
-    Config::from_toml("[model]\nsugar_width = 100\n", "mlp.toml").unwrap();
-    let c = Config::from_toml("[model]\npoint_encoder = \"sugar\"\nsugar_frozen_layers = 12\n", "ok.toml").unwrap();
-    assert_eq!(c.model.sugar_frozen_layers, 12);
+    Config::from_toml("[fpvnet]\nsugar_width = 100\n", "mlp.toml").unwrap();
+    let c = Config::from_toml("[fpvnet]\npoint_encoder = \"sugar\"\nsugar_frozen_layers = 12\n", "ok.toml").unwrap();
+    assert_eq!(c.fpvnet.sugar_frozen_layers, 12);
 }
 
 /// The paper-size encoder's forward time on this machine (median of 10, batch 1, 4096 points):
@@ -207,9 +215,9 @@ fn config_validation_names_the_sugar_problem() {
 #[test]
 #[ignore]
 fn paper_size_forward_time() {
-    let m = ModelConfig { point_encoder: PointEncoderKind::Sugar, ..ModelConfig::default() };
-    assert_eq!((m.sugar_layers, m.sugar_width, m.sugar_heads, m.num_groups, m.group_size, m.num_points), (12, 384, 6, 256, 32, 4096));
-    let (store, enc) = build(&m, 0).unwrap();
+    let (shared, m) = (ModelConfig::default(), FpvNetConfig { point_encoder: PointEncoderKind::Sugar, ..FpvNetConfig::default() });
+    assert_eq!((m.sugar_layers, m.sugar_width, m.sugar_heads, m.num_groups, m.group_size, shared.num_points), (12, 384, 6, 256, 32, 4096));
+    let (store, enc) = build_with(&shared, &m, 0).unwrap();
     eprintln!("SUGAR encoder: {} weights", store.num_weight_elements());
     let x = cloud(1, 4096, 3, 5);
     for (label, train) in [("eval, no_grad", false), ("train mode, recording autograd", true)] {

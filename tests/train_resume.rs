@@ -10,17 +10,17 @@ use fpvnet::Device;
 
 fn tiny_config() -> Config {
     let mut c = Config::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml"))).unwrap();
-    let m = &mut c.model;
-    m.num_points = 64;
-    m.num_groups = 8;
-    m.group_size = 8;
-    m.point_mlp = vec![16, 32];
-    m.embed_dim = 32;
-    m.blocks = 1;
-    m.heads = 2;
-    m.image_size = 32;
-    m.resnet_width = 4;
-    m.cond_layers = 1;
+    c.model.num_points = 64;
+    c.model.image_size = 32;
+    let f = &mut c.fpvnet;
+    f.num_groups = 8;
+    f.group_size = 8;
+    f.point_mlp = vec![16, 32];
+    f.embed_dim = 32;
+    f.blocks = 1;
+    f.heads = 2;
+    f.resnet_width = 4;
+    f.cond_layers = 1;
     c.train.batch_size = 4;
     c.train.epochs = 3;
     c
@@ -54,9 +54,9 @@ fn resume_continues_and_other_configs_are_refused() {
     // Another model is refused, naming the field that differs (not only the config names).
     let mut other = tiny_config();
     other.name = "other".into();
-    other.model.embed_dim = 16;
+    other.fpvnet.embed_dim = 16;
     let e = train(args(other, true, None), &text).unwrap_err().to_string();
-    assert!(e.contains("model.embed_dim: 32 in the run, 16 now") && e.contains("1 field differ"), "{e}");
+    assert!(e.contains("fpvnet.embed_dim: 32 in the run, 16 now") && e.contains("1 field differ"), "{e}");
     // So is another seed (a different run), naming it.
     let mut seeded = tiny_config();
     seeded.train.seed = 9;
@@ -93,15 +93,15 @@ fn sugar_run_reloads_without_its_pretrained_weights_file() {
     let weights = dir.join("sugar-pretrained.safetensors");
     let mut cfg = tiny_config();
     cfg.name = "tiny_sugar".into();
-    let m = &mut cfg.model;
-    m.point_encoder = fpvnet::model::PointEncoderKind::Sugar;
-    (m.sugar_layers, m.sugar_width, m.sugar_heads, m.sugar_frozen_layers) = (2, 16, 2, 1);
+    let f = &mut cfg.fpvnet;
+    f.point_encoder = fpvnet::model::PointEncoderKind::Sugar;
+    (f.sugar_layers, f.sugar_width, f.sugar_heads, f.sugar_frozen_layers) = (2, 16, 2, 1);
     // Write a "pretrained" file from a model of another seed, then train from it.
     let mut donor_cfg = cfg.clone();
     donor_cfg.train.seed = 7;
     let donor = fpvnet::model::FpvNet::new(&donor_cfg, Device::Cpu).unwrap();
     donor.sugar_encoder().expect("a SUGAR model has a SUGAR encoder").save_weights(&weights).unwrap();
-    cfg.model.sugar_weights = Some(weights.to_string_lossy().into_owned());
+    cfg.fpvnet.sugar_weights = Some(weights.to_string_lossy().into_owned());
     let run = dir.join("run");
     let args = |resume: bool, max_steps: u64| TrainArgs {
         config: cfg.clone(),

@@ -13,19 +13,20 @@ use common::rand;
 fn tiny(variant: Variant, tokens: ImageTokens, cond: CondVector) -> Config {
     let mut c = Config::from_toml(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml")).unwrap(), "tiny").unwrap();
     let m = &mut c.model;
-    m.variant = variant;
-    m.image_tokens = tokens;
-    m.cond_vector = cond;
     m.num_points = 128;
-    m.num_groups = 16;
-    m.group_size = 8;
-    m.point_mlp = vec![16, 32];
-    m.embed_dim = 32;
-    m.blocks = 2;
-    m.heads = 2;
     m.image_size = 32;
-    m.resnet_width = 4;
     m.cameras = 2;
+    let f = &mut c.fpvnet;
+    f.variant = variant;
+    f.image_tokens = tokens;
+    f.cond_vector = cond;
+    f.num_groups = 16;
+    f.group_size = 8;
+    f.point_mlp = vec![16, 32];
+    f.embed_dim = 32;
+    f.blocks = 2;
+    f.heads = 2;
+    f.resnet_width = 4;
     c.train.lr = 1e-3;
     c.validate("tiny-test").unwrap();
     c
@@ -62,11 +63,11 @@ fn all_configs() -> Vec<(String, Config)> {
 /// The tiny model with a 2-block, 32-wide SUGAR point encoder.
 fn tiny_sugar(variant: Variant) -> Config {
     let mut c = tiny(variant, ImageTokens::Local4x4, CondVector::Cls);
-    let m = &mut c.model;
-    m.point_encoder = PointEncoderKind::Sugar;
-    m.sugar_layers = 2;
-    m.sugar_width = 32;
-    m.sugar_heads = 2;
+    let f = &mut c.fpvnet;
+    f.point_encoder = PointEncoderKind::Sugar;
+    f.sugar_layers = 2;
+    f.sugar_width = 32;
+    f.sugar_heads = 2;
     c.validate("tiny-sugar").unwrap();
     c
 }

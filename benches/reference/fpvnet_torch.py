@@ -36,7 +36,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# ModelConfig::default() / DiffusionConfig::default() of src/model/config.rs (the paper's values).
+# ModelConfig::default() + FpvNetConfig::default() / DiffusionConfig::default() of
+# src/model/config.rs (the paper's values).
 MODEL_DEFAULTS = dict(
     variant="cond_on_rgb", image_tokens="local8x8", cond_vector="cls", point_encoder="mlp",
     num_points=4096, num_groups=256, group_size=32, point_channels=3, point_mlp=[64, 128, 256],
@@ -47,11 +48,14 @@ DIFFUSION = dict(sigma_data=0.5, sigma_min=0.001, sigma_max=80.0, sigma_loc=math
 
 
 def load_config(root, name):
-    """The [model] table of configs/<name>.toml over the defaults; rejects what this reference does not model."""
+    """The [model] and [fpvnet] tables of configs/<name>.toml over the defaults (one flat dict, as
+    the old flat [model] was); rejects what this reference does not model."""
     path = os.path.join(root, "configs", f"{name}.toml")
     with open(path, "rb") as f:
-        m = dict(MODEL_DEFAULTS)
-        m.update(tomllib.load(f).get("model", {}))
+        t = tomllib.load(f)
+    m = dict(MODEL_DEFAULTS)
+    m.update(t.get("model", {}))
+    m.update(t.get("fpvnet", {}))
     for key, want in [("variant", "cond_on_rgb"), ("point_encoder", "mlp"), ("image_tokens", "local8x8"), ("cond_vector", "cls")]:
         if m[key] != want:
             sys.exit(f"{path}: the reference models {key} = {want!r} only, found {m[key]!r}")

@@ -2,7 +2,7 @@
 //! from `model.architecture = "bc_transformer"` and the `[bct]` section.
 //!
 //! * **Per frame and view**: a FiLM-ResNet-18 trunk ([`FilmResNet18`], base width
-//!   `model.resnet_width`, one per view; FiLM from the projected language embedding, shared by
+//!   `bct.resnet_width`, one per view; FiLM from the projected language embedding, shared by
 //!   the views, as in `model::image`), then robomimic's `SpatialSoftmax` on the last stage's map
 //!   ([`SpatialSoftmax`]: a 1x1 conv to `bct.keypoints` channels, a softmax over the H*W
 //!   positions per channel, the expected (x, y) in [-1, 1]) and a Linear to `bct.feature_dim`.
@@ -37,7 +37,7 @@
 //! `views.{v}.proj`, `frame_proj`, `pos_embed`, `blocks.{i}`, `final_norm`,
 //! `gmm.{mean,scale,logits}`.
 
-use super::config::{Architecture, Config};
+use super::config::{Architecture, BctConfig, Config};
 use super::observation::Observation;
 use super::image::FilmResNet18;
 use crate::nn::{Builder, Conv2d, Init, LayerNorm, Linear, Param, ParamStore, TransformerBlock};
@@ -99,9 +99,8 @@ struct ViewEncoder {
 }
 
 impl ViewEncoder {
-    fn new(b: &Builder, cfg: &Config) -> Result<ViewEncoder> {
-        let (m, c) = (&cfg.model, &cfg.bct);
-        let resnet = FilmResNet18::new(&b.pp("resnet"), m.resnet_width, c.width)?;
+    fn new(b: &Builder, c: &BctConfig) -> Result<ViewEncoder> {
+        let resnet = FilmResNet18::new(&b.pp("resnet"), c.resnet_width, c.width)?;
         let pool = SpatialSoftmax::new(&b.pp("spatial_softmax"), resnet.widths[3], c.keypoints)?;
         Ok(ViewEncoder { proj: Linear::new(&b.pp("proj"), 2 * c.keypoints, c.feature_dim, true)?, resnet, pool })
     }
@@ -221,17 +220,18 @@ impl BcTransformer {
     /// Builds the network for `cfg` (which must say `model.architecture = "bc_transformer"`) on
     /// `device`, with seeded initialisation.
     pub fn new(cfg: &Config, device: Device) -> Result<BcTransformer> {
-        cfg.validate("<model>").map_err(|e| Error::invalid("bc_transformer", e.to_string()))?;
         let (m, c) = (&cfg.model, &cfg.bct);
+        // Before `validate`, which checks the sections of the architecture the config names.
         if m.architecture != Architecture::BcTransformer {
             return Err(Error::invalid(
                 "bc_transformer",
                 format!("expected a config with model.architecture = \"bc_transformer\", found {:?}", m.architecture),
             ));
         }
+        cfg.validate("<model>").map_err(|e| Error::invalid("bc_transformer", e.to_string()))?;
         let store = ParamStore::new();
         let b = Builder::new(&store, device, cfg.train.seed);
-        let views = (0..m.cameras).map(|v| ViewEncoder::new(&b.pp(format!("views.{v}")), cfg)).collect::<Result<Vec<_>>>()?;
+        let views = (0..m.cameras).map(|v| ViewEncoder::new(&b.pp(format!("views.{v}")), c)).collect::<Result<Vec<_>>>()?;
         let blocks = (0..c.layers).map(|i| TransformerBlock::new(&b.pp(format!("blocks.{i}")), c.width, c.heads, 4)).collect::<Result<Vec<_>>>()?;
         let g = b.pp("gmm");
         let (k, a) = (c.modes, m.action_dim);

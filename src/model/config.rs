@@ -1,5 +1,8 @@
 //! Model, diffusion and training hyperparameters. Every field defaults to the paper's value
 //! (DESIGN.md §4, the paper's hyperparameter table); `configs/*.toml` override only what differs.
+//! One config per architecture (LeRobot's one configuration per policy): `[model]` holds what
+//! every architecture shares, `[fpvnet]`, `[dp3]` and `[bct]` each architecture's own sizes, of
+//! which only the config's own architecture's section is read, checked and saved.
 
 pub use crate::data::dataset::PointFrame;
 use serde::{Deserialize, Serialize};
@@ -57,7 +60,7 @@ pub enum PointEncoder {
 /// Which policy network a config builds (`model.architecture`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum Architecture {
-    /// FPV-Net and its fusion variants (`model.variant`): [`crate::model::FpvNet`].
+    /// FPV-Net and its fusion variants (the `[fpvnet]` section, `fpvnet.variant`): [`crate::model::FpvNet`].
     #[default]
     #[serde(rename = "fpvnet")]
     FpvNet,
@@ -70,13 +73,62 @@ pub enum Architecture {
     BcTransformer,
 }
 
-/// The network.
+/// The observation and action interface every architecture shares (`[model]`): which network,
+/// what it sees and what it outputs. Each architecture's own sizes are in its section
+/// (`[fpvnet]`, `[dp3]`, `[bct]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
-    /// Which network: `"fpvnet"` (default), `"dp3"` (the DP3 baseline, sized by `[dp3]`) or
-    /// `"bc_transformer"` (the BC-Transformer baseline, sized by `[bct]`).
+    /// Which network: `"fpvnet"` (default, sized by `[fpvnet]`), `"dp3"` (the DP3 baseline, sized
+    /// by `[dp3]`) or `"bc_transformer"` (the BC-Transformer baseline, sized by `[bct]`).
     pub architecture: Architecture,
+    /// Points kept from the fused cloud by FPS (FPV-Net and DP3; the BC-Transformer sees no points).
+    pub num_points: usize,
+    /// Origin of the point coordinates every point encoder sees: `"base"` (the robot base, the
+    /// paper) or `"eef"` (the hand: each point minus the end effector's position, so point
+    /// tokens say where surfaces are relative to the hand). Applied to the stored clouds by the
+    /// dataset and to live ones by the rollout ([`crate::data::dataset::to_point_frame`]).
+    pub point_frame: PointFrame,
+    /// Camera views (left, right agent view; eye in hand).
+    pub cameras: usize,
+    /// Square image side in pixels.
+    pub image_size: usize,
+    /// Width of the frozen text embedding (384 for all-MiniLM-L6-v2, 512 for CLIP).
+    pub text_dim: usize,
+    /// Proprioception width (eef pos 3 + quat 4 + gripper 2).
+    pub proprio_dim: usize,
+    /// Action width: delta position, delta axis-angle, gripper.
+    pub action_dim: usize,
+    /// Action chunk length H (all executed; the BC-Transformer predicts one action per call).
+    pub horizon: usize,
+    /// Observation horizon: 1 (FPV-Net and DP3 see the current frame; the BC-Transformer's frame
+    /// history is `bct.context`). Kept so that older config files still read.
+    pub obs_horizon: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            architecture: Architecture::FpvNet,
+            num_points: 4096,
+            point_frame: PointFrame::Base,
+            cameras: 3,
+            image_size: 128,
+            text_dim: 384,
+            proprio_dim: 9,
+            action_dim: 7,
+            horizon: 10,
+            obs_horizon: 1,
+        }
+    }
+}
+
+/// Sizes of FPV-Net and its fusion variants (`[fpvnet]`, used when `model.architecture =
+/// "fpvnet"`); defaults are the paper's (DESIGN.md §4). Points kept by FPS, views, image size,
+/// text, proprio and action widths and the horizon come from `[model]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FpvNetConfig {
     /// Fusion variant.
     pub variant: Variant,
     /// Image tokens (global only, 4x4 from stage 4, 8x8 from stage 3).
@@ -85,13 +137,11 @@ pub struct ModelConfig {
     pub cond_vector: CondVector,
     /// Point-patch encoder.
     pub point_encoder: PointEncoder,
-    /// Points kept from the fused cloud by FPS.
-    pub num_points: usize,
     /// Patch centres chosen by FPS.
     pub num_groups: usize,
     /// Neighbours per centre (KNN).
     pub group_size: usize,
-    /// Channels per point: 3 (xyz) or 6 (xyz + rgb).
+    /// Channels per point the point-patch encoder reads: 3 (xyz) or 6 (xyz + rgb).
     pub point_channels: usize,
     /// Hidden widths of the MLP point encoder.
     pub point_mlp: Vec<usize>,
@@ -101,11 +151,6 @@ pub struct ModelConfig {
     /// the MLP can resolve centimetres without learning large first-layer weights (NeRF's
     /// positional encoding). See EXPERIMENTS.md R0e.
     pub point_pos_frequencies: usize,
-    /// Origin of the point coordinates every point encoder sees: `"base"` (the robot base, the
-    /// paper) or `"eef"` (the hand: each point minus the end effector's position, so point
-    /// tokens say where surfaces are relative to the hand). Applied to the stored clouds by the
-    /// dataset and to live ones by the rollout ([`crate::data::dataset::to_point_frame`]).
-    pub point_frame: PointFrame,
     /// Token width of the policy transformer.
     pub embed_dim: usize,
     /// DiT blocks.
@@ -114,25 +159,10 @@ pub struct ModelConfig {
     pub heads: usize,
     /// MLP hidden width / embed_dim.
     pub mlp_ratio: usize,
-    /// Camera views (left, right agent view; eye in hand).
-    pub cameras: usize,
-    /// Square image side in pixels.
-    pub image_size: usize,
     /// Base width of the FiLM-ResNet-18 (64 in the paper; stages are 1x, 2x, 4x, 8x).
     pub resnet_width: usize,
     /// Layers of the small transformer that makes the image (or point) CLS vector.
     pub cond_layers: usize,
-    /// Width of the frozen text embedding (384 for all-MiniLM-L6-v2, 512 for CLIP).
-    pub text_dim: usize,
-    /// Proprioception width (eef pos 3 + quat 4 + gripper 2).
-    pub proprio_dim: usize,
-    /// Action width: delta position, delta axis-angle, gripper.
-    pub action_dim: usize,
-    /// Action chunk length H (all executed).
-    pub horizon: usize,
-    /// Observation horizon: 1 (FPV-Net and DP3 see the current frame; the BC-Transformer's frame
-    /// history is `bct.context`). Kept so that older config files still read.
-    pub obs_horizon: usize,
     /// Transformer blocks of the SUGAR encoder (`point_encoder = "sugar"`; 12 in the paper).
     pub sugar_layers: usize,
     /// Width of the SUGAR transformer (384); a positive multiple of `sugar_heads`.
@@ -147,40 +177,67 @@ pub struct ModelConfig {
     pub sugar_weights: Option<String>,
 }
 
-impl Default for ModelConfig {
+impl Default for FpvNetConfig {
     fn default() -> Self {
-        ModelConfig {
-            architecture: Architecture::FpvNet,
+        FpvNetConfig {
             variant: Variant::CondOnRgb,
             image_tokens: ImageTokens::Local8x8,
             cond_vector: CondVector::Cls,
             point_encoder: PointEncoder::Mlp,
-            num_points: 4096,
             num_groups: 256,
             group_size: 32,
             point_channels: 3,
             point_mlp: vec![64, 128, 256],
             point_pos_frequencies: 0,
-            point_frame: PointFrame::Base,
             embed_dim: 128,
             blocks: 6,
             heads: 4,
             mlp_ratio: 4,
-            cameras: 3,
-            image_size: 128,
             resnet_width: 64,
             cond_layers: 2,
-            text_dim: 384,
-            proprio_dim: 9,
-            action_dim: 7,
-            horizon: 10,
-            obs_horizon: 1,
             sugar_layers: 12,
             sugar_width: 384,
             sugar_heads: 6,
             sugar_frozen_layers: 0,
             sugar_weights: None,
         }
+    }
+}
+
+impl FpvNetConfig {
+    /// Checks that the sizes build FPV-Net with the shared interface `m`: a message naming the
+    /// field and the value otherwise.
+    pub fn check(&self, m: &ModelConfig) -> Result<(), String> {
+        if self.embed_dim == 0 || self.heads == 0 || self.embed_dim % self.heads != 0 {
+            return Err(format!("fpvnet.embed_dim ({}) must be a positive multiple of fpvnet.heads ({})", self.embed_dim, self.heads));
+        }
+        if self.num_groups == 0 || self.num_groups > m.num_points {
+            return Err(format!("fpvnet.num_groups ({}) must be in 1..=model.num_points ({})", self.num_groups, m.num_points));
+        }
+        if self.group_size == 0 || self.group_size > m.num_points {
+            return Err(format!("fpvnet.group_size ({}) must be in 1..=model.num_points ({})", self.group_size, m.num_points));
+        }
+        if self.point_channels != 3 && self.point_channels != 6 {
+            return Err(format!("fpvnet.point_channels must be 3 (xyz) or 6 (xyz+rgb), found {}", self.point_channels));
+        }
+        if self.point_pos_frequencies > 16 {
+            return Err(format!("fpvnet.point_pos_frequencies must be at most 16 (periods down to 2^-15 m), found {}", self.point_pos_frequencies));
+        }
+        if self.point_pos_frequencies > 0 && self.point_encoder != PointEncoder::Mlp {
+            return Err(format!(
+                "fpvnet.point_pos_frequencies applies to point_encoder = \"mlp\" only; found {} with point_encoder = {:?}",
+                self.point_pos_frequencies, self.point_encoder
+            ));
+        }
+        if self.point_encoder == PointEncoder::Sugar {
+            if self.sugar_width == 0 || self.sugar_heads == 0 || self.sugar_width % self.sugar_heads != 0 {
+                return Err(format!("fpvnet.sugar_width ({}) must be a positive multiple of fpvnet.sugar_heads ({})", self.sugar_width, self.sugar_heads));
+            }
+            if self.sugar_frozen_layers > self.sugar_layers {
+                return Err(format!("fpvnet.sugar_frozen_layers ({}) must be at most fpvnet.sugar_layers ({})", self.sugar_frozen_layers, self.sugar_layers));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -261,6 +318,8 @@ impl Default for TrainConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Dp3Config {
+    /// Hidden widths of the PointNet's per-point Linear -> LayerNorm -> ReLU stages (xyz in).
+    pub point_mlp: Vec<usize>,
     /// Channel widths of the UNet's down levels (the up path mirrors them).
     pub down_dims: Vec<usize>,
     /// Kernel size of the UNet's convolutions (odd, so "same" padding keeps the length).
@@ -279,7 +338,16 @@ pub struct Dp3Config {
 
 impl Default for Dp3Config {
     fn default() -> Self {
-        Dp3Config { down_dims: vec![512, 1024, 2048], kernel: 5, groups: 8, encoder_dim: 64, state_dim: 64, lang_dim: 64, step_embed_dim: 128 }
+        Dp3Config {
+            point_mlp: vec![64, 128, 256],
+            down_dims: vec![512, 1024, 2048],
+            kernel: 5,
+            groups: 8,
+            encoder_dim: 64,
+            state_dim: 64,
+            lang_dim: 64,
+            step_embed_dim: 128,
+        }
     }
 }
 
@@ -309,11 +377,13 @@ impl Dp3Config {
 
 /// Sizes of the BC-Transformer baseline (`[bct]`, used when `model.architecture =
 /// "bc_transformer"`); defaults are robomimic's BC-Transformer-GMM (DESIGN.md §4, Baselines).
-/// Views, image size, ResNet width, proprio, text and action widths come from `[model]`;
-/// `model.horizon` is not used (the BC-Transformer predicts one action per call).
+/// Views, image size, proprio, text and action widths come from `[model]`; `model.horizon` is
+/// not used (the BC-Transformer predicts one action per call).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BctConfig {
+    /// Base width of each view's FiLM-ResNet-18 (64; stages are 1x, 2x, 4x, 8x).
+    pub resnet_width: usize,
     /// Frames of history the causal transformer sees (robomimic's `context_length`).
     pub context: usize,
     /// Transformer blocks.
@@ -334,7 +404,7 @@ pub struct BctConfig {
 
 impl Default for BctConfig {
     fn default() -> Self {
-        BctConfig { context: 10, layers: 6, width: 512, heads: 8, modes: 5, keypoints: 32, feature_dim: 64, min_std: 1e-4 }
+        BctConfig { resnet_width: 64, context: 10, layers: 6, width: 512, heads: 8, modes: 5, keypoints: 32, feature_dim: 64, min_std: 1e-4 }
     }
 }
 
@@ -368,8 +438,10 @@ impl BctConfig {
 pub struct Config {
     /// A name for tables and plots.
     pub name: String,
-    /// The network.
+    /// The interface every architecture shares, and which architecture this is.
     pub model: ModelConfig,
+    /// Sizes of FPV-Net (read when `model.architecture = "fpvnet"`).
+    pub fpvnet: FpvNetConfig,
     /// Diffusion.
     pub diffusion: DiffusionConfig,
     /// Optimisation.
@@ -411,15 +483,96 @@ pub enum ConfigError {
     },
 }
 
+/// The keys of the flat `[model]` table that config files (and every run's `config.toml`)
+/// had before `[fpvnet]` existed, and that are FPV-Net's own now (all of `FpvNetConfig`).
+const LEGACY_FPVNET_KEYS: [&str; 20] = [
+    "variant",
+    "image_tokens",
+    "cond_vector",
+    "point_encoder",
+    "num_groups",
+    "group_size",
+    "point_channels",
+    "point_mlp",
+    "point_pos_frequencies",
+    "embed_dim",
+    "blocks",
+    "heads",
+    "mlp_ratio",
+    "resnet_width",
+    "cond_layers",
+    "sugar_layers",
+    "sugar_width",
+    "sugar_heads",
+    "sugar_frozen_layers",
+    "sugar_weights",
+];
+
+/// Rewrites the old flat layout (every size in `[model]`) into the current one, in place:
+/// for `architecture = "fpvnet"` (or none) every key of `LEGACY_FPVNET_KEYS` moves to
+/// `[fpvnet]`; for `"dp3"` `point_mlp` moves to `[dp3]` (DP3's PointNet read `model.point_mlp`);
+/// for `"bc_transformer"` `resnet_width` moves to `[bct]` (its ResNets read
+/// `model.resnet_width`). A key in both `[model]` and the section it moves to is an error.
+/// Returns whether anything changed; `path` is only used in messages.
+pub fn upgrade_legacy_layout(table: &mut toml::Table, path: &str) -> Result<bool, ConfigError> {
+    let parse = |message: String| ConfigError::Parse { path: path.into(), message };
+    let Some(toml::Value::Table(model)) = table.get_mut("model") else { return Ok(false) };
+    let architecture = match model.get("architecture") {
+        None => Architecture::default(),
+        Some(v) => v.clone().try_into::<Architecture>().map_err(|_| {
+            parse(format!("model.architecture: expected \"fpvnet\", \"dp3\" or \"bc_transformer\", found {v}"))
+        })?,
+    };
+    let legacy: Vec<(&str, toml::Value)> = LEGACY_FPVNET_KEYS.iter().filter_map(|&k| model.remove(k).map(|v| (k, v))).collect();
+    if legacy.is_empty() {
+        return Ok(false);
+    }
+    for (key, value) in legacy {
+        let dest = match (architecture, key) {
+            (Architecture::FpvNet, _) => Some("fpvnet"),
+            (Architecture::Dp3, "point_mlp") => Some("dp3"),
+            (Architecture::BcTransformer, "resnet_width") => Some("bct"),
+            // DP3 and the BC-Transformer never read the other FPV-Net fields, and old saved
+            // configs of theirs hold all of them (at FPV-Net's defaults or whatever the file
+            // set): they are dropped, so that the config is the one the model was built from
+            // (`to_toml` writes no `[fpvnet]` for these architectures either).
+            _ => None,
+        };
+        let home = dest.unwrap_or("fpvnet");
+        match table.get(home) {
+            Some(toml::Value::Table(t)) if t.contains_key(key) => {
+                return Err(parse(format!(
+                    "{key} is given both in [model] (the layout before [fpvnet] existed) and in [{home}]; expected it once, as {home}.{key}"
+                )))
+            }
+            Some(toml::Value::Table(_)) | None => {}
+            Some(other) => return Err(parse(format!("{home}: expected a table ([{home}]), found {other}"))),
+        }
+        if let Some(d) = dest {
+            let section = table.entry(d).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            if let toml::Value::Table(t) = section {
+                t.insert(key.to_string(), value);
+            }
+        }
+    }
+    Ok(true)
+}
+
 impl Config {
-    /// Parses TOML text; `path` is only used in messages.
+    /// Parses TOML text; `path` is only used in messages. Files in the old flat layout (every
+    /// size in `[model]`, as every run before `[fpvnet]` existed saved it) read as the same
+    /// config: see [`upgrade_legacy_layout`].
     pub fn from_toml(text: &str, path: &str) -> Result<Config, ConfigError> {
         // Every field has a default, so an empty (e.g. zero-byte) file would silently be the
         // paper-size model: refuse it.
         if text.trim().is_empty() {
             return Err(ConfigError::Parse { path: path.into(), message: "the file is empty; expected a TOML config with at least `name` (see configs/)".into() });
         }
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), message: e.to_string() })?;
+        let parse = |e: toml::de::Error| ConfigError::Parse { path: path.into(), message: e.to_string() };
+        let mut table: toml::Table = toml::from_str(text).map_err(parse)?;
+        // A file already in the current layout is deserialised from its text, so that messages
+        // keep their line numbers.
+        let cfg: Config = if upgrade_legacy_layout(&mut table, path)? { table.try_into().map_err(parse)? } else { toml::from_str(text).map_err(parse)? };
         cfg.validate(path)?;
         Ok(cfg)
     }
@@ -431,57 +584,37 @@ impl Config {
         Config::from_toml(&text, &p)
     }
 
-    /// The TOML text of this config (stored next to checkpoints): one config per architecture,
-    /// so the `[dp3]` and `[bct]` sections appear only for their architecture and the SUGAR
-    /// fields only with `point_encoder = "sugar"` (what is left out reads back as its default).
+    /// The TOML text of this config (stored next to checkpoints), in the current layout: one
+    /// config per architecture, so only the architecture's own section (`[fpvnet]`, `[dp3]` or
+    /// `[bct]`) is written, and the SUGAR fields only with `point_encoder = "sugar"` (what is left
+    /// out reads back as its default).
     pub fn to_toml(&self) -> String {
         let mut v = toml::Table::try_from(self).expect("a Config always serialises");
-        if self.model.architecture != Architecture::Dp3 {
-            v.remove("dp3");
+        let arch = self.model.architecture;
+        for (section, owner) in [("fpvnet", Architecture::FpvNet), ("dp3", Architecture::Dp3), ("bct", Architecture::BcTransformer)] {
+            if arch != owner {
+                v.remove(section);
+            }
         }
-        if self.model.architecture != Architecture::BcTransformer {
-            v.remove("bct");
-        }
-        if self.model.point_encoder != PointEncoder::Sugar {
-            if let Some(toml::Value::Table(m)) = v.get_mut("model") {
-                m.retain(|k, _| !k.starts_with("sugar_"));
+        if self.fpvnet.point_encoder != PointEncoder::Sugar {
+            if let Some(toml::Value::Table(f)) = v.get_mut("fpvnet") {
+                f.retain(|k, _| !k.starts_with("sugar_"));
             }
         }
         toml::to_string(&v).expect("a Config always serialises")
     }
 
-    /// Checks that the sizes fit together.
+    /// Checks that the sizes fit together: the shared `[model]` interface, the section of the
+    /// config's architecture, diffusion and optimisation (the other architectures' sections are
+    /// not read, so not checked).
     pub fn validate(&self, path: &str) -> Result<(), ConfigError> {
         let m = &self.model;
         let bad = |message: String| Err(ConfigError::Invalid { path: path.into(), message });
-        if m.embed_dim == 0 || m.heads == 0 || m.embed_dim % m.heads != 0 {
-            return bad(format!("model.embed_dim ({}) must be a positive multiple of model.heads ({})", m.embed_dim, m.heads));
+        if m.num_points == 0 {
+            return bad("model.num_points must be positive, found 0".into());
         }
-        if m.num_groups == 0 || m.num_groups > m.num_points {
-            return bad(format!("model.num_groups ({}) must be in 1..=num_points ({})", m.num_groups, m.num_points));
-        }
-        if m.group_size == 0 || m.group_size > m.num_points {
-            return bad(format!("model.group_size ({}) must be in 1..=num_points ({})", m.group_size, m.num_points));
-        }
-        if m.point_channels != 3 && m.point_channels != 6 {
-            return bad(format!("model.point_channels must be 3 (xyz) or 6 (xyz+rgb), found {}", m.point_channels));
-        }
-        if m.point_pos_frequencies > 16 {
-            return bad(format!("model.point_pos_frequencies must be at most 16 (periods down to 2^-15 m), found {}", m.point_pos_frequencies));
-        }
-        if m.point_pos_frequencies > 0 && m.point_encoder != PointEncoder::Mlp {
-            return bad(format!("model.point_pos_frequencies applies to point_encoder = \"mlp\" only; found {} with point_encoder = {:?}", m.point_pos_frequencies, m.point_encoder));
-        }
-        if m.point_encoder == PointEncoder::Sugar {
-            if m.sugar_width == 0 || m.sugar_heads == 0 || m.sugar_width % m.sugar_heads != 0 {
-                return bad(format!("model.sugar_width ({}) must be a positive multiple of model.sugar_heads ({})", m.sugar_width, m.sugar_heads));
-            }
-            if m.sugar_frozen_layers > m.sugar_layers {
-                return bad(format!(
-                    "model.sugar_frozen_layers ({}) must be at most model.sugar_layers ({})",
-                    m.sugar_frozen_layers, m.sugar_layers
-                ));
-            }
+        if m.architecture == Architecture::FpvNet {
+            self.fpvnet.check(m).or_else(bad)?;
         }
         // ResNet-18 halves the resolution 5 times (stem conv, max-pool, stages 2-4).
         if m.image_size % 32 != 0 || m.image_size == 0 {
@@ -520,40 +653,63 @@ impl Config {
 mod tests {
     use super::*;
 
+    fn shipped(name: &str) -> Config {
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(format!("{name}.toml"))).unwrap()
+    }
+
     #[test]
     fn defaults_are_the_papers() {
         let c = Config::default();
-        assert_eq!((c.model.num_points, c.model.num_groups, c.model.group_size), (4096, 256, 32));
-        assert_eq!((c.model.embed_dim, c.model.horizon, c.model.action_dim), (128, 10, 7));
+        assert_eq!((c.model.num_points, c.fpvnet.num_groups, c.fpvnet.group_size), (4096, 256, 32));
+        assert_eq!((c.fpvnet.embed_dim, c.model.horizon, c.model.action_dim), (128, 10, 7));
         assert_eq!((c.train.lr, c.train.weight_decay, c.train.batch_size, c.train.ema_decay), (1e-4, 0.05, 256, 0.995));
         assert_eq!(c.diffusion.sampling_steps, 4);
+        // The baselines' own copies of the widths they read from [model] before [fpvnet] existed
+        // default to the same values, so their models are unchanged.
+        assert_eq!((c.dp3.point_mlp.as_slice(), c.bct.resnet_width), (c.fpvnet.point_mlp.as_slice(), c.fpvnet.resnet_width));
         c.validate("<default>").unwrap();
     }
 
     #[test]
     fn partial_toml_overrides_and_round_trips() {
-        let c = Config::from_toml("name = \"t\"\n[model]\nembed_dim = 64\nvariant = \"pc_only\"\n", "<t>").unwrap();
-        assert_eq!((c.model.embed_dim, c.model.variant, c.model.blocks), (64, Variant::PcOnly, 6));
+        let c = Config::from_toml("name = \"t\"\n[fpvnet]\nembed_dim = 64\nvariant = \"pc_only\"\n", "<t>").unwrap();
+        assert_eq!((c.fpvnet.embed_dim, c.fpvnet.variant, c.fpvnet.blocks), (64, Variant::PcOnly, 6));
         assert_eq!(Config::from_toml(&c.to_toml(), "<rt>").unwrap(), c);
         // One config per architecture: the other architectures' sections are not written.
         let text = c.to_toml();
-        assert!(!text.contains("[dp3]") && !text.contains("[bct]") && !text.contains("sugar_"), "{text}");
+        assert!(text.contains("[fpvnet]") && !text.contains("[dp3]") && !text.contains("[bct]") && !text.contains("sugar_"), "{text}");
         let d = Config::from_toml("name = \"d\"\n[model]\narchitecture = \"dp3\"\n[dp3]\nkernel = 3\n", "<d>").unwrap();
         let text = d.to_toml();
-        assert!(text.contains("[dp3]") && !text.contains("[bct]"), "{text}");
+        assert!(text.contains("[dp3]") && !text.contains("[bct]") && !text.contains("[fpvnet]"), "{text}");
         assert_eq!(Config::from_toml(&text, "<rt>").unwrap(), d);
+        let b = Config::from_toml("name = \"b\"\n[model]\narchitecture = \"bc_transformer\"\n[bct]\nresnet_width = 8\n", "<b>").unwrap();
+        let text = b.to_toml();
+        assert!(text.contains("[bct]") && !text.contains("[dp3]") && !text.contains("[fpvnet]"), "{text}");
+        assert_eq!(Config::from_toml(&text, "<rt>").unwrap(), b);
+        let s = Config::from_toml("name = \"s\"\n[fpvnet]\npoint_encoder = \"sugar\"\nsugar_layers = 2\n", "<s>").unwrap();
+        assert!(s.to_toml().contains("sugar_layers = 2"), "{}", s.to_toml());
+        assert_eq!(Config::from_toml(&s.to_toml(), "<rt>").unwrap(), s);
         let e = Config::from_toml("[model]\nobs_horizon = 2\n", "h.toml").unwrap_err().to_string();
         assert!(e.contains("obs_horizon must be 1") && e.contains("found 2"), "{e}");
     }
 
     #[test]
     fn bad_configs_name_the_problem() {
-        let e = Config::from_toml("[model]\nembed_dim = 65\n", "x.toml").unwrap_err().to_string();
+        let e = Config::from_toml("[fpvnet]\nembed_dim = 65\n", "x.toml").unwrap_err().to_string();
         assert!(e.contains("x.toml") && e.contains("embed_dim (65)") && e.contains("heads (4)"), "{e}");
-        let e = Config::from_toml("[model]\nembed_dims = 64\n", "y.toml").unwrap_err().to_string();
+        let e = Config::from_toml("[fpvnet]\nembed_dims = 64\n", "y.toml").unwrap_err().to_string();
         assert!(e.contains("y.toml") && e.contains("embed_dims"), "{e}");
-        let e = Config::from_toml("[model]\nnum_groups = 5000\n", "z.toml").unwrap_err().to_string();
+        let e = Config::from_toml("[fpvnet]\nnum_groups = 5000\n", "z.toml").unwrap_err().to_string();
         assert!(e.contains("num_groups (5000)"), "{e}");
+        // A shared key in the FPV-Net section (and the other way round) is an unknown field.
+        let e = Config::from_toml("[fpvnet]\nimage_size = 64\n", "w.toml").unwrap_err().to_string();
+        assert!(e.contains("w.toml") && e.contains("image_size"), "{e}");
+        let e = Config::from_toml("[model]\narchitecture = \"dp4\"\nembed_dim = 64\n", "a.toml").unwrap_err().to_string();
+        assert!(e.contains("a.toml") && e.contains("model.architecture") && e.contains("dp4"), "{e}");
+        // Only the architecture's own section is checked: FPV-Net's sizes do not bind DP3.
+        Config::from_toml("[model]\narchitecture = \"dp3\"\nnum_points = 64\n", "d.toml").unwrap();
+        let e = Config::from_toml("[model]\nnum_points = 64\n", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("fpvnet.num_groups (256)") && e.contains("model.num_points (64)"), "{e}");
     }
 
     #[test]
@@ -564,9 +720,383 @@ mod tests {
             let p = e.unwrap().path();
             if p.extension().and_then(|x| x.to_str()) == Some("toml") {
                 Config::load(&p).unwrap_or_else(|e| panic!("{e}"));
+                // The shipped files are in the current layout (no FPV-Net key left in [model]).
+                let t: toml::Table = toml::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+                let model = t.get("model").and_then(|m| m.as_table()).cloned().unwrap_or_default();
+                let old: Vec<&String> = model.keys().filter(|k| LEGACY_FPVNET_KEYS.contains(&k.as_str())).collect();
+                assert!(old.is_empty(), "{}: {old:?} belong in their architecture's section", p.display());
                 n += 1;
             }
         }
         assert!(n >= 6, "expected at least 6 configs in {}, found {n}", dir.display());
     }
+
+    #[test]
+    fn the_old_flat_layout_reads_as_the_new_one() {
+        let same = |old: &str, new: &str| {
+            let (a, b) = (Config::from_toml(old, "<old>").unwrap(), Config::from_toml(new, "<new>").unwrap());
+            assert_eq!(a, b, "old:\n{old}\nnew:\n{new}");
+            a
+        };
+        let c = same(
+            "name = \"f\"\n[model]\nvariant = \"concat\"\nnum_points = 512\nnum_groups = 32\ngroup_size = 8\npoint_mlp = [16, 32]\npoint_channels = 6\nembed_dim = 32\n\
+             blocks = 2\nheads = 2\nmlp_ratio = 2\nimage_size = 64\nresnet_width = 8\ncond_layers = 1\nimage_tokens = \"local4x4\"\ncond_vector = \"maxpool\"\n\
+             point_frame = \"eef\"\ncameras = 2\ntext_dim = 512\n[train]\nseed = 3\n",
+            "name = \"f\"\n[model]\nnum_points = 512\nimage_size = 64\npoint_frame = \"eef\"\ncameras = 2\ntext_dim = 512\n[fpvnet]\nvariant = \"concat\"\nnum_groups = 32\n\
+             group_size = 8\npoint_mlp = [16, 32]\npoint_channels = 6\nembed_dim = 32\nblocks = 2\nheads = 2\nmlp_ratio = 2\nresnet_width = 8\ncond_layers = 1\n\
+             image_tokens = \"local4x4\"\ncond_vector = \"maxpool\"\n[train]\nseed = 3\n",
+        );
+        assert_eq!((c.fpvnet.variant, c.fpvnet.embed_dim, c.model.num_points, c.model.point_frame), (Variant::Concat, 32, 512, PointFrame::Eef));
+        // The SUGAR fields and the Fourier position frequencies move too.
+        same(
+            "[model]\npoint_encoder = \"sugar\"\nsugar_layers = 2\nsugar_width = 32\nsugar_heads = 2\nsugar_frozen_layers = 1\nsugar_weights = \"w.safetensors\"\n",
+            "[fpvnet]\npoint_encoder = \"sugar\"\nsugar_layers = 2\nsugar_width = 32\nsugar_heads = 2\nsugar_frozen_layers = 1\nsugar_weights = \"w.safetensors\"\n",
+        );
+        same("[model]\npoint_pos_frequencies = 6\n", "[fpvnet]\npoint_pos_frequencies = 6\n");
+        // DP3 read model.point_mlp: it moves to [dp3]; the FPV-Net keys it never read are dropped.
+        let d = same(
+            "[model]\narchitecture = \"dp3\"\nnum_points = 256\npoint_mlp = [32, 64, 128]\nembed_dim = 64\nvariant = \"pc_only\"\nresnet_width = 8\n[dp3]\nkernel = 3\n",
+            "[model]\narchitecture = \"dp3\"\nnum_points = 256\n[dp3]\nkernel = 3\npoint_mlp = [32, 64, 128]\n",
+        );
+        assert_eq!((d.dp3.point_mlp.as_slice(), &d.fpvnet), ([32, 64, 128].as_slice(), &FpvNetConfig::default()));
+        // The BC-Transformer read model.resnet_width: it moves to [bct]; the rest is dropped.
+        let b = same(
+            "[model]\narchitecture = \"bc_transformer\"\nresnet_width = 8\npoint_mlp = [16]\nnum_groups = 5000\n",
+            "[model]\narchitecture = \"bc_transformer\"\n[bct]\nresnet_width = 8\n",
+        );
+        assert_eq!((b.bct.resnet_width, &b.fpvnet), (8, &FpvNetConfig::default()));
+        // What an old file left out keeps today's defaults (the values the models were built with).
+        let d = Config::from_toml("[model]\narchitecture = \"dp3\"\nembed_dim = 64\n", "<d>").unwrap();
+        assert_eq!(d.dp3.point_mlp, vec![64, 128, 256]);
+        let b = Config::from_toml("[model]\narchitecture = \"bc_transformer\"\nembed_dim = 64\n", "<b>").unwrap();
+        assert_eq!(b.bct.resnet_width, 64);
+    }
+
+    #[test]
+    fn a_key_in_both_layouts_is_refused_naming_both_places() {
+        for (text, key, section) in [
+            ("[model]\nembed_dim = 32\n[fpvnet]\nembed_dim = 64\n", "embed_dim", "[fpvnet]"),
+            ("[model]\narchitecture = \"dp3\"\npoint_mlp = [16]\n[dp3]\npoint_mlp = [32]\n", "point_mlp", "[dp3]"),
+            ("[model]\narchitecture = \"bc_transformer\"\nresnet_width = 8\n[bct]\nresnet_width = 16\n", "resnet_width", "[bct]"),
+            // A key that does not apply to the architecture is still refused when given twice.
+            ("[model]\narchitecture = \"dp3\"\nblocks = 2\n[fpvnet]\nblocks = 3\n", "blocks", "[fpvnet]"),
+        ] {
+            let e = Config::from_toml(text, "two.toml").unwrap_err().to_string();
+            assert!(e.contains("two.toml") && e.contains(key) && e.contains("[model]") && e.contains(section), "{text}: {e}");
+        }
+        // Keys of the new layout alone, or of the old one alone, are fine.
+        Config::from_toml("[model]\nembed_dim = 32\n[fpvnet]\nblocks = 2\n", "mixed.toml").unwrap();
+    }
+
+    #[test]
+    fn old_run_configs_load_as_the_config_they_were_trained_with() {
+        // runs/r0x/run/config.toml: FPV-Net, with point_frame (saved by `fpv train` before [fpvnet]).
+        let c = Config::from_toml(OLD_RUN_FPVNET, "r0x/config.toml").unwrap();
+        let mut want = shipped("tiny");
+        want.name = "r0x-eef".into();
+        want.train.epochs = 120;
+        want.fpvnet.point_pos_frequencies = 6;
+        want.model.point_frame = PointFrame::Eef;
+        assert_eq!(c, want);
+        let text = c.to_toml();
+        assert!(text.contains("[fpvnet]") && text.contains("point_pos_frequencies = 6"), "{text}");
+        assert_eq!(Config::from_toml(&text, "<rt>").unwrap(), c);
+        // Saved by `fpv train` for configs/dp3_tiny.toml and configs/bct_tiny.toml before [fpvnet]
+        // existed (every FPV-Net key in [model], point_mlp and resnet_width among them): they read
+        // as today's files.
+        assert_eq!(Config::from_toml(OLD_RUN_DP3, "dp3/config.toml").unwrap(), shipped("dp3_tiny"));
+        assert_eq!(Config::from_toml(OLD_RUN_BCT, "bct/config.toml").unwrap(), shipped("bct_tiny"));
+        assert_eq!(Config::from_toml(OLD_RUN_SUGAR, "sugar/config.toml").unwrap(), shipped("fpv_sugar"));
+    }
+
+    /// `runs/r0x/run/config.toml`, verbatim.
+    const OLD_RUN_FPVNET: &str = r#"name = "r0x-eef"
+
+[data]
+filter_key = "train"
+
+[data.keys]
+actions = ["actions"]
+eef_pos = "robot0_eef_pos"
+eef_quat = "robot0_eef_quat"
+eef_quat_order = "wxyz"
+gripper_qpos = "robot0_gripper_qpos"
+images = ["left_agentview_image", "right_agentview_image", "eye_in_hand_image"]
+joint_pos = "robot0_joint_pos"
+point_cloud = "point_cloud"
+
+[diffusion]
+sampling_steps = 4
+sigma_data = 0.5
+sigma_loc = -0.6931471824645996
+sigma_max = 80.0
+sigma_min = 0.0010000000474974513
+sigma_scale = 0.5
+
+[model]
+action_dim = 7
+architecture = "fpvnet"
+blocks = 4
+cameras = 3
+cond_layers = 1
+cond_vector = "cls"
+embed_dim = 64
+group_size = 16
+heads = 4
+horizon = 10
+image_size = 64
+image_tokens = "local8x8"
+mlp_ratio = 4
+num_groups = 64
+num_points = 1024
+obs_horizon = 1
+point_channels = 3
+point_encoder = "mlp"
+point_frame = "eef"
+point_mlp = [32, 64, 128]
+point_pos_frequencies = 6
+proprio_dim = 9
+resnet_width = 16
+text_dim = 384
+variant = "cond_on_rgb"
+
+[train]
+batch_size = 32
+ema_decay = 0.9950000047683716
+epochs = 120
+lr = 0.0010000000474974513
+seed = 0
+warmup_steps = 50
+weight_decay = 0.05000000074505806
+
+[train.augment]
+color_jitter = 0.0
+image_shift = 0
+point_jitter = 0.0
+seed = 0
+"#;
+
+    /// `Config::to_toml` of `configs/dp3_tiny.toml` before `[fpvnet]` existed (commit 935b303).
+    const OLD_RUN_DP3: &str = r#"name = "dp3_tiny"
+
+[data]
+filter_key = "train"
+
+[data.keys]
+actions = ["actions"]
+eef_pos = "robot0_eef_pos"
+eef_quat = "robot0_eef_quat"
+eef_quat_order = "wxyz"
+gripper_qpos = "robot0_gripper_qpos"
+images = ["left_agentview_image", "right_agentview_image", "eye_in_hand_image"]
+joint_pos = "robot0_joint_pos"
+point_cloud = "point_cloud"
+
+[diffusion]
+sampling_steps = 4
+sigma_data = 0.5
+sigma_loc = -0.6931471824645996
+sigma_max = 80.0
+sigma_min = 0.0010000000474974513
+sigma_scale = 0.5
+
+[dp3]
+down_dims = [64, 128]
+encoder_dim = 64
+groups = 8
+kernel = 5
+lang_dim = 32
+state_dim = 32
+step_embed_dim = 64
+
+[model]
+action_dim = 7
+architecture = "dp3"
+blocks = 6
+cameras = 3
+cond_layers = 2
+cond_vector = "cls"
+embed_dim = 128
+group_size = 32
+heads = 4
+horizon = 10
+image_size = 32
+image_tokens = "local8x8"
+mlp_ratio = 4
+num_groups = 256
+num_points = 256
+obs_horizon = 1
+point_channels = 3
+point_encoder = "mlp"
+point_frame = "base"
+point_mlp = [32, 64, 128]
+point_pos_frequencies = 0
+proprio_dim = 9
+resnet_width = 64
+text_dim = 384
+variant = "cond_on_rgb"
+
+[train]
+batch_size = 32
+ema_decay = 0.9950000047683716
+epochs = 20
+lr = 0.0003000000142492354
+seed = 0
+warmup_steps = 0
+weight_decay = 0.05000000074505806
+
+[train.augment]
+color_jitter = 0.0
+image_shift = 0
+point_jitter = 0.0
+seed = 0
+"#;
+
+    /// `Config::to_toml` of `configs/bct_tiny.toml` before `[fpvnet]` existed (commit 935b303).
+    const OLD_RUN_BCT: &str = r#"name = "bct_tiny"
+
+[bct]
+context = 3
+feature_dim = 32
+heads = 4
+keypoints = 16
+layers = 2
+min_std = 0.00009999999747378752
+modes = 5
+width = 64
+
+[data]
+filter_key = "train"
+
+[data.keys]
+actions = ["actions"]
+eef_pos = "robot0_eef_pos"
+eef_quat = "robot0_eef_quat"
+eef_quat_order = "wxyz"
+gripper_qpos = "robot0_gripper_qpos"
+images = ["left_agentview_image", "right_agentview_image", "eye_in_hand_image"]
+joint_pos = "robot0_joint_pos"
+point_cloud = "point_cloud"
+
+[diffusion]
+sampling_steps = 4
+sigma_data = 0.5
+sigma_loc = -0.6931471824645996
+sigma_max = 80.0
+sigma_min = 0.0010000000474974513
+sigma_scale = 0.5
+
+[model]
+action_dim = 7
+architecture = "bc_transformer"
+blocks = 6
+cameras = 3
+cond_layers = 2
+cond_vector = "cls"
+embed_dim = 128
+group_size = 32
+heads = 4
+horizon = 10
+image_size = 64
+image_tokens = "local8x8"
+mlp_ratio = 4
+num_groups = 256
+num_points = 4096
+obs_horizon = 1
+point_channels = 3
+point_encoder = "mlp"
+point_frame = "base"
+point_mlp = [64, 128, 256]
+point_pos_frequencies = 0
+proprio_dim = 9
+resnet_width = 8
+text_dim = 384
+variant = "cond_on_rgb"
+
+[train]
+batch_size = 32
+ema_decay = 0.9950000047683716
+epochs = 20
+lr = 0.0003000000142492354
+seed = 0
+warmup_steps = 0
+weight_decay = 0.05000000074505806
+
+[train.augment]
+color_jitter = 0.0
+image_shift = 0
+point_jitter = 0.0
+seed = 0
+"#;
+
+    /// `Config::to_toml` of `configs/fpv_sugar.toml` before `[fpvnet]` existed (commit 935b303).
+    const OLD_RUN_SUGAR: &str = r#"name = "fpv_sugar"
+
+[data]
+filter_key = "train"
+
+[data.keys]
+actions = ["actions"]
+eef_pos = "robot0_eef_pos"
+eef_quat = "robot0_eef_quat"
+eef_quat_order = "wxyz"
+gripper_qpos = "robot0_gripper_qpos"
+images = ["left_agentview_image", "right_agentview_image", "eye_in_hand_image"]
+joint_pos = "robot0_joint_pos"
+point_cloud = "point_cloud"
+
+[diffusion]
+sampling_steps = 4
+sigma_data = 0.5
+sigma_loc = -0.6931471824645996
+sigma_max = 80.0
+sigma_min = 0.0010000000474974513
+sigma_scale = 0.5
+
+[model]
+action_dim = 7
+architecture = "fpvnet"
+blocks = 6
+cameras = 3
+cond_layers = 2
+cond_vector = "cls"
+embed_dim = 128
+group_size = 32
+heads = 4
+horizon = 10
+image_size = 128
+image_tokens = "local4x4"
+mlp_ratio = 4
+num_groups = 256
+num_points = 4096
+obs_horizon = 1
+point_channels = 3
+point_encoder = "sugar"
+point_frame = "base"
+point_mlp = [64, 128, 256]
+point_pos_frequencies = 0
+proprio_dim = 9
+resnet_width = 64
+sugar_frozen_layers = 0
+sugar_heads = 6
+sugar_layers = 12
+sugar_width = 384
+text_dim = 384
+variant = "cond_on_rgb"
+
+[train]
+batch_size = 256
+ema_decay = 0.9950000047683716
+epochs = 100
+lr = 0.00009999999747378752
+seed = 0
+warmup_steps = 0
+weight_decay = 0.05000000074505806
+
+[train.augment]
+color_jitter = 0.0
+image_shift = 0
+point_jitter = 0.0
+seed = 0
+"#;
 }

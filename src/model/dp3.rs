@@ -5,7 +5,7 @@
 //!
 //! * **Encoder** (DP3's `PointNetEncoderXYZ`): the cloud's xyz (its first 3 channels; colour is
 //!   not used) FPS-down-sampled to `model.num_points` (when it has more), per-point
-//!   Linear -> LayerNorm -> ReLU stages of widths `model.point_mlp` (3 -> 64 -> 128 -> 256 by default,
+//!   Linear -> LayerNorm -> ReLU stages of widths `dp3.point_mlp` (3 -> 64 -> 128 -> 256 by default,
 //!   DP3's), a max-pool over all points, and Linear -> `dp3.encoder_dim` followed by a LayerNorm
 //!   (DP3's `final_norm = layernorm`).
 //! * **Condition**: `[point feature, Linear(proprio) -> dp3.state_dim, Linear(text) -> dp3.lang_dim]`
@@ -293,16 +293,17 @@ impl Dp3 {
     /// Builds the network for `cfg` (which must say `model.architecture = "dp3"`) on `device`,
     /// with seeded initialisation.
     pub fn new(cfg: &Config, device: Device) -> Result<Dp3> {
-        cfg.validate("<model>").map_err(|e| Error::invalid("dp3", e.to_string()))?;
         let (m, d) = (&cfg.model, &cfg.dp3);
+        // Before `validate`, which checks the sections of the architecture the config names.
         if m.architecture != Architecture::Dp3 {
             return Err(Error::invalid("dp3", format!("expected a config with model.architecture = \"dp3\", found {:?}", m.architecture)));
         }
+        cfg.validate("<model>").map_err(|e| Error::invalid("dp3", e.to_string()))?;
         let store = ParamStore::new();
         let b = Builder::new(&store, device, cfg.train.seed);
         let cond = d.encoder_dim + d.state_dim + d.lang_dim;
         Ok(Dp3 {
-            encoder: PointNet::new(&b.pp("encoder"), &m.point_mlp, d.encoder_dim, m.num_points)?,
+            encoder: PointNet::new(&b.pp("encoder"), &d.point_mlp, d.encoder_dim, m.num_points)?,
             state_proj: Linear::new(&b.pp("state_proj"), m.proprio_dim, d.state_dim, true)?,
             lang_proj: Linear::new(&b.pp("lang_proj"), m.text_dim, d.lang_dim, true)?,
             unet: ConditionalUnet1d::new(&b.pp("unet"), m.action_dim, cond, d)?,

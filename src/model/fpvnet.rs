@@ -1,5 +1,5 @@
 //! FPV-Net and the comparison models of the fusion study, as one network whose token and
-//! condition assignment follows `ModelConfig::variant` (DESIGN.md §4):
+//! condition assignment follows `FpvNetConfig::variant` (`fpvnet.variant`, DESIGN.md §4):
 //!
 //! | variant | context tokens | condition c (besides sigma) |
 //! | --- | --- | --- |
@@ -12,7 +12,7 @@
 //! The denoiser is a transformer of DiT blocks over [context tokens, noisy action tokens] with
 //! learned position embeddings; every block is AdaLN-conditioned on c = cond + sigma embedding.
 
-use super::config::{CondVector, Config, ModelConfig, PointEncoder as PointEncoderKind, Variant};
+use super::config::{CondVector, Config, FpvNetConfig, ModelConfig, PointEncoder as PointEncoderKind, Variant};
 use super::image::ImageEncoder;
 use super::point::PointEncoder;
 use super::sugar::SugarEncoder;
@@ -62,7 +62,7 @@ impl CondHead {
     }
 }
 
-/// The configured point-patch encoder (`model.point_encoder`).
+/// The configured point-patch encoder (`fpvnet.point_encoder`).
 #[derive(Clone, Debug)]
 enum PointTokens {
     Mlp(PointEncoder),
@@ -70,10 +70,10 @@ enum PointTokens {
 }
 
 impl PointTokens {
-    fn new(b: &Builder, m: &ModelConfig, dim: usize) -> Result<PointTokens> {
-        Ok(match m.point_encoder {
-            PointEncoderKind::Mlp => PointTokens::Mlp(PointEncoder::new(b, m, dim)?),
-            PointEncoderKind::Sugar => PointTokens::Sugar(SugarEncoder::new(b, m, dim)?),
+    fn new(b: &Builder, m: &ModelConfig, f: &FpvNetConfig, dim: usize) -> Result<PointTokens> {
+        Ok(match f.point_encoder {
+            PointEncoderKind::Mlp => PointTokens::Mlp(PointEncoder::new(b, m, f, dim)?),
+            PointEncoderKind::Sugar => PointTokens::Sugar(SugarEncoder::new(b, m, f, dim)?),
         })
     }
 
@@ -108,31 +108,34 @@ pub struct FpvNet {
 }
 
 impl FpvNet {
-    /// Builds the network for `cfg` on `device` with seeded initialisation.
+    /// Builds the network for `cfg` (its `[model]` interface and `[fpvnet]` sizes) on `device`
+    /// with seeded initialisation.
     pub fn new(cfg: &Config, device: Device) -> Result<FpvNet> {
         cfg.validate("<model>").map_err(|e| Error::invalid("fpvnet", e.to_string()))?;
-        let m = &cfg.model;
+        let (m, f) = (&cfg.model, &cfg.fpvnet);
+        // `validate` checks [fpvnet] only for an fpvnet config; the sizes must fit whatever it says.
+        f.check(m).map_err(|e| Error::invalid("fpvnet", e))?;
         let store = ParamStore::new();
         let b = Builder::new(&store, device, cfg.train.seed);
-        let d = m.embed_dim;
-        let use_points = matches!(m.variant, Variant::PcOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
-        let use_images = matches!(m.variant, Variant::RgbOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
-        let points = use_points.then(|| PointTokens::new(&b.pp("point_encoder"), m, d)).transpose()?;
-        let images = use_images.then(|| ImageEncoder::new(&b.pp("image_encoder"), m, d)).transpose()?;
-        let cond_head = matches!(m.variant, Variant::CondOnPc | Variant::CondOnRgb)
-            .then(|| CondHead::new(&b.pp("cond_head"), m.cond_vector, d, m.heads, m.mlp_ratio, m.cond_layers))
+        let d = f.embed_dim;
+        let use_points = matches!(f.variant, Variant::PcOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
+        let use_images = matches!(f.variant, Variant::RgbOnly | Variant::Concat | Variant::CondOnPc | Variant::CondOnRgb);
+        let points = use_points.then(|| PointTokens::new(&b.pp("point_encoder"), m, f, d)).transpose()?;
+        let images = use_images.then(|| ImageEncoder::new(&b.pp("image_encoder"), m, f, d)).transpose()?;
+        let cond_head = matches!(f.variant, Variant::CondOnPc | Variant::CondOnRgb)
+            .then(|| CondHead::new(&b.pp("cond_head"), f.cond_vector, d, f.heads, f.mlp_ratio, f.cond_layers))
             .transpose()?;
-        let n_point = m.num_groups;
-        let n_image = m.cameras * ImageEncoder::tokens_per_view(m);
-        let context_len = 2 + match m.variant {
+        let n_point = f.num_groups;
+        let n_image = m.cameras * ImageEncoder::tokens_per_view(m, f);
+        let context_len = 2 + match f.variant {
             Variant::PcOnly | Variant::CondOnRgb => n_point,
             Variant::RgbOnly | Variant::CondOnPc => n_image,
             Variant::Concat => n_point + n_image,
         };
         let total = context_len + m.horizon;
         let mut blocks = Vec::new();
-        for i in 0..m.blocks {
-            blocks.push(DitBlock::new(&b.pp(format!("blocks.{i}")), d, m.heads, m.mlp_ratio)?);
+        for i in 0..f.blocks {
+            blocks.push(DitBlock::new(&b.pp(format!("blocks.{i}")), d, f.heads, f.mlp_ratio)?);
         }
         Ok(FpvNet {
             points,
@@ -177,11 +180,11 @@ impl FpvNet {
     /// (zeros for variants without one). Run once per chunk; the denoiser reuses it every step.
     pub fn encode(&self, obs: &Observation, train: bool) -> Result<(Tensor, Option<Tensor>)> {
         obs.expect_single_frame("fpvnet")?;
-        let m = &self.cfg.model;
+        let f = &self.cfg.fpvnet;
         let bsz = obs.lang.shape()[0];
-        let d = m.embed_dim;
+        let d = f.embed_dim;
         let need = |t: &Option<Tensor>, what: &str| -> Result<Tensor> {
-            t.clone().ok_or_else(|| Error::invalid("fpvnet", format!("variant {:?} needs {what} in the observation", m.variant)))
+            t.clone().ok_or_else(|| Error::invalid("fpvnet", format!("variant {:?} needs {what} in the observation", f.variant)))
         };
         let lang_tok = layout::reshape(&self.lang_proj.forward(&obs.lang)?, &[bsz, 1, d])?;
         let prop_tok = layout::reshape(&self.proprio_proj.forward(&obs.proprio)?, &[bsz, 1, d])?;
@@ -193,7 +196,7 @@ impl FpvNet {
             Some(enc) => Some(enc.forward(&need(&obs.images, "images")?, &obs.lang, train)?),
             None => None,
         };
-        let (ctx_modal, cond) = match m.variant {
+        let (ctx_modal, cond) = match f.variant {
             Variant::PcOnly => (vec![pt.unwrap()], None),
             Variant::RgbOnly => (vec![it.unwrap()], None),
             Variant::Concat => (vec![pt.unwrap(), it.unwrap()], None),
@@ -221,7 +224,7 @@ impl FpvNet {
         }
         let act = self.action_in.forward(x_in)?;
         let mut x = ew::add(&layout::concat(&[ctx, &act], 1)?, &self.pos_embed.value())?;
-        let s = sinusoidal_embedding(c_noise, m.embed_dim, 10_000.0)?;
+        let s = sinusoidal_embedding(c_noise, self.cfg.fpvnet.embed_dim, 10_000.0)?;
         let mut c = self.sigma_mlp.1.forward(&ew::silu(&self.sigma_mlp.0.forward(&s)?)?)?;
         if let Some(cond) = cond {
             c = ew::add(&c, cond)?;

@@ -2,7 +2,7 @@
 //! tokens for all views (DESIGN.md §4). The condition vector is made from these tokens by
 //! `CondHead` (fpvnet.rs).
 
-use super::config::{ImageTokens, ModelConfig};
+use super::config::{FpvNetConfig, ImageTokens, ModelConfig};
 use crate::nn::{BatchNorm2d, Builder, Conv2d, Linear};
 use crate::ops::{elementwise as ew, layout, pool};
 use crate::{Result, Tensor};
@@ -165,36 +165,37 @@ pub struct ImageEncoder {
 }
 
 impl ImageEncoder {
-    /// Tokens per view for a config.
-    pub fn tokens_per_view(cfg: &ModelConfig) -> usize {
-        match cfg.image_tokens {
+    /// Tokens per view for FPV-Net's token kind `f.image_tokens` at the image size `m.image_size`.
+    pub fn tokens_per_view(m: &ModelConfig, f: &FpvNetConfig) -> usize {
+        match f.image_tokens {
             ImageTokens::Global => 1,
-            ImageTokens::Local8x8 => 1 + (cfg.image_size / 16).pow(2),
-            ImageTokens::Local4x4 => 1 + (cfg.image_size / 32).pow(2),
+            ImageTokens::Local8x8 => 1 + (m.image_size / 16).pow(2),
+            ImageTokens::Local4x4 => 1 + (m.image_size / 32).pow(2),
         }
     }
 
-    /// The encoder for `cfg` (views, widths, token kind, condition head) at token width `dim`.
-    pub fn new(b: &Builder, cfg: &ModelConfig, dim: usize) -> Result<ImageEncoder> {
+    /// The encoder for the views, image size and text width of `m` and FPV-Net's ResNet width and
+    /// token kind `f`, at token width `dim`.
+    pub fn new(b: &Builder, m: &ModelConfig, f: &FpvNetConfig, dim: usize) -> Result<ImageEncoder> {
         let mut nets = Vec::new();
         let mut global_proj = Vec::new();
         let mut local_proj = Vec::new();
         // FiLM is conditioned on the projected language token, shared by all views.
-        let lang_proj = Linear::new(&b.pp("lang_proj"), cfg.text_dim, dim, true)?;
-        for v in 0..cfg.cameras {
+        let lang_proj = Linear::new(&b.pp("lang_proj"), m.text_dim, dim, true)?;
+        for v in 0..m.cameras {
             let vb = b.pp(format!("views.{v}"));
-            let net = FilmResNet18::new(&vb.pp("resnet"), cfg.resnet_width, dim)?;
+            let net = FilmResNet18::new(&vb.pp("resnet"), f.resnet_width, dim)?;
             global_proj.push(Linear::new(&vb.pp("global_proj"), net.widths[3], dim, true)?);
-            local_proj.push(match cfg.image_tokens {
+            local_proj.push(match f.image_tokens {
                 ImageTokens::Global => None,
                 ImageTokens::Local8x8 => Some(Linear::new(&vb.pp("local_proj"), net.widths[2], dim, true)?),
                 ImageTokens::Local4x4 => Some(Linear::new(&vb.pp("local_proj"), net.widths[3], dim, true)?),
             });
             nets.push(net);
         }
-        let total = cfg.cameras * Self::tokens_per_view(cfg);
+        let total = m.cameras * Self::tokens_per_view(m, f);
         let pos = b.weight("pos_embed", &[1, total, dim], crate::nn::Init::Normal(0.02))?;
-        Ok(ImageEncoder { nets, global_proj, local_proj, pos, tokens: cfg.image_tokens, lang_proj, dim })
+        Ok(ImageEncoder { nets, global_proj, local_proj, pos, tokens: f.image_tokens, lang_proj, dim })
     }
 
     /// `images [B, V, 3, S, S]` (normalised), `lang [B, text_dim]` -> tokens `[B, V T, D]`.

@@ -15,6 +15,6 @@ pub use config::{CondVector, Config, ImageTokens, ModelConfig, PointEncoder as P
 pub use fpvnet::{CondHead, FpvNet};
 pub use observation::{Frame, History, Observation};
 pub use bct::BcTransformer;
-pub use config::{Architecture, BctConfig, Dp3Config};
+pub use config::{Architecture, BctConfig, Dp3Config, FpvNetConfig};
 pub use dp3::Dp3;
 pub use policy::Policy;

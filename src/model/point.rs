@@ -3,7 +3,7 @@
 //! token m = psi(G_m - c_m) + pos(c_m) (DESIGN.md §4). The grouping ([`Grouping`]) is shared with
 //! the SUGAR encoder (`super::sugar`).
 
-use super::config::ModelConfig;
+use super::config::{FpvNetConfig, ModelConfig};
 use crate::nn::{Builder, LayerNorm, Linear};
 use crate::ops::{elementwise as ew, fps, knn, layout, reduce};
 use crate::{Error, Result, Tensor};
@@ -33,9 +33,9 @@ pub struct Patches {
 }
 
 impl Grouping {
-    /// The grouping `cfg` describes.
-    pub fn new(cfg: &ModelConfig) -> Grouping {
-        Grouping { num_points: cfg.num_points, num_groups: cfg.num_groups, group_size: cfg.group_size, channels: cfg.point_channels }
+    /// The grouping FPV-Net's sizes `f` describe, on clouds of `m.num_points` points.
+    pub fn new(m: &ModelConfig, f: &FpvNetConfig) -> Grouping {
+        Grouping { num_points: m.num_points, num_groups: f.num_groups, group_size: f.group_size, channels: f.point_channels }
     }
 
     /// `cloud [B, N, C']` (C' >= channels; xyz first, then rgb) -> its patches. Down-samples to
@@ -84,11 +84,11 @@ pub struct PointEncoder {
 }
 
 impl PointEncoder {
-    /// The encoder for `cfg` at token width `dim`.
-    pub fn new(b: &Builder, cfg: &ModelConfig, dim: usize) -> Result<PointEncoder> {
+    /// The encoder for FPV-Net's sizes `f` (on clouds of `m.num_points` points) at token width `dim`.
+    pub fn new(b: &Builder, m: &ModelConfig, f: &FpvNetConfig, dim: usize) -> Result<PointEncoder> {
         let mut layers = Vec::new();
-        let mut cin = cfg.point_channels;
-        for (i, &w) in cfg.point_mlp.iter().enumerate() {
+        let mut cin = f.point_channels;
+        for (i, &w) in f.point_mlp.iter().enumerate() {
             let lb = b.pp(format!("psi.{i}"));
             layers.push(PointLayer { lin: Linear::new(&lb.pp("linear"), cin, w, true)?, norm: LayerNorm::new(&lb.pp("norm"), w, 1e-5, true)? });
             cin = w;
@@ -96,10 +96,10 @@ impl PointEncoder {
         Ok(PointEncoder {
             layers,
             out: Linear::new(&b.pp("psi_out"), cin, dim, true)?,
-            pos1: Linear::new(&b.pp("pos.0"), 3 + 6 * cfg.point_pos_frequencies, dim, true)?,
+            pos1: Linear::new(&b.pp("pos.0"), 3 + 6 * f.point_pos_frequencies, dim, true)?,
             pos2: Linear::new(&b.pp("pos.2"), dim, dim, true)?,
-            grouping: Grouping::new(cfg),
-            frequencies: cfg.point_pos_frequencies,
+            grouping: Grouping::new(m, f),
+            frequencies: f.point_pos_frequencies,
             dim,
         })
     }

@@ -12,7 +12,7 @@
 //! `out = Linear W->D (LayerNorm (x))`.
 //!
 //! # Weights
-//! With `model.sugar_weights` set, the safetensors file is loaded into the encoder when it is
+//! With `fpvnet.sugar_weights` set, the safetensors file is loaded into the encoder when it is
 //! built (a relative path is relative to the working directory). The file names the encoder's
 //! tensors without the model's prefix (`point_encoder.`), Point-MAE style; weights are `[out, in]`
 //! (a PyTorch `Conv1d` weight `[out, in, 1]` squeezed), all F32:
@@ -38,12 +38,12 @@
 //! `nn::TransformerBlock`'s 1e-6 (PyTorch's default 1e-5 is used for the final norm).
 //!
 //! # Freezing
-//! The first `model.sugar_frozen_layers` blocks are frozen; when that is at least 1 the group
+//! The first `fpvnet.sugar_frozen_layers` blocks are frozen; when that is at least 1 the group
 //! encoder and the position MLP, which feed them, are frozen too, and the frozen BatchNorms use
 //! their running statistics even in training (and do not update them). The final norm and the
 //! projection stay trainable.
 
-use super::config::ModelConfig;
+use super::config::{FpvNetConfig, ModelConfig};
 use super::point::{Grouping, Patches};
 use crate::nn::checkpoint::{load_prefixed, save_prefixed};
 use crate::nn::{BatchNorm2d, Builder, LayerNorm, Linear, ParamStore, TransformerBlock};
@@ -110,11 +110,12 @@ pub struct SugarEncoder {
 }
 
 impl SugarEncoder {
-    /// The encoder for `cfg` (`sugar_layers`, `sugar_width`, `sugar_heads`, `sugar_frozen_layers`,
-    /// `sugar_weights`, and the grouping) at token width `dim`, registered under `b`'s prefix.
-    /// Loads `cfg.sugar_weights` when set, then freezes the configured layers.
-    pub fn new(b: &Builder, cfg: &ModelConfig, dim: usize) -> Result<SugarEncoder> {
-        let (w, heads, layers, frozen) = (cfg.sugar_width, cfg.sugar_heads, cfg.sugar_layers, cfg.sugar_frozen_layers);
+    /// The encoder for FPV-Net's sizes `f` (`sugar_layers`, `sugar_width`, `sugar_heads`,
+    /// `sugar_frozen_layers`, `sugar_weights`, and the grouping, on clouds of `m.num_points`
+    /// points) at token width `dim`, registered under `b`'s prefix. Loads `f.sugar_weights` when
+    /// set, then freezes the configured layers.
+    pub fn new(b: &Builder, m: &ModelConfig, f: &FpvNetConfig, dim: usize) -> Result<SugarEncoder> {
+        let (w, heads, layers, frozen) = (f.sugar_width, f.sugar_heads, f.sugar_layers, f.sugar_frozen_layers);
         if w == 0 || heads == 0 || w % heads != 0 {
             return Err(Error::invalid("sugar_encoder", format!("sugar_width ({w}) must be a positive multiple of sugar_heads ({heads})")));
         }
@@ -122,13 +123,13 @@ impl SugarEncoder {
             return Err(Error::invalid("sugar_encoder", format!("sugar_frozen_layers ({frozen}) must be at most sugar_layers ({layers})")));
         }
         let eb = b.pp("encoder");
-        let first_conv = PointConv::new(&eb.pp("first_conv"), cfg.point_channels, FIRST_HIDDEN, FIRST_OUT)?;
+        let first_conv = PointConv::new(&eb.pp("first_conv"), f.point_channels, FIRST_HIDDEN, FIRST_OUT)?;
         let second_conv = PointConv::new(&eb.pp("second_conv"), 2 * FIRST_OUT, SECOND_HIDDEN, w)?;
         let pos1 = Linear::new(&b.pp("pos_embed").pp(0), 3, POS_HIDDEN, true)?;
         let pos2 = Linear::new(&b.pp("pos_embed").pp(2), POS_HIDDEN, w, true)?;
         let blocks = (0..layers).map(|i| TransformerBlock::new(&b.pp("blocks").pp(i), w, heads, MLP_RATIO)).collect::<Result<Vec<_>>>()?;
         let enc = SugarEncoder {
-            grouping: Grouping::new(cfg),
+            grouping: Grouping::new(m, f),
             first_conv,
             second_conv,
             pos1,
@@ -143,7 +144,7 @@ impl SugarEncoder {
             width: w,
             dim,
         };
-        if let Some(path) = &cfg.sugar_weights {
+        if let Some(path) = &f.sugar_weights {
             enc.load_weights(Path::new(path))?;
         }
         if frozen > 0 {
@@ -163,7 +164,7 @@ impl SugarEncoder {
     }
 
     /// Writes the encoder's weights and BatchNorm buffers to `path` (atomically) in the format
-    /// [`SugarEncoder::load_weights`] and `model.sugar_weights` read.
+    /// [`SugarEncoder::load_weights`] and `fpvnet.sugar_weights` read.
     pub fn save_weights(&self, path: &Path) -> Result<()> {
         save_prefixed(path, &self.store, &self.prefix)
             .map(|_| ())

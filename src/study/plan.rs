@@ -6,6 +6,7 @@
 //! top-level fields for `--paper-scale`, where each variant's `paper_config` (and `paper_set`)
 //! replace its `config` (and `set`). Paths are relative to the plan file.
 
+use crate::model::config::upgrade_legacy_layout;
 use crate::model::Config;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -20,7 +21,7 @@ pub struct VariantSpec {
     pub name: String,
     /// Config file (configs/*.toml), relative to the plan file.
     pub config: String,
-    /// Fields overriding the config file's, as a TOML table (e.g. `{ model = { variant = "concat" } }`).
+    /// Fields overriding the config file's, as a TOML table (e.g. `{ fpvnet = { variant = "concat" } }`).
     #[serde(default)]
     pub set: Option<toml::Table>,
     /// Key of the paper's numbers for this model in the paper-numbers file (e.g. `fpv_mlp`).
@@ -224,6 +225,44 @@ fn merge_tables(base: &mut toml::Table, over: &toml::Table) {
     }
 }
 
+/// `over` (a variant's `set`) merged into `base` (its config file's table), both first brought
+/// to the current config layout: plans and configs written before `[fpvnet]` existed set FPV-Net's
+/// sizes under `model`, and a key must not then arrive in both places. Both move by the
+/// architecture the merged config will have (the override's, else the file's).
+fn merge_config_tables(base: &mut toml::Table, over: &toml::Table, label: &str) -> Result<()> {
+    let model_arch = |t: &toml::Table| t.get("model").and_then(|m| m.as_table()).and_then(|m| m.get("architecture")).cloned();
+    let arch = model_arch(over).or_else(|| model_arch(base));
+    let mut over = over.clone();
+    for t in [&mut *base, &mut over] {
+        upgrade_as(t, arch.as_ref(), label)?;
+    }
+    merge_tables(base, &over);
+    Ok(())
+}
+
+/// [`upgrade_legacy_layout`] of `t` as if its `model.architecture` were `arch` (when `t` has a
+/// `[model]` table and `arch` is given); `t`'s own `model.architecture` is left as it was.
+fn upgrade_as(t: &mut toml::Table, arch: Option<&toml::Value>, label: &str) -> Result<()> {
+    let has_model = matches!(t.get("model"), Some(toml::Value::Table(_)));
+    let Some(arch) = arch.filter(|_| has_model) else {
+        upgrade_legacy_layout(t, label)?;
+        return Ok(());
+    };
+    let own = match t.get_mut("model") {
+        Some(toml::Value::Table(m)) => m.insert("architecture".into(), arch.clone()),
+        _ => None,
+    };
+    let done = upgrade_legacy_layout(t, label);
+    if let Some(toml::Value::Table(m)) = t.get_mut("model") {
+        match own {
+            Some(a) => m.insert("architecture".into(), a),
+            None => m.remove("architecture"),
+        };
+    }
+    done?;
+    Ok(())
+}
+
 fn valid_name(s: &str) -> bool {
     !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
 }
@@ -348,11 +387,11 @@ impl Plan {
             let path = base.join(file);
             let text = std::fs::read_to_string(&path).with_context(|| format!("variants.{}: reading config {}", v.name, path.display()))?;
             let mut table: toml::Table = text.parse().map_err(|e| anyhow!("variants.{}: {} is not valid TOML: {e}", v.name, path.display()))?;
+            let label = format!("variants.{} ({} with the plan's overrides)", v.name, path.display());
             if let Some(s) = set {
-                merge_tables(&mut table, s);
+                merge_config_tables(&mut table, s, &label)?;
             }
             table.insert("name".into(), toml::Value::String(v.name.clone()));
-            let label = format!("variants.{} ({} with the plan's overrides)", v.name, path.display());
             let mut cfg = Config::from_toml(&toml::to_string(&table)?, &label)?;
             if let Some(e) = self.epochs {
                 cfg.train.epochs = e;
@@ -450,7 +489,10 @@ impl ResolvedPlan {
         put("seeds", format!("{:?}", self.seeds), Scope::Nothing);
         put("name", self.name.clone(), Scope::Nothing);
         for v in &self.variants {
-            let cfg: serde_json::Value = toml::from_str::<toml::Table>(&v.config)
+            // A plan stored before [fpvnet] existed holds its configs in the old layout: compare
+            // them in the current one (same config, same keys).
+            let text = Config::from_toml(&v.config, &v.name).map(|c| c.to_toml()).unwrap_or_else(|_| v.config.clone());
+            let cfg: serde_json::Value = toml::from_str::<toml::Table>(&text)
                 .ok()
                 .and_then(|t| serde_json::to_value(t).ok())
                 .unwrap_or(serde_json::Value::String(v.config.clone()));
@@ -528,7 +570,7 @@ mod tests {
     }
     fn plan(extra: &str) -> String {
         format!(
-            "name = \"t\"\ngroups = [\"Drawer\", \"Stove\"]\ndemos = 2\nseeds = [0, 1]\nsteps = 5\nepochs_placeholder = 0\nepisodes = 3\n{extra}\n[[variants]]\nname = \"a\"\nconfig = \"configs/tiny.toml\"\nset = {{ model = {{ embed_dim = 32 }} }}\n[[variants]]\nname = \"b\"\nconfig = \"configs/tiny.toml\"\n[paper_scale]\nepisodes = 50\nepochs = 100\n"
+            "name = \"t\"\ngroups = [\"Drawer\", \"Stove\"]\ndemos = 2\nseeds = [0, 1]\nsteps = 5\nepochs_placeholder = 0\nepisodes = 3\n{extra}\n[[variants]]\nname = \"a\"\nconfig = \"configs/tiny.toml\"\nset = {{ fpvnet = {{ embed_dim = 32 }} }}\n[[variants]]\nname = \"b\"\nconfig = \"configs/tiny.toml\"\n[paper_scale]\nepisodes = 50\nepochs = 100\n"
         )
         .replace("epochs_placeholder = 0\n", "")
     }
@@ -545,7 +587,7 @@ mod tests {
         assert_eq!(cells.len(), 2 * 2 * 2);
         assert_eq!((cells[3].variant.as_str(), cells[3].seed, cells[3].unit.as_str()), ("a", 1, "Stove"));
         let cfg = r.cell_config(&cells[3]).unwrap();
-        assert_eq!((cfg.name.as_str(), cfg.model.embed_dim, cfg.train.seed), ("a", 32, 1));
+        assert_eq!((cfg.name.as_str(), cfg.fpvnet.embed_dim, cfg.train.seed), ("a", 32, 1));
         let paper = Plan::from_toml(&plan(""), true).unwrap();
         assert_eq!((paper.episodes, paper.steps, paper.epochs), (50, None, Some(100)));
         // --paper-scale without paper_config names the missing field.
@@ -584,7 +626,7 @@ mod tests {
         let only_b = |v: &str| v == "b";
         r.check_compatible(&changed, true, &only_b, false).unwrap();
         let e = r.check_compatible(&changed, true, &all, false).unwrap_err().to_string();
-        assert!(e.contains("variants.a.config.model.embed_dim: 32 -> 16"), "{e}");
+        assert!(e.contains("variants.a.config.fpvnet.embed_dim: 32 -> 16"), "{e}");
         // Demos: refused once data exists.
         let mut d = r.clone();
         d.demos = 3;
@@ -597,5 +639,38 @@ mod tests {
         r.check_compatible(&s, true, &all, true).unwrap();
         assert_ne!(r.fingerprint(), s.fingerprint());
         assert_eq!(r.fingerprint(), r.clone().fingerprint());
+    }
+
+    #[test]
+    fn plans_in_the_old_config_layout_resolve_alike() {
+        let all = |_: &str| true;
+        let new = Plan::from_toml(&plan(""), false).unwrap().resolve(base(), false, &groups, &task).unwrap();
+        // `set = { model = { embed_dim = 32 } }`, as plans wrote FPV-Net's sizes before [fpvnet].
+        let old_set = plan("").replace("set = { fpvnet = {", "set = { model = {");
+        assert!(old_set.contains("set = { model = { embed_dim = 32 } }"), "{old_set}");
+        let old = Plan::from_toml(&old_set, false).unwrap().resolve(base(), false, &groups, &task).unwrap();
+        assert_eq!(old.variants, new.variants);
+        // An override that switches the architecture moves its old-layout keys by the new one.
+        let to_dp3 = plan("").replace("set = { fpvnet = { embed_dim = 32 } }", "set = { model = { architecture = \"dp3\", point_mlp = [8] } }");
+        let r = Plan::from_toml(&to_dp3, false).unwrap().resolve(base(), false, &groups, &task).unwrap();
+        let cfg = r.cell_config(&r.cells()[0]).unwrap();
+        assert_eq!((cfg.model.architecture, cfg.dp3.point_mlp.as_slice()), (crate::model::Architecture::Dp3, [8].as_slice()));
+        // A plan stored before [fpvnet] existed (its configs with every size in [model]) is the
+        // same plan, and a size it changed is still named, at its current place.
+        let flat = |text: &str, embed_dim: i64| {
+            let mut t: toml::Table = toml::from_str(text).unwrap();
+            let Some(toml::Value::Table(mut f)) = t.remove("fpvnet") else { panic!("no [fpvnet] in {text}") };
+            f.insert("embed_dim".into(), toml::Value::Integer(embed_dim));
+            t.get_mut("model").and_then(|m| m.as_table_mut()).unwrap().extend(f);
+            toml::to_string(&t).unwrap()
+        };
+        let mut stored = new.clone();
+        stored.variants[0].config = flat(&new.variants[0].config, 32);
+        assert!(!stored.variants[0].config.contains("[fpvnet]"), "{}", stored.variants[0].config);
+        assert_eq!(stored.fields(), new.fields());
+        stored.check_compatible(&new, true, &all, true).unwrap();
+        stored.variants[0].config = flat(&new.variants[0].config, 16);
+        let e = stored.check_compatible(&new, true, &all, false).unwrap_err().to_string();
+        assert!(e.contains("variants.a.config.fpvnet.embed_dim: 16 -> 32"), "{e}");
     }
 }

@@ -160,7 +160,7 @@ impl rand::RngCore for CountingRng {
 /// The config fields that may differ when a run is resumed: its length (`train.epochs`; the
 /// learning-rate schedule is recomputed for the new total, see the README), its name, and the
 /// pretrained-weights path (read only when a run starts; the checkpoint holds every weight).
-const RESUMABLE_FIELDS: [&str; 3] = ["name", "train.epochs", "model.sugar_weights"];
+const RESUMABLE_FIELDS: [&str; 3] = ["name", "train.epochs", "fpvnet.sugar_weights"];
 
 fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
     match v {
@@ -198,7 +198,7 @@ pub fn resume_differences(run: &Config, now: &Config) -> Vec<String> {
 fn reads_points(cfg: &Config) -> bool {
     use crate::model::config::{Architecture, Variant};
     match cfg.model.architecture {
-        Architecture::FpvNet => cfg.model.variant != Variant::RgbOnly,
+        Architecture::FpvNet => cfg.fpvnet.variant != Variant::RgbOnly,
         Architecture::Dp3 => true,
         Architecture::BcTransformer => false,
     }
@@ -252,11 +252,11 @@ fn save_run(model: &Policy, opt: &AdamW, ema: &mut Ema, out: &Path, meta: &RunMe
 }
 
 /// Builds the network a checkpoint will be loaded into: the checkpoint holds every weight, so
-/// pretrained-weight files the config names (`model.sugar_weights`) are not read again and may
+/// pretrained-weight files the config names (`fpvnet.sugar_weights`) are not read again and may
 /// have moved since training.
 fn model_for_checkpoint(cfg: &Config, device: Device) -> crate::Result<Policy> {
     let mut cfg = cfg.clone();
-    cfg.model.sugar_weights = None;
+    cfg.fpvnet.sugar_weights = None;
     Policy::new(&cfg, device)
 }
 
@@ -348,7 +348,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     let Some(first) = args.episodes.first() else { bail!("no episodes to train on") };
     if reads_points(cfg) && first.num_points == 0 {
         bail!(
-            "config {:?} (model.variant / architecture {:?}) reads point clouds, but the demos have none (no obs/point_cloud in the HDF5 files); collect them with `fpv collect` or use an rgb_only config",
+            "config {:?} (fpvnet.variant / model.architecture {:?}) reads point clouds, but the demos have none (no obs/point_cloud in the HDF5 files); collect them with `fpv collect` or use an rgb_only config",
             cfg.name,
             cfg.model.architecture
         );

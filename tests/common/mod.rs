@@ -142,16 +142,17 @@ pub fn assert_same_checkpoints(a: &std::path::Path, b: &std::path::Path) {
 pub const TINY_CLI_CONFIG: &str = r#"
 name = "tiny_cli"
 [model]
+num_points = 64
+image_size = 32
+[fpvnet]
 variant = "cond_on_rgb"
 image_tokens = "local8x8"
-num_points = 64
 num_groups = 8
 group_size = 8
 point_mlp = [16, 32]
 embed_dim = 32
 blocks = 1
 heads = 2
-image_size = 32
 resnet_width = 4
 cond_layers = 1
 [train]

@@ -360,7 +360,7 @@ pub fn load_episodes(paths: &[PathBuf], config: &Config) -> Result<Vec<Episode>>
     let data = &config.data;
     let m = &config.model;
     let needs_points = match m.architecture {
-        Architecture::FpvNet => m.variant != Variant::RgbOnly,
+        Architecture::FpvNet => config.fpvnet.variant != Variant::RgbOnly,
         Architecture::Dp3 => true,
         Architecture::BcTransformer => false,
     };
@@ -380,14 +380,14 @@ pub fn load_episodes(paths: &[PathBuf], config: &Config) -> Result<Vec<Episode>>
             if needs_points && ep.num_points == 0 {
                 bail!(
                     "{}: data/{}/obs/{} is missing, but config {:?} ({:?}, {:?}) needs point clouds (RoboCasa's datasets have none): \
-                     train a model without points (model.variant = \"rgb_only\" or model.architecture = \"bc_transformer\"), \
+                     train a model without points (fpvnet.variant = \"rgb_only\" or model.architecture = \"bc_transformer\"), \
                      or set [data.keys] point_cloud to a [T, N, 6] dataset",
                     f.display(),
                     file.demo_names()[i],
                     data.keys.point_cloud,
                     config.name,
                     m.architecture,
-                    m.variant
+                    config.fpvnet.variant
                 );
             }
             eps.push(ep);
