@@ -48,6 +48,9 @@ fn run_ok(mut c: Command) -> String {
 fn collect_cmd(out: &Path, demos: usize) -> Command {
     let mut c = fpv();
     c.args(["collect", "--task", "CloseDrawer", "--demos", &demos.to_string(), "--image-size", "32", "--points", "64", "--seed", "0", "--out"]).arg(out);
+    // A crop other than the kitchen's: `fpv fit --first-frames` then also checks that evaluation
+    // builds its clouds with the crop the demos record (before, it always used the kitchen's).
+    c.arg("--crop=-0.9,-0.6,-0.5,0.9,0.3,0.2");
     c
 }
 

@@ -383,6 +383,12 @@ impl Dataset {
                     e.cameras, e.height, e.width, e.num_points, first.cameras, first.height, first.width, first.num_points
                 )));
             }
+            if e.crop != first.crop {
+                return Err(DataError::Invalid(format!(
+                    "episode {i}'s clouds were cropped to {:?}, episode 0's to {:?}; expected one crop for all training demos (collect them with one --crop)",
+                    e.crop, first.crop
+                )));
+            }
             if !embeddings.contains_key(&e.lang) {
                 return Err(DataError::Invalid(format!("episode {i}: no text embedding for instruction {:?}", e.lang)));
             }

@@ -572,6 +572,10 @@ impl DemoFile {
             let (pc, s) = self.read::<f32>(&obs, &obs_key, &keys.point_cloud, &[Some(t), None, Some(POINT_DIM)], "[T, N, 6]")?;
             ep.num_points = s[1];
             ep.point_cloud = pc;
+            // Our files say how their clouds were cropped; others (robomimic) keep the default.
+            if let Ok(env) = self.env_args() {
+                ep.crop = env.crop;
+            }
         }
         ep.eef_pos = self.read::<f32>(&obs, &obs_key, &keys.eef_pos, &[Some(t), Some(3)], "[T, 3]")?.0;
         ep.eef_quat = self.read::<f32>(&obs, &obs_key, &keys.eef_quat, &[Some(t), Some(4)], "[T, 4]")?.0;
@@ -758,12 +762,15 @@ mod tests {
             num_points: 8,
             control_freq: 20.0,
             noise_seed: 0,
+            crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
         }
     }
 
     fn episode(t: usize, tag: u8) -> Episode {
         let e = env();
         let mut ep = Episode::new(&e.camera_names, 4, 5);
+        // Read back, an episode carries its file's crop.
+        ep.crop = e.crop;
         for k in 0..t {
             let step = Step {
                 frames: (0..3)

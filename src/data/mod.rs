@@ -67,6 +67,21 @@ pub enum DataError {
 /// Result type of this module.
 pub type Result<T> = std::result::Result<T, DataError>;
 
+/// The workspace box a stored cloud was cropped to (`fpv collect --crop`), kept in `env_args`
+/// and in a run's metadata, so that `fpv eval` builds its clouds the way the demos were built.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointCrop {
+    /// The kitchen workspace (`sim::pointcloud::KITCHEN_WORKSPACE`): collect's default, and what
+    /// every file without this field was collected with.
+    #[default]
+    Kitchen,
+    /// No crop.
+    None,
+    /// A box in the robot base frame: `[xmin, ymin, zmin, xmax, ymax, zmax]` (metres).
+    Box([f32; 6]),
+}
+
 /// What a dataset was collected from; stored as JSON in `data.attrs["env_args"]`.
 ///
 /// The robomimic-style `env_name` / `env_kwargs` keys are written as well, so tools that look for
@@ -95,6 +110,9 @@ pub struct EnvArgs {
     /// kitchen.
     #[serde(default)]
     pub noise_seed: u64,
+    /// The crop of the stored clouds (`fpv collect --crop`; files without it used the kitchen's).
+    #[serde(default)]
+    pub crop: PointCrop,
 }
 
 /// Component order of a stored quaternion.
@@ -238,6 +256,8 @@ pub struct Episode {
     pub width: usize,
     /// Points per step in `point_cloud` (0 when the file had none).
     pub num_points: usize,
+    /// The crop its clouds were built with (from the file's `env_args`).
+    pub crop: PointCrop,
     /// Arm joints per step in `joint_pos`.
     pub joint_dim: usize,
     /// State width per step in `states`.

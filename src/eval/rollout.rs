@@ -19,7 +19,8 @@ use crate::model::Policy;
 use crate::sim::camera::CameraConfig;
 use crate::sim::env::Env;
 use crate::sim::Expert;
-use crate::sim::pointcloud::{Observer, PointCloudConfig, KITCHEN_WORKSPACE};
+use crate::data::PointCrop;
+use crate::sim::pointcloud::{Aabb, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use crate::sim::tasks::TaskSpec;
 use crate::sim::Split;
 use crate::text::TextEncoder;
@@ -44,6 +45,8 @@ pub struct EvalArgs {
     pub render_size: usize,
     /// Points per fused cloud before the model's own FPS.
     pub num_points: usize,
+    /// The crop of those clouds: the training demos' (`LoadedRun::data_crop`).
+    pub crop: PointCrop,
     /// Where GIFs go (None: no GIFs): the first episode of each task and its first failure, one
     /// frame per control step.
     pub gif_dir: Option<PathBuf>,
@@ -54,12 +57,21 @@ pub struct EvalArgs {
     pub execute: Option<usize>,
 }
 
+/// The box of a recorded crop (`None`: no crop).
+pub fn crop_box(crop: PointCrop) -> Option<Aabb> {
+    match crop {
+        PointCrop::Kitchen => Some(KITCHEN_WORKSPACE),
+        PointCrop::None => None,
+        PointCrop::Box(b) => Some(Aabb { min: [b[0], b[1], b[2]], max: [b[3], b[4], b[5]] }),
+    }
+}
+
 /// The renderer and cloud builder every evaluation observes with: square views of `render_size`
-/// pixels and clouds of `num_points` points inside the kitchen workspace (`fpv fit
-/// --first-frames` uses it too, so its comparison is the eval's own pipeline).
-pub fn observer(env: &Env, render_size: usize, num_points: usize) -> Result<Observer> {
+/// pixels and clouds of `num_points` points inside `crop` (`fpv fit --first-frames` uses it too,
+/// so its comparison is the eval's own pipeline).
+pub fn observer(env: &Env, render_size: usize, num_points: usize, crop: PointCrop) -> Result<Observer> {
     let cams = CameraConfig::square(render_size);
-    let pc = PointCloudConfig { num_points, crop: Some(KITCHEN_WORKSPACE), ..PointCloudConfig::default() };
+    let pc = PointCloudConfig { num_points, crop: crop_box(crop), ..PointCloudConfig::default() };
     Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")
 }
 
@@ -75,7 +87,7 @@ fn rollout(
 ) -> Result<EpisodeResult> {
     let seed = args.seed + episode as u64;
     let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
-    let mut observer = observer(&env, args.render_size, args.num_points)?;
+    let mut observer = observer(&env, args.render_size, args.num_points, args.crop)?;
     let mut agent = Agent::new(model, norm, &text.encode(env.instruction())?, args.device)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
     let chunk_len = model.actions_per_call();

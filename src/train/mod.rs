@@ -80,6 +80,9 @@ struct RunMeta {
     data_points: Option<usize>,
     #[serde(default)]
     data_image_size: Option<usize>,
+    /// The crop of the training demos' clouds (`None` for runs before it: the kitchen's).
+    #[serde(default)]
+    data_crop: Option<crate::data::PointCrop>,
 }
 
 /// The summary `train` returns.
@@ -284,6 +287,8 @@ pub struct LoadedRun {
     pub data_points: Option<usize>,
     /// Image side of its training demos (`None` for older runs).
     pub data_image_size: Option<usize>,
+    /// The crop of its training demos' clouds (the kitchen's for runs older than this field).
+    pub data_crop: crate::data::PointCrop,
     /// Optimiser steps it was trained for.
     pub step: u64,
 }
@@ -317,6 +322,7 @@ pub fn open_run(dir: &Path, device: Device, ema: bool) -> Result<LoadedRun> {
         text_encoder: rm.text_encoder,
         data_points: rm.data_points,
         data_image_size: rm.data_image_size,
+        data_crop: rm.data_crop.unwrap_or_default(),
         step: meta.step,
     })
 }
@@ -469,6 +475,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         epoch_loss: Some(epoch_loss),
         data_points: Some(first.num_points),
         data_image_size: Some(first.height),
+        data_crop: Some(first.crop),
     };
     let bar = if args.progress { indicatif::ProgressBar::new(target) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(

@@ -97,7 +97,7 @@ fn check_first_frames(paths: &[PathBuf]) -> Result<()> {
             let ep = file.read_demo(i)?;
             let seed = ep.seed.with_context(|| format!("{} demo {i} stores no seed", f.display()))?;
             let mut env = fpvnet::sim::Env::new(&env_args.task, seed, env_args.split.parse()?)?;
-            let mut observer = fpvnet::eval::rollout::observer(&env, ep.height, ep.num_points)?;
+            let mut observer = fpvnet::eval::rollout::observer(&env, ep.height, ep.num_points, ep.crop)?;
             let o = observer.observe(env.data_mut())?;
             let p = env.proprio();
             let d_eef = max_diff(p.eef_pos.iter().map(|&x| x as f32), ep.eef_pos[..3].iter().copied());
@@ -180,6 +180,7 @@ struct TrainingEval {
     execute: Option<usize>,
     render_size: usize,
     num_points: usize,
+    crop: fpvnet::data::PointCrop,
 }
 
 impl TrainingEval {
@@ -212,6 +213,7 @@ impl TrainingEval {
             execute: a.eval_execute,
             render_size: first.height,
             num_points: first.num_points,
+            crop: first.crop,
         })
     }
 
@@ -225,6 +227,7 @@ impl TrainingEval {
             seed: self.seed,
             render_size: self.render_size,
             num_points: self.num_points,
+            crop: self.crop,
             gif_dir: None,
             device,
             execute: self.execute,
@@ -536,7 +539,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     }
     let device = resolve_device(a.device.as_deref())?;
     let run = open_run(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
-    let (model, norm, trained_text) = (run.model, run.normalizer, run.text_encoder);
+    let (model, norm, trained_text, crop) = (run.model, run.normalizer, run.text_encoder, run.data_crop);
     // The demos' cloud size and image size are what the model was trained on: default to them,
     // refuse other cloud sizes (FPS from another count changes the point density it sees).
     let points = match (a.points, run.data_points) {
@@ -583,6 +586,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         seed: a.seed,
         render_size,
         num_points: points,
+        crop,
         gif_dir: (!a.no_gif).then(|| out.clone()),
         device,
         execute: a.execute,

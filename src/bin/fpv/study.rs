@@ -218,6 +218,8 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         seed: plan.eval_seed,
         render_size: plan.image_size,
         num_points: plan.points,
+        // A study collects its demos with collect's default crop.
+        crop: fpvnet::data::PointCrop::Kitchen,
         gif_dir: gifs.then(|| dir.join("gifs")),
         device,
         execute: None,
