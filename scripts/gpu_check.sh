@@ -37,8 +37,10 @@ t0=$(date +%s)
 build() {
   local dest="$1"
   mkdir -p "$dest"
-  { cargo test --release -p kernels-tests --test kernels --no-run --message-format=json 2>/dev/null;
-    cargo bench -p fpvnet --bench kernels --bench policy --no-run --message-format=json 2>/dev/null; } > "$dest/cargo.json"
+  # cargo's progress goes to stderr (shown), its JSON messages to the file.
+  echo "== building the parity tests and the benches (release)"
+  { cargo test --release -p kernels-tests --test kernels --no-run --message-format=json &&
+    cargo bench -p fpvnet --bench kernels --bench policy --no-run --message-format=json; } > "$dest/cargo.json"
   python3 - "$dest" <<'EOF'
 import json, shutil, sys, os
 dest = sys.argv[1]
@@ -65,9 +67,6 @@ EOF
 
 if [ -n "$MAKE_BUNDLE" ]; then
   tmp=$(mktemp -d)
-  echo "== building the parity tests and the benches (release)"
-  cargo test --release -p kernels-tests --test kernels --no-run
-  cargo bench -p fpvnet --bench kernels --bench policy --no-run
   build "$tmp/bin"
   mkdir -p "$MAKE_BUNDLE"
   tar -C "$tmp" -czf "$MAKE_BUNDLE/gpu-check-bundle.tar.gz.tmp" bin
@@ -82,9 +81,6 @@ trap 'rm -rf "$WORK"' EXIT
 if [ -n "$BUNDLE" ]; then
   tar -C "$WORK" -xzf "$BUNDLE/gpu-check-bundle.tar.gz"
 else
-  echo "== building the parity tests and the benches (release)"
-  cargo test --release -p kernels-tests --test kernels --no-run
-  cargo bench -p fpvnet --bench kernels --bench policy --no-run
   build "$WORK/bin"
 fi
 t_built=$(date +%s)

@@ -30,6 +30,13 @@ fn run_ok(cmd: &mut Command) -> String {
     text
 }
 
+/// `fpv collect` of TASK at the tests' small image and cloud sizes into `out` (more args follow).
+fn small_collect(out: &Path) -> Command {
+    let mut c = fpv();
+    c.args(["collect", "--task", TASK, "--image-size", &SIZE.to_string(), "--points", &POINTS.to_string(), "--out"]).arg(out);
+    c
+}
+
 fn dtype(f: &hdf5::File, key: &str) -> TypeDescriptor {
     f.dataset(key).unwrap_or_else(|e| panic!("{key}: {e}")).dtype().unwrap().to_descriptor().unwrap()
 }
@@ -184,14 +191,7 @@ fn collect_output_does_not_depend_on_jobs() {
     let mut files = Vec::new();
     for jobs in ["1", "3"] {
         let out = dir.join(format!("jobs{jobs}.hdf5"));
-        let text = run_ok(fpv().args(["collect", "--task", TASK, "--demos", "3", "--seed", "11", "--jobs", jobs]).args([
-            "--image-size",
-            &SIZE.to_string(),
-            "--points",
-            &POINTS.to_string(),
-            "--out",
-            out.to_str().unwrap(),
-        ]));
+        let text = run_ok(small_collect(&out).args(["--demos", "3", "--seed", "11", "--jobs", jobs]));
         assert!(text.contains("3 demos"), "--jobs {jobs}: {text}");
         files.push(fpvnet::data::hdf5::DemoFile::open(&out).unwrap());
     }
@@ -221,14 +221,7 @@ fn noise_seed_gives_other_demos_of_the_same_kitchens() {
     let mut files = Vec::new();
     for ns in ["0", "1"] {
         let out = dir.join(format!("noise{ns}.hdf5"));
-        let text = run_ok(fpv().args(["collect", "--task", TASK, "--demos", "1", "--seed", "5", "--noise-seed", ns]).args([
-            "--image-size",
-            &SIZE.to_string(),
-            "--points",
-            &POINTS.to_string(),
-            "--out",
-            out.to_str().unwrap(),
-        ]));
+        let text = run_ok(small_collect(&out).args(["--demos", "1", "--seed", "5", "--noise-seed", ns]));
         assert!(text.contains("1 demos"), "--noise-seed {ns}: {text}");
         let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
         assert_eq!(f.env_args().unwrap().noise_seed, ns.parse::<u64>().unwrap());
@@ -244,11 +237,7 @@ fn noise_seed_gives_other_demos_of_the_same_kitchens() {
     // Resuming with another noise seed would mix two noise streams in one file.
     let out = dir.join("noise1.hdf5");
     std::fs::rename(&out, dir.join("noise1.hdf5.partial")).unwrap();
-    let bad = fpv()
-        .args(["collect", "--task", TASK, "--demos", "2", "--seed", "5", "--noise-seed", "2", "--resume"])
-        .args(["--image-size", &SIZE.to_string(), "--points", &POINTS.to_string(), "--out", out.to_str().unwrap()])
-        .output()
-        .unwrap();
+    let bad = small_collect(&out).args(["--demos", "2", "--seed", "5", "--noise-seed", "2", "--resume"]).output().unwrap();
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success(), "{err}");
     assert!(err.contains("noise_seed"), "{err}");

@@ -429,6 +429,8 @@ pub struct DemoFile {
     file: File,
     path: String,
     demos: Vec<String>,
+    /// The crop its `env_args` record (the default for files whose `env_args` are not ours).
+    crop: super::PointCrop,
 }
 
 impl DemoFile {
@@ -445,7 +447,12 @@ impl DemoFile {
             why: "the group that holds the demos".into(),
         })?;
         let demos = demo_names(&data, &p)?;
-        Ok(DemoFile { file, path: p, demos })
+        let mut f = DemoFile { file, path: p, demos, crop: Default::default() };
+        // Our files say how their clouds were cropped; others (robomimic) keep the default.
+        if let Ok(env) = f.env_args() {
+            f.crop = env.crop;
+        }
+        Ok(f)
     }
 
     /// Number of demos.
@@ -572,10 +579,7 @@ impl DemoFile {
             let (pc, s) = self.read::<f32>(&obs, &obs_key, &keys.point_cloud, &[Some(t), None, Some(POINT_DIM)], "[T, N, 6]")?;
             ep.num_points = s[1];
             ep.point_cloud = pc;
-            // Our files say how their clouds were cropped; others (robomimic) keep the default.
-            if let Ok(env) = self.env_args() {
-                ep.crop = env.crop;
-            }
+            ep.crop = self.crop;
         }
         ep.eef_pos = self.read::<f32>(&obs, &obs_key, &keys.eef_pos, &[Some(t), Some(3)], "[T, 3]")?.0;
         ep.eef_quat = self.read::<f32>(&obs, &obs_key, &keys.eef_quat, &[Some(t), Some(4)], "[T, 4]")?.0;

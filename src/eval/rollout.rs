@@ -57,6 +57,15 @@ pub struct EvalArgs {
     pub execute: Option<usize>,
 }
 
+/// How a cloud crop box is recorded (`fpv collect --crop`; the inverse of [`crop_box`]).
+pub fn crop_record(crop: Option<Aabb>) -> PointCrop {
+    match crop {
+        None => PointCrop::None,
+        Some(b) if b == KITCHEN_WORKSPACE => PointCrop::Kitchen,
+        Some(b) => PointCrop::Box([b.min[0], b.min[1], b.min[2], b.max[0], b.max[1], b.max[2]]),
+    }
+}
+
 /// The box of a recorded crop (`None`: no crop).
 pub fn crop_box(crop: PointCrop) -> Option<Aabb> {
     match crop {

@@ -57,6 +57,7 @@ pub struct Expert {
     frozen: Option<([f64; 3], f64)>,
     gain: f64,
     max_action: f64,
+    approach: Approach,
 }
 
 /// How the expert approaches a part it grasps (`fpv collect --expert-approach`; Drawer tasks only
@@ -156,6 +157,7 @@ impl Expert {
             frozen: None,
             gain: DEFAULT_GAIN,
             max_action: 1.0,
+            approach: Approach::Waypoints,
         }
     }
 
@@ -176,6 +178,10 @@ impl Expert {
 
     /// Rebuild the script for `env` with another [`Approach`] (the default is waypoints).
     pub fn with_approach(mut self, env: &Env, approach: Approach) -> Expert {
+        if approach == self.approach {
+            return self;
+        }
+        self.approach = approach;
         self.stages = build(env, approach);
         self.idx = 0;
         self.steps_in_stage = 0;

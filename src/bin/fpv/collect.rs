@@ -9,7 +9,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use fpvnet::data::hdf5::{partial_path, DemoWriter};
-use fpvnet::data::{EnvArgs, Episode, Frame, PointCrop, Proprio, Step};
+use fpvnet::data::{EnvArgs, Episode, Frame, Proprio, Step};
 use fpvnet::sim::camera::CameraConfig;
 use fpvnet::sim::pointcloud::{Aabb, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use fpvnet::sim::{task_by_name, tasks_in_group, Env, Expert, Split, CONTROL_HZ};
@@ -301,11 +301,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
         num_points: pc.num_points,
         control_freq: CONTROL_HZ,
         noise_seed: args.noise_seed,
-        crop: match args.crop.0 {
-            None => PointCrop::None,
-            Some(b) if b == KITCHEN_WORKSPACE => PointCrop::Kitchen,
-            Some(b) => PointCrop::Box([b.min[0], b.min[1], b.min[2], b.max[0], b.max[1], b.max[2]]),
-        },
+        crop: fpvnet::eval::rollout::crop_record(args.crop.0),
     };
     if args.resume && partial_path(out).exists() {
         // Refuse another seed before the writer touches the file (resume drops a torn demo).
