@@ -1,7 +1,6 @@
 // AdaLN modulation and the gated residual (see ops::adaln).
 // adaln_rows: one workgroup per row of x [B, L, D]; y = LN(x) * (1 + scale[b]) + shift[b], the
-// layer norm without affine, statistics in two passes over (x - x[row, 0]) (shifted, as on the CPU,
-// so rows with a large mean keep their digits).
+// layer norm without affine, statistics by row_stats (shaders/common/row_stats.wgsl).
 // gated_residual: one invocation per element; out = x + gate[b] * y.
 
 struct Params {
@@ -14,7 +13,7 @@ struct Params {
 
 const WG: u32 = WG_ROW;
 
-@group(0) @binding(0) var<storage, read> a: array<f32>;      // x
+@group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> bvec: array<f32>;   // shift | gate
 @group(0) @binding(2) var<storage, read> c: array<f32>;      // scale | y
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
@@ -29,21 +28,12 @@ fn adaln_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     }
     let base = row * p.d;
     let bd = (row / p.l) * p.d;
-    let inv_d = 1.0 / f32(p.d);
-    let c0 = a[base];
-    var s = 0.0;
+    let st = row_stats(lid, base, p.d, p.eps, false);
+    let c0 = st.x;
+    let m = st.y;
+    let rstd = st.z;
     for (var j = lid; j < p.d; j += WG) {
-        s += a[base + j] - c0;
-    }
-    let m = workgroup_sum(lid, s) * inv_d;
-    var s2 = 0.0;
-    for (var j = lid; j < p.d; j += WG) {
-        let v = (a[base + j] - c0) - m;
-        s2 += v * v;
-    }
-    let rstd = inverseSqrt(workgroup_sum(lid, s2) * inv_d + p.eps);
-    for (var j = lid; j < p.d; j += WG) {
-        out[base + j] = ((a[base + j] - c0) - m) * rstd * (1.0 + c[bd + j]) + bvec[bd + j];
+        out[base + j] = ((x[base + j] - c0) - m) * rstd * (1.0 + c[bd + j]) + bvec[bd + j];
     }
 }
 
@@ -55,5 +45,5 @@ fn gated_residual(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     }
     let j = q % p.d;
     let b = q / (p.l * p.d);
-    out[q] = a[q] + bvec[b * p.d + j] * c[q];
+    out[q] = x[q] + bvec[b * p.d + j] * c[q];
 }

@@ -9,17 +9,6 @@ struct UnaryParams {
     b: f32,
 }
 
-struct BinaryParams {
-    op: u32,
-    n: u32,
-    rank: u32,
-    side: u32,
-    // Output shape, and the strides of each input in elements (0 on broadcast axes), MAX_RANK slots each.
-    shape: array<vec4<u32>, MAX_RANK / 4u>,
-    sa: array<vec4<u32>, MAX_RANK / 4u>,
-    sb: array<vec4<u32>, MAX_RANK / 4u>,
-}
-
 struct SumParams {
     n_out: u32,
     n_sum: u32,
@@ -135,17 +124,9 @@ fn binary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_w
     if (i >= bp.n) {
         return;
     }
-    var rem = i;
-    var ia = 0u;
-    var ib = 0u;
-    for (var d = i32(bp.rank) - 1; d >= 0; d = d - 1) {
-        let du = u32(d);
-        let extent = bp.shape[du / 4u][du % 4u];
-        let c = rem % extent;
-        rem = rem / extent;
-        ia = ia + c * bp.sa[du / 4u][du % 4u];
-        ib = ib + c * bp.sb[du / 4u][du % 4u];
-    }
+    let o = broadcast_offsets(i);
+    let ia = o.x;
+    let ib = o.y;
     b_out[i] = partial(bp.op, bp.side, b_lhs[ia], b_rhs[ib], b_dy[i]);
 }
 

@@ -27,26 +27,11 @@ fn layer_norm_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
         return;
     }
     let base = row * p.d;
-    let inv_d = 1.0 / f32(p.d);
     let rms = (p.flags & 4u) != 0u;
-    // statistics of x - c0 (c0 = the row's first element; 0 for RMS norm), then
-    // y = ((x - c0) - m) * rstd: the mean c0 + m is never formed, so a large mean keeps its digits
-    var c0 = 0.0;
-    var m = 0.0;
-    if (!rms) {
-        c0 = x[base];
-        var s = 0.0;
-        for (var j = lid; j < p.d; j += WG) {
-            s += x[base + j] - c0;
-        }
-        m = workgroup_sum(lid, s) * inv_d;
-    }
-    var s2 = 0.0;
-    for (var j = lid; j < p.d; j += WG) {
-        let v = (x[base + j] - c0) - m;
-        s2 += v * v;
-    }
-    let rstd = inverseSqrt(workgroup_sum(lid, s2) * inv_d + p.eps);
+    let st = row_stats(lid, base, p.d, p.eps, rms);
+    let c0 = st.x;
+    let m = st.y;
+    let rstd = st.z;
     let has_w = (p.flags & 1u) != 0u;
     let has_b = (p.flags & 2u) != 0u && !rms;
     for (var j = lid; j < p.d; j += WG) {

@@ -13,7 +13,7 @@ crate::uniform! {
 pub static SHADER: Shader = Shader {
     name: "adaln",
     source: include_str!("../../../shaders/adaln.wgsl"),
-    common: &[Common::Reduce],
+    common: &[Common::Reduce, Common::RowStats],
     uniforms: &[AdalnParams::LAYOUT],
 };
 const ROWS: Kernel = Kernel { shader: &SHADER, entry: "adaln_rows" };

@@ -43,7 +43,7 @@ crate::uniform! {
 pub static SHADER: Shader = Shader {
     name: "elementwise",
     source: include_str!("../../../shaders/elementwise.wgsl"),
-    common: &[Common::Activation],
+    common: &[Common::Activation, Common::Broadcast],
     uniforms: &[UnaryParams::LAYOUT, BinaryParams::LAYOUT],
 };
 const UNARY: Kernel = Kernel { shader: &SHADER, entry: "unary" };
@@ -100,7 +100,7 @@ pub fn binary(a: &GpuStorage, b: &GpuStorage, op: Binary, out_shape: &[usize], s
 pub static BACKWARD_SHADER: Shader = Shader {
     name: "elementwise_backward",
     source: include_str!("../../../shaders/elementwise_backward.wgsl"),
-    common: &[Common::Activation, Common::Reduce],
+    common: &[Common::Activation, Common::Reduce, Common::Broadcast],
     uniforms: &[UnaryParams::LAYOUT, BinaryParams::LAYOUT, SumParams::LAYOUT],
 };
 const UNARY_BW: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "unary_backward" };

@@ -11,6 +11,11 @@ use std::fmt::Write;
 pub enum Common {
     /// `reduce.wgsl`: `workgroup_sum` / `workgroup_max` (the family declares `const WG`).
     Reduce,
+    /// `row_stats.wgsl`: `row_stats`, a normalisation's per-row shift, mean and 1/std (with
+    /// [`Common::Reduce`]; the family declares `x`, its rows).
+    RowStats,
+    /// `broadcast.wgsl`: `BinaryParams` and `broadcast_offsets` (the family declares `bp`).
+    Broadcast,
     /// `activation.wgsl`: `erf_approx`, `stable_tanh`, `sigmoid`, `softplus` and GELU constants.
     Activation,
 }
@@ -20,6 +25,8 @@ impl Common {
     pub fn source(self) -> &'static str {
         match self {
             Common::Reduce => include_str!("../../../shaders/common/reduce.wgsl"),
+            Common::RowStats => include_str!("../../../shaders/common/row_stats.wgsl"),
+            Common::Broadcast => include_str!("../../../shaders/common/broadcast.wgsl"),
             Common::Activation => include_str!("../../../shaders/common/activation.wgsl"),
         }
     }
