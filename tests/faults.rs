@@ -304,6 +304,59 @@ fn eval_survives_kills_and_interrupts() {
     eprintln!("eval: {injected} faults injected, results identical after a rerun");
 }
 
+/// The demos record their expert's style, the run keeps it, and `fpv eval` gives it to the shadow
+/// expert; with `--drive-expert` that expert acts, so on the demos' own kitchens every episode
+/// succeeds whatever the (barely trained) policy would do, and the policy is only scored.
+#[test]
+fn eval_drive_expert_uses_the_demos_expert() {
+    if common::text().is_none() {
+        return;
+    }
+    let out = root().join("eval-drive-expert");
+    let mut c = fpv();
+    c.arg("eval").arg("--run").arg(reference_run()).args(["--tasks", "CloseDrawer", "--episodes", "2", "--split", "train", "--seed", "0", "--no-gif", "--drive-expert", "--out"]).arg(&out);
+    let o = c.output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{c:?} failed:\n{err}");
+    // collect_cmd uses collect's default expert: gain 0.8, commands capped at 1, waypoints.
+    assert!(err.contains("shadow expert: the demos' (gain 0.8, commands capped at 1, waypoint approach)"), "{err}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    let eps = r["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 2);
+    for e in eps {
+        assert_eq!(e["success"], true, "the expert drove, so {e} should have succeeded");
+        let rmse = e["action_rmse"].as_f64().unwrap();
+        assert!(rmse.is_finite() && rmse > 0.0, "the policy was still asked at every step: {e}");
+    }
+}
+
+/// `fpv collect --policy RUN` (DAgger): the run's policy drives, the episode is kept whether or
+/// not it succeeds, and its file records the labelling expert. The barely trained policy of the
+/// reference run does not retrace the expert's demo of the same kitchen.
+#[test]
+fn collect_with_a_policy_keeps_its_episodes() {
+    if common::text().is_none() {
+        return;
+    }
+    let out = root().join("dagger.hdf5");
+    let _ = std::fs::remove_file(&out);
+    let mut c = collect_cmd(&out, 1);
+    c.arg("--policy").arg(reference_run()).args(["--execute", "5", "--max-attempts", "1"]).env("FPV_DEVICE", "cpu");
+    run_ok(c);
+    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    assert_eq!(f.len(), 1, "every policy episode is kept (one attempt, one demo)");
+    assert_eq!(f.env_args().unwrap().expert, Some(fpvnet::data::ExpertRecord { gain: 0.8, max_action: 1.0, funnel: false }));
+    let policy_ep = f.read_demo(0).unwrap();
+    let expert_ep = fpvnet::data::hdf5::DemoFile::open(demos()).unwrap().read_demo(0).unwrap();
+    assert_eq!(policy_ep.seed, Some(0));
+    assert_eq!(expert_ep.seed, Some(0));
+    let (n, m) = (policy_ep.len(), expert_ep.len());
+    let differs = n != m || policy_ep.eef_pos.iter().zip(&expert_ep.eef_pos).any(|(a, b)| (a - b).abs() > 1e-3);
+    assert!(differs, "the policy's episode ({n} steps) retraces the expert's demo ({m} steps): did the expert drive?");
+    // Labels are the expert's clean commands: motion components within its cap of 1.
+    assert!(policy_ep.actions.iter().all(|a| a.is_finite() && a.abs() <= 1.0 + 1e-6));
+}
+
 /// `fpv train --eval-every K` stops at every multiple of K to roll the EMA policy out, then
 /// resumes: the weights and the loss log are those of the uninterrupted run, and OUT/evals.jsonl
 /// holds one line per evaluation (at each multiple of K and at the end).

@@ -431,6 +431,8 @@ pub struct DemoFile {
     demos: Vec<String>,
     /// The crop its `env_args` record (the default for files whose `env_args` are not ours).
     crop: super::PointCrop,
+    /// The expert its `env_args` record (`None` when they do not say).
+    expert: Option<super::ExpertRecord>,
 }
 
 impl DemoFile {
@@ -447,10 +449,12 @@ impl DemoFile {
             why: "the group that holds the demos".into(),
         })?;
         let demos = demo_names(&data, &p)?;
-        let mut f = DemoFile { file, path: p, demos, crop: Default::default() };
-        // Our files say how their clouds were cropped; others (robomimic) keep the default.
+        let mut f = DemoFile { file, path: p, demos, crop: Default::default(), expert: None };
+        // Our files say how their clouds were cropped and which expert drove; others (robomimic)
+        // keep the defaults.
         if let Ok(env) = f.env_args() {
             f.crop = env.crop;
+            f.expert = env.expert;
         }
         Ok(f)
     }
@@ -581,6 +585,7 @@ impl DemoFile {
             ep.point_cloud = pc;
             ep.crop = self.crop;
         }
+        ep.expert = self.expert;
         ep.eef_pos = self.read::<f32>(&obs, &obs_key, &keys.eef_pos, &[Some(t), Some(3)], "[T, 3]")?.0;
         ep.eef_quat = self.read::<f32>(&obs, &obs_key, &keys.eef_quat, &[Some(t), Some(4)], "[T, 4]")?.0;
         if keys.eef_quat_order == QuatOrder::Xyzw {
@@ -767,6 +772,7 @@ mod tests {
             control_freq: 20.0,
             noise_seed: 0,
             crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
+            expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true }),
         }
     }
 
@@ -775,6 +781,7 @@ mod tests {
         let mut ep = Episode::new(&e.camera_names, 4, 5);
         // Read back, an episode carries its file's crop.
         ep.crop = e.crop;
+        ep.expert = e.expert;
         for k in 0..t {
             let step = Step {
                 frames: (0..3)

@@ -113,6 +113,21 @@ pub struct EnvArgs {
     /// The crop of the stored clouds (`fpv collect --crop`; files without it used the kitchen's).
     #[serde(default)]
     pub crop: PointCrop,
+    /// How the scripted expert drove (`fpv collect --expert-*`); `None` in files older than it.
+    #[serde(default)]
+    pub expert: Option<ExpertRecord>,
+}
+
+/// The scripted expert's style of a demo file (`fpv collect --expert-gain`, `--expert-max-action`,
+/// `--expert-approach`), so evaluation's shadow expert judges a policy by the demos' own expert.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ExpertRecord {
+    /// Tracking gain.
+    pub gain: f64,
+    /// Cap on each motion component of a command.
+    pub max_action: f64,
+    /// Whether the Drawer tasks approached the handle along the funnel (`--expert-approach funnel`).
+    pub funnel: bool,
 }
 
 /// Component order of a stored quaternion.
@@ -258,6 +273,8 @@ pub struct Episode {
     pub num_points: usize,
     /// The crop its clouds were built with (from the file's `env_args`).
     pub crop: PointCrop,
+    /// The expert that recorded it (from the file's `env_args`; `None` when they do not say).
+    pub expert: Option<ExpertRecord>,
     /// Arm joints per step in `joint_pos`.
     pub joint_dim: usize,
     /// State width per step in `states`.

@@ -66,8 +66,8 @@ pub struct EpisodeResult {
     /// Distance (m) from the hand to that stage's target at the end (None when finished).
     #[serde(default)]
     pub target_dist: Option<f64>,
-    /// Root mean square difference between the policy's motion commands and the (default-gain)
-    /// expert's, in action units ([-1, 1] per component), over the episode.
+    /// Root mean square difference between the policy's motion commands and the shadow expert's
+    /// (in the training demos' style when they record it), in action units ([-1, 1] per component), over the episode.
     #[serde(default)]
     pub action_rmse: f64,
     /// Fraction of steps whose gripper command (open / close) agreed with the expert's.

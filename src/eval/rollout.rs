@@ -10,7 +10,9 @@
 //! but advances through its stages on the states the policy reaches, so a failed episode reports
 //! the stage the expert's script was in at the end, the distance from the hand to that stage's
 //! target, and how far the policy's actions were from the expert's on the way
-//! ([`EpisodeResult`]).
+//! ([`EpisodeResult`]). The shadow drives in the training demos' style (gain, cap, approach) when
+//! their files record it. With `EvalArgs::drive_expert` it acts instead of the policy, which is then
+//! only asked: how close the policy comes to its expert on the expert's own path.
 
 use super::{EpisodeResult, Report};
 use crate::data::dataset::Normalizer;
@@ -19,7 +21,8 @@ use crate::model::Policy;
 use crate::sim::camera::CameraConfig;
 use crate::sim::env::Env;
 use crate::sim::Expert;
-use crate::data::PointCrop;
+use crate::data::{ExpertRecord, PointCrop};
+use crate::sim::expert::Approach;
 use crate::sim::pointcloud::{Aabb, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use crate::sim::tasks::TaskSpec;
 use crate::sim::Split;
@@ -55,6 +58,22 @@ pub struct EvalArgs {
     /// Actions of each sampled chunk executed before observing again (None: all of them,
     /// `Policy::actions_per_call`); fewer closes the loop more often.
     pub execute: Option<usize>,
+    /// The style of the shadow expert: the training demos' (`LoadedRun::data_expert`); `None`:
+    /// the expert's defaults.
+    pub expert: Option<ExpertRecord>,
+    /// A diagnostic: the shadow expert acts and the policy is only asked, so the action error and
+    /// gripper agreement measure the policy on the expert's own (noise-free) path, and success is
+    /// the expert's.
+    pub drive_expert: bool,
+}
+
+/// The scripted expert of `env` without noise, in the style `record` says (defaults when `None`).
+pub fn shadow_expert(env: &Env, seed: u64, record: Option<ExpertRecord>) -> Expert {
+    let e = Expert::new(env, seed).with_noise(0.0);
+    match record {
+        None => e,
+        Some(r) => e.with_gain(r.gain).with_max_action(r.max_action).with_approach(env, if r.funnel { Approach::Funnel } else { Approach::Waypoints }),
+    }
 }
 
 /// How a cloud crop box is recorded (`fpv collect --crop`; the inverse of [`crop_box`]).
@@ -101,7 +120,7 @@ fn rollout(
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
     let chunk_len = model.actions_per_call();
     let per_call = args.execute.unwrap_or(chunk_len).clamp(1, chunk_len);
-    let mut shadow = Expert::new(&env, seed).with_noise(0.0);
+    let mut shadow = shadow_expert(&env, seed, args.expert);
     // FPV_EVAL_TRACE=1 prints every control step: hand, the policy's and the expert's command.
     let trace = std::env::var_os("FPV_EVAL_TRACE").is_some();
     let (mut sq_err, mut grip_agree, mut n_act) = (0f64, 0usize, 0usize);
@@ -143,7 +162,7 @@ fn rollout(
             sq_err += act[..6].iter().zip(&want[..6]).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>();
             grip_agree += ((act[6] > 0.0) == (want[6] > 0.0)) as usize;
             n_act += 1;
-            let r = env.step(&act);
+            let r = env.step(if args.drive_expert { &want } else { &act });
             if r.done {
                 let (stage, stages) = shadow.progress();
                 let (hand, _) = env.eef_pose();

@@ -14,7 +14,11 @@ pub struct Rng {
 impl Rng {
     /// A generator for `seed` (the same seed gives the same stream on every platform).
     pub fn new(seed: u64) -> Rng {
-        Rng { state: seed ^ 0x853C_49E6_748F_EA9B }
+        Rng::from_state(seed ^ 0x853C_49E6_748F_EA9B)
+    }
+    /// A generator whose SplitMix64 state is `state` (how `sim::rng::Rng` seeds its own streams).
+    pub fn from_state(state: u64) -> Rng {
+        Rng { state }
     }
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {

@@ -1,16 +1,17 @@
-//! A tiny deterministic RNG (SplitMix64) so scenes and experts are reproducible from a seed
-//! without pulling a `rand` dependency into the simulator.
+//! A tiny deterministic RNG so scenes and experts are reproducible from a seed without pulling a
+//! `rand` dependency into the simulator: the SplitMix64 of `nn::init::Rng`, seeded its own way and
+//! with the f64 draws the simulator uses.
 
 /// Deterministic pseudo-random generator (SplitMix64).
 #[derive(Clone, Debug)]
 pub struct Rng {
-    state: u64,
+    inner: crate::nn::Rng,
 }
 
 impl Rng {
     /// A generator seeded with `seed`.
     pub fn new(seed: u64) -> Self {
-        Rng { state: seed ^ 0x9E37_79B9_7F4A_7C15 }
+        Rng { inner: crate::nn::Rng::from_state(seed ^ 0x9E37_79B9_7F4A_7C15) }
     }
 
     /// A generator derived from `seed` and a stream tag, so sub-streams are independent.
@@ -22,11 +23,7 @@ impl Rng {
 
     /// Next raw 64-bit value.
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.inner.next_u64()
     }
 
     /// Uniform in [0, 1).
@@ -61,5 +58,19 @@ impl Rng {
             let j = self.below(i + 1);
             v.swap(i, j);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Rng;
+
+    /// The stream every scene and expert seed was drawn from so far (SplitMix64 from
+    /// `seed ^ 0x9E3779B97F4A7C15`, values computed independently): sharing `nn::init::Rng`'s
+    /// generator must not change a kitchen.
+    #[test]
+    fn stream_is_pinned() {
+        let mut r = Rng::new(0);
+        assert_eq!([r.next_u64(), r.next_u64(), r.next_u64()], [0x6e78_9e6a_a1b9_65f4, 0x06c4_5d18_8009_454f, 0xf88b_b8a8_724c_81ec]);
     }
 }

@@ -83,6 +83,9 @@ struct RunMeta {
     /// The crop of the training demos' clouds (`None` for runs before it: the kitchen's).
     #[serde(default)]
     data_crop: Option<crate::data::PointCrop>,
+    /// The expert that recorded the training demos (`None`: older runs, or data that does not say).
+    #[serde(default)]
+    data_expert: Option<crate::data::ExpertRecord>,
 }
 
 /// The summary `train` returns.
@@ -289,6 +292,8 @@ pub struct LoadedRun {
     pub data_image_size: Option<usize>,
     /// The crop of its training demos' clouds (the kitchen's for runs older than this field).
     pub data_crop: crate::data::PointCrop,
+    /// The expert that recorded its training demos (the first demo's; `None` when unknown).
+    pub data_expert: Option<crate::data::ExpertRecord>,
     /// Optimiser steps it was trained for.
     pub step: u64,
 }
@@ -323,6 +328,7 @@ pub fn open_run(dir: &Path, device: Device, ema: bool) -> Result<LoadedRun> {
         data_points: rm.data_points,
         data_image_size: rm.data_image_size,
         data_crop: rm.data_crop.unwrap_or_default(),
+        data_expert: rm.data_expert,
         step: meta.step,
     })
 }
@@ -476,6 +482,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         data_points: Some(first.num_points),
         data_image_size: Some(first.height),
         data_crop: Some(first.crop),
+        data_expert: first.expert,
     };
     let bar = if args.progress { indicatif::ProgressBar::new(target) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(

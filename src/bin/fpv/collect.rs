@@ -90,6 +90,54 @@ pub struct CollectArgs {
     /// contents do not depend on it: attempts run in waves of N seeds and are kept in seed order.
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// DAgger: a training run (its EMA policy) acts instead of the expert, and every state it
+    /// visits is labelled with the scripted expert's clean action (in the style the --expert-*
+    /// flags give, without noise). Every episode is kept, failed or not; train on these files
+    /// together with the demos. --image-size, --points and --crop must be the run's demos'.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// With --policy: actions of each sampled chunk executed before observing again.
+    #[arg(long, default_value_t = 5, requires = "policy")]
+    pub execute: usize,
+}
+
+/// The policy that acts in `fpv collect --policy` (DAgger), with what it needs to act.
+pub struct PolicyDriver {
+    model: fpvnet::model::Policy,
+    norm: fpvnet::data::dataset::Normalizer,
+    text: fpvnet::text::TextEncoder,
+    execute: usize,
+    device: fpvnet::Device,
+}
+
+impl PolicyDriver {
+    /// Loads the run's EMA policy and checks that collect's observations are what it was trained on.
+    fn open(run: &Path, args: &CollectArgs) -> Result<PolicyDriver> {
+        let device = crate::learn::resolve_device(None)?;
+        let r = fpvnet::train::open_run(run, device, true).with_context(|| format!("--policy: loading the run in {}", run.display()))?;
+        let crop = fpvnet::eval::rollout::crop_record(args.crop.0);
+        if r.data_points.is_some_and(|p| p != args.points) || r.data_image_size.is_some_and(|s| s != args.image_size) || r.data_crop != crop {
+            bail!(
+                "--policy {}: its demos had {:?} points, image size {:?} and crop {:?}; collect with the same (--points, --image-size, --crop), found {}, {} and {:?}",
+                run.display(),
+                r.data_points,
+                r.data_image_size,
+                r.data_crop,
+                args.points,
+                args.image_size,
+                crop
+            );
+        }
+        let chunk = r.model.actions_per_call();
+        if args.execute == 0 || args.execute > chunk {
+            bail!("--execute must be between 1 and the policy's chunk length {chunk}; found {}", args.execute);
+        }
+        let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
+        if text.fingerprint() != r.text_encoder {
+            bail!("--policy {}: trained with text encoder {}, but the one loaded now is {}; set FPV_TEXT_MODEL to the model it was trained with", run.display(), r.text_encoder, text.fingerprint());
+        }
+        Ok(PolicyDriver { model: r.model, norm: r.normalizer, text, execute: args.execute, device })
+    }
 }
 
 /// How the scripted expert acts and what a demonstration records.
@@ -110,6 +158,11 @@ pub struct ExpertStyle {
 }
 
 impl ExpertStyle {
+    /// What the demo file records of this style (`env_args.expert`).
+    pub fn record(&self) -> fpvnet::data::ExpertRecord {
+        fpvnet::data::ExpertRecord { gain: self.gain, max_action: self.max_action, funnel: self.approach == Approach::Funnel }
+    }
+
     /// The seed of the expert's noise in the attempt of scene seed `seed`: the scene seed itself
     /// for noise seed 0 (files collected before `--noise-seed` existed), a well-mixed other one
     /// otherwise.
@@ -266,11 +319,12 @@ pub fn run(args: &CollectArgs) -> Result<()> {
             }
         }
     }
+    let driver = args.policy.as_deref().map(|run| PolicyDriver::open(run, args)).transpose()?;
     if args.group.is_some() {
         std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     }
     for (task, out) in &outs {
-        collect_task(task, out, args)?;
+        collect_task(task, out, args, driver.as_ref())?;
     }
     Ok(())
 }
@@ -288,7 +342,7 @@ fn max_attempts(args: &CollectArgs) -> Result<usize> {
     }
 }
 
-fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
+fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&PolicyDriver>) -> Result<()> {
     let cams = CameraConfig::square(args.image_size);
     let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, ..Default::default() };
     let env_args = EnvArgs {
@@ -302,6 +356,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
         control_freq: CONTROL_HZ,
         noise_seed: args.noise_seed,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
+        expert: Some(args.expert_style()?.record()),
     };
     if args.resume && partial_path(out).exists() {
         // Refuse another seed before the writer touches the file (resume drops a torn demo).
@@ -380,11 +435,11 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs) -> Result<()> {
                 break;
             }
             let results: Vec<Result<(Option<Episode>, usize)>> = if wave.len() == 1 {
-                vec![run_episode(task, wave[0], &args.split, &cams, &pc, &style)]
+                vec![run_episode(task, wave[0], &args.split, &cams, &pc, &style, driver)]
             } else {
                 let (cams, pc, style) = (&cams, &pc, &style);
                 std::thread::scope(|s| {
-                    let hs: Vec<_> = wave.iter().map(|&seed| s.spawn(move || run_episode(task, seed, &args.split, cams, pc, style))).collect();
+                    let hs: Vec<_> = wave.iter().map(|&seed| s.spawn(move || run_episode(task, seed, &args.split, cams, pc, style, driver))).collect();
                     hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("{task}: an episode thread panicked")))).collect()
                 })
             };
@@ -450,6 +505,7 @@ pub fn run_episode(
     cams: &CameraConfig,
     pc: &PointCloudConfig,
     style: &ExpertStyle,
+    driver: Option<&PolicyDriver>,
 ) -> Result<(Option<Episode>, usize)> {
     let mut env = make_env(task, seed, split)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
@@ -459,6 +515,15 @@ pub fn run_episode(
     ep.model_file = env.mjcf().to_string();
     ep.lang = env.instruction().to_string();
     ep.seed = Some(seed);
+    // DAgger: the policy acts, the noise-free expert labels (seeded like evaluation's).
+    let mut agent = match driver {
+        Some(d) => {
+            expert = ExpertPolicy(Expert::new(&env, seed).with_noise(0.0).with_gain(style.gain).with_max_action(style.max_action).with_approach(&env, style.approach));
+            Some((d, fpvnet::model::agent::Agent::new(&d.model, &d.norm, &d.text.encode(env.instruction())?, d.device)?, std::collections::VecDeque::new()))
+        }
+        None => None,
+    };
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed ^ 0xDA66);
     loop {
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
         // A cloud of zeros means that no depth pixel fell inside the crop box: refuse rather
@@ -469,8 +534,23 @@ pub fn run_episode(
         let state = env.state();
         let proprio = proprio(&env);
         let a = expert.actions(&env);
-        let r = env.step(&a.executed);
-        let action = if style.record_clean { a.clean } else { a.executed };
+        let (executed, action) = match agent.as_mut() {
+            None => (a.executed, if style.record_clean { a.clean } else { a.executed }),
+            Some((d, agent, queue)) => {
+                if queue.is_empty() {
+                    let raw = fpvnet::model::agent::RawObservation {
+                        points: obs.point_cloud.clone(),
+                        views: obs.views.iter().map(|v| fpvnet::model::agent::View { rgb: &v.rgb, height: v.height, width: v.width }).collect(),
+                        eef_pos: proprio.eef_pos,
+                        eef_quat: proprio.eef_quat,
+                        gripper_qpos: proprio.gripper_qpos,
+                    };
+                    queue.extend(agent.act(raw, &mut rng)?.into_iter().take(d.execute));
+                }
+                (queue.pop_front().expect("a chunk holds at least one action"), a.clean)
+            }
+        };
+        let r = env.step(&executed);
         let step = Step {
             frames: obs.views.into_iter().map(|v| Frame { rgb: v.rgb, depth: v.depth }).collect(),
             point_cloud: obs.point_cloud,
@@ -483,7 +563,8 @@ pub fn run_episode(
         ep.push(&step)?;
         if r.done {
             let len = ep.len();
-            return Ok((if r.success { Some(ep) } else { None }, len));
+            // A policy's episodes are all kept: their states, failed or not, are what DAgger adds.
+            return Ok((if r.success || driver.is_some() { Some(ep) } else { None }, len));
         }
     }
 }

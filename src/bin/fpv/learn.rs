@@ -231,6 +231,8 @@ impl TrainingEval {
             gif_dir: None,
             device,
             execute: self.execute,
+            expert: run.data_expert,
+            drive_expert: false,
         };
         let t0 = std::time::Instant::now();
         let report = fpvnet::eval::rollout::evaluate(&run.model, &run.normalizer, text, &args, false)?;
@@ -297,6 +299,17 @@ pub struct EvalCmd {
     /// Where the table, JSON, chart and GIFs go (default: RUN/eval-<split>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Diagnostic: the scripted expert (in the training demos' style, without noise) acts and the
+    /// policy is only asked at each step; success is then the expert's, and the action error and
+    /// gripper agreement say how closely the policy follows it on its own path. Write it to
+    /// another --out than the policy's evaluation.
+    #[arg(long)]
+    pub drive_expert: bool,
+    /// The shadow expert's style, `GAIN,MAX_ACTION,APPROACH` (as `fpv collect --expert-gain`,
+    /// `--expert-max-action`, `--expert-approach`), for runs whose demos do not record it or to
+    /// judge against another style; default: what the training demos record.
+    #[arg(long, value_parser = parse_expert_style)]
+    pub shadow_expert: Option<fpvnet::data::ExpertRecord>,
     /// Run only shard I/N of the episodes (0-based; episode seeds do not change) into
     /// OUT/shard-I-of-N.json; `--shard` alone takes I/N from SLURM or Kubernetes (see README).
     #[arg(long, num_args = 0..=1, default_missing_value = "env")]
@@ -527,6 +540,23 @@ fn write_atomic(path: &Path, text: &str) -> Result<()> {
     Ok(())
 }
 
+/// Parses `--shadow-expert GAIN,MAX_ACTION,APPROACH`.
+pub fn parse_expert_style(s: &str) -> std::result::Result<fpvnet::data::ExpertRecord, String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let bad = || format!("--shadow-expert `{s}`: expected GAIN,MAX_ACTION,APPROACH with GAIN and MAX_ACTION in [0.01, 1] and APPROACH `waypoints` or `funnel`, e.g. 0.3,0.4,waypoints");
+    let [g, m, a] = parts[..] else { return Err(bad()) };
+    let (gain, max_action) = (g.parse::<f64>().map_err(|_| bad())?, m.parse::<f64>().map_err(|_| bad())?);
+    if !(0.01..=1.0).contains(&gain) || !(0.01..=1.0).contains(&max_action) {
+        return Err(bad());
+    }
+    let funnel = match a {
+        "funnel" => true,
+        "waypoints" => false,
+        _ => return Err(bad()),
+    };
+    Ok(fpvnet::data::ExpertRecord { gain, max_action, funnel })
+}
+
 /// Runs `fpv eval`.
 pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let tasks = parse_tasks(&a.tasks)?;
@@ -540,6 +570,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let device = resolve_device(a.device.as_deref())?;
     let run = open_run(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
     let (model, norm, trained_text, crop) = (run.model, run.normalizer, run.text_encoder, run.data_crop);
+    let data_expert = a.shadow_expert.or(run.data_expert);
     // The demos' cloud size and image size are what the model was trained on: default to them,
     // refuse other cloud sizes (FPS from another count changes the point density it sees).
     let points = match (a.points, run.data_points) {
@@ -579,6 +610,13 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let out = a.out.clone().unwrap_or_else(|| a.run.join(format!("eval-{}", a.split)));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
+    match data_expert {
+        Some(e) => eprintln!("shadow expert: {} (gain {}, commands capped at {}, {} approach)", if a.shadow_expert.is_some() { "--shadow-expert" } else { "the demos'" }, e.gain, e.max_action, if e.funnel { "funnel" } else { "waypoint" }),
+        None => eprintln!("shadow expert: the defaults (the training demos do not record their expert; --shadow-expert sets it)"),
+    }
+    if a.drive_expert {
+        eprintln!("--drive-expert: the expert acts, the policy is only asked; success below is the expert's, action rmse and gripper agreement are the policy's");
+    }
     let args = EvalArgs {
         tasks,
         episodes: a.episodes,
@@ -590,6 +628,8 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         gif_dir: (!a.no_gif).then(|| out.clone()),
         device,
         execute: a.execute,
+        expert: data_expert,
+        drive_expert: a.drive_expert,
     };
     // Sharded runs write their share and stop here; --merge reads the shards instead of running.
     let t0 = std::time::Instant::now();

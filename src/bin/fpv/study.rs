@@ -19,7 +19,7 @@ use fpvnet::sim::tasks::{all_tasks, task_by_name, tasks_in_group, TaskSpec};
 use fpvnet::study::merge::{merge_eval, merge_study, shard_files, EvalShardFile, StudyShardFile};
 use fpvnet::study::plan::Cell;
 use fpvnet::study::{chart, fnv1a, write_atomic, CellResult, PaperNumbers, Plan, ResolvedPlan, Shard, StudyReport};
-use fpvnet::train::{load_run_with_text, train, TrainArgs, STOP};
+use fpvnet::train::{train, TrainArgs, STOP};
 use fpvnet::Device;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -206,7 +206,8 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
     if STOP.load(Ordering::Relaxed) {
         return Ok(CellEnd::Interrupted);
     }
-    let (model, norm, trained_text) = load_run_with_text(&dir, device, true)?;
+    let run = fpvnet::train::open_run(&dir, device, true)?;
+    let (model, norm, trained_text, run_expert) = (run.model, run.normalizer, run.text_encoder, run.data_expert);
     if trained_text != text.fingerprint() {
         bail!("cell {} was trained with text encoder {trained_text}, the one loaded now is {}", cell.label(), text.fingerprint());
     }
@@ -223,6 +224,8 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         gif_dir: gifs.then(|| dir.join("gifs")),
         device,
         execute: None,
+        expert: run_expert,
+        drive_expert: false,
     };
     let t0 = Instant::now();
     let episodes = evaluate_jobs(&model, &norm, text, &args, &all_jobs(&args), true).with_context(|| format!("evaluating cell {}", cell.label()))?;
