@@ -2,13 +2,16 @@
 # `make demo`: collect expert demos for one task group, train the tiny FPV-Net on the CPU for a few
 # minutes, evaluate it on unseen (eval-split) kitchens and print the success table.
 # Knobs (environment): DEMO_GROUP (Drawer), DEMO_DEMOS (demos per task), DEMO_STEPS (training
-# steps), DEMO_EPISODES (eval episodes per task), DEMO_DIR (where data and the run go).
+# steps), DEMO_EPISODES (eval episodes per task), DEMO_NOISE_SEEDS (differently perturbed demos
+# of each kitchen), DEMO_DIR (where data and the run go).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 GROUP=${DEMO_GROUP:-Drawer}
 DEMOS=${DEMO_DEMOS:-30}
 STEPS=${DEMO_STEPS:-2000}
 EPISODES=${DEMO_EPISODES:-10}
+# Three DART-perturbed demos of each kitchen (--noise-seed 0, 1, 2): EXPERIMENTS.md R0m / R2m.
+NOISE_SEEDS=${DEMO_NOISE_SEEDS:-3}
 DIR=${DEMO_DIR:-runs/demo}
 # Actions executed per 10-action chunk before observing again (EXPERIMENTS.md R0: 5 beat 10).
 EXECUTE="--execute ${DEMO_EXECUTE:-5}"
@@ -23,10 +26,22 @@ FPV="$DIR/fpv"
 export FPV_DEVICE=cpu
 mkdir -p "$DIR"
 start=$(date +%s)
-echo "== 1/3 collect: $DEMOS expert demos per $GROUP task (train split)"
+echo "== 1/3 collect: $DEMOS kitchens per $GROUP task (train split), $NOISE_SEEDS perturbed demos of each"
 if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
   # The gentle expert (EXPERIMENTS.md R0b/R2): tracking gain 0.3, motion commands capped at 0.4.
-  $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --out "$DIR/data" --expert-gain 0.3 --expert-max-action 0.4
+  # Each noise seed goes to its own folder first (one file per task), then into data/ as
+  # <task>-n<K>.hdf5; a folder left by an interrupted run is collected again.
+  for ((k = 0; k < NOISE_SEEDS; k++)); do
+    rm -rf "$DIR/collect-n$k"
+    $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --noise-seed "$k" --out "$DIR/collect-n$k" --expert-gain 0.3 --expert-max-action 0.4
+  done
+  mkdir -p "$DIR/data"
+  for ((k = 0; k < NOISE_SEEDS; k++)); do
+    for f in "$DIR/collect-n$k"/*.hdf5; do
+      mv "$f" "$DIR/data/$(basename "$f" .hdf5)-n$k.hdf5"
+    done
+    rmdir "$DIR/collect-n$k"
+  done
 else
   echo "   (reusing $DIR/data)"
 fi
