@@ -12,6 +12,11 @@ STEPS=${DEMO_STEPS:-2000}
 EPISODES=${DEMO_EPISODES:-10}
 # Three DART-perturbed demos of each kitchen (--noise-seed 0, 1, 2): EXPERIMENTS.md R0m / R2m.
 NOISE_SEEDS=${DEMO_NOISE_SEEDS:-3}
+# Epochs of the cosine schedule: 30 kitchens x 3 noise seeds x 2 tasks (90% for training) are
+# ~9,800 samples, 305 batches an epoch, so 7 epochs reach the floor of the schedule at about the
+# demo's 2000 steps (configs/tiny.toml's 18 epochs fit 60 demos; with 3x the data they would stop
+# the schedule at a third).
+EPOCHS=${DEMO_EPOCHS:-7}
 DIR=${DEMO_DIR:-runs/demo}
 # Actions executed per 10-action chunk before observing again (EXPERIMENTS.md R0: 5 beat 10).
 EXECUTE="--execute ${DEMO_EXECUTE:-5}"
@@ -48,9 +53,9 @@ fi
 t_train=$(date +%s)
 echo "== 2/3 train: tiny FPV-Net, $STEPS steps on the CPU"
 if [ -f "$DIR/run/model.safetensors" ]; then
-  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --resume
+  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --epochs "$EPOCHS" --resume
 else
-  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS"
+  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --epochs "$EPOCHS"
 fi
 t_eval=$(date +%s)
 echo "== 3/3 eval: $EPISODES episodes per $GROUP task on unseen kitchens (eval split)"
