@@ -23,7 +23,7 @@ use crate::sim::env::Env;
 use crate::sim::Expert;
 use crate::data::{ExpertRecord, PointCrop};
 use crate::sim::expert::Approach;
-use crate::sim::pointcloud::{Aabb, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
+use crate::sim::pointcloud::{Aabb, Observation, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use crate::sim::tasks::TaskSpec;
 use crate::sim::Split;
 use crate::text::TextEncoder;
@@ -73,6 +73,19 @@ pub fn shadow_expert(env: &Env, seed: u64, record: Option<ExpertRecord>) -> Expe
     match record {
         None => e,
         Some(r) => e.with_gain(r.gain).with_max_action(r.max_action).with_approach(env, if r.funnel { Approach::Funnel } else { Approach::Waypoints }),
+    }
+}
+
+/// What the policy sees of one rendered step: `o`'s views and cloud (copied) and `env`'s hand.
+/// Rollouts and `fpv collect --policy` build the agent's input with it.
+pub fn raw_observation<'a>(o: &'a Observation, env: &Env) -> RawObservation<'a> {
+    let p = env.proprio();
+    RawObservation {
+        points: o.point_cloud.clone(),
+        views: o.views.iter().map(|v| View { rgb: &v.rgb, height: v.height, width: v.width }).collect(),
+        eef_pos: p.eef_pos.map(|x| x as f32),
+        eef_quat: p.eef_quat.map(|x| x as f32),
+        gripper_qpos: p.gripper_qpos.map(|x| x as f32),
     }
 }
 
@@ -129,14 +142,7 @@ fn rollout(
         if let Some(f) = frames.as_deref_mut() {
             f.push(o.views[0].rgb.clone());
         }
-        let p = env.proprio();
-        let raw = RawObservation {
-            points: o.point_cloud,
-            views: o.views.iter().map(|v| View { rgb: &v.rgb, height: v.height, width: v.width }).collect(),
-            eef_pos: p.eef_pos.map(|x| x as f32),
-            eef_quat: p.eef_quat.map(|x| x as f32),
-            gripper_qpos: p.gripper_qpos.map(|x| x as f32),
-        };
+        let raw = raw_observation(&o, &env);
         let chunk = agent.act(raw, &mut rng)?;
         for (k, &act) in chunk.iter().take(per_call).enumerate() {
             if k > 0 {

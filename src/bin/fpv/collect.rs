@@ -345,6 +345,7 @@ fn max_attempts(args: &CollectArgs) -> Result<usize> {
 fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&PolicyDriver>) -> Result<()> {
     let cams = CameraConfig::square(args.image_size);
     let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, ..Default::default() };
+    let style = args.expert_style()?;
     let env_args = EnvArgs {
         task: task.to_string(),
         split: args.split.clone(),
@@ -356,7 +357,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         control_freq: CONTROL_HZ,
         noise_seed: args.noise_seed,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
-        expert: Some(args.expert_style()?.record()),
+        expert: Some(style.record()),
     };
     if args.resume && partial_path(out).exists() {
         // Refuse another seed before the writer touches the file (resume drops a torn demo).
@@ -385,7 +386,6 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         None => args.seed,
     };
     let max_attempts = max_attempts(args)?;
-    let style = args.expert_style()?;
     let jobs = args.jobs()?;
     let bar = ProgressBar::new(args.demos as u64);
     bar.set_style(
@@ -510,19 +510,21 @@ pub fn run_episode(
     let mut env = make_env(task, seed, split)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
     let mut observer = Observer::new(env.model(), cams, pc).context("opening the headless renderer")?;
-    let mut expert = ExpertPolicy(Expert::new(&env, style.noise_rng_seed(env.seed())).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action).with_approach(&env, style.approach));
+    // With a policy driving (DAgger) the expert only labels: noise-free and seeded as
+    // evaluation's shadow is.
+    let mut expert = ExpertPolicy(match driver {
+        Some(_) => fpvnet::eval::rollout::shadow_expert(&env, seed, Some(style.record())),
+        None => Expert::new(&env, style.noise_rng_seed(env.seed())).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action).with_approach(&env, style.approach),
+    });
     let mut ep = Episode::new(&cams.names, cams.height, cams.width);
     ep.model_file = env.mjcf().to_string();
     ep.lang = env.instruction().to_string();
     ep.seed = Some(seed);
-    // DAgger: the policy acts, the noise-free expert labels (seeded like evaluation's).
     let mut agent = match driver {
-        Some(d) => {
-            expert = ExpertPolicy(Expert::new(&env, seed).with_noise(0.0).with_gain(style.gain).with_max_action(style.max_action).with_approach(&env, style.approach));
-            Some((d, fpvnet::model::agent::Agent::new(&d.model, &d.norm, &d.text.encode(env.instruction())?, d.device)?, std::collections::VecDeque::new()))
-        }
+        Some(d) => Some((d, fpvnet::model::agent::Agent::new(&d.model, &d.norm, &d.text.encode(env.instruction())?, d.device)?)),
         None => None,
     };
+    let mut queue = std::collections::VecDeque::new();
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed ^ 0xDA66);
     loop {
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
@@ -536,16 +538,9 @@ pub fn run_episode(
         let a = expert.actions(&env);
         let (executed, action) = match agent.as_mut() {
             None => (a.executed, if style.record_clean { a.clean } else { a.executed }),
-            Some((d, agent, queue)) => {
+            Some((d, agent)) => {
                 if queue.is_empty() {
-                    let raw = fpvnet::model::agent::RawObservation {
-                        points: obs.point_cloud.clone(),
-                        views: obs.views.iter().map(|v| fpvnet::model::agent::View { rgb: &v.rgb, height: v.height, width: v.width }).collect(),
-                        eef_pos: proprio.eef_pos,
-                        eef_quat: proprio.eef_quat,
-                        gripper_qpos: proprio.gripper_qpos,
-                    };
-                    queue.extend(agent.act(raw, &mut rng)?.into_iter().take(d.execute));
+                    queue.extend(agent.act(fpvnet::eval::rollout::raw_observation(&obs, &env), &mut rng)?.into_iter().take(d.execute));
                 }
                 (queue.pop_front().expect("a chunk holds at least one action"), a.clean)
             }
