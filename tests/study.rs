@@ -101,13 +101,19 @@ fn study_runs_resumes_refuses_shards_and_merges() {
     assert!(log.contains("cell 1/2 (fpv seed 0 Drawer): resuming training"), "{log}");
     assert!(log.contains("cell 2/2 (pc_only seed 0 Drawer): training"), "{log}");
     assert!(log.contains("ETA") || log.contains("left"), "progress line with the remaining time: {log}");
+    assert!(log.contains("CloseDrawer-n0.hdf5: 4 of 4 demos") && log.contains("CloseDrawer-n1.hdf5: 4 of 4 demos"), "the cells train on both noise seeds' files: {log}");
     let metrics = std::fs::read_to_string(fpv_cell.join("metrics.jsonl")).unwrap();
     let steps: Vec<u64> = metrics.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?.get("step")?.as_u64()).collect();
     assert_eq!(steps.iter().filter(|&&s| s == 1).count(), 1, "the resumed cell must continue, not restart:\n{metrics}");
     assert_eq!(steps.iter().max(), Some(&40), "the cell trains its 40 steps");
-    for f in ["study.md", "study.json", "study.png", "plan.lock.json", "data/CloseDrawer.hdf5"] {
+    for f in ["study.md", "study.json", "study.png", "plan.lock.json", "data/CloseDrawer-n0.hdf5", "data/CloseDrawer-n1.hdf5"] {
         assert!(out.join(f).exists(), "{f} missing");
     }
+    // Two noise seeds: two files of the same kitchens, perturbed differently.
+    assert_ne!(std::fs::read(out.join("data/CloseDrawer-n0.hdf5")).unwrap(), std::fs::read(out.join("data/CloseDrawer-n1.hdf5")).unwrap());
+    let lock = json(&out.join("plan.lock.json"));
+    assert_eq!(lock["collect"]["expert_gain"], 0.3, "{lock}");
+    assert_eq!((lock["collect"]["noise_seeds"].as_u64(), lock["execute"].as_u64()), (Some(2), Some(5)), "{lock}");
     let png = std::fs::read(out.join("study.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     let report = json(&out.join("study.json"));
@@ -138,6 +144,9 @@ fn study_runs_resumes_refuses_shards_and_merges() {
     let wider = edited_plan(&root, "wider.toml", &|t| t.replacen("embed_dim = 32", "embed_dim = 16", 1));
     let (ok, text) = output(&mut study(&wider, &out));
     assert!(!ok && text.contains("variants.fpv.config.fpvnet.embed_dim: 32 -> 16"), "{text}");
+    let noisier = edited_plan(&root, "noisier.toml", &|t| t.replace("noise_seeds = 2\n", "noise_seeds = 3\n"));
+    let (ok, text) = output(&mut study(&noisier, &out));
+    assert!(!ok && text.contains("noise_seeds: 2 -> 3") && text.contains("collected demos"), "{text}");
     // A misspelt task is refused before anything runs, with the valid names.
     let bad_task = edited_plan(&root, "bad.toml", &|t| t.replace("tasks = [\"CloseDrawer\"]", "tasks = [\"CloseDrawr\"]"));
     let (ok, text) = output(&mut study(&bad_task, &out));

@@ -40,6 +40,7 @@ fn resume_continues_and_other_configs_are_refused() {
         device: Device::Cpu,
         resume,
         max_steps,
+        init: None,
         progress: false,
     };
     // 12 samples, batch 4 -> 3 steps per epoch. Stop mid-epoch 2 (as Ctrl-C would).
@@ -110,6 +111,7 @@ fn sugar_run_reloads_without_its_pretrained_weights_file() {
         device: Device::Cpu,
         resume,
         max_steps: Some(max_steps),
+        init: None,
         progress: false,
     };
     train(args(false, 2), &text).unwrap();
@@ -133,14 +135,14 @@ fn text_width_mismatch_is_refused_up_front() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut cfg = tiny_config();
     cfg.model.text_dim = 512;
-    let args = TrainArgs { config: cfg, episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: Some(1), progress: false };
+    let args = TrainArgs { config: cfg, episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: Some(1), init: None, progress: false };
     let e = train(args, &text).unwrap_err().to_string();
     assert!(e.contains("text_dim = 512") && e.contains("gives 384"), "{e}");
     assert!(!dir.exists(), "nothing may be written for a refused config");
 }
 
 fn run_args(dir: &std::path::Path, cfg: Config, resume: bool, max_steps: Option<u64>) -> TrainArgs {
-    TrainArgs { config: cfg, episodes: episodes(), out: dir.to_path_buf(), device: Device::Cpu, resume, max_steps, progress: false }
+    TrainArgs { config: cfg, episodes: episodes(), out: dir.to_path_buf(), device: Device::Cpu, resume, max_steps, init: None, progress: false }
 }
 
 fn fresh_dir(tag: &str) -> std::path::PathBuf {
@@ -259,4 +261,76 @@ fn resume_on_other_data_nan_weights_and_missing_points_are_refused() {
     let e = format!("{:#}", load_run(&dir, Device::Cpu, true).err().expect("NaN weights must not load"));
     assert!(e.contains(p.name()) && e.contains("non-finite"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `init`: a run fine-tuned from another starts from that run's EMA weights and normaliser (so
+/// zero steps of it give the same network), records where it came from, and resumes from its own
+/// checkpoint; a run with another network, or no run at all, is refused with the field named.
+#[test]
+fn init_starts_from_another_runs_ema_weights() {
+    let Some(text) = text() else { return };
+    // The base run starts from another seed's network, so a fresh run of `cfg` starts far from it.
+    let base = fresh_dir("init-base");
+    let mut base_cfg = tiny_config();
+    base_cfg.train.seed = 7;
+    train(run_args(&base, base_cfg, false, Some(3)), &text).unwrap();
+    let weights = |dir: &std::path::Path, ema: bool| {
+        let (model, norm) = load_run(dir, Device::Cpu, ema).unwrap();
+        let mut names: Vec<String> = model.store().trainable().iter().map(|p| p.name().to_string()).collect();
+        names.sort();
+        let w: Vec<Vec<f32>> = names.iter().map(|n| model.store().get(n).unwrap().value().to_vec_f32().unwrap()).collect();
+        (w, serde_json::to_string(&norm).unwrap())
+    };
+    let (base_ema, base_norm) = weights(&base, true);
+
+    // A fine-tune with another [train] section (lr, epochs) and 1 step: the checkpoint's
+    // weights moved from the base's EMA weights by one step, the normaliser is the base's.
+    let tuned = fresh_dir("init-tuned");
+    let mut cfg = tiny_config();
+    cfg.train.lr *= 0.5;
+    cfg.train.epochs += 1;
+    cfg.train.warmup_steps = 0; // (a warm-up's first step has lr 0)
+    let mut a = run_args(&tuned, cfg.clone(), false, Some(1));
+    a.init = Some(base.clone());
+    let s = train(a, &text).unwrap();
+    assert_eq!(s.steps, 1, "a fine-tune counts its own steps from 0: {s:?}");
+    let (tuned_w, tuned_norm) = weights(&tuned, false);
+    assert_eq!(tuned_norm, base_norm, "the normaliser must be the base run's");
+    let moved: f32 = tuned_w.iter().zip(&base_ema).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0.0, f32::max);
+    assert!(moved > 0.0 && moved < 0.05, "one step from the base's EMA weights moves them a little, got max |diff| {moved}");
+    // Without --init the same run's first step lands far from the base's weights.
+    let fresh = fresh_dir("init-fresh");
+    train(run_args(&fresh, cfg.clone(), false, Some(1)), &text).unwrap();
+    let (fresh_w, _) = weights(&fresh, false);
+    let far: f32 = fresh_w.iter().zip(&base_ema).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0.0, f32::max);
+    assert!(far > moved, "a fresh network ({far}) must differ from the base more than a fine-tune ({moved})");
+    let meta = fpvnet::nn::checkpoint::read_checkpoint_meta(&tuned.join("model.safetensors")).unwrap();
+    let init = &meta.config["init"];
+    assert_eq!(init[0].as_str().unwrap(), base.display().to_string(), "{init}");
+    assert_eq!(init[1].as_u64().unwrap(), 3, "{init}");
+
+    // Resume: continues from the run's own checkpoint and keeps the record.
+    let mut a = run_args(&tuned, cfg.clone(), true, Some(2));
+    a.init = Some(base.clone());
+    assert_eq!(train(a, &text).unwrap().steps, 2);
+    let meta = fpvnet::nn::checkpoint::read_checkpoint_meta(&tuned.join("model.safetensors")).unwrap();
+    assert_eq!(meta.config["init"][1].as_u64(), Some(3));
+
+    // Another network: refused, the field named, nothing written.
+    let other = fresh_dir("init-other");
+    let mut bad = tiny_config();
+    bad.fpvnet.embed_dim *= 2;
+    let mut a = run_args(&other, bad, false, Some(1));
+    a.init = Some(base.clone());
+    let e = train(a, &text).unwrap_err().to_string();
+    assert!(e.contains("fpvnet.embed_dim") && e.contains("--init"), "{e}");
+    assert!(!other.join("model.safetensors").exists(), "a refused fine-tune writes no checkpoint");
+    // No run there.
+    let mut a = run_args(&other, tiny_config(), false, Some(1));
+    a.init = Some(other.join("nothing"));
+    let e = train(a, &text).unwrap_err().to_string();
+    assert!(e.contains("expected a training run"), "{e}");
+    for d in [base, tuned, fresh, other] {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }

@@ -77,6 +77,26 @@ pub struct Plan {
     /// Points per stored cloud.
     #[serde(default = "default_points")]
     pub points: usize,
+    /// The expert's tracking gain (`fpv collect --expert-gain`).
+    #[serde(default = "default_expert_gain")]
+    pub expert_gain: f64,
+    /// Cap on each motion component of the expert's command (`--expert-max-action`).
+    #[serde(default = "default_expert_max_action")]
+    pub expert_max_action: f64,
+    /// How the expert approaches a handle: `waypoints` or `funnel` (`--expert-approach`).
+    #[serde(default = "default_expert_approach")]
+    pub expert_approach: String,
+    /// Differently perturbed demos of each kitchen: one file per noise seed 0..N
+    /// (`--noise-seed`), all of them trained on (DART coverage; 1: one file per task).
+    #[serde(default = "default_noise_seeds")]
+    pub noise_seeds: u64,
+    /// Fraction of each file's demos held out in `mask/valid` (`--valid-fraction`); a study
+    /// trains on `mask/train` only, so 0 trains on every demo.
+    #[serde(default = "default_valid_fraction")]
+    pub valid_fraction: f64,
+    /// Actions executed per sampled chunk in the evaluations (default: all of them).
+    #[serde(default)]
+    pub execute: Option<usize>,
     /// Training seeds (each is a cell per variant and unit).
     pub seeds: Vec<u64>,
     /// Optimiser steps per training (exactly one of `steps` and `epochs`).
@@ -109,6 +129,22 @@ fn default_image_size() -> usize {
 fn default_points() -> usize {
     4096
 }
+/// `fpv collect`'s default gain (`sim::expert::DEFAULT_GAIN`, which needs the `sim` feature).
+fn default_expert_gain() -> f64 {
+    0.8
+}
+fn default_expert_max_action() -> f64 {
+    1.0
+}
+fn default_expert_approach() -> String {
+    "waypoints".into()
+}
+fn default_noise_seeds() -> u64 {
+    1
+}
+fn default_valid_fraction() -> f64 {
+    crate::data::hdf5::DEFAULT_VALID_FRACTION
+}
 fn default_eval_seed() -> u64 {
     1_000_000
 }
@@ -123,6 +159,35 @@ pub struct Unit {
     pub name: String,
     /// Its task names.
     pub tasks: Vec<String>,
+}
+
+/// How a study's demos are collected (beyond their count, seeds and sizes). Plans stored before
+/// these fields existed read as the defaults they were collected with.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CollectStyle {
+    /// The expert's tracking gain.
+    pub expert_gain: f64,
+    /// Cap on each motion component of its command.
+    pub expert_max_action: f64,
+    /// `waypoints` or `funnel`.
+    pub expert_approach: String,
+    /// Noise seeds 0..N, one demo file per task each.
+    pub noise_seeds: u64,
+    /// Fraction of demos held out of training (`mask/valid`).
+    #[serde(default = "default_valid_fraction")]
+    pub valid_fraction: f64,
+}
+
+impl Default for CollectStyle {
+    fn default() -> Self {
+        CollectStyle {
+            expert_gain: default_expert_gain(),
+            expert_max_action: default_expert_max_action(),
+            expert_approach: default_expert_approach(),
+            noise_seeds: default_noise_seeds(),
+            valid_fraction: default_valid_fraction(),
+        }
+    }
 }
 
 /// A variant with its config resolved (file + overrides, validated, in canonical TOML).
@@ -158,6 +223,12 @@ pub struct ResolvedPlan {
     pub image_size: usize,
     /// Demo points.
     pub points: usize,
+    /// The expert and its noise seeds.
+    #[serde(default)]
+    pub collect: CollectStyle,
+    /// Actions executed per chunk in the evaluations (`None`: all).
+    #[serde(default)]
+    pub execute: Option<usize>,
     /// Training seeds.
     pub seeds: Vec<u64>,
     /// Steps per training.
@@ -340,6 +411,24 @@ impl Plan {
         if self.image_size == 0 || self.points == 0 {
             bail!("image_size / points: expected at least 1, found {} / {}", self.image_size, self.points);
         }
+        if !(self.expert_gain > 0.0 && self.expert_gain <= 1.0) {
+            bail!("expert_gain: expected a fraction in (0, 1], found {}", self.expert_gain);
+        }
+        if !(self.expert_max_action > 0.0 && self.expert_max_action <= 1.0) {
+            bail!("expert_max_action: expected a cap in (0, 1], found {}", self.expert_max_action);
+        }
+        if self.expert_approach != "waypoints" && self.expert_approach != "funnel" {
+            bail!("expert_approach: expected \"waypoints\" or \"funnel\", found {:?}", self.expert_approach);
+        }
+        if !(0.0..1.0).contains(&self.valid_fraction) {
+            bail!("valid_fraction: expected a fraction in [0, 1), found {}", self.valid_fraction);
+        }
+        if self.noise_seeds == 0 {
+            bail!("noise_seeds: expected at least 1, found 0");
+        }
+        if self.execute == Some(0) {
+            bail!("execute: expected at least 1 action per chunk (leave it out to execute all), found 0");
+        }
         let mut tasks: Vec<(String, String)> = Vec::new();
         let mut units: Vec<Unit> = Vec::new();
         for g in &self.groups {
@@ -409,6 +498,14 @@ impl Plan {
             collect_seed: self.collect_seed,
             image_size: self.image_size,
             points: self.points,
+            collect: CollectStyle {
+                expert_gain: self.expert_gain,
+                expert_max_action: self.expert_max_action,
+                expert_approach: self.expert_approach.clone(),
+                noise_seeds: self.noise_seeds,
+                valid_fraction: self.valid_fraction,
+            },
+            execute: self.execute,
             seeds: self.seeds.clone(),
             steps: self.steps,
             epochs: self.epochs,
@@ -479,6 +576,13 @@ impl ResolvedPlan {
         put("collect_seed", self.collect_seed.to_string(), Scope::Data);
         put("image_size", self.image_size.to_string(), Scope::Data);
         put("points", self.points.to_string(), Scope::Data);
+        let c = &self.collect;
+        put("expert_gain", c.expert_gain.to_string(), Scope::Data);
+        put("expert_max_action", c.expert_max_action.to_string(), Scope::Data);
+        put("expert_approach", c.expert_approach.clone(), Scope::Data);
+        put("noise_seeds", c.noise_seeds.to_string(), Scope::Data);
+        put("valid_fraction", c.valid_fraction.to_string(), Scope::Data);
+        put("execute", format!("{:?}", self.execute), Scope::Eval);
         put("train_per", format!("{:?}", self.train_per), Scope::Train);
         put("scale", self.scale.clone(), Scope::Train);
         put("steps", format!("{:?}", self.steps), Scope::Train);
@@ -605,6 +709,11 @@ mod tests {
         let p = Plan::from_toml(&plan("").replace("\"Stove\"]", "\"Oven\"]"), false).unwrap();
         let e = format!("{:#}", p.resolve(base(), false, &groups, &task).unwrap_err());
         assert!(e.contains("groups") && e.contains("Oven") && e.contains("Drawer, Stove"), "{e}");
+        for (extra, field) in [("noise_seeds = 0", "noise_seeds"), ("expert_gain = 1.5", "expert_gain"), ("expert_approach = \"spiral\"", "expert_approach"), ("execute = 0", "execute")] {
+            let p = Plan::from_toml(&plan(extra), false).unwrap();
+            let e = p.resolve(base(), false, &groups, &task).unwrap_err().to_string();
+            assert!(e.starts_with(field), "{extra}: {e}");
+        }
         let p = Plan::from_toml(&plan("").replace("embed_dim = 32", "embed_dimm = 32"), false).unwrap();
         let e = format!("{:#}", p.resolve(base(), false, &groups, &task).unwrap_err());
         assert!(e.contains("variants.a") && e.contains("embed_dimm"), "{e}");
@@ -632,6 +741,16 @@ mod tests {
         d.demos = 3;
         r.check_compatible(&d, false, &none, false).unwrap();
         assert!(r.check_compatible(&d, true, &none, false).unwrap_err().to_string().contains("demos: 2 -> 3"));
+        // The expert's style and noise seeds are the demos'; execute is the evaluations'.
+        let mut x = r.clone();
+        x.collect.noise_seeds = 3;
+        x.collect.expert_gain = 0.3;
+        let e = r.check_compatible(&x, true, &none, false).unwrap_err().to_string();
+        assert!(e.contains("noise_seeds: 1 -> 3") && e.contains("expert_gain: 0.8 -> 0.3"), "{e}");
+        let mut x = r.clone();
+        x.execute = Some(5);
+        r.check_compatible(&x, true, &all, false).unwrap();
+        assert!(r.check_compatible(&x, true, &all, true).unwrap_err().to_string().contains("execute: None -> Some(5)"));
         // Adding a seed or a variant touches nothing finished.
         let mut s = r.clone();
         s.seeds.push(7);
@@ -639,6 +758,25 @@ mod tests {
         r.check_compatible(&s, true, &all, true).unwrap();
         assert_ne!(r.fingerprint(), s.fingerprint());
         assert_eq!(r.fingerprint(), r.clone().fingerprint());
+    }
+
+    #[cfg(feature = "sim")]
+    #[test]
+    fn the_default_gain_is_collects() {
+        assert_eq!(default_expert_gain(), crate::sim::expert::DEFAULT_GAIN);
+    }
+
+    /// A plan.lock.json written before the expert fields existed reads as the defaults its demos
+    /// were collected with, so the same plan stays compatible.
+    #[test]
+    fn locks_without_the_expert_fields_read_as_the_old_defaults() {
+        let r = Plan::from_toml(&plan(""), false).unwrap().resolve(base(), false, &groups, &task).unwrap();
+        let mut v = serde_json::to_value(&r).unwrap();
+        let m = v.as_object_mut().unwrap();
+        assert!(m.remove("collect").is_some() && m.remove("execute").is_some());
+        let old: ResolvedPlan = serde_json::from_value(v).unwrap();
+        assert_eq!(old, r);
+        old.check_compatible(&r, true, &|_: &str| true, true).unwrap();
     }
 
     #[test]

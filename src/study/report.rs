@@ -398,6 +398,8 @@ mod tests {
             collect_seed: 0,
             image_size: 64,
             points: 512,
+            collect: Default::default(),
+            execute: None,
             seeds: vec![0, 1],
             steps: Some(3),
             epochs: None,

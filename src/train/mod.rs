@@ -51,6 +51,11 @@ pub struct TrainArgs {
     pub resume: bool,
     /// Stop once this many optimiser steps are done in total (0: train nothing).
     pub max_steps: Option<u64>,
+    /// Fine-tune: start from this run directory's EMA weights and normaliser instead of a fresh
+    /// network (a DAgger round, more data, another schedule). Its config must equal this one
+    /// except in `[train]` and `name`; the optimiser, EMA and learning-rate schedule start anew.
+    /// Read only when the run starts: a resumed run continues from its own checkpoint.
+    pub init: Option<PathBuf>,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -86,6 +91,9 @@ struct RunMeta {
     /// The expert that recorded the training demos (`None`: older runs, or data that does not say).
     #[serde(default)]
     data_expert: Option<crate::data::ExpertRecord>,
+    /// The run this one was fine-tuned from (`--init`), and that run's step.
+    #[serde(default)]
+    init: Option<(String, u64)>,
 }
 
 /// The summary `train` returns.
@@ -200,6 +208,13 @@ pub fn resume_differences(run: &Config, now: &Config) -> Vec<String> {
         .collect()
 }
 
+/// The fields in which `now` differs from the config of the run it is initialised from (`init`)
+/// that fine-tuning cannot accept: everything that shapes the network (all but `[train]`,
+/// `name` and the pretrained-weights path, which the run's weights replace).
+pub fn init_differences(init: &Config, now: &Config) -> Vec<String> {
+    resume_differences(init, now).into_iter().filter(|d| !d.starts_with("train.")).collect()
+}
+
 /// Whether `cfg`'s network reads point clouds.
 fn reads_points(cfg: &Config) -> bool {
     use crate::model::config::{Architecture, Variant};
@@ -264,6 +279,38 @@ fn model_for_checkpoint(cfg: &Config, device: Device) -> crate::Result<Policy> {
     let mut cfg = cfg.clone();
     cfg.fpvnet.sugar_weights = None;
     Policy::new(&cfg, device)
+}
+
+/// Checks that the run in `dir` can start a fine-tuned run of `cfg` (same network, same text
+/// encoder) and returns its directory, normaliser and step.
+fn open_init(dir: &Path, cfg: &Config, text: &crate::text::TextEncoder) -> Result<(PathBuf, Normalizer, u64)> {
+    let cfg_path = dir.join("config.toml");
+    let ema = dir.join(EMA_FILE);
+    if !cfg_path.exists() || !ema.exists() {
+        bail!("--init {}: expected a training run (config.toml and {EMA_FILE}), found none there", dir.display());
+    }
+    let prev = Config::load(&cfg_path)?;
+    let diffs = init_differences(&prev, cfg);
+    if !diffs.is_empty() {
+        bail!(
+            "--init: the run in {} has another network ({} field{} differ: {}); only [train] fields and name may change when fine-tuning",
+            dir.display(),
+            diffs.len(),
+            if diffs.len() == 1 { "" } else { "s" },
+            diffs.join("; ")
+        );
+    }
+    let meta = read_checkpoint_meta(&ema)?;
+    let rm: RunMeta = serde_json::from_value(meta.config).map_err(|e| anyhow!("{}: bad run metadata: {e}", ema.display()))?;
+    if rm.text_encoder != text.fingerprint() {
+        bail!(
+            "--init: the run in {} was trained with the text encoder {}, but this one uses {}; fine-tune with the same text model",
+            dir.display(),
+            rm.text_encoder,
+            text.fingerprint()
+        );
+    }
+    Ok((dir.to_path_buf(), rm.normalizer, meta.step))
 }
 
 /// Reads a run directory's config, normaliser and weights (EMA weights when `ema`).
@@ -365,6 +412,8 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             cfg.model.architecture
         );
     }
+    // What the checkpoints record about the data (the episodes themselves move into the dataset).
+    let (data_points, data_image_size, data_crop, data_expert) = (first.num_points, first.height, first.crop, first.expert);
     let samples: usize = args.episodes.iter().map(|e| e.len()).sum();
     let per_epoch = batches_per_epoch(samples, cfg.train.batch_size);
     if per_epoch == 0 {
@@ -432,7 +481,15 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     crate::fsio::atomic_write(&cfg_path, cfg_text.as_bytes())?;
     truncate_metrics(&metrics, start_step, per_epoch)?;
 
-    let model = if resume_from.is_some() { model_for_checkpoint(cfg, args.device)? } else { Policy::new(cfg, args.device)? };
+    // A fine-tuned run's starting point: the other run's EMA weights and normaliser.
+    let init = match (&args.init, &resume_from) {
+        (Some(dir), None) => Some(open_init(dir, cfg, text)?),
+        _ => None,
+    };
+    let model = if resume_from.is_some() || init.is_some() { model_for_checkpoint(cfg, args.device)? } else { Policy::new(cfg, args.device)? };
+    if let Some((dir, _, _)) = &init {
+        load_checkpoint(&dir.join(EMA_FILE), model.store())?;
+    }
     let embeddings = embed_instructions(&args.episodes, text)?;
     let trainable = model.store().trainable();
     let mut opt = AdamW::new(
@@ -449,11 +506,20 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             };
             (rm.normalizer.clone(), rng, rm.epoch_loss.unwrap_or((0.0, 0)))
         }
-        None => {
-            let mut n = Normalizer::fit(&args.episodes)?;
-            n.fit_lang(&embeddings)?;
-            (n, CountingRng::at(cfg.train.seed, 0), (0.0, 0))
-        }
+        None => match &init {
+            Some((_, norm, _)) => (norm.clone(), CountingRng::at(cfg.train.seed, 0), (0.0, 0)),
+            None => {
+                let mut n = Normalizer::fit(&args.episodes)?;
+                n.fit_lang(&embeddings)?;
+                (n, CountingRng::at(cfg.train.seed, 0), (0.0, 0))
+            }
+        },
+    };
+    // Where this run started from, kept in every checkpoint (a resumed run keeps its record).
+    let init_record = match (&resume_from, &init) {
+        (Some((_, rm)), _) => rm.init.clone(),
+        (None, Some((dir, _, step))) => Some((dir.display().to_string(), *step)),
+        (None, None) => None,
     };
     let mut ema = Ema::new(&trainable, cfg.train.ema_decay);
     if resume_from.is_some() {
@@ -462,7 +528,8 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     // Each sample: the frames the model sees, each with the actions one `sample` call returns.
     let (horizon, context) = (model.actions_per_call(), model.context());
     let data = Arc::new(
-        Dataset::new(args.episodes.clone(), normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
+        // Moved, not copied: a training set can be most of the machine's memory.
+        Dataset::new(args.episodes, normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
             .with_augment(cfg.train.augment)?
             .with_point_frame(cfg.model.point_frame),
     );
@@ -479,10 +546,11 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         samples: Some(samples),
         rng_words: Some(rng_words),
         epoch_loss: Some(epoch_loss),
-        data_points: Some(first.num_points),
-        data_image_size: Some(first.height),
-        data_crop: Some(first.crop),
-        data_expert: first.expert,
+        data_points: Some(data_points),
+        data_image_size: Some(data_image_size),
+        data_crop: Some(data_crop),
+        data_expert,
+        init: init_record.clone(),
     };
     let bar = if args.progress { indicatif::ProgressBar::new(target) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(

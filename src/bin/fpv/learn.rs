@@ -36,6 +36,12 @@ pub struct TrainCmd {
     /// Stop once this many optimiser steps are done in total (0 trains nothing).
     #[arg(long)]
     pub max_steps: Option<u64>,
+    /// Fine-tune: start from this run's EMA weights and normaliser (its config must match
+    /// --config except in [train] and name) with a fresh optimiser, EMA and schedule; e.g. a
+    /// DAgger round on its demos plus `fpv collect --policy` data. Ignored by --resume once the
+    /// run has a checkpoint (it continues from its own).
+    #[arg(long, value_name = "RUN")]
+    pub init: Option<PathBuf>,
     /// Every this many optimiser steps (and at the end), checkpoint and roll out the EMA policy
     /// on a few episodes: the success rate is printed and appended to OUT/evals.jsonl beside the
     /// loss. Training is unchanged (it resumes exactly after each evaluation).
@@ -444,7 +450,7 @@ pub fn run_train(a: &TrainCmd) -> Result<()> {
     };
     install_ctrlc();
     let s = match &evals {
-        None => train(TrainArgs { config, episodes, out: a.out.clone(), device, resume: a.resume, max_steps: a.max_steps, progress: true }, &text)?,
+        None => train(TrainArgs { config, episodes, out: a.out.clone(), device, resume: a.resume, max_steps: a.max_steps, init: a.init.clone(), progress: true }, &text)?,
         Some(ev) => {
             // Train to the next multiple of `every`, evaluate, resume; exact resume makes the
             // weights those of one uninterrupted run.
@@ -452,7 +458,7 @@ pub fn run_train(a: &TrainCmd) -> Result<()> {
             let mut total: Option<fpvnet::train::TrainSummary> = None;
             loop {
                 let max = a.max_steps.map_or(target, |m| m.min(target));
-                let s = train(TrainArgs { config: config.clone(), episodes: episodes.clone(), out: a.out.clone(), device, resume, max_steps: Some(max), progress: true }, &text)?;
+                let s = train(TrainArgs { config: config.clone(), episodes: episodes.clone(), out: a.out.clone(), device, resume, max_steps: Some(max), init: a.init.clone(), progress: true }, &text)?;
                 resume = true;
                 let mut t = total.take().unwrap_or(fpvnet::train::TrainSummary { new_steps: 0, ..s.clone() });
                 if t.new_steps == 0 {

@@ -93,18 +93,35 @@ pub fn load_plan(path: &Path, paper_scale: bool) -> Result<(ResolvedPlan, PaperN
     Ok((r, paper))
 }
 
-fn data_path(out: &Path, task: &str) -> PathBuf {
-    out.join("data").join(format!("{task}.hdf5"))
+/// A task's demo files with their noise seeds: `data/<Task>.hdf5` for a plan of one noise seed,
+/// `data/<Task>-n<K>.hdf5` for K in 0..noise_seeds otherwise.
+fn data_files(plan: &ResolvedPlan, out: &Path, task: &str) -> Vec<(u64, PathBuf)> {
+    let dir = out.join("data");
+    match plan.collect.noise_seeds {
+        1 => vec![(0, dir.join(format!("{task}.hdf5")))],
+        n => (0..n).map(|k| (k, dir.join(format!("{task}-n{k}.hdf5")))).collect(),
+    }
 }
 
 fn hostname() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname").map(|s| s.trim().to_string()).unwrap_or_else(|_| "unknown".into())
 }
 
-/// Collects `task`'s demos unless they exist, under a lock file so that shards sharing a folder
-/// collect each task once. A lock left by a dead process on this host is taken over.
+/// Collects `task`'s demos (one file per noise seed) unless they exist.
 fn ensure_demos(plan: &ResolvedPlan, out: &Path, task: &str) -> Result<()> {
-    let path = data_path(out, task);
+    for (k, path) in data_files(plan, out, task) {
+        ensure_demo_file(plan, out, task, k, &path)?;
+        if STOP.load(Ordering::Relaxed) {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// Collects one demo file of `task` (noise seed `noise_seed`) unless it exists, under a lock file
+/// so that shards sharing a folder collect each once. A lock left by a dead process on this host
+/// is taken over.
+fn ensure_demo_file(plan: &ResolvedPlan, out: &Path, task: &str, noise_seed: u64, path: &Path) -> Result<()> {
     let lock = path.with_extension("hdf5.lock");
     let mut said = false;
     loop {
@@ -136,14 +153,25 @@ fn ensure_demos(plan: &ResolvedPlan, out: &Path, task: &str) -> Result<()> {
             Err(e) => return Err(anyhow!("creating {}: {e}", lock.display())),
         }
     }
-    let resume = partial_path(&path).exists();
-    eprintln!("[study] collecting {} demos of {task}{}", plan.demos, if resume { " (resuming)" } else { "" });
+    let resume = partial_path(path).exists();
+    let of_seed = if plan.collect.noise_seeds > 1 { format!(" (noise seed {noise_seed})") } else { String::new() };
+    eprintln!("[study] collecting {} demos of {task}{of_seed}{}", plan.demos, if resume { " (resuming)" } else { "" });
     // Parsed like the command line, so that fields added to `fpv collect` keep their defaults.
     let mut argv: Vec<String> = vec!["collect".into(), "--task".into(), task.into(), "--out".into(), path.display().to_string()];
     for (k, v) in [("--demos", plan.demos), ("--image-size", plan.image_size), ("--points", plan.points)] {
         argv.extend([k.to_string(), v.to_string()]);
     }
     argv.extend(["--split".into(), "train".into(), "--seed".into(), plan.collect_seed.to_string(), "--crop".into(), "kitchen".into()]);
+    let c = &plan.collect;
+    for (k, v) in [
+        ("--noise-seed", noise_seed.to_string()),
+        ("--expert-gain", c.expert_gain.to_string()),
+        ("--expert-max-action", c.expert_max_action.to_string()),
+        ("--expert-approach", c.expert_approach.clone()),
+        ("--valid-fraction", c.valid_fraction.to_string()),
+    ] {
+        argv.extend([k.to_string(), v]);
+    }
     if resume {
         argv.push("--resume".into());
     }
@@ -183,7 +211,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
     let steps_done = match steps_done {
         Some(s) => s,
         None => {
-            let files: Vec<PathBuf> = unit.tasks.iter().map(|t| data_path(out, t)).collect();
+            let files: Vec<PathBuf> = unit.tasks.iter().flat_map(|t| data_files(plan, out, t)).map(|(_, p)| p).collect();
             let episodes = load_episodes(&files, &cfg)?;
             let max_steps = plan.steps;
             if let Some(s) = plan.steps {
@@ -193,7 +221,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
                 cfg.train.epochs = s.div_ceil(per_epoch) as usize;
             }
             let resume = dir.join(fpvnet::train::MODEL_FILE).exists();
-            let s = train(TrainArgs { config: cfg.clone(), episodes, out: dir.clone(), device, resume, max_steps, progress: true }, text)
+            let s = train(TrainArgs { config: cfg.clone(), episodes, out: dir.clone(), device, resume, max_steps, init: None, progress: true }, text)
                 .with_context(|| format!("training cell {}", cell.label()))?;
             let finished = max_steps.map_or(s.epochs >= cfg.train.epochs, |m| s.steps >= m);
             if !finished {
@@ -223,7 +251,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         crop: fpvnet::data::PointCrop::Kitchen,
         gif_dir: gifs.then(|| dir.join("gifs")),
         device,
-        execute: None,
+        execute: plan.execute,
         expert: run_expert,
         drive_expert: false,
     };
@@ -277,7 +305,7 @@ fn lock_plan(out: &Path, plan: &ResolvedPlan, plan_file: &Path) -> Result<()> {
     let lock = out.join("plan.lock.json");
     if let Ok(text) = std::fs::read_to_string(&lock) {
         let old: ResolvedPlan = serde_json::from_str(&text).map_err(|e| anyhow!("{}: {e}", lock.display()))?;
-        let data = old.tasks.iter().any(|(t, _)| data_path(out, t).exists() || partial_path(&data_path(out, t)).exists());
+        let data = old.tasks.iter().flat_map(|(t, _)| data_files(&old, out, t)).any(|(_, p)| p.exists() || partial_path(&p).exists());
         let cells = old.cells();
         let started = |v: &str| cells.iter().any(|c| (v.is_empty() || c.variant == v) && c.dir(out).join("config.toml").exists());
         let finished = cells.iter().any(|c| c.dir(out).join("cell.json").exists());
