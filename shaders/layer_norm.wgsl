@@ -4,14 +4,7 @@
 // flags: bit 0 = weight given, bit 1 = bias given, bit 2 = RMS norm. An absent weight or bias is
 // bound to the context's placeholder buffer; the flags keep it from being read.
 
-struct Params {
-    rows: u32,
-    d: u32,
-    eps: f32,
-    flags: u32,
-}
-
-const WG: u32 = WG_ROW;
+// Params (rows, d, eps, flags) and WG: shaders/common/norm_params.wgsl.
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> w: array<f32>;

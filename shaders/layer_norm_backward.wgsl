@@ -5,14 +5,7 @@
 //   RMS norm:   dx = rstd * (g - xhat * mean(g * xhat))          (xhat = x * rstd)
 // CPU twin: cpu::layer_norm::normalize_backward. flags: bit 2 = RMS norm.
 
-struct Params {
-    rows: u32,
-    d: u32,
-    eps: f32,
-    flags: u32,
-}
-
-const WG: u32 = WG_ROW;
+// Params (rows, d, eps, flags) and WG: shaders/common/norm_params.wgsl.
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> g: array<f32>;

@@ -334,3 +334,51 @@ fn init_starts_from_another_runs_ema_weights() {
         let _ = std::fs::remove_dir_all(d);
     }
 }
+
+/// Clouds down-sampled once by the dataset (`Dataset::with_points`, what `train` does) give the
+/// model exactly the input its own FPS would pick from the stored clouds: the same loss, bit for
+/// bit, from the same noise. Clouds at or below the size are kept as they are.
+#[test]
+fn clouds_sampled_at_load_match_the_models_own_fps() {
+    use fpvnet::data::dataset::{Dataset, Normalizer};
+    use rand::SeedableRng;
+    let cfg = tiny_config();
+    let eps = episodes();
+    assert!(eps[0].num_points > cfg.model.num_points, "the fixture must hold more points than the model reads");
+    let emb: std::collections::HashMap<String, Vec<f32>> =
+        eps.iter().enumerate().map(|(i, e)| (e.lang.clone(), common::rand(cfg.model.text_dim, 40 + i as u64, 1.0))).collect();
+    let mut norm = Normalizer::fit(&eps).unwrap();
+    norm.fit_lang(&emb).unwrap();
+    let model = fpvnet::model::Policy::new(&cfg, Device::Cpu).unwrap();
+    // Random weights everywhere: at its initialisation (AdaLN-zero) the network ignores its
+    // tokens, and the check would hold for any choice of points.
+    for (i, p) in model.store().trainable().iter().enumerate() {
+        let n: usize = p.shape().iter().product();
+        p.set(fpvnet::Tensor::from_vec(common::rand(n, 1000 + i as u64, 0.3), &p.shape(), Device::Cpu).unwrap()).unwrap();
+    }
+    let ds = |points: usize| {
+        Dataset::new(eps.clone(), norm.clone(), emb.clone(), model.actions_per_call(), cfg.model.image_size, model.context()).unwrap().with_points(points).unwrap()
+    };
+    let (full, reduced) = (ds(0), ds(cfg.model.num_points));
+    assert_eq!((full.episodes()[0].num_points, reduced.episodes()[0].num_points), (80, cfg.model.num_points));
+    assert_eq!(reduced.episodes()[1].point_cloud.len(), eps[1].len() * cfg.model.num_points * fpvnet::data::POINT_DIM);
+    assert_eq!(ds(500).episodes()[0].point_cloud, eps[0].point_cloud, "a cloud below the size is kept");
+    let ids = [0, 3, 5, 7];
+    let loss = |d: &Dataset| {
+        let (obs, actions) = fpvnet::train::batch_to_observation(&d.batch(&ids).unwrap(), Device::Cpu).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        model.loss(&obs, &actions, &mut rng).unwrap().item().unwrap()
+    };
+    let (a, b) = (loss(&full), loss(&reduced));
+    assert!(a.is_finite());
+    // The points do reach the loss: another choice of 64 points (the first ones) changes it.
+    let mut first = eps.clone();
+    for e in &mut first {
+        let n = e.num_points;
+        e.point_cloud = e.point_cloud.chunks(n * fpvnet::data::POINT_DIM).flat_map(|c| c[..cfg.model.num_points * fpvnet::data::POINT_DIM].to_vec()).collect();
+        e.num_points = cfg.model.num_points;
+    }
+    let other = Dataset::new(first, norm.clone(), emb.clone(), model.actions_per_call(), cfg.model.image_size, model.context()).unwrap();
+    assert_ne!(loss(&other).to_bits(), a.to_bits(), "the loss must depend on which points the model sees");
+    assert_eq!(a.to_bits(), b.to_bits(), "loss on the stored clouds {a} vs on the clouds sampled at load {b}");
+}

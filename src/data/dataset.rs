@@ -398,6 +398,34 @@ impl Dataset {
         Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context, augment: Augment::default(), point_frame: PointFrame::Base })
     }
 
+    /// The same dataset with every stored cloud down-sampled to `num_points` by farthest point
+    /// sampling, once, instead of inside the model at every training step (the point encoders
+    /// FPS-sample clouds larger than `model.num_points`). For clouds in the base frame the model
+    /// then sees exactly the points, in the same order, that its own FPS would have picked (the
+    /// same kernel, from index 0, on the same xyz); point jitter then moves the chosen points
+    /// instead of perturbing the choice. It cuts the clouds' memory by N / num_points (4x for
+    /// 4096-point demos and a 1024-point model). Clouds of at most `num_points` are kept.
+    pub fn with_points(mut self, num_points: usize) -> Result<Dataset> {
+        let n = self.episodes[0].num_points;
+        if num_points == 0 || num_points >= n {
+            return Ok(self);
+        }
+        for e in &mut self.episodes {
+            let t = e.len();
+            let idx = crate::backend::cpu::fps::fps(&e.point_cloud, t, n, POINT_DIM, num_points, 0);
+            let mut kept = Vec::with_capacity(t * num_points * POINT_DIM);
+            for (f, frame) in idx.chunks(num_points).enumerate() {
+                let cloud = &e.point_cloud[f * n * POINT_DIM..(f + 1) * n * POINT_DIM];
+                for &i in frame {
+                    kept.extend_from_slice(&cloud[i as usize * POINT_DIM..(i as usize + 1) * POINT_DIM]);
+                }
+            }
+            e.point_cloud = kept;
+            e.num_points = num_points;
+        }
+        Ok(self)
+    }
+
     /// Number of samples (one per step of every episode).
     pub fn len(&self) -> usize {
         self.index.len()

@@ -73,6 +73,10 @@ pub struct EpisodeResult {
     /// Fraction of steps whose gripper command (open / close) agreed with the expert's.
     #[serde(default)]
     pub gripper_agreement: f64,
+    /// The episode's instruction (which fixture it asked for: a failure table can then tell a
+    /// policy that ignores "left" / "right" from one that misses the right handle).
+    #[serde(default)]
+    pub instruction: String,
 }
 
 impl TaskResult {
@@ -200,8 +204,9 @@ impl Report {
             for e in fails {
                 let dist = e.target_dist.map_or("-".to_string(), |d| format!("{d:.3} m"));
                 s += &format!(
-                    "  seed {}: stage {}/{}, {dist} from its target, action rmse {:.3}, gripper agreement {:.0}%\n",
+                    "  seed {} ({:?}): stage {}/{}, {dist} from its target, action rmse {:.3}, gripper agreement {:.0}%\n",
                     e.seed,
+                    e.instruction,
                     e.stage,
                     e.stages,
                     e.action_rmse,

@@ -187,6 +187,7 @@ fn rollout(
                     target_dist,
                     action_rmse: round6((sq_err / (6 * n_act.max(1)) as f64).sqrt()),
                     gripper_agreement: round6(grip_agree as f64 / n_act.max(1) as f64),
+                    instruction: env.instruction().to_string(),
                 });
             }
         }

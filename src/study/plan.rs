@@ -142,8 +142,9 @@ fn default_expert_approach() -> String {
 fn default_noise_seeds() -> u64 {
     1
 }
+/// `fpv collect`'s default (`data::hdf5::DEFAULT_VALID_FRACTION`, which needs the `sim` feature).
 fn default_valid_fraction() -> f64 {
-    crate::data::hdf5::DEFAULT_VALID_FRACTION
+    0.1
 }
 fn default_eval_seed() -> u64 {
     1_000_000
@@ -762,8 +763,9 @@ mod tests {
 
     #[cfg(feature = "sim")]
     #[test]
-    fn the_default_gain_is_collects() {
+    fn the_defaults_are_collects() {
         assert_eq!(default_expert_gain(), crate::sim::expert::DEFAULT_GAIN);
+        assert_eq!(default_valid_fraction(), crate::data::hdf5::DEFAULT_VALID_FRACTION);
     }
 
     /// A plan.lock.json written before the expert fields existed reads as the defaults its demos

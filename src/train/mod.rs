@@ -531,7 +531,8 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         // Moved, not copied: a training set can be most of the machine's memory.
         Dataset::new(args.episodes, normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
             .with_augment(cfg.train.augment)?
-            .with_point_frame(cfg.model.point_frame),
+            .with_point_frame(cfg.model.point_frame)
+            .with_points(if reads_points(cfg) { cfg.model.num_points } else { 0 })?,
     );
     let schedule = if cfg.train.warmup_steps > 0 {
         LrSchedule::WarmupCosine { lr: cfg.train.lr, warmup_steps: cfg.train.warmup_steps as u64, total_steps, min_lr: cfg.train.lr * 0.1 }

@@ -14,7 +14,7 @@ crate::uniform! {
 pub static SHADER: Shader = Shader {
     name: "layer_norm",
     source: include_str!("../../../shaders/layer_norm.wgsl"),
-    common: &[Common::Reduce, Common::RowStats],
+    common: &[Common::Reduce, Common::RowStats, Common::NormParams],
     uniforms: &[NormParams::LAYOUT],
 };
 const ROWS: Kernel = Kernel { shader: &SHADER, entry: "layer_norm_rows" };
@@ -48,7 +48,7 @@ pub fn normalize(
 pub static BACKWARD_SHADER: Shader = Shader {
     name: "layer_norm_backward",
     source: include_str!("../../../shaders/layer_norm_backward.wgsl"),
-    common: &[Common::Reduce, Common::RowStats],
+    common: &[Common::Reduce, Common::RowStats, Common::NormParams],
     uniforms: &[NormParams::LAYOUT],
 };
 const BACKWARD_ROWS: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "layer_norm_backward_rows" };

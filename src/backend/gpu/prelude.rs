@@ -16,6 +16,8 @@ pub enum Common {
     RowStats,
     /// `broadcast.wgsl`: `BinaryParams` and `broadcast_offsets` (the family declares `bp`).
     Broadcast,
+    /// `norm_params.wgsl`: the layer-norm family's `Params` and its workgroup size `WG`.
+    NormParams,
     /// `activation.wgsl`: `erf_approx`, `stable_tanh`, `sigmoid`, `softplus` and GELU constants.
     Activation,
 }
@@ -27,6 +29,7 @@ impl Common {
             Common::Reduce => include_str!("../../../shaders/common/reduce.wgsl"),
             Common::RowStats => include_str!("../../../shaders/common/row_stats.wgsl"),
             Common::Broadcast => include_str!("../../../shaders/common/broadcast.wgsl"),
+            Common::NormParams => include_str!("../../../shaders/common/norm_params.wgsl"),
             Common::Activation => include_str!("../../../shaders/common/activation.wgsl"),
         }
     }
