@@ -405,3 +405,23 @@ fn fit_compares_first_frames_and_reports_every_demo() {
     }
     assert!(out.contains("demo 0") && out.contains("demo 1") && out.lines().any(|l| l.starts_with("all ")), "{out}");
 }
+
+/// Training samples clouds larger than the model's down when it loads them, but the run records
+/// the demos' own cloud size, which `fpv eval` renders by default (the policy then samples it
+/// down as in training).
+#[test]
+fn a_run_records_its_demos_cloud_size_not_the_models() {
+    let dir = root().join("points96");
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("CloseDrawer.hdf5");
+    let mut c = fpv();
+    c.args(["collect", "--task", "CloseDrawer", "--demos", "1", "--image-size", "32", "--points", "96", "--seed", "0", "--out"]).arg(&data);
+    run_ok(c);
+    let run = dir.join("run");
+    let mut c = fpv();
+    c.arg("train").arg("--config").arg(config()).arg("--data").arg(&data).arg("--out").arg(&run).args(["--max-steps", "1"]);
+    run_ok(c);
+    assert!(CONFIG.contains("num_points = 64"), "the config must read fewer points than the demos hold");
+    let meta = fpvnet::nn::checkpoint::read_checkpoint_meta(&run.join("model.safetensors")).unwrap();
+    assert_eq!(meta.config["data_points"].as_u64(), Some(96), "{}", meta.config);
+}

@@ -361,6 +361,7 @@ fn clouds_sampled_at_load_match_the_models_own_fps() {
     };
     let (full, reduced) = (ds(0), ds(cfg.model.num_points));
     assert_eq!((full.episodes()[0].num_points, reduced.episodes()[0].num_points), (80, cfg.model.num_points));
+    assert_eq!(reduced.episodes()[0].file_points(), 80, "the collected count stays known (what eval renders)");
     assert_eq!(reduced.episodes()[1].point_cloud.len(), eps[1].len() * cfg.model.num_points * fpvnet::data::POINT_DIM);
     assert_eq!(ds(500).episodes()[0].point_cloud, eps[0].point_cloud, "a cloud below the size is kept");
     let ids = [0, 3, 5, 7];

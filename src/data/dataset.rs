@@ -356,6 +356,33 @@ pub struct Dataset {
     pub point_frame: PointFrame,
 }
 
+/// Samples every cloud of `e` down to `num_points` by farthest point sampling, once, instead of
+/// inside the model at every training step (the point encoders FPS-sample clouds larger than
+/// `model.num_points`). For clouds in the base frame the model then sees exactly the points, in
+/// the same order, that its own FPS would have picked (the same kernel, from index 0, on the same
+/// xyz); point jitter then moves the chosen points instead of perturbing the choice. It cuts the
+/// clouds' memory by N / num_points (4x for 4096-point demos and a 1024-point model). Episodes
+/// with at most `num_points` points (or `num_points` 0) are left as they are;
+/// [`Episode::file_points`] still gives the collected count.
+pub fn sample_points(e: &mut Episode, num_points: usize) {
+    let n = e.num_points;
+    if num_points == 0 || num_points >= n {
+        return;
+    }
+    let t = e.len();
+    let idx = crate::backend::cpu::fps::fps(&e.point_cloud, t, n, POINT_DIM, num_points, 0);
+    let mut kept = Vec::with_capacity(t * num_points * POINT_DIM);
+    for (f, frame) in idx.chunks(num_points).enumerate() {
+        let cloud = &e.point_cloud[f * n * POINT_DIM..(f + 1) * n * POINT_DIM];
+        for &i in frame {
+            kept.extend_from_slice(&cloud[i as usize * POINT_DIM..(i as usize + 1) * POINT_DIM]);
+        }
+    }
+    e.stored_points = e.file_points();
+    e.point_cloud = kept;
+    e.num_points = num_points;
+}
+
 impl Dataset {
     /// A dataset over `episodes`; `embeddings` must hold every episode's instruction. Each sample
     /// carries `context` frames (at least 1; see the module doc) and a `horizon`-step action
@@ -377,10 +404,18 @@ impl Dataset {
         let first = &episodes[0];
         for (i, e) in episodes.iter().enumerate() {
             e.validate()?;
-            if e.cameras != first.cameras || e.height != first.height || e.width != first.width || e.num_points != first.num_points {
+            let same_points = e.num_points == first.num_points && e.file_points() == first.file_points();
+            if e.cameras != first.cameras || e.height != first.height || e.width != first.width || !same_points {
                 return Err(DataError::Invalid(format!(
                     "episode {i} has cameras {:?} at {}x{} with {} points; episode 0 has {:?} at {}x{} with {} points",
-                    e.cameras, e.height, e.width, e.num_points, first.cameras, first.height, first.width, first.num_points
+                    e.cameras,
+                    e.height,
+                    e.width,
+                    e.file_points(),
+                    first.cameras,
+                    first.height,
+                    first.width,
+                    first.file_points()
                 )));
             }
             if e.crop != first.crop {
@@ -398,30 +433,10 @@ impl Dataset {
         Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context, augment: Augment::default(), point_frame: PointFrame::Base })
     }
 
-    /// The same dataset with every stored cloud down-sampled to `num_points` by farthest point
-    /// sampling, once, instead of inside the model at every training step (the point encoders
-    /// FPS-sample clouds larger than `model.num_points`). For clouds in the base frame the model
-    /// then sees exactly the points, in the same order, that its own FPS would have picked (the
-    /// same kernel, from index 0, on the same xyz); point jitter then moves the chosen points
-    /// instead of perturbing the choice. It cuts the clouds' memory by N / num_points (4x for
-    /// 4096-point demos and a 1024-point model). Clouds of at most `num_points` are kept.
+    /// The same dataset with every cloud sampled down to `num_points` ([`sample_points`]).
     pub fn with_points(mut self, num_points: usize) -> Result<Dataset> {
-        let n = self.episodes[0].num_points;
-        if num_points == 0 || num_points >= n {
-            return Ok(self);
-        }
         for e in &mut self.episodes {
-            let t = e.len();
-            let idx = crate::backend::cpu::fps::fps(&e.point_cloud, t, n, POINT_DIM, num_points, 0);
-            let mut kept = Vec::with_capacity(t * num_points * POINT_DIM);
-            for (f, frame) in idx.chunks(num_points).enumerate() {
-                let cloud = &e.point_cloud[f * n * POINT_DIM..(f + 1) * n * POINT_DIM];
-                for &i in frame {
-                    kept.extend_from_slice(&cloud[i as usize * POINT_DIM..(i as usize + 1) * POINT_DIM]);
-                }
-            }
-            e.point_cloud = kept;
-            e.num_points = num_points;
+            sample_points(e, num_points);
         }
         Ok(self)
     }

@@ -271,6 +271,9 @@ pub struct Episode {
     pub width: usize,
     /// Points per step in `point_cloud` (0 when the file had none).
     pub num_points: usize,
+    /// Points per cloud in the file it was read from when its clouds were sampled down for a
+    /// model since ([`dataset::sample_points`]); 0 when they were not. See [`Episode::file_points`].
+    pub stored_points: usize,
     /// The crop its clouds were built with (from the file's `env_args`).
     pub crop: PointCrop,
     /// The expert that recorded it (from the file's `env_args`; `None` when they do not say).
@@ -325,6 +328,16 @@ impl Episode {
     /// Number of steps.
     pub fn len(&self) -> usize {
         self.actions.len() / ACTION_DIM
+    }
+
+    /// Points per cloud as collected (what a rollout must render for a policy trained on this
+    /// episode), also after its clouds were sampled down for a model.
+    pub fn file_points(&self) -> usize {
+        if self.stored_points > 0 {
+            self.stored_points
+        } else {
+            self.num_points
+        }
     }
 
     /// Whether no step was recorded.

@@ -413,7 +413,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         );
     }
     // What the checkpoints record about the data (the episodes themselves move into the dataset).
-    let (data_points, data_image_size, data_crop, data_expert) = (first.num_points, first.height, first.crop, first.expert);
+    let (data_points, data_image_size, data_crop, data_expert) = (first.file_points(), first.height, first.crop, first.expert);
     let samples: usize = args.episodes.iter().map(|e| e.len()).sum();
     let per_epoch = batches_per_epoch(samples, cfg.train.batch_size);
     if per_epoch == 0 {

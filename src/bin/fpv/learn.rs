@@ -220,7 +220,7 @@ impl TrainingEval {
             seed: a.eval_seed,
             execute: a.eval_execute,
             render_size: first.height,
-            num_points: first.num_points,
+            num_points: first.file_points(),
             crop: first.crop,
         })
     }
@@ -400,7 +400,17 @@ pub fn load_episodes(paths: &[PathBuf], config: &Config) -> Result<Vec<Episode>>
             None => (0..file.len()).collect(),
         };
         for i in ids {
-            let ep = file.read_demo_with(i, &data.keys).with_context(|| format!("{} demo {i}", f.display()))?;
+            let mut ep = file.read_demo_with(i, &data.keys).with_context(|| format!("{} demo {i}", f.display()))?;
+            // What training and fitting never read goes at once (depth maps were the largest
+            // part of a loaded demo; the simulator states are for replay), and the clouds are
+            // sampled down to the model's size, so that memory holds the training set only.
+            for d in &mut ep.depths {
+                *d = Vec::new();
+            }
+            (ep.states, ep.state_dim) = (Vec::new(), 0);
+            if needs_points {
+                fpvnet::data::dataset::sample_points(&mut ep, m.num_points);
+            }
             if needs_points && ep.num_points == 0 {
                 bail!(
                     "{}: data/{}/obs/{} is missing, but config {:?} ({:?}, {:?}) needs point clouds (RoboCasa's datasets have none): \
