@@ -425,3 +425,36 @@ fn a_run_records_its_demos_cloud_size_not_the_models() {
     let meta = fpvnet::nn::checkpoint::read_checkpoint_meta(&run.join("model.safetensors")).unwrap();
     assert_eq!(meta.config["data_points"].as_u64(), Some(96), "{}", meta.config);
 }
+
+/// `collect --policy --takeover K`: the policy drives for its first k <= K steps, then the expert;
+/// only the expert's part is recorded, so a demo starts where the policy left the hand (not at
+/// the kitchen's initial state) and every stored action is the expert's.
+#[test]
+fn collect_with_a_takeover_records_the_experts_part() {
+    if common::text().is_none() {
+        return;
+    }
+    let out = root().join("takeover.hdf5");
+    let _ = std::fs::remove_file(&out);
+    let mut c = collect_cmd(&out, 1);
+    c.arg("--policy").arg(reference_run()).args(["--takeover", "4", "--max-attempts", "4"]);
+    run_ok(c);
+    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    assert_eq!(f.len(), 1);
+    let ep = f.read_demo(0).unwrap();
+    let seed = ep.seed.unwrap();
+    // The expert's own demo of the same kitchen, from its initial state.
+    let fresh = root().join(format!("takeover-ref-{seed}.hdf5"));
+    let _ = std::fs::remove_file(&fresh);
+    let mut c = fpv();
+    c.args(["collect", "--task", "CloseDrawer", "--demos", "1", "--max-attempts", "1", "--image-size", "32", "--points", "64", "--noise", "0"]);
+    c.args(["--seed", &seed.to_string(), "--crop=-0.9,-0.6,-0.5,0.9,0.3,0.2", "--out"]).arg(&fresh);
+    run_ok(c);
+    let start = fpvnet::data::hdf5::DemoFile::open(&fresh).unwrap().read_demo(0).unwrap();
+    let moved: f32 = (0..3).map(|i| (ep.eef_pos[i] - start.eef_pos[i]).powi(2)).sum::<f32>().sqrt();
+    assert!(moved > 1e-4, "the recorded demo must start after the policy's steps, {moved} m from the initial hand");
+    assert!(ep.len() < start.len() + 250 && ep.actions.iter().all(|a| a.is_finite() && a.abs() <= 1.0 + 1e-6));
+    let mut bad = collect_cmd(&root().join("t0.hdf5"), 1);
+    let bad = bad.arg("--policy").arg(reference_run()).args(["--takeover", "0"]).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--takeover must be at least 1"), "{}", String::from_utf8_lossy(&bad.stderr));
+}

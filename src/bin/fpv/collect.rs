@@ -99,6 +99,13 @@ pub struct CollectArgs {
     /// With --policy: actions of each sampled chunk executed before observing again.
     #[arg(long, default_value_t = 5, requires = "policy")]
     pub execute: usize,
+    /// With --policy: the expert takes over after the policy's first k steps (k drawn per episode
+    /// from 1..=K), and only the expert's part is recorded, as a demo that starts where the
+    /// policy had drifted to (kept when it succeeds). Without it every step is the policy's, and
+    /// its chunk labels are per-step corrections along the policy's path, not a plan the expert
+    /// would execute (EXPERIMENTS.md, R2d).
+    #[arg(long, value_name = "K", requires = "policy")]
+    pub takeover: Option<usize>,
 }
 
 /// The policy that acts in `fpv collect --policy` (DAgger), with what it needs to act.
@@ -107,6 +114,7 @@ pub struct PolicyDriver {
     norm: fpvnet::data::dataset::Normalizer,
     text: fpvnet::text::TextEncoder,
     execute: usize,
+    takeover: Option<usize>,
     device: fpvnet::Device,
 }
 
@@ -136,7 +144,10 @@ impl PolicyDriver {
         if text.fingerprint() != r.text_encoder {
             bail!("--policy {}: trained with text encoder {}, but the one loaded now is {}; set FPV_TEXT_MODEL to the model it was trained with", run.display(), r.text_encoder, text.fingerprint());
         }
-        Ok(PolicyDriver { model: r.model, norm: r.normalizer, text, execute: args.execute, device })
+        if args.takeover == Some(0) {
+            bail!("--takeover must be at least 1 (the policy's steps before the expert takes over); found 0");
+        }
+        Ok(PolicyDriver { model: r.model, norm: r.normalizer, text, execute: args.execute, takeover: args.takeover, device })
     }
 }
 
@@ -526,6 +537,8 @@ pub fn run_episode(
     };
     let mut queue = std::collections::VecDeque::new();
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed ^ 0xDA66);
+    // --takeover K: the step at which the expert takes the policy's place (and recording starts).
+    let takeover_at = driver.and_then(|d| d.takeover).map(|k| rand::Rng::random_range(&mut rng, 1..=k));
     loop {
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
         // A cloud of zeros means that no depth pixel fell inside the crop box: refuse rather
@@ -536,7 +549,10 @@ pub fn run_episode(
         let state = env.state();
         let proprio = proprio(&env);
         let a = expert.actions(&env);
-        let (executed, action) = match agent.as_mut() {
+        let policy_acts = takeover_at.is_none_or(|k| env.t() < k);
+        let (executed, action) = match agent.as_mut().filter(|_| policy_acts) {
+            // Taken over from a policy: the noise-free shadow acts (the drift is the perturbation).
+            None if takeover_at.is_some() => (a.clean, a.clean),
             None => (a.executed, if style.record_clean { a.clean } else { a.executed }),
             Some((d, agent)) => {
                 if queue.is_empty() {
@@ -555,11 +571,19 @@ pub fn run_episode(
             reward: if r.success { 1.0 } else { 0.0 },
             done: r.done,
         };
-        ep.push(&step)?;
+        if takeover_at.is_none() || !policy_acts {
+            ep.push(&step)?;
+        }
         if r.done {
             let len = ep.len();
-            // A policy's episodes are all kept: their states, failed or not, are what DAgger adds.
-            return Ok((if r.success || driver.is_some() { Some(ep) } else { None }, len));
+            // A policy's episodes are all kept: their states, failed or not, are what DAgger
+            // adds. Taken-over episodes are demos: kept when the expert succeeded from the
+            // policy's state (not when the policy finished before the takeover).
+            let keep = match takeover_at {
+                Some(_) => r.success && len > 0,
+                None => r.success || driver.is_some(),
+            };
+            return Ok((keep.then_some(ep), len));
         }
     }
 }
