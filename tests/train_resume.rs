@@ -357,7 +357,7 @@ fn clouds_sampled_at_load_match_the_models_own_fps() {
         p.set(fpvnet::Tensor::from_vec(common::rand(n, 1000 + i as u64, 0.3), &p.shape(), Device::Cpu).unwrap()).unwrap();
     }
     let ds = |points: usize| {
-        Dataset::new(eps.clone(), norm.clone(), emb.clone(), model.actions_per_call(), cfg.model.image_size, model.context()).unwrap().with_points(points).unwrap()
+        Dataset::new(eps.clone(), norm.clone(), emb.clone(), model.actions_per_call(), cfg.model.image_size, model.context()).unwrap().with_points(points)
     };
     let (full, reduced) = (ds(0), ds(cfg.model.num_points));
     assert_eq!((full.episodes()[0].num_points, reduced.episodes()[0].num_points), (80, cfg.model.num_points));

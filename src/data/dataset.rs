@@ -434,11 +434,11 @@ impl Dataset {
     }
 
     /// The same dataset with every cloud sampled down to `num_points` ([`sample_points`]).
-    pub fn with_points(mut self, num_points: usize) -> Result<Dataset> {
+    pub fn with_points(mut self, num_points: usize) -> Dataset {
         for e in &mut self.episodes {
             sample_points(e, num_points);
         }
-        Ok(self)
+        self
     }
 
     /// Number of samples (one per step of every episode).

@@ -215,6 +215,11 @@ pub fn init_differences(init: &Config, now: &Config) -> Vec<String> {
     resume_differences(init, now).into_iter().filter(|d| !d.starts_with("train.")).collect()
 }
 
+/// `N field(s) differ: a; b` for a refusal message.
+fn list_differences(diffs: &[String]) -> String {
+    format!("{} field{} differ: {}", diffs.len(), if diffs.len() == 1 { "" } else { "s" }, diffs.join("; "))
+}
+
 /// Whether `cfg`'s network reads point clouds.
 fn reads_points(cfg: &Config) -> bool {
     use crate::model::config::{Architecture, Variant};
@@ -293,11 +298,9 @@ fn open_init(dir: &Path, cfg: &Config, text: &crate::text::TextEncoder) -> Resul
     let diffs = init_differences(&prev, cfg);
     if !diffs.is_empty() {
         bail!(
-            "--init: the run in {} has another network ({} field{} differ: {}); only [train] fields and name may change when fine-tuning",
+            "--init: the run in {} has another network ({}); only [train] fields and name may change when fine-tuning",
             dir.display(),
-            diffs.len(),
-            if diffs.len() == 1 { "" } else { "s" },
-            diffs.join("; ")
+            list_differences(&diffs)
         );
     }
     let meta = read_checkpoint_meta(&ema)?;
@@ -445,11 +448,9 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         let diffs = resume_differences(&prev, cfg);
         if !diffs.is_empty() {
             bail!(
-                "--resume: the run in {} was trained with another config ({} field{} differ: {}); only train.epochs (and --epochs / --max-steps) may change; use a new --out for a new run",
+                "--resume: the run in {} was trained with another config ({}); only train.epochs (and --epochs / --max-steps) may change; use a new --out for a new run",
                 out.display(),
-                diffs.len(),
-                if diffs.len() == 1 { "" } else { "s" },
-                diffs.join("; ")
+                list_differences(&diffs)
             );
         }
     }
@@ -532,7 +533,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         Dataset::new(args.episodes, normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
             .with_augment(cfg.train.augment)?
             .with_point_frame(cfg.model.point_frame)
-            .with_points(if reads_points(cfg) { cfg.model.num_points } else { 0 })?,
+            .with_points(if reads_points(cfg) { cfg.model.num_points } else { 0 }),
     );
     let schedule = if cfg.train.warmup_steps > 0 {
         LrSchedule::WarmupCosine { lr: cfg.train.lr, warmup_steps: cfg.train.warmup_steps as u64, total_steps, min_lr: cfg.train.lr * 0.1 }

@@ -139,7 +139,7 @@ pub fn run_fit(a: &FitCmd) -> Result<()> {
     let lens: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
     let data = fpvnet::data::dataset::Dataset::new(episodes, run.normalizer.clone(), emb, run.model.actions_per_call(), cfg.model.image_size, run.model.context())?
         .with_point_frame(cfg.model.point_frame)
-        .with_points(cfg.model.num_points)?;
+        .with_points(cfg.model.num_points);
     let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
     let dim = cfg.model.action_dim;
     // Per sample: max |error| over the 3 position components, and the gripper's |error|.
