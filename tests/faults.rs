@@ -355,6 +355,17 @@ fn collect_with_a_policy_keeps_its_episodes() {
     assert!(differs, "the policy's episode ({n} steps) retraces the expert's demo ({m} steps): did the expert drive?");
     // Labels are the expert's clean commands: motion components within its cap of 1.
     assert!(policy_ep.actions.iter().all(|a| a.is_finite() && a.abs() <= 1.0 + 1e-6));
+    // Each step is labelled with the expert's look-ahead chunk of the policy's horizon: it starts
+    // with the action the expert took at that state, and it is not the labels recorded after it
+    // (those answer the policy's states, not the expert's own).
+    let c = policy_ep.chunk_len;
+    assert_eq!(c, fpvnet::train::open_run(&reference_run(), fpvnet::Device::Cpu, true).unwrap().model.cfg().model.horizon);
+    let chunk = |t: usize| &policy_ep.action_chunks[t * c * 7..(t + 1) * c * 7];
+    for t in 0..n {
+        assert_eq!(&chunk(t)[..7], &policy_ep.actions[t * 7..t * 7 + 7], "step {t}: the plan starts with the expert's action");
+    }
+    let sequential = |t: usize| -> Vec<f32> { (t..t + c).flat_map(|k| policy_ep.actions[k.min(n - 1) * 7..k.min(n - 1) * 7 + 7].to_vec()).collect() };
+    assert!((0..n).any(|t| chunk(t) != sequential(t).as_slice()), "the chunk labels are just the next recorded actions");
 }
 
 /// `fpv train --eval-every K` stops at every multiple of K to roll the EMA policy out, then
@@ -454,6 +465,7 @@ fn collect_with_a_takeover_records_the_experts_part() {
     let moved: f32 = (0..3).map(|i| (ep.eef_pos[i] - start.eef_pos[i]).powi(2)).sum::<f32>().sqrt();
     assert!(moved > 1e-4, "the recorded demo must start after the policy's steps, {moved} m from the initial hand");
     assert!(ep.len() < start.len() + 250 && ep.actions.iter().all(|a| a.is_finite() && a.abs() <= 1.0 + 1e-6));
+    assert_eq!(ep.chunk_len, 0, "a taken-over demo is the expert's own: its next actions are its chunks");
     let mut bad = collect_cmd(&root().join("t0.hdf5"), 1);
     let bad = bad.arg("--policy").arg(reference_run()).args(["--takeover", "0"]).output().unwrap();
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--takeover must be at least 1"), "{}", String::from_utf8_lossy(&bad.stderr));

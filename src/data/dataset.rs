@@ -427,6 +427,12 @@ impl Dataset {
             if !embeddings.contains_key(&e.lang) {
                 return Err(DataError::Invalid(format!("episode {i}: no text embedding for instruction {:?}", e.lang)));
             }
+            if e.chunk_len > 0 && e.chunk_len < horizon {
+                return Err(DataError::Invalid(format!(
+                    "episode {i} labels each step with a chunk of {} actions, but the model predicts {horizon}; expected chunks of at least {horizon} (collect them with a policy of that horizon)",
+                    e.chunk_len
+                )));
+            }
         }
         image_to_chw(&vec![0; first.height * first.width * 3], first.height, first.width, image_size)?;
         let index = episodes.iter().enumerate().flat_map(|(i, e)| (0..e.len()).map(move |t| (i, t))).collect();
@@ -495,8 +501,12 @@ impl Dataset {
                 self.normalizer.normalize_proprio(&mut p);
                 b.proprio.extend(p);
                 for k in 0..self.horizon {
-                    let tt = (t + k).min(ep.len() - 1);
-                    let mut a = ep.actions[tt * ACTION_DIM..(tt + 1) * ACTION_DIM].to_vec();
+                    // A step with its own chunk label (a DAgger demo) learns that chunk.
+                    let (src, row) = match ep.chunk_len {
+                        0 => (&ep.actions, (t + k).min(ep.len() - 1)),
+                        c => (&ep.action_chunks, t * c + k),
+                    };
+                    let mut a = src[row * ACTION_DIM..(row + 1) * ACTION_DIM].to_vec();
                     self.normalizer.normalize_action(&mut a);
                     b.actions.extend(a);
                 }
@@ -607,6 +617,28 @@ mod tests {
         assert_eq!(b.images.len(), 3 * 2 * 2);
         assert_eq!(b.lang, vec![0.5, 0.25]);
         assert_eq!(b.points, vec![1.0; 12]);
+    }
+
+    #[test]
+    fn a_step_with_a_chunk_label_learns_that_chunk() {
+        // A DAgger demo: the executed actions are 0, 1, 2; each step's label is its own plan
+        // (10 t + k for k = 0..4), not the actions that followed it. A plain demo in the same
+        // dataset keeps the sequential chunks.
+        let mut dagger = episode(3, "x");
+        dagger.chunk_len = 5;
+        dagger.action_chunks = (0..3).flat_map(|t| (0..5).flat_map(move |k| [(10 * t + k) as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])).collect();
+        let eps = vec![episode(3, "x"), dagger];
+        let norm = Normalizer::fit(&eps).unwrap();
+        let (mean, std) = (norm.action_mean[0], norm.action_std[0]);
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let ds = Dataset::new(eps.clone(), norm.clone(), emb.clone(), 4, 2, 1).unwrap();
+        let first = |id: usize| -> Vec<f32> { ds.batch(&[id]).unwrap().actions.chunks(7).map(|a| (a[0] * std + mean).round()).collect() };
+        assert_eq!(first(1), [1.0, 2.0, 2.0, 2.0], "plain demo: the next actions, the last repeated");
+        assert_eq!(first(4), [10.0, 11.0, 12.0, 13.0], "DAgger demo step 1: its own plan");
+        assert_eq!(first(5), [20.0, 21.0, 22.0, 23.0]);
+        // Chunks shorter than the model's horizon are refused, naming both lengths.
+        let err = Dataset::new(eps, norm, emb, 6, 2, 1).err().expect("chunks shorter than the horizon").to_string();
+        assert!(err.contains("chunk of 5 actions") && err.contains("predicts 6"), "{err}");
     }
 
     #[test]

@@ -3,6 +3,8 @@
 //! ```text
 //! data.attrs: env_args (JSON string), total (steps over all demos)
 //! data/demo_<i>/actions                 [T, 7]        f32
+//! data/demo_<i>/action_chunks           [T, C, 7]     f32   optional: each step's training chunk
+//!                                                           (DAgger demos: the expert's plan)
 //! data/demo_<i>/obs/<camera>_image      [T, H, W, 3]  u8
 //! data/demo_<i>/obs/<camera>_depth      [T, H, W, 1]  f32   metres
 //! data/demo_<i>/obs/point_cloud         [T, N, 6]     f32   xyz (robot base frame) + rgb in [0, 1]
@@ -319,6 +321,10 @@ impl DemoWriter {
         let (h, w) = (ep.height, ep.width);
         // Per-step chunks for the big arrays: readers fetch single steps; whole-T chunks for the rest.
         put(&g, "actions", &ep.actions, &[t, ACTION_DIM], &[t, ACTION_DIM], &ctx)?;
+        if ep.chunk_len > 0 {
+            let c = ep.chunk_len;
+            put(&g, "action_chunks", &ep.action_chunks, &[t, c, ACTION_DIM], &[t, c, ACTION_DIM], &ctx)?;
+        }
         for (c, cam) in ep.cameras.iter().enumerate() {
             put(&obs, &format!("{cam}_image"), &ep.images[c], &[t, h, w, 3], &[1, h, w, 3], &ctx)?;
             if !ep.depths[c].is_empty() {
@@ -603,6 +609,11 @@ impl DemoFile {
         ep.rewards = self.read::<f32>(&g, &gk, "rewards", &[Some(t)], "[T]")?.0;
         ep.dones = self.read::<i64>(&g, &gk, "dones", &[Some(t)], "[T]")?.0.into_iter().map(|d| d != 0).collect();
         ep.actions = actions;
+        if g.link_exists("action_chunks") {
+            let (chunks, s) = self.read::<f32>(&g, &gk, "action_chunks", &[Some(t), None, Some(ACTION_DIM)], "[T, C, 7]")?;
+            ep.chunk_len = s[1];
+            ep.action_chunks = chunks;
+        }
         ep.model_file = read_str_attr(&g, "model_file", &self.path, &gk)?;
         ep.lang = self.instruction(&g, &gk);
         ep.seed = g.attr("seed").ok().and_then(|a| a.read_scalar::<i64>().ok()).map(|s| s as u64);
@@ -793,6 +804,8 @@ mod tests {
                 state: vec![k as f64 * 0.5; 11],
                 reward: if k + 1 == t { 1.0 } else { 0.0 },
                 done: k + 1 == t,
+                // Tag 50's demo carries per-step training chunks (a DAgger demo), 10's does not.
+                plan: if tag == 50 { (0..3).map(|j| [k as f32 + 0.1 * j as f32; 7]).collect() } else { Vec::new() },
             };
             ep.push(&step).unwrap();
         }
@@ -838,6 +851,9 @@ mod tests {
         assert_eq!(shape("data/demo_0/obs/left_agentview_depth"), [3, 4, 5, 1]);
         assert_eq!(shape("data/demo_0/obs/point_cloud"), [3, 8, 6]);
         assert_eq!(shape("data/demo_0/states"), [3, 11]);
+        assert_eq!(shape("data/demo_1/action_chunks"), [2, 3, 7]);
+        assert!(!h.link_exists("data/demo_0/action_chunks"), "a plain demo has no chunk labels");
+        assert_eq!(f.read_demo(1).unwrap().chunk_len, 3);
         let dt = |k: &str| h.dataset(k).unwrap().dtype().unwrap().to_descriptor().unwrap();
         assert_eq!(dt("data/demo_0/actions"), TypeDescriptor::Float(hdf5::types::FloatSize::U4));
         assert_eq!(dt("data/demo_0/dones"), TypeDescriptor::Integer(IntSize::U8));

@@ -258,6 +258,10 @@ pub struct Step {
     pub reward: f32,
     /// Whether the episode ended after this step.
     pub done: bool,
+    /// The chunk of actions that labels this step as a training target, when it is not simply the
+    /// next actions of the episode (`fpv collect --policy`: the expert's own plan from this state,
+    /// [`Episode::action_chunks`]); empty otherwise. Every step of an episode has one or none.
+    pub plan: Vec<[f32; ACTION_DIM]>,
 }
 
 /// A whole demonstration as flat, time-major buffers (the shapes of the HDF5 datasets).
@@ -304,6 +308,12 @@ pub struct Episode {
     pub rewards: Vec<f32>,
     /// `[T]`.
     pub dones: Vec<bool>,
+    /// `[T, C, 7]`: per step, the action chunk to learn from that step (C = `chunk_len`), when the
+    /// episode's own next actions are not it (DAgger: the actions are another policy's, the
+    /// chunk the expert's plan from each visited state). Empty, with `chunk_len` 0, otherwise.
+    pub action_chunks: Vec<f32>,
+    /// Steps per chunk of `action_chunks` (0: none).
+    pub chunk_len: usize,
     /// The MJCF of the scene, for replay.
     pub model_file: String,
     /// The language instruction.
@@ -374,6 +384,10 @@ impl Episode {
             self.num_points = step.point_cloud.len() / POINT_DIM;
             self.joint_dim = step.proprio.joint_pos.len();
             self.state_dim = step.state.len();
+            self.chunk_len = step.plan.len();
+        }
+        if step.plan.len() != self.chunk_len {
+            return Err(bad("plan (actions)", self.chunk_len, step.plan.len()));
         }
         if step.point_cloud.len() != self.num_points * POINT_DIM {
             return Err(bad("point cloud", self.num_points * POINT_DIM, step.point_cloud.len()));
@@ -397,6 +411,7 @@ impl Episode {
         self.states.extend_from_slice(&step.state);
         self.rewards.push(step.reward);
         self.dones.push(step.done);
+        self.action_chunks.extend(step.plan.iter().flatten());
         Ok(())
     }
 
@@ -440,6 +455,7 @@ impl Episode {
                 ("states".to_string(), self.states.len(), t * self.state_dim),
                 ("rewards".to_string(), self.rewards.len(), t),
                 ("dones".to_string(), self.dones.len(), t),
+                ("action_chunks".to_string(), self.action_chunks.len(), t * self.chunk_len * ACTION_DIM),
             ])
             .collect();
         if self.images.len() != self.cameras.len() {
@@ -457,8 +473,9 @@ impl Episode {
             }
         }
         // A NaN or infinity in what the model reads would surface much later as a NaN loss.
-        let floats: [(&str, &[f32]); 6] = [
+        let floats: [(&str, &[f32]); 7] = [
             ("actions", &self.actions),
+            ("action_chunks", &self.action_chunks),
             ("point_cloud", &self.point_cloud),
             ("robot0_eef_pos", &self.eef_pos),
             ("robot0_eef_quat", &self.eef_quat),
@@ -503,6 +520,7 @@ mod tests {
             state: vec![0.0; 4],
             reward: 0.0,
             done: false,
+            plan: Vec::new(),
         }
     }
 
@@ -521,6 +539,15 @@ mod tests {
         let mut bad = step(5, 7);
         bad.frames[0].rgb.pop();
         assert!(ep.push(&bad).is_err());
+        // Chunk labels: every step has one of the first step's length, or none.
+        let mut planned = step(5, 7);
+        planned.plan = vec![[0.5; ACTION_DIM]; 3];
+        let err = ep.push(&planned).unwrap_err().to_string();
+        assert!(err.contains("plan (actions) has 3 values, expected 0"), "{err}");
+        let mut ep = Episode::new(&["cam".to_string()], 2, 3);
+        ep.push(&planned).unwrap();
+        assert_eq!((ep.chunk_len, ep.action_chunks.len()), (3, 21));
+        ep.validate().unwrap();
     }
 
     #[test]

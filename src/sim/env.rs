@@ -62,6 +62,14 @@ pub struct Episode {
     pub place_at: [f64; 3],
 }
 
+/// A saved point of an episode ([`Env::snapshot`]).
+#[derive(Clone, Debug)]
+pub struct Snapshot {
+    state: Vec<f64>,
+    t: usize,
+    success_latched: bool,
+}
+
 /// One episode of a task.
 pub struct Env {
     spec: &'static TaskSpec,
@@ -544,6 +552,20 @@ impl Env {
         }
         self.data.set_state(state, STATE_SPEC).map_err(|e| SimError::Model(e.to_string()))?;
         self.data.forward();
+        Ok(())
+    }
+
+    /// Everything that [`Env::step`] changes: the MuJoCo state, the step count and the latched
+    /// success. [`Env::restore`] returns to it (e.g. after looking ahead with the expert).
+    pub fn snapshot(&self) -> Snapshot {
+        Snapshot { state: self.state(), t: self.t, success_latched: self.success_latched }
+    }
+
+    /// Returns to a [`Env::snapshot`] of this episode.
+    pub fn restore(&mut self, snap: &Snapshot) -> Result<(), SimError> {
+        self.set_state(&snap.state)?;
+        self.t = snap.t;
+        self.success_latched = snap.success_latched;
         Ok(())
     }
 

@@ -16,6 +16,7 @@ use std::rc::Rc;
 type TargetFn = Rc<dyn Fn(&Env) -> ([f64; 3], f64)>;
 type CondFn = Rc<dyn Fn(&Env) -> bool>;
 
+#[derive(Clone)]
 enum Until {
     /// Position within this distance (m) and orientation within 0.08 rad.
     Reached(f64),
@@ -25,6 +26,7 @@ enum Until {
     Cond(CondFn),
 }
 
+#[derive(Clone)]
 struct Stage {
     target: TargetFn,
     grip: f64,
@@ -46,7 +48,8 @@ pub struct ExpertAction {
     pub executed: [f32; 7],
 }
 
-/// A scripted expert for one episode.
+/// A scripted expert for one episode. A clone continues from the same stage (see [`Expert::plan`]).
+#[derive(Clone)]
 pub struct Expert {
     stages: Vec<Stage>,
     idx: usize,
@@ -208,6 +211,34 @@ impl Expert {
     /// Whether every stage has been executed.
     pub fn finished(&self) -> bool {
         self.idx >= self.stages.len()
+    }
+
+    /// The chunk of `steps` clean actions this expert would take from the current state, by
+    /// looking ahead: a copy of it drives the episode without noise and `env` is restored
+    /// afterwards (this expert is not advanced). Past the episode's end the last action repeats,
+    /// as a training chunk that runs past a demo's end does. Labels for states that another policy
+    /// visited (DAgger for a chunked policy): the next `steps` actions of one coherent plan, where
+    /// asking at every step would give corrections along the other policy's path.
+    pub fn plan(&self, env: &mut Env, steps: usize) -> Result<Vec<[f32; 7]>, SimError> {
+        let snap = env.snapshot();
+        // Restoring recomputes the kinematics from the state (after a step MuJoCo's are those of
+        // the last substep's start), so the plan starts where the episode continues after it.
+        env.restore(&snap)?;
+        let mut ahead = self.clone();
+        let mut out = Vec::with_capacity(steps);
+        let mut done = false;
+        while out.len() < steps {
+            if done {
+                let last = *out.last().expect("done only after a step");
+                out.push(last);
+                continue;
+            }
+            let a = ahead.actions(env).clean;
+            done = env.step(&a).done;
+            out.push(a);
+        }
+        env.restore(&snap)?;
+        Ok(out)
     }
 
     /// The next 7-D action for the current state, noise included: what the expert executes.

@@ -20,7 +20,7 @@ pub use spec::{ACTION_DIM, CAMERA_NAMES, POINT_DIM};
 #[cfg(feature = "sim")]
 pub use error::{SimError, Split};
 #[cfg(feature = "sim")]
-pub use env::{Env, Episode, Proprio, SimData, StepResult, CONTROL_HZ, SUBSTEPS};
+pub use env::{Env, Episode, Proprio, SimData, Snapshot, StepResult, CONTROL_HZ, SUBSTEPS};
 #[cfg(feature = "sim")]
 pub use expert::{run_expert_episode, Expert, ExpertAction, ExpertOutcome};
 #[cfg(feature = "sim")]

@@ -171,6 +171,35 @@ fn success_is_not_trivially_true_at_reset() {
 }
 
 #[test]
+fn expert_plan_is_what_the_expert_then_does_and_leaves_the_episode_as_it_was() {
+    // Looking ahead from a perturbed state gives the noise-free expert's next actions exactly
+    // (its hidden stage included), and neither the scene, the step count nor the expert moves.
+    let mut env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let mut expert = Expert::new(&env, 3).with_noise(0.0).with_gain(0.3).with_max_action(0.4);
+    for _ in 0..12 {
+        let a = expert.actions(&env).clean;
+        env.step(&[a[0] + 0.2, a[1] - 0.1, a[2], a[3], a[4], a[5], a[6]]);
+    }
+    let (s0, t0) = (env.state(), env.t());
+    let plan = expert.plan(&mut env, 10).unwrap();
+    assert_eq!((env.state(), env.t()), (s0, t0), "the look-ahead restores the episode");
+    assert_eq!(plan.len(), 10);
+    for (k, want) in plan.iter().enumerate() {
+        let a = expert.actions(&env).clean;
+        assert_eq!(&a, want, "planned action {k}");
+        env.step(&a);
+    }
+    assert_ne!(plan[0], plan[9], "the plan moves the hand (a constant plan would pass trivially)");
+    // Past the episode's end the last action repeats.
+    let mut env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let expert = Expert::new(&env, 3).with_noise(0.0).with_gain(0.3).with_max_action(0.4);
+    let horizon = env.spec().horizon;
+    let long = expert.plan(&mut env, horizon + 5).unwrap();
+    assert_eq!(env.t(), 0);
+    assert!(long[horizon..].iter().all(|a| *a == long[horizon - 1]), "repeats after the horizon");
+}
+
+#[test]
 fn dart_records_the_clean_command_and_executes_the_noisy_one() {
     // Two experts on the same scene: one noisy, one noise-free. On every state the noisy one
     // reaches, its clean command equals the noise-free expert's command for that state, and its

@@ -91,9 +91,11 @@ pub struct CollectArgs {
     #[arg(long)]
     pub jobs: Option<usize>,
     /// DAgger: a training run (its EMA policy) acts instead of the expert, and every state it
-    /// visits is labelled with the scripted expert's clean action (in the style the --expert-*
-    /// flags give, without noise). Every episode is kept, failed or not; train on these files
-    /// together with the demos. --image-size, --points and --crop must be the run's demos'.
+    /// visits is labelled with the chunk of actions the scripted expert (in the style the
+    /// --expert-* flags give, without noise) would execute from there, found by looking ahead in
+    /// the simulator (`action_chunks` in the file; training learns those chunks). Every episode is
+    /// kept, failed or not; train on these files together with the demos. --image-size, --points
+    /// and --crop must be the run's demos'.
     #[arg(long)]
     pub policy: Option<PathBuf>,
     /// With --policy: actions of each sampled chunk executed before observing again.
@@ -101,9 +103,8 @@ pub struct CollectArgs {
     pub execute: usize,
     /// With --policy: the expert takes over after the policy's first k steps (k drawn per episode
     /// from 1..=K), and only the expert's part is recorded, as a demo that starts where the
-    /// policy had drifted to (kept when it succeeds). Without it every step is the policy's, and
-    /// its chunk labels are per-step corrections along the policy's path, not a plan the expert
-    /// would execute (EXPERIMENTS.md, R2d).
+    /// policy had drifted to (kept when it succeeds). Without it every step is the policy's,
+    /// labelled by the expert's look-ahead.
     #[arg(long, value_name = "K", requires = "policy")]
     pub takeover: Option<usize>,
 }
@@ -115,6 +116,8 @@ pub struct PolicyDriver {
     text: fpvnet::text::TextEncoder,
     execute: usize,
     takeover: Option<usize>,
+    /// Actions per chunk label of a policy-driven step (the policy's horizon).
+    label_chunk: usize,
     device: fpvnet::Device,
 }
 
@@ -147,7 +150,8 @@ impl PolicyDriver {
         if args.takeover == Some(0) {
             bail!("--takeover must be at least 1 (the policy's steps before the expert takes over); found 0");
         }
-        Ok(PolicyDriver { model: r.model, norm: r.normalizer, text, execute: args.execute, takeover: args.takeover, device })
+        let label_chunk = r.model.cfg().model.horizon.max(1);
+        Ok(PolicyDriver { model: r.model, norm: r.normalizer, text, execute: args.execute, takeover: args.takeover, label_chunk, device })
     }
 }
 
@@ -259,6 +263,11 @@ impl ExpertPolicy {
     /// The next action, clean and as executed (see [`Expert::actions`]).
     pub fn actions(&mut self, env: &Env) -> fpvnet::sim::ExpertAction {
         self.0.actions(env)
+    }
+
+    /// The expert's next `steps` clean actions from this state, looked ahead ([`Expert::plan`]).
+    pub fn plan(&self, env: &mut Env, steps: usize) -> Result<Vec<[f32; 7]>> {
+        Ok(self.0.plan(env, steps)?)
     }
 }
 
@@ -548,8 +557,14 @@ pub fn run_episode(
         }
         let state = env.state();
         let proprio = proprio(&env);
-        let a = expert.actions(&env);
         let policy_acts = takeover_at.is_none_or(|k| env.t() < k);
+        // A policy-driven step (plain DAgger) learns the chunk the expert would execute from here,
+        // looked ahead before the shadow expert takes this state's action.
+        let plan = match driver {
+            Some(d) if takeover_at.is_none() => expert.plan(&mut env, d.label_chunk).with_context(|| format!("{task} seed {seed}: the expert's look-ahead"))?,
+            _ => Vec::new(),
+        };
+        let a = expert.actions(&env);
         let (executed, action) = match agent.as_mut().filter(|_| policy_acts) {
             // Taken over from a policy: the noise-free shadow acts (the drift is the perturbation).
             None if takeover_at.is_some() => (a.clean, a.clean),
@@ -570,6 +585,7 @@ pub fn run_episode(
             state,
             reward: if r.success { 1.0 } else { 0.0 },
             done: r.done,
+            plan,
         };
         if takeover_at.is_none() || !policy_acts {
             ep.push(&step)?;
