@@ -491,3 +491,36 @@ pub fn eval_episodes(
     let report = Report::from_episodes(&f.model, &f.split, f.seed, &f.tasks, &f.episodes);
     Ok(Some((report, f)))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every plan shipped in `studies/` resolves, with every cell's config, at its default scale
+    /// and (where it has a `[paper_scale]` table) at the paper's: a renamed config field or task
+    /// group breaks this test rather than the first `fpv study` a user starts.
+    #[test]
+    fn every_shipped_plan_resolves() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("studies");
+        let mut plans = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap();
+            if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[variants]]") {
+                continue; // paper.toml holds the paper's numbers, not a plan
+            }
+            for paper_scale in [false, true] {
+                if paper_scale && !text.contains("[paper_scale]") {
+                    continue;
+                }
+                let (r, _) = load_plan(&path, paper_scale).unwrap_or_else(|e| panic!("{} (paper_scale {paper_scale}): {e:#}", path.display()));
+                assert!(!r.cells().is_empty(), "{}", path.display());
+                for c in r.cells() {
+                    r.cell_config(&c).unwrap_or_else(|e| panic!("{} cell {}: {e:#}", path.display(), c.label()));
+                }
+            }
+            plans += 1;
+        }
+        assert!(plans >= 5, "expected the shipped plans (smoke, fusion, fusion_drawer, tokens, baselines) in {}; found {plans}", dir.display());
+    }
+}
