@@ -137,6 +137,15 @@ fn rollout(
     // FPV_EVAL_TRACE=1 prints every control step: hand, the policy's and the expert's command.
     let trace = std::env::var_os("FPV_EVAL_TRACE").is_some();
     let (mut sq_err, mut grip_agree, mut n_act) = (0f64, 0usize, 0usize);
+    if trace && spec.group == "Drawer" {
+        // Where each drawer's handle is, and which one the episode asks for
+        // (scripts/drawer_diag.py reads these lines).
+        for (i, d) in env.layout().drawers.iter().enumerate() {
+            let h = env.site_pos(&d.handle_site);
+            let asked = if i == env.episode().part { " (the task's)" } else { "" };
+            eprintln!("{} seed {seed} drawer {i} {}{asked}: handle ({:.3},{:.3},{:.3}) | {}", spec.name, d.side_name, h[0], h[1], h[2], env.instruction());
+        }
+    }
     loop {
         let o = observer.observe(env.data_mut()).with_context(|| format!("{} seed {seed}: rendering", spec.name))?;
         if let Some(f) = frames.as_deref_mut() {
