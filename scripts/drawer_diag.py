@@ -42,3 +42,12 @@ for seed in sorted(drawers):
 print()
 for (cat, s), n in sorted(cats.items(), key=lambda x: (str(x[0][0]), str(x[0][1]))):
     print(f"{n:3d} {'success' if s else 'failure'}: first close {cat}")
+# Success by where the asked-for drawer stands (side as the instruction names it, handle x).
+layout = collections.defaultdict(lambda: [0, 0])
+for seed, ds in drawers.items():
+    task = [d for d in ds.values() if d[1]][0]
+    key = (task[0], f"{task[2][0]:+.2f}")
+    layout[key][0] += bool(ok.get(seed)); layout[key][1] += 1
+print()
+for (side, x), (k, n) in sorted(layout.items()):
+    print(f"{k:3d}/{n:<3d} the task's drawer: {side} at x = {x}")
