@@ -226,16 +226,15 @@ impl Expert {
         env.restore(&snap)?;
         let mut ahead = self.clone();
         let mut out = Vec::with_capacity(steps);
-        let mut done = false;
         while out.len() < steps {
-            if done {
-                let last = *out.last().expect("done only after a step");
-                out.push(last);
-                continue;
-            }
             let a = ahead.actions(env).clean;
-            done = env.step(&a).done;
             out.push(a);
+            if env.step(&a).done {
+                break;
+            }
+        }
+        if let Some(&last) = out.last() {
+            out.resize(steps, last);
         }
         env.restore(&snap)?;
         Ok(out)
