@@ -13,7 +13,9 @@ fn root() -> PathBuf {
 
 /// The example binary, built on first use (the Makefile builds it before the tests).
 fn binary() -> PathBuf {
-    let exe = root().join("target/release/examples/run_kernel");
+    // Cargo's target folder: $CARGO_TARGET_DIR when set (relative to the workspace root), else target/.
+    let target = std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root().join("target"), |d| root().join(d));
+    let exe = target.join("release/examples/run_kernel");
     if !exe.exists() {
         let status = Command::new(env!("CARGO"))
             .args(["build", "--release", "--example", "run_kernel"])
