@@ -4,15 +4,7 @@
 // One thread owns one query row (its scaled q and its output accumulator live in registers);
 // a workgroup of BR rows walks S in tiles of BC keys staged in workgroup memory, keeping a
 // running max and running sum, so the L x S score matrix never exists. D <= DMAX.
-
-struct Params {
-    l: u32,
-    s: u32,
-    d: u32,
-    has_mask: u32,
-    scale: f32,
-    bh0: u32,    // first (batch, head) of this dispatch (more than 65535 take several)
-}
+// `Params`: shaders/common/attn_params.wgsl.
 
 @group(0) @binding(0) var<storage, read> q: array<f32>;
 @group(0) @binding(1) var<storage, read> k: array<f32>;

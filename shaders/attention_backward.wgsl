@@ -7,15 +7,7 @@
 //     dV_j = sum_i P_ij dO_i, dK_j = scale sum_i dS_ij q_i, dS_ij = P_ij (dO_i . v_j - delta_i).
 //   attention_backward_dq: one thread per query row loops over key tiles: dQ_i = scale sum_j dS_ij k_j.
 // s_ij = scale q_i . k_j, scale = 1 / sqrt(D); D <= DMAX; D is padded to vec4s with zeros.
-
-struct Params {
-    l: u32,
-    s: u32,
-    d: u32,
-    has_mask: u32,
-    scale: f32,
-    bh0: u32,    // first (batch, head) of this dispatch (more than 65535 take several)
-}
+// `Params`: shaders/common/attn_params.wgsl.
 
 const WG: u32 = ATTN_BW_ROWS;
 const T: u32 = 16u;      // rows (keys or queries) per workgroup-memory tile

@@ -2,18 +2,7 @@
 // `max_pool` (window max and the flat in-plane index of its first maximal element; padding is
 // -inf, so it never wins), `avg_pool` (window sum with padded taps as 0, divided by kernel^2:
 // PyTorch's count_include_pad=True), `global_avg` (mean of each plane).
-// CPU twin: src/backend/cpu/pool.rs.
-
-struct Params {
-    planes: u32,
-    h: u32,
-    w: u32,
-    kernel: u32,
-    stride: u32,
-    pad: u32,
-    ho: u32,
-    wo: u32,
-}
+// CPU twin: src/backend/cpu/pool.rs. `Params` and `WG`: shaders/common/pool_params.wgsl.
 
 struct GlobalParams {
     planes: u32,
@@ -21,8 +10,6 @@ struct GlobalParams {
     _p0: u32,
     _p1: u32,
 }
-
-const WG: u32 = WG_1D;
 
 // The window's [start, end) along one axis of extent `n`, clipped to the input.
 fn span(o: u32, n: u32, p: Params) -> vec2<u32> {

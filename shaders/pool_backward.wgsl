@@ -2,19 +2,7 @@
 // from the windows that contain it (no atomics, deterministic, same order as the CPU twin in
 // src/backend/cpu/pool.rs): `max_pool2d_backward` sums dy of the windows whose saved argmax is
 // this element; `avg_pool2d_backward` sums dy / kernel^2 of every window containing it.
-
-struct Params {
-    planes: u32,
-    h: u32,
-    w: u32,
-    kernel: u32,
-    stride: u32,
-    pad: u32,
-    ho: u32,
-    wo: u32,
-}
-
-const WG: u32 = WG_1D;
+// `Params` and `WG`: shaders/common/pool_params.wgsl.
 
 // Output positions [lo, hi) along one axis whose windows contain input coordinate `i`.
 fn windows(i: u32, n_out: u32, p: Params) -> vec2<u32> {

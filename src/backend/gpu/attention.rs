@@ -1,5 +1,6 @@
 //! Fused attention on the GPU (`shaders/attention.wgsl`); CPU twin `backend::cpu::attention`.
 
+use super::prelude::Common;
 use super::{context, for_each_chunk, GpuStorage, Kernel, Shader, Uniform};
 use crate::backend::desc::AttnShape;
 use crate::Result;
@@ -27,7 +28,7 @@ crate::uniform! {
 pub static SHADER: Shader = Shader {
     name: "attention",
     source: include_str!("../../../shaders/attention.wgsl"),
-    common: &[],
+    common: &[Common::AttnParams],
     uniforms: &[AttnParams::LAYOUT],
 };
 const KERNEL: Kernel = Kernel { shader: &SHADER, entry: "attention" };
@@ -63,7 +64,7 @@ pub fn attention(
 pub static BACKWARD_SHADER: Shader = Shader {
     name: "attention_backward",
     source: include_str!("../../../shaders/attention_backward.wgsl"),
-    common: &[],
+    common: &[Common::AttnParams],
     uniforms: &[AttnParams::LAYOUT],
 };
 const BW_STATS: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "attention_backward_stats" };

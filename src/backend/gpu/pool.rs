@@ -1,5 +1,6 @@
 //! 2-D pooling on the GPU (`shaders/pool.wgsl`).
 
+use super::prelude::Common;
 use super::{context, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_1D};
 use crate::backend::desc::PoolGeom;
 use crate::Result;
@@ -27,7 +28,7 @@ crate::uniform! {
 pub static SHADER: Shader = Shader {
     name: "pool",
     source: include_str!("../../../shaders/pool.wgsl"),
-    common: &[],
+    common: &[Common::PoolParams],
     uniforms: &[PoolParams::LAYOUT, GlobalParams::LAYOUT],
 };
 const MAX: Kernel = Kernel { shader: &SHADER, entry: "max_pool" };
@@ -80,7 +81,7 @@ pub fn global_avg_pool(x: &GpuStorage, planes: usize, hw: usize) -> Result<GpuSt
 pub static BACKWARD_SHADER: Shader = Shader {
     name: "pool_backward",
     source: include_str!("../../../shaders/pool_backward.wgsl"),
-    common: &[],
+    common: &[Common::PoolParams],
     uniforms: &[PoolParams::LAYOUT],
 };
 const MAX_BACKWARD: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "max_pool2d_backward" };

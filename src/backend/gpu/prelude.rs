@@ -20,6 +20,10 @@ pub enum Common {
     NormParams,
     /// `activation.wgsl`: `erf_approx`, `stable_tanh`, `sigmoid`, `softplus` and GELU constants.
     Activation,
+    /// `pool_params.wgsl`: the pooling family's window `Params` and its workgroup size `WG`.
+    PoolParams,
+    /// `attn_params.wgsl`: the attention family's `Params`.
+    AttnParams,
 }
 
 impl Common {
@@ -31,6 +35,8 @@ impl Common {
             Common::Broadcast => include_str!("../../../shaders/common/broadcast.wgsl"),
             Common::NormParams => include_str!("../../../shaders/common/norm_params.wgsl"),
             Common::Activation => include_str!("../../../shaders/common/activation.wgsl"),
+            Common::PoolParams => include_str!("../../../shaders/common/pool_params.wgsl"),
+            Common::AttnParams => include_str!("../../../shaders/common/attn_params.wgsl"),
         }
     }
 }
