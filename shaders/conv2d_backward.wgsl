@@ -3,7 +3,7 @@
 //   dx[b,c,iy,ix] = sum_{ki,kj,o} dy[b,o,oy,ox] * w[o,c,ki,kj]  over oy*s + ki - p = iy, ox*s + kj - p = ix.
 // `conv2d_backward_weight`: one 64-thread workgroup per weight element, each thread summing a
 // strided share of the b*ho*wo products dy[b,o,oy,ox] * x[b,c,oy*s+ki-p,ox*s+kj-p], then a
-// fixed-order tree reduction in workgroup memory.
+// fixed-order tree reduction in workgroup memory (workgroup_sum, shaders/common/reduce.wgsl).
 // CPU twin: conv2d_backward_input / conv2d_backward_weight in src/backend/cpu/conv2d.rs.
 
 struct Params {
@@ -21,8 +21,8 @@ struct Params {
     _p0: u32,
 }
 
-const WG: u32 = WG_1D;
-const WG_W: u32 = 64u;
+// The weight pass's workgroup (and tree-reduction) width; the input pass runs WG_1D threads.
+const WG: u32 = 64u;
 
 @group(0) @binding(0) var<storage, read> idy: array<f32>;
 @group(0) @binding(1) var<storage, read> iw: array<f32>;
@@ -31,7 +31,7 @@ const WG_W: u32 = 64u;
 
 @compute @workgroup_size(WG_1D)
 fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * WG;
+    let i = gid.x + gid.y * nwg.x * WG_1D;
     let hw = ip.h * ip.w;
     if (i >= ip.b * ip.c * hw) {
         return;
@@ -72,9 +72,7 @@ fn conv2d_backward_input(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
 @group(0) @binding(2) var<storage, read_write> wdw: array<f32>;
 @group(0) @binding(3) var<uniform> wp: Params;
 
-var<workgroup> partial: array<f32, 64>;
-
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn conv2d_backward_weight(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
@@ -94,7 +92,7 @@ fn conv2d_backward_weight(
     let ohw = wp.ho * wp.wo;
     let n = wp.b * ohw;
     var acc = 0.0;
-    for (var j = lid; j < n; j += WG_W) {
+    for (var j = lid; j < n; j += WG) {
         let bi = j / ohw;
         let pix = j % ohw;
         let iy = i32((pix / wp.wo) * wp.stride + ki) - i32(wp.pad);
@@ -104,15 +102,8 @@ fn conv2d_backward_weight(
             acc += wdy[(bi * wp.o + oc) * ohw + pix] * xv;
         }
     }
-    partial[lid] = acc;
-    workgroupBarrier();
-    for (var s = WG_W / 2u; s > 0u; s = s / 2u) {
-        if (lid < s) {
-            partial[lid] += partial[lid + s];
-        }
-        workgroupBarrier();
-    }
+    let sum = workgroup_sum(lid, acc);
     if (lid == 0u) {
-        wdw[e] = partial[0];
+        wdw[e] = sum;
     }
 }

@@ -1,5 +1,6 @@
 //! 2-D convolution on the GPU (`shaders/conv2d.wgsl`, tiled implicit GEMM).
 
+use super::prelude::Common;
 use super::{context, for_each_chunk, groups_1d, GpuStorage, Kernel, Shader, Uniform, WG_1D};
 use crate::backend::desc::Conv2dGeom;
 use crate::{Error, Result};
@@ -96,7 +97,7 @@ crate::uniform! {
 pub static BACKWARD_SHADER: Shader = Shader {
     name: "conv2d_backward",
     source: include_str!("../../../shaders/conv2d_backward.wgsl"),
-    common: &[],
+    common: &[Common::Reduce],
     uniforms: &[ConvBackwardParams::LAYOUT],
 };
 const BACKWARD_INPUT: Kernel = Kernel { shader: &BACKWARD_SHADER, entry: "conv2d_backward_input" };
