@@ -7,6 +7,7 @@
 //! * A tiny random CLIP text tower (written by the test) against a naive f64 forward pass.
 //! * Errors that name the missing file or tensor; the cache (memory and disk).
 
+use fpvnet::testutil::gpu_available;
 use fpvnet::text::{default_model_dir, TextEncoder, TextError, Tower};
 use fpvnet::Device;
 use safetensors::tensor::TensorView;
@@ -90,20 +91,6 @@ fn temp_dir(name: &str) -> PathBuf {
     d
 }
 
-/// Whether to run the GPU case: an adapter (lavapipe counts), or a failure under
-/// REQUIRE_GPU_ADAPTER=1.
-fn gpu_available() -> bool {
-    match fpvnet::backend::gpu::context() {
-        Ok(_) => true,
-        Err(e) => {
-            if std::env::var("REQUIRE_GPU_ADAPTER").as_deref() == Ok("1") {
-                panic!("REQUIRE_GPU_ADAPTER=1 but no wgpu adapter: {e}");
-            }
-            eprintln!("skipping the GPU case: {e}");
-            false
-        }
-    }
-}
 
 #[test]
 fn minilm_matches_the_numpy_reference() {

@@ -66,3 +66,105 @@ pub unsafe fn assume_init(y: Vec<MaybeUninit<f32>>) -> Vec<f32> {
     // caller guarantees every element is initialised.
     unsafe { Vec::from_raw_parts(y.as_mut_ptr() as *mut f32, y.len(), y.capacity()) }
 }
+
+/// Scratch buffers larger than this many floats (64 MB) are not kept for reuse.
+const SCRATCH_KEEP_MAX: usize = 16 << 20;
+/// Scratch buffers a thread keeps for reuse: enough for the distinct sizes of a training step's
+/// convolutions (forward and backward, every stage), so that they stop churning.
+const SCRATCH_KEEP: usize = 8;
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A kernel's working buffer of `len` floats, taken from this thread's pool and given back when
+/// dropped: a hot loop's per-job buffers (the im2col columns of every conv of every step) are
+/// allocated, zeroed and faulted in once per thread instead of once per call. Its contents are
+/// whatever its last user left there, so a caller must write every element it reads.
+pub struct Scratch {
+    buf: Vec<f32>,
+    len: usize,
+}
+
+/// A [`Scratch`] of `len` floats (contents unspecified, but initialised f32 values): the
+/// smallest pooled buffer that holds `len`, else a fresh zeroed one (never a grown pooled one,
+/// whose growth would copy its old contents).
+pub fn scratch(len: usize) -> Scratch {
+    let pooled = SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        let best = s.iter().enumerate().filter(|(_, b)| b.len() >= len).min_by_key(|(_, b)| b.len()).map(|(i, _)| i);
+        best.map(|i| s.swap_remove(i))
+    });
+    Scratch { buf: pooled.unwrap_or_else(|| zeroed(len)), len }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.buf[..self.len]
+    }
+}
+
+impl std::ops::DerefMut for Scratch {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.buf[..self.len]
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let buf = std::mem::take(&mut self.buf);
+        if buf.len() > SCRATCH_KEEP_MAX || buf.is_empty() {
+            return;
+        }
+        // `try_with`: a Scratch dropped during thread teardown just frees its buffer. A full pool
+        // keeps the larger buffers (they serve every smaller request).
+        let _ = SCRATCH.try_with(|s| {
+            let mut s = s.borrow_mut();
+            s.push(buf);
+            if s.len() > SCRATCH_KEEP {
+                let smallest = (0..s.len()).min_by_key(|&i| s[i].len()).expect("non-empty");
+                s.swap_remove(smallest);
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scratch_is_reused_after_drop_and_distinct_while_held() {
+        let a = scratch(1000);
+        let pa = a.as_ptr();
+        assert_eq!(a.len(), 1000);
+        let b = scratch(10);
+        assert_ne!(b.as_ptr(), pa, "two live scratches must not share memory");
+        drop(b);
+        drop(a);
+        // A smaller request reuses a larger buffer (the smallest that fits: not b's 10 floats).
+        let c = scratch(500);
+        assert_eq!(c.as_ptr(), pa);
+        assert_eq!(c.len(), 500);
+        drop(c);
+        // A larger request than any pooled buffer gets a fresh one; the pool keeps both after.
+        let mut d = scratch(5000);
+        assert_eq!(d.len(), 5000);
+        assert_ne!(d.as_ptr(), pa);
+        d[4999] = 1.0;
+        assert_eq!(d[4999], 1.0);
+        drop(d);
+        // Best fit: 800 floats come from the 1000-float buffer, not the 5000-float one.
+        assert_eq!(scratch(800).as_ptr(), pa);
+    }
+
+    #[test]
+    fn huge_scratch_is_not_kept() {
+        let h = scratch(SCRATCH_KEEP_MAX + 1);
+        let ph = h.as_ptr();
+        drop(h);
+        let s = scratch(1);
+        assert_ne!(s.as_ptr(), ph);
+    }
+}

@@ -3,6 +3,7 @@
 //! right operand.
 
 use super::gemm::GemmSplit;
+use crate::backend::cpu::alloc::scratch;
 use super::OutPtr;
 use crate::backend::desc::Conv2dGeom;
 
@@ -131,7 +132,8 @@ pub(super) fn im2col_conv(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &C
         let split = GemmSplit::new(g.o, k, items);
         split.run(
             items,
-            || if pointwise { Vec::new() } else { vec![0f32; k * TILE_COLS.min(p)] },
+            // The columns come from the thread's scratch pool: im2col writes every one it hands on.
+            || scratch(if pointwise { 0 } else { k * TILE_COLS.min(p) }),
             |col, t| {
                 let (bi, p0) = (t / per_img, (t % per_img) * TILE_COLS);
                 let n = TILE_COLS.min(p - p0);
@@ -158,7 +160,8 @@ pub(super) fn im2col_conv(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &C
         let tiles = g.b.div_ceil(per_tile);
         split.run(
             tiles,
-            || (vec![0f32; k * per_tile * p], vec![0f32; g.o * per_tile * p]),
+            // Scratch: im2col writes all of col, and the GEMM (beta 0) all of tmp before it is read.
+            || (scratch(k * per_tile * p), scratch(g.o * per_tile * p)),
             |(col, tmp), t| {
                 let b0 = t * per_tile;
                 let imgs = per_tile.min(g.b - b0);
