@@ -61,6 +61,7 @@ pub struct Expert {
     gain: f64,
     max_action: f64,
     approach: Approach,
+    catch_up: bool,
 }
 
 /// How the expert approaches a part it grasps (`fpv collect --expert-approach`; Drawer tasks only
@@ -161,7 +162,38 @@ impl Expert {
             gain: DEFAULT_GAIN,
             max_action: 1.0,
             approach: Approach::Waypoints,
+            catch_up: false,
         }
+    }
+
+    /// Skip a waypoint the hand has already passed (default off): when the current stage is a
+    /// move whose next stage is a move too, and the hand lies on the straight path between their
+    /// targets (within the current stage's tolerance, at its orientation), the current stage is
+    /// done. That path is what the expert itself drives after reaching the waypoint, so from such
+    /// a state it continues as it would have. For labelling states another policy reached
+    /// (DAgger): a policy that went straight for a drawer handle would otherwise be labelled
+    /// "back up to the waypoint 7 cm above it" beside demos that close the gripper there.
+    /// Demonstrations never need it (the expert passes its own waypoints).
+    pub fn with_catch_up(mut self, on: bool) -> Expert {
+        self.catch_up = on;
+        self
+    }
+
+    /// Whether the hand (`p`, `r`) is on the path from the current stage's target to the next
+    /// one's, both moves (see [`Expert::with_catch_up`]).
+    fn on_path_to_next(&self, env: &Env, p: [f64; 3], r: &[f64; 9]) -> bool {
+        let (Some(a), Some(b)) = (self.stages.get(self.idx), self.stages.get(self.idx + 1)) else {
+            return false;
+        };
+        let (Until::Reached(tol), Until::Reached(_)) = (&a.until, &b.until) else {
+            return false;
+        };
+        if a.freeze || b.freeze {
+            return false;
+        }
+        let ((ta, yaw), (tb, _)) = ((a.target)(env), (b.target)(env));
+        let er = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(r)));
+        math::norm(er) < 0.08 && segment_distance(p, ta, tb) < *tol
     }
 
     /// Set the tracking gain: the fraction of the remaining error to a stage's target that one
@@ -275,6 +307,7 @@ impl Expert {
                 Until::Steps(n) => self.steps_in_stage >= *n,
                 Until::Cond(c) => c(env),
             };
+            let done = done || (self.catch_up && self.on_path_to_next(env, p, &r));
             if done || self.steps_in_stage >= st.max_steps {
                 if self.idx + 1 < self.stages.len() {
                     self.frozen = None;
@@ -311,6 +344,14 @@ impl Expert {
         executed[6] = st.grip as f32;
         ExpertAction { clean, executed }
     }
+}
+
+/// Distance from `p` to the segment from `a` to `b`.
+fn segment_distance(p: [f64; 3], a: [f64; 3], b: [f64; 3]) -> f64 {
+    let (ab, ap) = (math::sub(b, a), math::sub(p, a));
+    let len2: f64 = ab.iter().map(|v| v * v).sum();
+    let t = if len2 > 0.0 { (ab.iter().zip(ap).map(|(u, v)| u * v).sum::<f64>() / len2).clamp(0.0, 1.0) } else { 0.0 };
+    math::norm(math::sub(p, math::add(a, math::scale(ab, t))))
 }
 
 /// Stages that rise to a safe height above the current hand position first.

@@ -200,6 +200,41 @@ fn expert_plan_is_what_the_expert_then_does_and_leaves_the_episode_as_it_was() {
 }
 
 #[test]
+fn catch_up_skips_a_waypoint_the_hand_has_passed() {
+    // Drive the expert past the waypoint above the handle and a few steps down towards it. A
+    // fresh expert built now starts at that waypoint stage and sends the hand back up; with
+    // catch-up it sees the hand on its own path down and continues down, in the next stage.
+    let mut env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let mut expert = Expert::new(&env, 3).with_noise(0.0).with_gain(0.3).with_max_action(0.4);
+    let mut descending = 0;
+    for _ in 0..300 {
+        let a = expert.actions(&env).clean;
+        if expert.progress().0 == 1 {
+            descending += 1;
+            if descending == 4 {
+                break;
+            }
+        }
+        env.step(&a);
+    }
+    assert_eq!(expert.progress().0, 1, "the expert reached its second stage (down to the handle)");
+    let follow = expert.actions(&env).clean;
+    let mut fresh = Expert::new(&env, 3).with_noise(0.0).with_gain(0.3).with_max_action(0.4);
+    let back_up = fresh.actions(&env).clean;
+    assert_eq!(fresh.progress().0, 0);
+    assert!(back_up[2] > 0.0 && follow[2] < 0.0, "without catch-up up ({}), the expert itself down ({})", back_up[2], follow[2]);
+    let mut caught = Expert::new(&env, 3).with_noise(0.0).with_gain(0.3).with_max_action(0.4).with_catch_up(true);
+    let a = caught.actions(&env).clean;
+    assert_eq!(caught.progress().0, 1, "catch-up skips the waypoint");
+    assert_eq!(a, follow, "and continues as the expert that passed it");
+    // At the start of the episode the hand is far from that path: catch-up changes nothing.
+    let env0 = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let (mut plain, mut with) = (Expert::new(&env0, 3).with_noise(0.0), Expert::new(&env0, 3).with_noise(0.0).with_catch_up(true));
+    assert_eq!(plain.actions(&env0), with.actions(&env0));
+    assert_eq!(with.progress().0, 0);
+}
+
+#[test]
 fn dart_records_the_clean_command_and_executes_the_noisy_one() {
     // Two experts on the same scene: one noisy, one noise-free. On every state the noisy one
     // reaches, its clean command equals the noise-free expert's command for that state, and its

@@ -107,6 +107,12 @@ pub struct CollectArgs {
     /// labelled by the expert's look-ahead.
     #[arg(long, value_name = "K", requires = "policy")]
     pub takeover: Option<usize>,
+    /// With --policy: the labelling expert skips a waypoint the policy's hand has already passed
+    /// (the hand lies on the path from that waypoint to the next, within its tolerance) instead
+    /// of sending it back to the waypoint; e.g. a hand that went straight for a drawer handle is
+    /// labelled "close here", as the demos do, not "back up 7 cm first" (`Expert::with_catch_up`).
+    #[arg(long, requires = "policy")]
+    pub catch_up: bool,
 }
 
 /// The policy that acts in `fpv collect --policy` (DAgger), with what it needs to act.
@@ -118,6 +124,8 @@ pub struct PolicyDriver {
     takeover: Option<usize>,
     /// Actions per chunk label of a policy-driven step (the policy's horizon).
     label_chunk: usize,
+    /// `--catch-up`.
+    catch_up: bool,
     device: fpvnet::Device,
 }
 
@@ -151,7 +159,7 @@ impl PolicyDriver {
             bail!("--takeover must be at least 1 (the policy's steps before the expert takes over); found 0");
         }
         let label_chunk = r.model.cfg().model.horizon.max(1);
-        Ok(PolicyDriver { model: r.model, norm: r.normalizer, text, execute: args.execute, takeover: args.takeover, label_chunk, device })
+        Ok(PolicyDriver { model: r.model, norm: r.normalizer, text, execute: args.execute, takeover: args.takeover, label_chunk, catch_up: args.catch_up, device })
     }
 }
 
@@ -533,7 +541,7 @@ pub fn run_episode(
     // With a policy driving (DAgger) the expert only labels: noise-free and seeded as
     // evaluation's shadow is.
     let mut expert = ExpertPolicy(match driver {
-        Some(_) => fpvnet::eval::rollout::shadow_expert(&env, seed, Some(style.record())),
+        Some(d) => fpvnet::eval::rollout::shadow_expert(&env, seed, Some(style.record())).with_catch_up(d.catch_up),
         None => Expert::new(&env, style.noise_rng_seed(env.seed())).with_noise(style.noise).with_gain(style.gain).with_max_action(style.max_action).with_approach(&env, style.approach),
     });
     let mut ep = Episode::new(&cams.names, cams.height, cams.width);
