@@ -111,7 +111,9 @@ pub struct CollectArgs {
     /// (the hand lies on the path from that waypoint to the next, within its tolerance) instead
     /// of sending it back to the waypoint; e.g. a hand that went straight for a drawer handle is
     /// labelled "close here", as the demos do, not "back up 7 cm first" (`Expert::with_catch_up`).
-    #[arg(long, requires = "policy")]
+    /// On by default since 2026-12-18 (OpenDrawer 64% -> 88% after one round, EXPERIMENTS.md
+    /// R2lfc); `--catch-up false` gives the labels of earlier versions.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL", requires = "policy")]
     pub catch_up: bool,
 }
 
