@@ -91,7 +91,6 @@ fn temp_dir(name: &str) -> PathBuf {
     d
 }
 
-
 #[test]
 fn minilm_matches_the_numpy_reference() {
     let Some(dir) = minilm_dir() else { return };

@@ -16,9 +16,17 @@ use std::rc::Rc;
 type TargetFn = Rc<dyn Fn(&Env) -> ([f64; 3], f64)>;
 type CondFn = Rc<dyn Fn(&Env) -> bool>;
 
+/// Orientation tolerance (rad) of every [`Until::Reached`] stage.
+const REACHED_ROT: f64 = 0.08;
+
+/// Rotation (axis-angle) from the hand's orientation `r` to the top-down grasp at `yaw`.
+fn rotation_error(r: &math::Mat3, yaw: f64) -> [f64; 3] {
+    math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(r)))
+}
+
 #[derive(Clone)]
 enum Until {
-    /// Position within this distance (m) and orientation within 0.08 rad.
+    /// Position within this distance (m) and orientation within [`REACHED_ROT`].
     Reached(f64),
     /// A fixed number of control steps.
     Steps(usize),
@@ -181,7 +189,7 @@ impl Expert {
 
     /// Whether the hand (`p`, `r`) is on the path from the current stage's target to the next
     /// one's, both moves (see [`Expert::with_catch_up`]).
-    fn on_path_to_next(&self, env: &Env, p: [f64; 3], r: &[f64; 9]) -> bool {
+    fn on_path_to_next(&self, env: &Env, p: [f64; 3], r: &math::Mat3) -> bool {
         let (Some(a), Some(b)) = (self.stages.get(self.idx), self.stages.get(self.idx + 1)) else {
             return false;
         };
@@ -192,8 +200,7 @@ impl Expert {
             return false;
         }
         let ((ta, yaw), (tb, _)) = ((a.target)(env), (b.target)(env));
-        let er = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(r)));
-        math::norm(er) < 0.08 && segment_distance(p, ta, tb) < *tol
+        math::norm(rotation_error(r, yaw)) < REACHED_ROT && segment_distance(p, ta, tb) < *tol
     }
 
     /// Set the tracking gain: the fraction of the remaining error to a stage's target that one
@@ -300,10 +307,7 @@ impl Expert {
             }
             let (tp, yaw) = if st.freeze { self.frozen.unwrap_or_else(|| (st.target)(env)) } else { (st.target)(env) };
             let done = match &st.until {
-                Until::Reached(tol) => {
-                    let er = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(&r)));
-                    math::norm(math::sub(tp, p)) < *tol && math::norm(er) < 0.08
-                }
+                Until::Reached(tol) => math::norm(math::sub(tp, p)) < *tol && math::norm(rotation_error(&r, yaw)) < REACHED_ROT,
                 Until::Steps(n) => self.steps_in_stage >= *n,
                 Until::Cond(c) => c(env),
             };
@@ -329,8 +333,7 @@ impl Expert {
         let (tp, yaw) = if st.freeze { self.frozen.unwrap_or_else(|| (st.target)(env)) } else { (st.target)(env) };
         let gain = self.gain;
         let dp = math::scale(math::sub(tp, p), gain / MAX_DPOS);
-        let dr = math::mat_to_axis_angle(&math::matmul(&robot::top_down(yaw), &math::transpose(&r)));
-        let dr = math::scale(dr, gain / MAX_DROT);
+        let dr = math::scale(rotation_error(&r, yaw), gain / MAX_DROT);
         let (mut clean, mut executed) = ([0.0f32; 7], [0.0f32; 7]);
         let cap = self.max_action;
         for i in 0..3 {
@@ -349,8 +352,8 @@ impl Expert {
 /// Distance from `p` to the segment from `a` to `b`.
 fn segment_distance(p: [f64; 3], a: [f64; 3], b: [f64; 3]) -> f64 {
     let (ab, ap) = (math::sub(b, a), math::sub(p, a));
-    let len2: f64 = ab.iter().map(|v| v * v).sum();
-    let t = if len2 > 0.0 { (ab.iter().zip(ap).map(|(u, v)| u * v).sum::<f64>() / len2).clamp(0.0, 1.0) } else { 0.0 };
+    let len2 = math::dot(ab, ab);
+    let t = if len2 > 0.0 { (math::dot(ab, ap) / len2).clamp(0.0, 1.0) } else { 0.0 };
     math::norm(math::sub(p, math::add(a, math::scale(ab, t))))
 }
 

@@ -90,6 +90,10 @@ pub struct Scratch {
 /// smallest pooled buffer that holds `len`, else a fresh zeroed one (never a grown pooled one,
 /// whose growth would copy its old contents).
 pub fn scratch(len: usize) -> Scratch {
+    if len == 0 {
+        // Nothing to hold: leave the pool's buffers to the callers that need them.
+        return Scratch { buf: Vec::new(), len };
+    }
     let pooled = SCRATCH.with(|s| {
         let mut s = s.borrow_mut();
         let best = s.iter().enumerate().filter(|(_, b)| b.len() >= len).min_by_key(|(_, b)| b.len()).map(|(i, _)| i);

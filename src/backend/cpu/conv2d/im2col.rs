@@ -3,8 +3,8 @@
 //! right operand.
 
 use super::gemm::GemmSplit;
-use crate::backend::cpu::alloc::scratch;
 use super::OutPtr;
+use crate::backend::cpu::alloc::scratch;
 use crate::backend::desc::Conv2dGeom;
 
 /// GEMM columns (output pixels) per tile: big enough for an efficient GEMM, small enough that
