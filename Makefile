@@ -29,8 +29,8 @@ build: setup
 	$(CARGO) build --release $(FEATURES) --workspace --bins --examples
 
 # All tests, with every GPU kernel checked against its CPU twin on lavapipe; a missing adapter
-# fails the GPU tests instead of skipping them. Then the robomimic check (about 4 min to make its
-# venv the first time, under 3 min a run on a loaded 2-core machine).
+# fails the GPU tests instead of skipping them. Then the robomimic check (1.5 min with making its
+# ~120 MB venv the first time, on the 2-core machine; no 5 GB torch, see scripts/robomimic_check.sh).
 test: setup
 	source scripts/lavapipe_env.sh && REQUIRE_GPU_ADAPTER=1 REQUIRE_MODEL=1 \
 	  $(CARGO) test --release $(FEATURES) --workspace --lib --bins --tests

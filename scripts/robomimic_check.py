@@ -5,13 +5,19 @@ every sample against what our reader saw (the JSON of `examples/demo_json.rs`).
 Run by `make test-robomimic` (scripts/robomimic_check.sh), inside `.venv-robomimic/` with
 robomimic 0.3.0 from PyPI. Checks, each failing with a message naming the key and the step:
 * `SequenceDataset` at its default settings (load_next_obs=True, seq_length=1, frame_stack=1, no
-  cache) loads the file; one epoch through a torch DataLoader gives, for every step of every demo,
+  cache) loads the file; one epoch through a torch DataLoader (in the torch-free mode, the same
+  batches of 16 stacked by `collate` below) gives, for every step of every demo,
   obs / next_obs / actions / rewards / dones equal to ours (next_obs = obs of the next step, the
   last step repeated);
 * `filter_by_attribute="train"` and `"valid"` give exactly the demos of our mask/train and
   mask/valid, which split the file;
 * robomimic's recommended `hdf5_cache_mode="all"` and the issue's `seq_length=10` load too;
 * `data.attrs["env_args"]` has env_name, env_kwargs and a type `EnvUtils.get_env_type` accepts.
+
+Torch-free mode: when `torch` is the stand-in of scripts/robomimic_stub (its module says why),
+robomimic's loader runs unchanged and only the DataLoader is replaced by `collate`, which stacks
+the samples of a batch the way torch's default collate does (dicts key by key, arrays on a new
+first axis); the values compared are the same.
 
 Usage: python scripts/robomimic_check.py FILE.hdf5 OURS.json
 """
@@ -30,6 +36,26 @@ import robomimic.utils.env_utils as EnvUtils
 from robomimic.utils.dataset import SequenceDataset
 
 DATASET_KEYS = ("actions", "rewards", "dones")
+TORCH_FREE = getattr(torch, "FPV_STUB", False)
+
+
+def as_np(x):
+    return x.numpy() if hasattr(x, "numpy") else np.asarray(x)
+
+
+def collate(samples):
+    if isinstance(samples[0], dict):
+        return {k: collate([s[k] for s in samples]) for k in samples[0]}
+    return np.stack([np.asarray(s) for s in samples])
+
+
+def batches(ds, batch_size):
+    """One epoch in order, in batches: torch's DataLoader, or `collate` in the torch-free mode."""
+    if not TORCH_FREE:
+        yield from torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=0)
+        return
+    for start in range(0, len(ds), batch_size):
+        yield collate([ds[i] for i in range(start, min(start + batch_size, len(ds)))])
 
 
 def fail(msg):
@@ -54,13 +80,13 @@ def check_sample(sample, prefix, demo, t, b):
     """Compares one batch row `b` of `sample[prefix]` with our demo at step t."""
     obs = sample[prefix]
     for k, rows in demo["obs"].items():
-        got = obs[k][b].numpy()
+        got = as_np(obs[k][b])
         expect(got.shape[0] == 1, "%s/%s: sequence length %d, expected 1" % (prefix, k, got.shape[0]))
         want = np.asarray(rows[t], dtype=np.float32)
         expect(got[0].dtype == np.float32, "%s/%s: dtype %s, expected float32" % (prefix, k, got.dtype))
         expect(np.array_equal(got[0], want), "%s %s/%s step %d: robomimic %s, ours %s" % (demo["name"], prefix, k, t, got[0], want))
     for k, hashes in demo["hashes"].items():
-        got = obs[k][b].numpy()[0]
+        got = as_np(obs[k][b])[0]
         expect(step_hash(got) == hashes[t], "%s %s/%s step %d: bytes differ from ours (shape %s, dtype %s)"
                % (demo["name"], prefix, k, t, got.shape, got.dtype))
 
@@ -74,10 +100,9 @@ def one_epoch(path, obs_keys, ours, filter_key=None, **kw):
     expect(ds.demos == [d["name"] for d in demos], "filter %r: robomimic demos %s, ours %s" % (filter_key, ds.demos, [d["name"] for d in demos]))
     n = sum(d["num_samples"] for d in demos)
     expect(len(ds) == n, "filter %r: %d samples, expected %d" % (filter_key, len(ds), n))
-    loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=False, num_workers=0)
     index = [(d, t) for d in demos for t in range(d["num_samples"])]
     seen = 0
-    for sample in loader:
+    for sample in batches(ds, 16):
         for b in range(sample["actions"].shape[0]):
             demo, t = index[seen]
             seen += 1
@@ -87,7 +112,7 @@ def one_epoch(path, obs_keys, ours, filter_key=None, **kw):
             check_sample(sample, "obs", demo, t, b)
             check_sample(sample, "next_obs", demo, min(t + 1, T - 1), b)
             for k in DATASET_KEYS:
-                got = sample[k][b].numpy()
+                got = as_np(sample[k][b])
                 want = np.asarray(demo[k][t], dtype=np.float32).reshape(got.shape[1:])
                 expect(np.array_equal(got[0], want), "%s %s step %d: robomimic %s, ours %s" % (demo["name"], k, t, got[0], want))
     expect(seen == n, "one epoch gave %d samples, expected %d" % (seen, n))
@@ -99,6 +124,7 @@ def main():
     with open(ours_path) as f:
         ours = json.load(f)
     expect(robomimic.__version__ == "0.3.0", "robomimic %s, expected 0.3.0" % robomimic.__version__)
+    print("robomimic_check: torch %s%s" % (torch.__version__, " (torch-free mode, scripts/robomimic_stub)" if TORCH_FREE else ""))
 
     with h5py.File(path, "r") as f:
         env_meta = json.loads(f["data"].attrs["env_args"])
