@@ -65,6 +65,11 @@ pub struct EvalArgs {
     /// gripper agreement measure the policy on the expert's own (noise-free) path, and success is
     /// the expert's.
     pub drive_expert: bool,
+    /// Every policy call of an episode starts its sampler from the same noise (drawn from the
+    /// episode's seed) instead of fresh noise per call, so that the policy is a deterministic
+    /// function of what it sees and does not switch between the modes of its action distribution
+    /// from one chunk to the next (`fpv eval --fixed-noise`).
+    pub fixed_noise: bool,
 }
 
 /// The scripted expert of `env` without noise, in the style `record` says (defaults when `None`).
@@ -130,7 +135,8 @@ fn rollout(
     let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
     let mut observer = observer(&env, args.render_size, args.num_points, args.crop)?;
     let mut agent = Agent::new(model, norm, &text.encode(env.instruction())?, args.device)?;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xE7A1);
+    let noise_seed = seed ^ 0xE7A1;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(noise_seed);
     let chunk_len = model.actions_per_call();
     let per_call = args.execute.unwrap_or(chunk_len).clamp(1, chunk_len);
     let mut shadow = shadow_expert(&env, seed, args.expert);
@@ -152,7 +158,7 @@ fn rollout(
             f.push(o.views[0].rgb.clone());
         }
         let raw = raw_observation(&o, &env);
-        let chunk = agent.act(raw, &mut rng)?;
+        let chunk = if args.fixed_noise { agent.act(raw, &mut rand::rngs::StdRng::seed_from_u64(noise_seed))? } else { agent.act(raw, &mut rng)? };
         for (k, &act) in chunk.iter().take(per_call).enumerate() {
             if k > 0 {
                 if let Some(f) = frames.as_deref_mut() {

@@ -42,6 +42,12 @@ pub struct EvalShardFile {
     pub render_size: usize,
     /// Points per cloud.
     pub points: usize,
+    /// `--execute` (None: the whole chunk); absent in files written before 2026-12-18.
+    #[serde(default)]
+    pub execute: Option<usize>,
+    /// `--fixed-noise`; absent in files written before 2026-12-18.
+    #[serde(default)]
+    pub fixed_noise: bool,
     /// Which shard.
     pub shard: Shard,
     /// Its episodes.
@@ -155,6 +161,8 @@ pub fn merge_eval(files: &[PathBuf]) -> Result<EvalShardFile> {
         same("seed", first.seed.to_string(), s.seed.to_string())?;
         same("render size", first.render_size.to_string(), s.render_size.to_string())?;
         same("points", first.points.to_string(), s.points.to_string())?;
+        same("actions executed per chunk", format!("{:?}", first.execute), format!("{:?}", s.execute))?;
+        same("fixed noise", first.fixed_noise.to_string(), s.fixed_noise.to_string())?;
     }
     check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>())?;
     let mut out = first.clone();
@@ -187,7 +195,7 @@ mod tests {
             .filter(|&j| shard.owns(j))
             .map(|j| EpisodeResult { task: tasks[j / 3].0.clone(), group: "G".into(), episode: j % 3, seed: 10 + (j % 3) as u64, success: j % 2 == 0, steps: j, ..Default::default() })
             .collect();
-        EvalShardFile { run: run.into(), model: "m".into(), tasks, episodes_per_task: 3, split: "eval".into(), seed: 10, render_size: 64, points: 256, shard, episodes }
+        EvalShardFile { run: run.into(), model: "m".into(), tasks, episodes_per_task: 3, split: "eval".into(), seed: 10, render_size: 64, points: 256, execute: None, fixed_noise: false, shard, episodes }
     }
 
     #[test]
@@ -211,7 +219,20 @@ mod tests {
         let c = put(&file(1, 2, "other"), "shard-x.json");
         let e = merge_eval(&[a.clone(), c]).unwrap_err().to_string();
         assert!(e.contains("run fingerprint"), "{e}");
-        assert_eq!(shard_files(&dir).unwrap().len(), 3);
+        // Shards rolled out differently (chunk execution, sampler noise) never mix.
+        let d = put(&EvalShardFile { execute: Some(5), ..file(1, 2, "r") }, "shard-y.json");
+        let e = merge_eval(&[a.clone(), d]).unwrap_err().to_string();
+        assert!(e.contains("actions executed per chunk None vs Some(5)"), "{e}");
+        let f = put(&EvalShardFile { fixed_noise: true, ..file(1, 2, "r") }, "shard-z.json");
+        let e = merge_eval(&[a.clone(), f]).unwrap_err().to_string();
+        assert!(e.contains("fixed noise false vs true"), "{e}");
+        // A file from before these fields existed reads as the defaults.
+        let mut old = serde_json::to_value(file(1, 2, "r")).unwrap();
+        old.as_object_mut().unwrap().retain(|k, _| k != "execute" && k != "fixed_noise");
+        let g = dir.join("shard-old.json");
+        std::fs::write(&g, old.to_string()).unwrap();
+        assert_eq!(merge_eval(&[a.clone(), g]).unwrap().episodes, whole.episodes);
+        assert_eq!(shard_files(&dir).unwrap().len(), 6);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -241,6 +241,7 @@ impl TrainingEval {
             execute: self.execute,
             expert: run.data_expert,
             drive_expert: false,
+            fixed_noise: false,
         };
         let t0 = std::time::Instant::now();
         let report = fpvnet::eval::rollout::evaluate(&run.model, &run.normalizer, text, &args, false)?;
@@ -313,6 +314,13 @@ pub struct EvalCmd {
     /// another --out than the policy's evaluation.
     #[arg(long)]
     pub drive_expert: bool,
+    /// Start every policy call of an episode from the same sampler noise (the episode's) instead
+    /// of fresh noise per call: the policy then acts as a deterministic function of what it sees
+    /// and cannot flip between the modes of its action distribution from one chunk to the next.
+    /// A diagnostic: it did not help (R2lfc CloseDrawer 54% against 64% with fresh noise,
+    /// EXPERIMENTS.md session 10).
+    #[arg(long)]
+    pub fixed_noise: bool,
     /// The shadow expert's style, `GAIN,MAX_ACTION,APPROACH` (as `fpv collect --expert-gain`,
     /// `--expert-max-action`, `--expert-approach`), for runs whose demos do not record it or to
     /// judge against another style; default: what the training demos record.
@@ -648,6 +656,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         execute: a.execute,
         expert: data_expert,
         drive_expert: a.drive_expert,
+        fixed_noise: a.fixed_noise,
     };
     // Sharded runs write their share and stop here; --merge reads the shards instead of running.
     let t0 = std::time::Instant::now();

@@ -254,6 +254,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         execute: plan.execute,
         expert: run_expert,
         drive_expert: false,
+        fixed_noise: false,
     };
     let t0 = Instant::now();
     let episodes = evaluate_jobs(&model, &norm, text, &args, &all_jobs(&args), true).with_context(|| format!("evaluating cell {}", cell.label()))?;
@@ -448,6 +449,8 @@ pub fn eval_episodes(
         seed: args.seed,
         render_size: args.render_size,
         points: args.num_points,
+        execute: args.execute,
+        fixed_noise: args.fixed_noise,
         shard,
         episodes,
     };
@@ -464,6 +467,8 @@ pub fn eval_episodes(
             ("--seed", merged.seed.to_string(), want.seed.to_string()),
             ("--render-size", merged.render_size.to_string(), want.render_size.to_string()),
             ("--points", merged.points.to_string(), want.points.to_string()),
+            ("--execute", format!("{:?}", merged.execute), format!("{:?}", want.execute)),
+            ("--fixed-noise", merged.fixed_noise.to_string(), want.fixed_noise.to_string()),
         ];
         for (what, found, expected) in checks {
             if found != expected {
