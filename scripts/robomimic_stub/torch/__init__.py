@@ -43,10 +43,18 @@ class _Unavailable:
         return "<torch stand-in %s>" % self._name
 
 
-def __getattr__(attr):
-    if attr.startswith("__"):
-        raise AttributeError(attr)
-    return _Unavailable("torch." + attr)
+def placeholders(prefix):
+    """A module-level `__getattr__` that answers every public name under `prefix` with a placeholder."""
+
+    def module_getattr(attr):
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        return _Unavailable(prefix + attr)
+
+    return module_getattr
+
+
+__getattr__ = placeholders("torch.")
 
 
 from . import nn, utils  # noqa: E402,F401  (import torch.utils.data / torch.nn.functional work)
