@@ -16,6 +16,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use fpvnet::sim::camera::{body_pose, CameraConfig};
 use fpvnet::sim::pointcloud::{downsample, downsample_presampled, fuse, voxel_presample, Observer, PointCloudConfig, KITCHEN_WORKSPACE, PRESAMPLE};
 use fpvnet::sim::{Env, Expert, Split};
+use fpvnet::testutil::median;
 
 fn task() -> String {
     std::env::var("FPV_BENCH_TASK").unwrap_or_else(|_| "OpenDrawer".into())
@@ -91,11 +92,6 @@ impl Stamp {
     fn since(&self, earlier: &Stamp) -> (f64, f64) {
         ((self.0 - earlier.0).as_secs_f64(), self.1.saturating_sub(earlier.1) as f64 * 1e-9)
     }
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
 }
 
 /// Times each stage separately over `n` steps and prints medians as a markdown table.

@@ -18,6 +18,13 @@ fn span(o: u32, n: u32, p: Params) -> vec2<u32> {
     return vec2<u32>(u32(max(start, 0)), u32(max(end, 0)));
 }
 
+// The input window of output element `i` (of planes * ho * wo).
+fn window_of(i: u32, p: Params) -> Window {
+    let per = p.ho * p.wo;
+    let r = i % per;
+    return Window((i / per) * p.h * p.w, span(r / p.wo, p.h, p), span(r % p.wo, p.w, p), r);
+}
+
 @group(0) @binding(0) var<storage, read> mx: array<f32>;
 @group(0) @binding(1) var<storage, read_write> my: array<f32>;
 @group(0) @binding(2) var<storage, read_write> midx: array<u32>;
@@ -26,22 +33,17 @@ fn span(o: u32, n: u32, p: Params) -> vec2<u32> {
 @compute @workgroup_size(WG_1D)
 fn max_pool(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
-    let per = mp.ho * mp.wo;
-    if (i >= mp.planes * per) {
+    if (i >= mp.planes * mp.ho * mp.wo) {
         return;
     }
-    let plane = i / per;
-    let r = i % per;
-    let sy = span(r / mp.wo, mp.h, mp);
-    let sx = span(r % mp.wo, mp.w, mp);
-    let base = plane * mp.h * mp.w;
+    let win = window_of(i, mp);
     var best = 0.0;
-    var best_i = sy.x * mp.w + sx.x;
+    var best_i = win.ys.x * mp.w + win.xs.x;
     var first = true;
-    for (var iy = sy.x; iy < sy.y; iy++) {
-        for (var ix = sx.x; ix < sx.y; ix++) {
+    for (var iy = win.ys.x; iy < win.ys.y; iy++) {
+        for (var ix = win.xs.x; ix < win.xs.y; ix++) {
             let k = iy * mp.w + ix;
-            let v = mx[base + k];
+            let v = mx[win.base + k];
             if (first || v > best) {
                 best = v;
                 best_i = k;
@@ -60,19 +62,14 @@ fn max_pool(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
 @compute @workgroup_size(WG_1D)
 fn avg_pool(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
-    let per = apar.ho * apar.wo;
-    if (i >= apar.planes * per) {
+    if (i >= apar.planes * apar.ho * apar.wo) {
         return;
     }
-    let plane = i / per;
-    let r = i % per;
-    let sy = span(r / apar.wo, apar.h, apar);
-    let sx = span(r % apar.wo, apar.w, apar);
-    let base = plane * apar.h * apar.w;
+    let win = window_of(i, apar);
     var acc = 0.0;
-    for (var iy = sy.x; iy < sy.y; iy++) {
-        for (var ix = sx.x; ix < sx.y; ix++) {
-            acc += ax[base + iy * apar.w + ix];
+    for (var iy = win.ys.x; iy < win.ys.y; iy++) {
+        for (var ix = win.xs.x; ix < win.xs.y; ix++) {
+            acc += ax[win.base + iy * apar.w + ix];
         }
     }
     ay[i] = acc / f32(apar.kernel * apar.kernel);

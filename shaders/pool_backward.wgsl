@@ -15,6 +15,13 @@ fn windows(i: u32, n_out: u32, p: Params) -> vec2<u32> {
     return vec2<u32>(min(lo, hi), hi);
 }
 
+// The output windows containing input element `i` (of planes * h * w).
+fn windows_of(i: u32, p: Params) -> Window {
+    let hw = p.h * p.w;
+    let me = i % hw;
+    return Window((i / hw) * p.ho * p.wo, windows(me / p.w, p.ho, p), windows(me % p.w, p.wo, p), me);
+}
+
 @group(0) @binding(0) var<storage, read> mdy: array<f32>;
 @group(0) @binding(1) var<storage, read> midx: array<u32>;
 @group(0) @binding(2) var<storage, read_write> mdx: array<f32>;
@@ -23,20 +30,15 @@ fn windows(i: u32, n_out: u32, p: Params) -> vec2<u32> {
 @compute @workgroup_size(WG_1D)
 fn max_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
-    let hw = mp.h * mp.w;
-    if (i >= mp.planes * hw) {
+    if (i >= mp.planes * mp.h * mp.w) {
         return;
     }
-    let plane = i / hw;
-    let me = i % hw;
-    let wy = windows(me / mp.w, mp.ho, mp);
-    let wx = windows(me % mp.w, mp.wo, mp);
-    let base = plane * mp.ho * mp.wo;
+    let win = windows_of(i, mp);
     var acc = 0.0;
-    for (var oy = wy.x; oy < wy.y; oy++) {
-        for (var ox = wx.x; ox < wx.y; ox++) {
-            let o = base + oy * mp.wo + ox;
-            if (midx[o] == me) {
+    for (var oy = win.ys.x; oy < win.ys.y; oy++) {
+        for (var ox = win.xs.x; ox < win.xs.y; ox++) {
+            let o = win.base + oy * mp.wo + ox;
+            if (midx[o] == win.at) {
                 acc += mdy[o];
             }
         }
@@ -51,20 +53,15 @@ fn max_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
 @compute @workgroup_size(WG_1D)
 fn avg_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * WG;
-    let hw = ap.h * ap.w;
-    if (i >= ap.planes * hw) {
+    if (i >= ap.planes * ap.h * ap.w) {
         return;
     }
-    let plane = i / hw;
-    let me = i % hw;
-    let wy = windows(me / ap.w, ap.ho, ap);
-    let wx = windows(me % ap.w, ap.wo, ap);
-    let base = plane * ap.ho * ap.wo;
+    let win = windows_of(i, ap);
     var acc = 0.0;
-    for (var oy = wy.x; oy < wy.y; oy++) {
+    for (var oy = win.ys.x; oy < win.ys.y; oy++) {
         var row = 0.0;
-        for (var ox = wx.x; ox < wx.y; ox++) {
-            row += ady[base + oy * ap.wo + ox];
+        for (var ox = win.xs.x; ox < win.xs.y; ox++) {
+            row += ady[win.base + oy * ap.wo + ox];
         }
         acc += row;
     }

@@ -78,19 +78,26 @@ pub fn gpu_wanted() -> bool {
     }
 }
 
+/// The median of `v` (the upper one of an even count); panics on an empty `v`.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    assert!(!v.is_empty(), "median of no values");
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
 /// Median seconds of `runs` calls of `f` after one warm-up call.
 pub fn median_secs(runs: usize, mut f: impl FnMut()) -> f64 {
     assert!(runs > 0, "median_secs needs at least one run");
     f();
-    let mut t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t0 = std::time::Instant::now();
-            f();
-            t0.elapsed().as_secs_f64()
-        })
-        .collect();
-    t.sort_by(|a, b| a.total_cmp(b));
-    t[t.len() / 2]
+    median(
+        (0..runs)
+            .map(|_| {
+                let t0 = std::time::Instant::now();
+                f();
+                t0.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
 }
 
 #[cfg(test)]
@@ -108,5 +115,12 @@ mod tests {
         s ^= s >> 7;
         s ^= s << 17;
         assert_eq!(Rng::new(1).next_u64(), s);
+    }
+
+    #[test]
+    fn median_is_the_middle_value() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), 3.0);
+        assert_eq!(median(vec![5.0]), 5.0);
     }
 }

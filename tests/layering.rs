@@ -2,7 +2,7 @@
 //! `sim -> data -> model -> train -> eval -> study`, over the compute core and `nn`, and a module
 //! only uses modules below it. This test reads every file under `src/` (the `fpv` binary may use
 //! anything) and fails naming each `crate::<module>` use that points upward or sideways, and each
-//! "DESIGN.md §n" citation whose section docs/DESIGN.md does not have.
+//! "docs/DESIGN.md §n" citation whose section docs/DESIGN.md does not have.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};

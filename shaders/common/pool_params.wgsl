@@ -14,3 +14,12 @@ struct Params {
 }
 
 const WG: u32 = WG_1D;
+
+// The window range one invocation walks: `base`, the offset of its plane in the array it reads;
+// `ys` and `xs`, [start, end) of rows and columns there; `at`, its own in-plane index.
+struct Window {
+    base: u32,
+    ys: vec2<u32>,
+    xs: vec2<u32>,
+    at: u32,
+}

@@ -1,6 +1,6 @@
 //! Training samples from demonstrations: z-score statistics, (observation, action chunk) pairs
 //! with padding at episode ends, and a background loader thread that prepares batches while the
-//! model trains (DESIGN.md §4: chunk H = 10, observation horizon 1).
+//! model trains (docs/DESIGN.md §4: chunk H = 10, observation horizon 1).
 //!
 //! Frame history (`context` C > 1, the BC-Transformer): the sample ending at step t holds the
 //! frames t-C+1..=t, oldest first; steps before the episode start repeat frame 0 (robomimic's

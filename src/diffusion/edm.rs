@@ -12,7 +12,7 @@ use crate::ops::reduce::sum_all;
 use crate::{Error, Result, Tensor};
 use rand::Rng;
 
-/// The EDM hyper-parameters; `Default` is DESIGN.md §4 (sigma_data 0.5, sigmas in [0.001, 80],
+/// The EDM hyper-parameters; `Default` is docs/DESIGN.md §4 (sigma_data 0.5, sigmas in [0.001, 80],
 /// log-logistic loc ln 0.5, scale 0.5).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Edm {

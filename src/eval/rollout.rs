@@ -1,5 +1,5 @@
 //! Closed-loop rollouts of a trained policy in the kitchen: every 10-step action chunk comes from
-//! 4 DDIM steps on the current observation (EMA weights), and all of it is executed (DESIGN.md §4).
+//! 4 DDIM steps on the current observation (EMA weights), and all of it is executed (docs/DESIGN.md §4).
 //! The policy acts through `model::agent::Agent`, which owns the frame history: models with frame
 //! history (the BC-Transformer) see the last `Policy::context()` observations,
 //! the first one repeated at the episode start, and act one step per call

@@ -1,4 +1,4 @@
-//! The BC-Transformer baseline (robomimic's BC-Transformer-GMM; DESIGN.md §4, "Baselines"), built
+//! The BC-Transformer baseline (robomimic's BC-Transformer-GMM; docs/DESIGN.md §4, "Baselines"), built
 //! from `model.architecture = "bc_transformer"` and the `[bct]` section.
 //!
 //! * **Per frame and view**: a FiLM-ResNet-18 trunk ([`FilmResNet18`], base width
@@ -25,7 +25,7 @@
 //!   z-scores actions with dataset statistics, so normalised actions routinely exceed 1 and a
 //!   tanh would make them unreachable;
 //! - no dropout (robomimic uses 0.1 on embeddings, attention and block outputs);
-//! - the trunk is this crate's language-conditioned FiLM-ResNet-18 (DESIGN.md §4), and the text
+//! - the trunk is this crate's language-conditioned FiLM-ResNet-18 (docs/DESIGN.md §4), and the text
 //!   embedding is also part of every frame token, so that one model serves several tasks;
 //! - it has no diffusion: [`BcTransformer::loss`] is the GMM negative log-likelihood.
 //!

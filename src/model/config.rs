@@ -1,5 +1,5 @@
 //! Model, diffusion and training hyperparameters. Every field defaults to the paper's value
-//! (DESIGN.md §4, the paper's hyperparameter table); `configs/*.toml` override only what differs.
+//! (docs/DESIGN.md §4, the paper's hyperparameter table); `configs/*.toml` override only what differs.
 //! One config per architecture (LeRobot's one configuration per policy): `[model]` holds what
 //! every architecture shares, `[fpvnet]`, `[dp3]` and `[bct]` each architecture's own sizes, of
 //! which only the config's own architecture's section is read, checked and saved.
@@ -124,7 +124,7 @@ impl Default for ModelConfig {
 }
 
 /// Sizes of FPV-Net and its fusion variants (`[fpvnet]`, used when `model.architecture =
-/// "fpvnet"`); defaults are the paper's (DESIGN.md §4). Points kept by FPS, views, image size,
+/// "fpvnet"`); defaults are the paper's (docs/DESIGN.md §4). Points kept by FPS, views, image size,
 /// text, proprio and action widths and the horizon come from `[model]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -376,7 +376,7 @@ impl Dp3Config {
 }
 
 /// Sizes of the BC-Transformer baseline (`[bct]`, used when `model.architecture =
-/// "bc_transformer"`); defaults are robomimic's BC-Transformer-GMM (DESIGN.md §4, Baselines).
+/// "bc_transformer"`); defaults are robomimic's BC-Transformer-GMM (docs/DESIGN.md §4, Baselines).
 /// Views, image size, proprio, text and action widths come from `[model]`; `model.horizon` is
 /// not used (the BC-Transformer predicts one action per call).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -1,4 +1,4 @@
-//! DP3, the 3D Diffusion Policy baseline (Ze et al. 2024; DESIGN.md §4, "Baselines"), built from
+//! DP3, the 3D Diffusion Policy baseline (Ze et al. 2024; docs/DESIGN.md §4, "Baselines"), built from
 //! `model.architecture = "dp3"` and the `[dp3]` section. It is trained and sampled with the same
 //! EDM preconditioning, loss and 4-step DDIM sampler as FPV-Net (`crate::diffusion`), so the
 //! comparison isolates the network; the UNet is the raw network `F(c_in x, c_noise)`.

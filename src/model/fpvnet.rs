@@ -1,5 +1,5 @@
 //! FPV-Net and the comparison models of the fusion study, as one network whose token and
-//! condition assignment follows `FpvNetConfig::variant` (`fpvnet.variant`, DESIGN.md §4):
+//! condition assignment follows `FpvNetConfig::variant` (`fpvnet.variant`, docs/DESIGN.md §4):
 //!
 //! | variant | context tokens | condition c (besides sigma) |
 //! | --- | --- | --- |

@@ -1,5 +1,5 @@
 //! The image encoder: one language-conditioned FiLM-ResNet-18 per camera view, global + local
-//! tokens for all views (DESIGN.md §4). The condition vector is made from these tokens by
+//! tokens for all views (docs/DESIGN.md §4). The condition vector is made from these tokens by
 //! `CondHead` (fpvnet.rs).
 
 use super::config::{FpvNetConfig, ImageTokens, ModelConfig};

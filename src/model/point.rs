@@ -1,6 +1,6 @@
 //! The point-cloud encoder: FPS down-sampling, FPS patch centres, KNN groups relative to their
 //! centre, a per-point MLP max-pooled over each group (psi), plus a position MLP of the centre:
-//! token m = psi(G_m - c_m) + pos(c_m) (DESIGN.md §4). The grouping ([`Grouping`]) is shared with
+//! token m = psi(G_m - c_m) + pos(c_m) (docs/DESIGN.md §4). The grouping ([`Grouping`]) is shared with
 //! the SUGAR encoder (`super::sugar`).
 
 use super::config::{FpvNetConfig, ModelConfig};
@@ -8,7 +8,7 @@ use crate::nn::{Builder, LayerNorm, Linear};
 use crate::ops::{elementwise as ew, fps, knn, layout, reduce};
 use crate::{Error, Result, Tensor};
 
-/// How a cloud is cut into point patches (DESIGN.md §4), shared by the MLP and the SUGAR encoders:
+/// How a cloud is cut into point patches (docs/DESIGN.md §4), shared by the MLP and the SUGAR encoders:
 /// FPS down-sampling to `num_points`, `num_groups` centres by FPS, and the `group_size` nearest
 /// neighbours of each centre, relative to it, over the first `channels` channels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

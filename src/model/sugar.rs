@@ -1,4 +1,4 @@
-//! The SUGAR point encoder (DESIGN.md §4): Point-BERT's mini-PointNet group encoder, a pre-LN
+//! The SUGAR point encoder (docs/DESIGN.md §4): Point-BERT's mini-PointNet group encoder, a pre-LN
 //! transformer with the centre-position embedding added at every block's input, a final
 //! LayerNorm and a projection to the policy's token width. Interface as
 //! [`PointEncoder`](super::point::PointEncoder): cloud `[B, N, C]` -> tokens `[B, G, D]`, with the

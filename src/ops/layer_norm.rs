@@ -105,15 +105,7 @@ mod tests {
     use crate::autograd::gradcheck;
 
     fn t(shape: &[usize], seed: u64, scale: f32) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut st = seed * 2654435761 + 1;
-        let v = (0..n)
-            .map(|_| {
-                st = st.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                scale * (((st >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0)
-            })
-            .collect();
-        Tensor::from_vec(v, shape, Device::Cpu).unwrap()
+        crate::testutil::rand_tensor(shape, seed, -scale, scale)
     }
 
     // Central differences in f32 with eps 1e-2 on O(1) inputs: atol 2e-2, rtol 2e-2.

@@ -1,7 +1,7 @@
 //! Fused point clouds: back-projects the cameras' depth images into the robot base frame, crops to
 //! a workspace box, and down-samples to a fixed N with farthest point sampling (FPS).
 //!
-//! Semantics of the FPS match DESIGN.md §3 (and `fpvnet::ops::fps`): start at index 0, each next
+//! Semantics of the FPS match docs/DESIGN.md §3 (and `fpvnet::ops::fps`): start at index 0, each next
 //! point is the one farthest (squared Euclidean) from the chosen set, ties go to the lowest index.
 //! Index order of the fused cloud is camera order, then row-major pixel order.
 //!

@@ -54,6 +54,41 @@ pub struct EvalShardFile {
     pub episodes: Vec<EpisodeResult>,
 }
 
+/// One setting of an evaluation that every shard of it must share: what it is, the `fpv eval`
+/// flag that sets it, and its value as text.
+pub struct EvalSetting {
+    /// What it is, in words ("episodes per task").
+    pub what: &'static str,
+    /// The `fpv eval` flag that sets it ("--episodes").
+    pub flag: &'static str,
+    /// Its value.
+    pub value: String,
+}
+
+impl EvalShardFile {
+    /// The settings that make two shard files parts of the same evaluation (everything but the
+    /// shard and its episodes), in a fixed order.
+    pub fn settings(&self) -> Vec<EvalSetting> {
+        let s = |what, flag, value: String| EvalSetting { what, flag, value };
+        vec![
+            s("run fingerprint (config + EMA weights)", "--run", self.run.clone()),
+            s("tasks", "--tasks", format!("{:?}", self.tasks)),
+            s("episodes per task", "--episodes", self.episodes_per_task.to_string()),
+            s("split", "--split", self.split.clone()),
+            s("seed", "--seed", self.seed.to_string()),
+            s("render size", "--render-size", self.render_size.to_string()),
+            s("points", "--points", self.points.to_string()),
+            s("actions executed per chunk", "--execute", format!("{:?}", self.execute)),
+            s("fixed noise", "--fixed-noise", self.fixed_noise.to_string()),
+        ]
+    }
+
+    /// The first setting in which `other` differs from `self`: (self's, other's).
+    pub fn first_difference(&self, other: &EvalShardFile) -> Option<(EvalSetting, EvalSetting)> {
+        self.settings().into_iter().zip(other.settings()).find(|(a, b)| a.value != b.value)
+    }
+}
+
 /// `DIR/shard-*-of-*.json`, sorted.
 pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -148,21 +183,9 @@ pub fn merge_eval(files: &[PathBuf]) -> Result<EvalShardFile> {
     }
     let (p0, first) = &shards[0];
     for (p, s) in &shards[1..] {
-        let same = |what: &str, a: String, b: String| -> Result<()> {
-            if a != b {
-                bail!("{} and {} are shards of different evaluations: {what} {a} vs {b}", p0.display(), p.display());
-            }
-            Ok(())
-        };
-        same("run fingerprint", first.run.clone(), s.run.clone())?;
-        same("tasks", format!("{:?}", first.tasks), format!("{:?}", s.tasks))?;
-        same("episodes per task", first.episodes_per_task.to_string(), s.episodes_per_task.to_string())?;
-        same("split", first.split.clone(), s.split.clone())?;
-        same("seed", first.seed.to_string(), s.seed.to_string())?;
-        same("render size", first.render_size.to_string(), s.render_size.to_string())?;
-        same("points", first.points.to_string(), s.points.to_string())?;
-        same("actions executed per chunk", format!("{:?}", first.execute), format!("{:?}", s.execute))?;
-        same("fixed noise", first.fixed_noise.to_string(), s.fixed_noise.to_string())?;
+        if let Some((a, b)) = first.first_difference(s) {
+            bail!("{} and {} are shards of different evaluations: {} {} vs {}", p0.display(), p.display(), a.what, a.value, b.value);
+        }
     }
     check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>())?;
     let mut out = first.clone();

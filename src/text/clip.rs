@@ -1,7 +1,7 @@
 //! CLIP's text tower (Hugging Face `CLIPTextModel` / `CLIPTextModelWithProjection` names):
 //! token + position embeddings, pre-LN causal transformer, final LayerNorm, the end-of-text
 //! token's state, then `text_projection` when the checkpoint has it. No CLIP weights ship with
-//! the project; a user supplies them (DESIGN.md §4).
+//! the project; a user supplies them (docs/DESIGN.md §4).
 
 use super::blocks::{Activation, LayerNorm, Linear, SelfAttention};
 use super::weights::WeightFile;

@@ -459,21 +459,15 @@ pub fn eval_episodes(
         let merged = merge_eval(&shard_files(out)?)?;
         let mut want = file(Shard::ALL, merged.episodes.clone());
         want.run = fp;
-        let checks = [
-            ("run fingerprint (config + EMA weights)", merged.run.clone(), want.run.clone()),
-            ("--tasks", format!("{:?}", merged.tasks), format!("{:?}", want.tasks)),
-            ("--episodes", merged.episodes_per_task.to_string(), want.episodes_per_task.to_string()),
-            ("--split", merged.split.clone(), want.split.clone()),
-            ("--seed", merged.seed.to_string(), want.seed.to_string()),
-            ("--render-size", merged.render_size.to_string(), want.render_size.to_string()),
-            ("--points", merged.points.to_string(), want.points.to_string()),
-            ("--execute", format!("{:?}", merged.execute), format!("{:?}", want.execute)),
-            ("--fixed-noise", merged.fixed_noise.to_string(), want.fixed_noise.to_string()),
-        ];
-        for (what, found, expected) in checks {
-            if found != expected {
-                bail!("the shards in {} do not match this command: {what} is {found} in the shards, {expected} here", out.display());
-            }
+        if let Some((found, expected)) = merged.first_difference(&want) {
+            bail!(
+                "the shards in {} do not match this command: {} ({}) is {} in the shards, {} here",
+                out.display(),
+                found.what,
+                found.flag,
+                found.value,
+                expected.value
+            );
         }
         merged
     } else {
