@@ -504,8 +504,11 @@ mod tests {
         let mut plans = 0;
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "toml") {
+                continue; // studies/results/ holds finished shards, not plans
+            }
             let text = std::fs::read_to_string(&path).unwrap();
-            if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[variants]]") {
+            if !text.contains("[[variants]]") {
                 continue; // paper.toml holds the paper's numbers, not a plan
             }
             for paper_scale in [false, true] {
