@@ -200,6 +200,6 @@ fn study_runs_resumes_refuses_shards_and_merges() {
     assert_eq!(json(&whole.join("results.json"))["episodes"].as_array().unwrap().len(), 3);
     // Merging under other arguments is refused, naming the argument.
     let (ok, text) = output(eval_seed(&parts, "2001").arg("--merge"));
-    assert!(!ok && text.contains("--seed is 2000 in the shards, 2001 here"), "{text}");
+    assert!(!ok && text.contains("seed (--seed) is 2000 in the shards, 2001 here"), "{text}");
     let _ = std::fs::remove_dir_all(&root);
 }
