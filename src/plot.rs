@@ -4,6 +4,7 @@
 //! is still drawn, without labels.
 
 use anyhow::{anyhow, Result};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::OnceLock;
@@ -31,6 +32,28 @@ pub(crate) fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("plot: {e:?}")
 }
 
+/// Draws a `w` x `h` picture with `draw` into an RGB buffer and writes it to `png` as a PNG: to a
+/// temporary sibling, then renamed (crate::fsio), so a crash leaves the old plot. The encoding is
+/// the `png` crate's (plotters' own encoder would pull in a second `image`).
+pub(crate) fn draw_png(png: &Path, (w, h): (u32, u32), draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<()>) -> Result<()> {
+    let mut rgb = vec![0u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        draw(&root)?;
+        root.present().map_err(err)?;
+    }
+    crate::fsio::atomic_write_with(png, |tmp| {
+        let file = std::io::BufWriter::new(std::fs::File::create(tmp)?);
+        let mut enc = ::png::Encoder::new(file, w, h);
+        enc.set_color(::png::ColorType::Rgb);
+        enc.set_depth(::png::BitDepth::Eight);
+        let mut writer = enc.write_header().map_err(std::io::Error::other)?;
+        writer.write_image_data(&rgb).map_err(std::io::Error::other)?;
+        writer.finish().map_err(std::io::Error::other)
+    })
+    .map_err(|e| anyhow!("plot {}: {e}", png.display()))
+}
+
 /// A line plot of `values` against their index (log10 y when `log_y`), written to `png`.
 pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
     if values.is_empty() {
@@ -39,13 +62,10 @@ pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
     let ys: Vec<f32> = values.iter().map(|&v| if log_y { v.max(1e-12).log10() } else { v }).collect();
     let (lo, hi) = ys.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &y| (a.min(y), b.max(y)));
     let pad = ((hi - lo) * 0.05).max(1e-3);
-    // Drawn to a temporary sibling and renamed (crate::fsio), so a crash leaves the old plot.
-    crate::fsio::atomic_write_with(png, |tmp| {
-        (|| -> Result<()> {
-        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
+    draw_png(png, (800, 480), |root| {
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
-        let mut chart = ChartBuilder::on(&root);
+        let mut chart = ChartBuilder::on(root);
         chart.margin(20).x_label_area_size(if fonts { 40 } else { 5 }).y_label_area_size(if fonts { 60 } else { 5 });
         if fonts {
             chart.caption(if log_y { "training loss (log10)" } else { "training loss" }, ("sans-serif", 22));
@@ -55,12 +75,8 @@ pub fn line_png(values: &[f32], png: &Path, log_y: bool) -> Result<()> {
             chart.configure_mesh().x_desc("step").y_desc(if log_y { "log10 loss" } else { "loss" }).draw().map_err(err)?;
         }
         chart.draw_series(LineSeries::new(ys.iter().enumerate().map(|(i, &y)| (i as f32, y)), &BLUE)).map_err(err)?;
-        root.present().map_err(err)?;
         Ok(())
-        })()
-        .map_err(|e| std::io::Error::other(e.to_string()))
     })
-    .map_err(|e| anyhow!("plot {}: {e}", png.display()))
 }
 
 /// A bar chart of success rates in [0, 1] with 95% interval whiskers, one bar per label.
@@ -68,14 +84,11 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
     if labels.is_empty() || labels.len() != rates.len() || rates.len() != intervals.len() {
         return Err(anyhow!("plot: {} labels, {} rates, {} intervals", labels.len(), rates.len(), intervals.len()));
     }
-    // Drawn to a temporary sibling and renamed (crate::fsio), so a crash leaves the old plot.
-    crate::fsio::atomic_write_with(png, |tmp| {
-        (|| -> Result<()> {
-        let width = (120 + 70 * labels.len()).max(480) as u32;
-        let root = BitMapBackend::new(tmp, (width, 480)).into_drawing_area();
+    let width = (120 + 70 * labels.len()).max(480) as u32;
+    draw_png(png, (width, 480), |root| {
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
-        let mut chart = ChartBuilder::on(&root);
+        let mut chart = ChartBuilder::on(root);
         chart.margin(20).x_label_area_size(if fonts { 110 } else { 5 }).y_label_area_size(if fonts { 50 } else { 5 });
         if fonts {
             chart.caption(title, ("sans-serif", 22));
@@ -102,12 +115,8 @@ pub fn bars_png(labels: &[String], rates: &[f64], intervals: &[(f64, f64)], titl
                 root.draw(&Text::new(label.clone(), (px, py + 6), style.clone())).map_err(err)?;
             }
         }
-        root.present().map_err(err)?;
         Ok(())
-        })()
-        .map_err(|e| std::io::Error::other(e.to_string()))
     })
-    .map_err(|e| anyhow!("plot {}: {e}", png.display()))
 }
 
 #[cfg(test)]

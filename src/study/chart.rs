@@ -3,7 +3,7 @@
 //! across the bar where the paper has one.
 
 use super::report::StudyReport;
-use crate::plot::{err, have_font};
+use crate::plot::{draw_png, err, have_font};
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
 use std::path::Path;
@@ -28,13 +28,11 @@ pub fn grouped_bars_png(report: &StudyReport, png: &Path) -> Result<()> {
     let mut clusters: Vec<String> = report.groups.clone();
     clusters.push("average".into());
     let nc = clusters.len();
-    let tmp = png.with_extension("png.tmp.png");
-    {
-        let width = (160 + nc * (30 * nv + 40)).max(640) as u32;
-        let root = BitMapBackend::new(&tmp, (width, 520)).into_drawing_area();
+    let width = (160 + nc * (30 * nv + 40)).max(640) as u32;
+    draw_png(png, (width, 520), |root| {
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
-        let mut chart = ChartBuilder::on(&root);
+        let mut chart = ChartBuilder::on(root);
         chart.margin(20).x_label_area_size(if fonts { 40 } else { 5 }).y_label_area_size(if fonts { 50 } else { 5 });
         if fonts {
             chart.caption(format!("study {} ({} split, {} episodes/task/seed, seeds {:?})", report.plan, report.split, report.episodes_per_task, report.seeds), ("sans-serif", 20));
@@ -74,8 +72,6 @@ pub fn grouped_bars_png(report: &StudyReport, png: &Path) -> Result<()> {
             root.draw(&PathElement::new(vec![(lx, ly + 6), (lx + 14, ly + 6)], BLACK.stroke_width(3))).map_err(err)?;
             root.draw(&Text::new("paper", (lx + 18, ly), style.clone())).map_err(err)?;
         }
-        root.present().map_err(err)?;
-    }
-    crate::fsio::persist(&tmp, png).map_err(|e| anyhow!("plot: {e}"))?;
-    Ok(())
+        Ok(())
+    })
 }
