@@ -111,7 +111,9 @@ fn read<T: for<'de> Deserialize<'de>>(p: &Path) -> Result<T> {
     serde_json::from_str(&text).map_err(|e| anyhow!("{}: not a shard file of this kind: {e}", p.display()))
 }
 
-fn check_shards(shards: &[(PathBuf, Shard)]) -> Result<()> {
+/// `allow_missing`: a `--partial` merge of the shards finished so far (a repeated shard or a mix
+/// of splits is still refused).
+fn check_shards(shards: &[(PathBuf, Shard)], allow_missing: bool) -> Result<()> {
     if shards.is_empty() {
         bail!("no shard files to merge");
     }
@@ -124,6 +126,7 @@ fn check_shards(shards: &[(PathBuf, Shard)]) -> Result<()> {
     for i in 0..n {
         let have: Vec<&PathBuf> = shards.iter().filter(|(_, s)| s.index == i).map(|(p, _)| p).collect();
         match have.len() {
+            0 if allow_missing => {}
             0 => bail!("shard {i}/{n} is missing (found {} of {n} shard files); run it, then merge again", shards.len()),
             1 => {}
             _ => bail!("shard {i}/{n} appears {} times: {:?}", have.len(), have),
@@ -133,8 +136,9 @@ fn check_shards(shards: &[(PathBuf, Shard)]) -> Result<()> {
 }
 
 /// Reads and checks the study shard files; returns their cells. `plan` is the plan given to
-/// `--merge`, which every shard must have run.
-pub fn merge_study(files: &[PathBuf], plan: &ResolvedPlan) -> Result<Vec<CellResult>> {
+/// `--merge`, which every shard must have run; `partial` accepts missing shards (their cells are
+/// then simply absent: see [`ResolvedPlan::covering`]).
+pub fn merge_study(files: &[PathBuf], plan: &ResolvedPlan, partial: bool) -> Result<Vec<CellResult>> {
     let shards: Vec<(PathBuf, StudyShardFile)> = files.iter().map(|p| read(p).map(|s| (p.clone(), s))).collect::<Result<_>>()?;
     for (p, s) in &shards {
         if s.fingerprint != plan.fingerprint() || &s.plan != plan {
@@ -142,7 +146,7 @@ pub fn merge_study(files: &[PathBuf], plan: &ResolvedPlan) -> Result<Vec<CellRes
             bail!("{} was run with another plan (fingerprint {} vs {} now); differing fields: {diff}", p.display(), s.fingerprint, plan.fingerprint());
         }
     }
-    check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>())?;
+    check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>(), partial)?;
     let mut cells: Vec<CellResult> = Vec::new();
     for (p, s) in shards {
         for c in s.cells {
@@ -187,7 +191,7 @@ pub fn merge_eval(files: &[PathBuf]) -> Result<EvalShardFile> {
             bail!("{} and {} are shards of different evaluations: {} {} vs {}", p0.display(), p.display(), a.what, a.value, b.value);
         }
     }
-    check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>())?;
+    check_shards(&shards.iter().map(|(p, s)| (p.clone(), s.shard)).collect::<Vec<_>>(), false)?;
     let mut out = first.clone();
     out.shard = Shard::ALL;
     out.episodes = shards.iter().flat_map(|(_, s)| s.episodes.iter().cloned()).collect();

@@ -545,6 +545,22 @@ impl ResolvedPlan {
         out
     }
 
+    /// The plan cut down to the training seeds and units that the finished cells `done` (seed,
+    /// unit) cover, for a report over the shards finished so far (`fpv study --merge --partial`);
+    /// its name says which part it is. Every variant still needs a result for each of those seeds
+    /// and units: the report names any cell that is missing.
+    pub fn covering(&self, done: &[(u64, String)]) -> ResolvedPlan {
+        let seeds: Vec<u64> = self.seeds.iter().copied().filter(|s| done.iter().any(|d| d.0 == *s)).collect();
+        let units: Vec<Unit> = self.units.iter().filter(|u| done.iter().any(|d| d.1 == u.name)).cloned().collect();
+        if seeds.len() == self.seeds.len() && units.len() == self.units.len() {
+            return self.clone();
+        }
+        let tasks = self.tasks.iter().filter(|(t, _)| units.iter().any(|u| u.tasks.contains(t))).cloned().collect();
+        let names: Vec<&str> = units.iter().map(|u| u.name.as_str()).collect();
+        let name = format!("{} (partial: seeds {:?} of {:?}; {} of {} units: {})", self.name, seeds, self.seeds, units.len(), self.units.len(), names.join(", "));
+        ResolvedPlan { name, tasks, units, seeds, ..self.clone() }
+    }
+
     /// The config a cell trains with.
     pub fn cell_config(&self, cell: &Cell) -> Result<Config> {
         let v = self.variants.iter().find(|v| v.name == cell.variant).ok_or_else(|| anyhow!("no variant {:?} in the plan", cell.variant))?;

@@ -443,4 +443,40 @@ mod tests {
         let e = StudyReport::build(&plan(), &cells[..1], &paper).unwrap_err().to_string();
         assert!(e.contains("a seed 1 Drawer"), "{e}");
     }
+
+    /// `--merge --partial`: the finished shards' cells give the table of the seeds they cover;
+    /// the plain merge still refuses the missing shard, and so does any merge of another plan.
+    #[test]
+    fn partial_merge_reports_the_finished_shards() {
+        use crate::study::merge::{merge_study, StudyShardFile};
+        use crate::study::Shard;
+        let paper = PaperNumbers::default();
+        let p = plan();
+        let dir = std::env::temp_dir().join(format!("fpvnet-partial-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let put = |plan: &ResolvedPlan, name: &str| {
+            // Cell 0 of [seed 0, seed 1] is seed 0's: shard 0/2.
+            let f = StudyShardFile { fingerprint: plan.fingerprint(), plan: plan.clone(), shard: Shard::new(0, 2).unwrap(), cells: vec![cell(0, [true, false, true, true])] };
+            let path = dir.join(name);
+            std::fs::write(&path, serde_json::to_string(&f).unwrap()).unwrap();
+            path
+        };
+        let f = put(&p, "shard-0-of-2.json");
+        let e = merge_study(std::slice::from_ref(&f), &p, false).unwrap_err().to_string();
+        assert!(e.contains("shard 1/2 is missing"), "{e}");
+        let cells = merge_study(std::slice::from_ref(&f), &p, true).unwrap();
+        let part = p.covering(&cells.iter().map(|c| (c.seed, c.unit.clone())).collect::<Vec<_>>());
+        assert_eq!(part.seeds, vec![0]);
+        assert!(part.name.contains("partial: seeds [0] of [0, 1]"), "{}", part.name);
+        let r = StudyReport::build(&part, &cells, &paper).unwrap();
+        assert_eq!((r.variants[0].average.successes, r.variants[0].average.episodes), (3, 4));
+        assert_eq!(r.seeds, vec![0]);
+        // Covering every seed and unit is the plan itself.
+        assert_eq!(p.covering(&[(0, "Drawer".into()), (1, "Drawer".into())]), p);
+        let other = ResolvedPlan { episodes: 3, ..plan() };
+        let g = put(&other, "shard-0-of-2.other.json");
+        let e = merge_study(&[g], &p, true).unwrap_err().to_string();
+        assert!(e.contains("another plan") && e.contains("episodes"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

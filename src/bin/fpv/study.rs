@@ -44,6 +44,10 @@ pub struct StudyCmd {
     /// Combine OUT/shards/shard-*-of-N.json into study.md, study.json and study.png.
     #[arg(long, conflicts_with_all = ["shard", "collect_only"])]
     pub merge: bool,
+    /// With --merge: report the shards finished so far (the training seeds and units they cover,
+    /// every variant of each) instead of refusing a missing shard.
+    #[arg(long, requires = "merge")]
+    pub partial: bool,
     /// Only collect the demos (with --shard: this shard's share of the tasks), then stop.
     #[arg(long)]
     pub collect_only: bool,
@@ -332,7 +336,8 @@ pub fn run(a: &StudyCmd) -> Result<()> {
     let (plan, paper) = load_plan(&a.plan, a.paper_scale)?;
     let gifs = Plan::load(&a.plan, a.paper_scale)?.gifs;
     if a.merge {
-        let cells = merge_study(&shard_files(&a.out.join("shards"))?, &plan)?;
+        let cells = merge_study(&shard_files(&a.out.join("shards"))?, &plan, a.partial)?;
+        let plan = if a.partial { plan.covering(&cells.iter().map(|c| (c.seed, c.unit.clone())).collect::<Vec<_>>()) } else { plan };
         return write_reports(&a.out, &plan, &cells, &paper);
     }
     let shard = a.shard.as_deref().map(Shard::from_arg).transpose()?.unwrap_or(Shard::ALL);
