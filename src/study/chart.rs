@@ -28,14 +28,17 @@ pub fn grouped_bars_png(report: &StudyReport, png: &Path) -> Result<()> {
     let mut clusters: Vec<String> = report.groups.clone();
     clusters.push("average".into());
     let nc = clusters.len();
-    let width = (160 + nc * (30 * nv + 40)).max(640) as u32;
+    let caption = format!("study {} ({} split, {} episodes/task/seed, seeds {:?})", report.plan, report.split, report.episodes_per_task, report.seeds);
+    // Wide enough for the clusters, the caption (~10 px a character at 20 px) and the legend row.
+    let legend: usize = 70 + report.variants.iter().map(|v| 30 + 9 * v.name.len()).sum::<usize>() + 80;
+    let width = (160 + nc * (30 * nv + 40)).max(640).max(40 + 10 * caption.chars().count()).max(legend) as u32;
     draw_png(png, (width, 520), |root| {
         root.fill(&WHITE).map_err(err)?;
         let fonts = have_font();
         let mut chart = ChartBuilder::on(root);
         chart.margin(20).x_label_area_size(if fonts { 40 } else { 5 }).y_label_area_size(if fonts { 50 } else { 5 });
         if fonts {
-            chart.caption(format!("study {} ({} split, {} episodes/task/seed, seeds {:?})", report.plan, report.split, report.episodes_per_task, report.seeds), ("sans-serif", 20));
+            chart.caption(&caption, ("sans-serif", 20));
         }
         let mut chart = chart.build_cartesian_2d(0f64..nc as f64, 0f64..1.0f64).map_err(err)?;
         if fonts {
