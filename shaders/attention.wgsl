@@ -1,5 +1,5 @@
 // Fused scaled dot-product attention with an online softmax (flash-attention style).
-// CPU twin: src/backend/cpu/attention.rs. out[bh, i] = sum_j softmax_j(q_i.k_j / sqrt(D)) v_j over
+// CPU twin: src/backend/cpu/attention/ (fused.rs). out[bh, i] = sum_j softmax_j(q_i.k_j / sqrt(D)) v_j over
 // kept keys j (mask[i, j] != 0 when a mask is bound); a row with no kept key is all zeros.
 // One thread owns one query row (its scaled q and its output accumulator live in registers);
 // a workgroup of BR rows walks S in tiles of BC keys staged in workgroup memory, keeping a

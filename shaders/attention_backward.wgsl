@@ -1,6 +1,6 @@
 // Backward of shaders/attention.wgsl (FlashAttention-2 style: P is recomputed from q, k and the
 // row log-sum-exp; no L x S matrix is stored, no float atomics). CPU twin:
-// attention_backward in src/backend/cpu/attention.rs. Three passes:
+// attention_backward in src/backend/cpu/attention/backward.rs. Three passes:
 //   attention_backward_stats: per query row i, lse_i = log sum_j exp(s_ij) over kept keys
 //     (NEG_BIG when none is kept: that row's P is 0) and delta_i = dO_i . O_i.
 //   attention_backward_dkdv: one thread per key j loops over query tiles:

@@ -2,7 +2,7 @@
 // Y[o, n] = sum_k W[o, k] * patches[k, n], n = (image, oy, ox) over the whole batch, k = (c, ki, kj).
 // Each 16x16 workgroup computes a 64 (output channels) x 64 (output pixels) tile, 4x4 per thread,
 // staging 16-deep slices of the weights and of the gathered input patches in workgroup memory.
-// Every load and store is bounds-checked, so any shape works. CPU twin: src/backend/cpu/conv2d.rs.
+// Every load and store is bounds-checked, so any shape works. CPU twin: src/backend/cpu/conv2d/ (mod.rs dispatches).
 
 struct Params {
     b: u32,

@@ -4,7 +4,7 @@
 // `conv2d_backward_weight`: one 64-thread workgroup per weight element, each thread summing a
 // strided share of the b*ho*wo products dy[b,o,oy,ox] * x[b,c,oy*s+ki-p,ox*s+kj-p], then a
 // fixed-order tree reduction in workgroup memory (workgroup_sum, shaders/common/reduce.wgsl).
-// CPU twin: conv2d_backward_input / conv2d_backward_weight in src/backend/cpu/conv2d.rs.
+// CPU twin: conv2d_backward_input / conv2d_backward_weight in src/backend/cpu/conv2d/backward.rs.
 
 struct Params {
     b: u32,

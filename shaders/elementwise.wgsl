@@ -1,5 +1,5 @@
 // Elementwise kernels: unary maps (with up to two scalar arguments) and broadcasting binary ops.
-// CPU twin: src/backend/cpu/elementwise.rs (same formulas); the op codes (UNARY_*, BINARY_*) are
+// CPU twin: src/backend/cpu/elementwise/ (same formulas); the op codes (UNARY_*, BINARY_*) are
 // generated from the Rust enums into the prelude.
 
 struct UnaryParams {

@@ -1,6 +1,6 @@
 // Backward kernels of the elementwise family: dy * f'(x) for unary maps, the per-element operand
 // gradient of broadcasting binary ops, and `sum_to` (sum a gradient back over broadcast axes).
-// CPU twin: src/backend/cpu/elementwise.rs (unary_derivative, binary_partial, sum_to).
+// CPU twin: src/backend/cpu/elementwise/backward.rs (unary_derivative, binary_partial, sum_to).
 
 struct UnaryParams {
     op: u32,

@@ -1,6 +1,6 @@
 // Activation math shared by the forward and backward elementwise kernels, joined in front of
 // their sources (src/backend/gpu/prelude.rs). CPU twins: erf, tanh, sigmoid and softplus in
-// src/backend/cpu/elementwise.rs (same formulas).
+// src/backend/cpu/elementwise/math.rs (same formulas).
 
 // 1 / sqrt(2), the GELU (erf form) argument scale.
 const FRAC_1_SQRT_2 = 0.70710678118654752;
