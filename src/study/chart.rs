@@ -19,6 +19,17 @@ const COLOURS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
+/// Where the legend row starts (x, y in pixels) and the x where each entry after it starts: one
+/// swatch and name per variant, then the "paper" tick. Both the width and the drawing read it.
+const LEGEND_START: (i32, i32) = (70, 40);
+fn legend_xs(names: &[&str]) -> Vec<i32> {
+    let mut xs = vec![LEGEND_START.0];
+    for n in names {
+        xs.push(xs[xs.len() - 1] + 30 + 9 * n.len() as i32);
+    }
+    xs
+}
+
 /// Writes the chart of `report` to `png` (temporary file, then rename).
 pub fn grouped_bars_png(report: &StudyReport, png: &Path) -> Result<()> {
     let nv = report.variants.len();
@@ -30,7 +41,9 @@ pub fn grouped_bars_png(report: &StudyReport, png: &Path) -> Result<()> {
     let nc = clusters.len();
     let caption = format!("study {} ({} split, {} episodes/task/seed, seeds {:?})", report.plan, report.split, report.episodes_per_task, report.seeds);
     // Wide enough for the clusters, the caption (~10 px a character at 20 px) and the legend row.
-    let legend: usize = 70 + report.variants.iter().map(|v| 30 + 9 * v.name.len()).sum::<usize>() + 80;
+    let names: Vec<&str> = report.variants.iter().map(|v| v.name.as_str()).collect();
+    let xs = legend_xs(&names);
+    let legend = (xs[nv] + 80) as usize; // the "paper" tick and its word after the last entry
     let width = (160 + nc * (30 * nv + 40)).max(640).max(40 + 10 * caption.chars().count()).max(legend) as u32;
     draw_png(png, (width, 520), |root| {
         root.fill(&WHITE).map_err(err)?;
@@ -65,13 +78,13 @@ pub fn grouped_bars_png(report: &StudyReport, png: &Path) -> Result<()> {
                 root.draw(&Text::new(name.clone(), (px, py + 8), style.clone())).map_err(err)?;
             }
             // Legend: a swatch and the name of each variant, then what the black tick means.
-            let (mut lx, ly) = (70i32, 40i32);
+            let ly = LEGEND_START.1;
             for (vi, v) in report.variants.iter().enumerate() {
-                let c = COLOURS[vi % COLOURS.len()];
+                let (c, lx) = (COLOURS[vi % COLOURS.len()], xs[vi]);
                 root.draw(&Rectangle::new([(lx, ly), (lx + 12, ly + 12)], c.mix(0.8).filled())).map_err(err)?;
                 root.draw(&Text::new(v.name.clone(), (lx + 16, ly), style.clone())).map_err(err)?;
-                lx += 30 + 9 * v.name.len() as i32;
             }
+            let lx = xs[nv];
             root.draw(&PathElement::new(vec![(lx, ly + 6), (lx + 14, ly + 6)], BLACK.stroke_width(3))).map_err(err)?;
             root.draw(&Text::new("paper", (lx + 18, ly), style.clone())).map_err(err)?;
         }
