@@ -4,7 +4,7 @@
 use super::gemm::{sgemm_serial, GemmSplit};
 use super::im2col::{im2col, TILE_COLS};
 use super::winograd::winograd_backward_weight;
-use super::{algorithm, conv2d, Algorithm, OutPtr};
+use super::{conv2d, winograd_eligible, OutPtr};
 use crate::backend::desc::Conv2dGeom;
 use rayon::prelude::*;
 
@@ -145,7 +145,7 @@ pub fn conv2d_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
     if g.o * k == 0 || g.b * p == 0 {
         return vec![0f32; g.o * k];
     }
-    if algorithm(g) == Algorithm::Winograd {
+    if winograd_eligible(g) {
         return winograd_backward_weight(x, dy, g);
     }
     let items = backward_items(g);

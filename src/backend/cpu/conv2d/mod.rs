@@ -29,10 +29,23 @@ pub enum Algorithm {
     Im2col,
 }
 
-/// The one place the algorithm is chosen: Winograd for 3x3 stride-1 convs with channels enough
-/// that the GEMMs (depth `c`) stay efficient and the transforms are amortised, im2col otherwise.
+/// Whether a conv can take Winograd: 3x3 stride 1 with channels enough that the GEMMs (depth
+/// `c`) stay efficient. The weight gradient ([`conv2d_backward_weight`]) takes it whenever it can.
+pub fn winograd_eligible(g: &Conv2dGeom) -> bool {
+    g.kh == 3 && g.kw == 3 && g.stride == 1 && g.c >= 16 && g.o >= 16
+}
+
+/// The one place the forward's algorithm (and so the input gradient's, the forward of the
+/// flipped kernel) is chosen: Winograd for eligible convs when the batch is big enough to pay
+/// for transforming the weights (`16 o c` floats per call) with GEMMs only `b x tiles` columns
+/// wide, im2col otherwise. Measured per call at ResNet-18's stage shapes on the 2-vCPU AMD EPYC
+/// VM (`cargo run --release --example conv_algorithms`, BENCHMARKS.md, session 13): at batch 1
+/// im2col is faster at every stage (Winograd 1.1-4.5x slower; 512 channels at 4x4 5.1 vs 1.2 ms),
+/// from batch 2 Winograd wins once the columns reach 32 and `o c / 2048` (512 channels at 4x4:
+/// 0.76x at batch 32, 1.23x slower at batch 8).
 pub fn algorithm(g: &Conv2dGeom) -> Algorithm {
-    if g.kh == 3 && g.kw == 3 && g.stride == 1 && g.c >= 16 && g.o >= 16 {
+    let cols = g.b * g.ho.div_ceil(2) * g.wo.div_ceil(2);
+    if winograd_eligible(g) && g.b >= 2 && cols >= (g.o * g.c / 2048).max(32) {
         Algorithm::Winograd
     } else {
         Algorithm::Im2col
@@ -42,6 +55,13 @@ pub fn algorithm(g: &Conv2dGeom) -> Algorithm {
 /// `y[b, o, oy, ox] = bias[o] + sum_{c, ki, kj} x[b, c, oy*s + ki - p, ox*s + kj - p] * w[o, c, ki, kj]`
 /// (taps outside the input read 0). `x` is `[b, c, h, w]`, `weight` `[o, c, kh, kw]`, `bias` `[o]`.
 pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
+    conv2d_using(algorithm(g), x, weight, bias, g)
+}
+
+/// [`conv2d`] by the algorithm `alg` instead of the one [`algorithm`] picks (benches and tests
+/// compare the two). Winograd needs a 3x3 stride-1 geometry: others panic.
+pub fn conv2d_using(alg: Algorithm, x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
+    assert!(alg == Algorithm::Im2col || (g.kh == 3 && g.kw == 3 && g.stride == 1), "conv2d_using: Winograd needs a 3x3 stride-1 conv, found {g:?}");
     let p = g.pixels();
     let k = g.depth();
     if g.b * g.o * p == 0 {
@@ -54,7 +74,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -
     // GEMM paths: every column block of every channel row), so the buffer starts uninitialised.
     let mut y = uninit_output(g.b * g.o * p);
     let out = OutPtr(y.as_mut_ptr() as *mut f32);
-    match algorithm(g) {
+    match alg {
         Algorithm::Winograd => winograd::winograd_3x3(x, weight, bias, g, out),
         Algorithm::Im2col => im2col::im2col_conv(x, weight, bias, g, out),
     }
@@ -134,14 +154,19 @@ mod tests {
 
     fn check(x: [usize; 4], w: [usize; 4], stride: usize, padding: usize, bias: bool) {
         let g = Conv2dGeom::new(x, w, stride, padding).unwrap();
+        check_using(algorithm(&g), x, w, stride, padding, bias);
+    }
+
+    fn check_using(alg: Algorithm, x: [usize; 4], w: [usize; 4], stride: usize, padding: usize, bias: bool) {
+        let g = Conv2dGeom::new(x, w, stride, padding).unwrap();
         let xv = rand(x.iter().product(), 1);
         let wv = rand(w.iter().product(), 2);
         let bv = rand(w[0], 3);
         let b = bias.then_some(&bv[..]);
-        let got = conv2d(&xv, &wv, b, &g);
+        let got = conv2d_using(alg, &xv, &wv, b, &g);
         let want = conv2d_naive(&xv, &wv, b, &g);
         for (i, (a, e)) in got.iter().zip(&want).enumerate() {
-            assert!((a - e).abs() <= 1e-4 + 1e-4 * e.abs(), "{x:?} {w:?} s{stride} p{padding}: [{i}] {a} vs {e}");
+            assert!((a - e).abs() <= 1e-4 + 1e-4 * e.abs(), "{alg:?} {x:?} {w:?} s{stride} p{padding}: [{i}] {a} vs {e}");
         }
     }
 
@@ -168,10 +193,32 @@ mod tests {
             ([5, 32, 3, 5], [16, 32, 3, 3], 1),
             ([70, 16, 4, 4], [16, 16, 3, 3], 1),
         ] {
-            assert_eq!(algorithm(&Conv2dGeom::new(x, w, 1, p).unwrap()), Algorithm::Winograd);
-            check(x, w, 1, p, true);
-            check(x, w, 1, p, false);
+            assert!(winograd_eligible(&Conv2dGeom::new(x, w, 1, p).unwrap()));
+            for alg in [Algorithm::Winograd, Algorithm::Im2col] {
+                check_using(alg, x, w, 1, p, true);
+                check_using(alg, x, w, 1, p, false);
+            }
         }
+    }
+
+    #[test]
+    fn forward_algorithm_follows_batch_and_tiles() {
+        let pick = |b: usize, c: usize, s: usize| algorithm(&Conv2dGeom::new([b, c, s, s], [c, c, 3, 3], 1, 1).unwrap());
+        // Batch 1 (a rollout's inference): im2col at every ResNet-18 stage of a 128 px view.
+        for (c, s) in [(64, 32), (128, 16), (256, 8), (512, 4)] {
+            assert_eq!(pick(1, c, s), Algorithm::Im2col, "b1 {c}@{s}");
+        }
+        // A training batch: Winograd at the tiny preset's stages (16 ch at 16x16 .. 128 at 2x2).
+        for (c, s) in [(16, 16), (32, 8), (64, 4), (128, 2)] {
+            assert_eq!(pick(32, c, s), Algorithm::Winograd, "b32 {c}@{s}");
+        }
+        assert_eq!(pick(8, 512, 4), Algorithm::Im2col); // 32 columns of 512 x 512 GEMMs
+        assert_eq!(pick(32, 512, 4), Algorithm::Winograd); // 128 columns
+        assert_eq!(pick(4, 64, 4), Algorithm::Im2col); // 16 columns
+        assert_eq!(pick(8, 64, 4), Algorithm::Winograd); // 32 columns, small weights
+        // Never for what Winograd cannot compute.
+        assert_eq!(algorithm(&Conv2dGeom::new([32, 64, 16, 16], [64, 64, 3, 3], 2, 1).unwrap()), Algorithm::Im2col);
+        assert_eq!(algorithm(&Conv2dGeom::new([32, 8, 16, 16], [64, 8, 3, 3], 1, 1).unwrap()), Algorithm::Im2col);
     }
 
     #[test]

@@ -315,7 +315,7 @@ fn put_grad_row(m: [&mut [MaybeUninit<f32>]; 4], f: impl Fn(usize) -> (f32, f32)
     }
 }
 
-/// Weight gradient of a Winograd-eligible conv ([`Algorithm::Winograd`](super::Algorithm)): with U = G f G^T the forward
+/// Weight gradient of a Winograd-eligible conv ([`winograd_eligible`](super::winograd_eligible)): with U = G f G^T the forward
 /// is linear in U, so `dw = G^T [sum over tiles of V .* (A dY A^T)] G`: per patch position a GEMM
 /// `[o, tiles] x [tiles, c]`, 2.25x fewer multiplies than the im2col GEMM. Items are accumulated
 /// in [`BACKWARD_CHUNKS`] fixed partial sums added in order (deterministic).
