@@ -126,6 +126,10 @@ fn study_runs_resumes_refuses_shards_and_merges() {
         assert!(v["tasks"][0]["paper"].as_f64().is_some(), "{v}");
     }
     assert_eq!(variants[0]["tasks"][0]["paper"].as_f64(), Some(0.9));
+    // Every cell's training time and last loss are on record, the resumed one's included.
+    for c in report["cells"].as_array().unwrap() {
+        assert!(c["train_seconds"].as_f64().is_some_and(|t| t > 0.0) && c["last_loss"].as_f64().is_some_and(f64::is_finite), "{c}");
+    }
     let md = std::fs::read_to_string(out.join("study.md")).unwrap();
     assert!(md.contains("| fpv |") && md.contains("| pc_only |") && md.contains("(paper 90.0%)"), "{md}");
 

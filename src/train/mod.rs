@@ -230,8 +230,9 @@ fn reads_points(cfg: &Config) -> bool {
     }
 }
 
-/// Rewrites `metrics.jsonl` to what a checkpoint at `step` had logged: step lines up to `step`
-/// and the `epoch_end` lines of the epochs it finished (`per_epoch` steps each). Lines logged
+/// Rewrites `metrics.jsonl` to what a checkpoint at `step` had logged: step lines up to `step`,
+/// the `epoch_end` lines of the epochs it finished (`per_epoch` steps each) and the
+/// `segment_end` lines (a call that stopped inside an epoch) up to `step`. Lines logged
 /// after that checkpoint (a crash or kill came before the next) and a torn last line go.
 fn truncate_metrics(path: &Path, step: u64, per_epoch: u64) -> Result<()> {
     let text = match std::fs::read_to_string(path) {
@@ -251,6 +252,8 @@ fn truncate_metrics(path: &Path, step: u64, per_epoch: u64) -> Result<()> {
             ok
         } else if let Some(e) = v.get("epoch_end").and_then(|x| x.as_u64()) {
             e * per_epoch <= step
+        } else if let Some(s) = v.get("segment_end").and_then(|x| x.as_u64()) {
+            s <= step
         } else {
             false
         };
@@ -631,6 +634,11 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             if first_loss.is_nan() {
                 first_loss = last_loss;
             }
+            // This call stops inside the epoch (step budget, interrupt): its time and the
+            // epoch's mean so far still go on record, or a run shorter than an epoch would
+            // have none (a study cell's train time and loss were 0 and null).
+            let line = serde_json::json!({"segment_end": step, "epoch": epoch + 1, "mean_loss": last_loss, "seconds": t_epoch.elapsed().as_secs_f64()});
+            log.write_all(format!("{line}\n").as_bytes()).with_context(|| format!("appending to {}", metrics.display()))?;
         }
         // The log reaches the disk before the checkpoint that it must not run behind.
         crate::fsio::sync_file(&log).with_context(|| format!("syncing {}", metrics.display()))?;

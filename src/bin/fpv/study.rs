@@ -186,6 +186,9 @@ fn ensure_demo_file(plan: &ResolvedPlan, out: &Path, task: &str, noise_seed: u64
 }
 
 /// Sum of the finished epochs' seconds and the last epoch's mean loss in a run's metrics.jsonl.
+/// A cell's training time and last mean loss from its `metrics.jsonl`: the `seconds` of every
+/// `epoch_end` and `segment_end` line (each covers one call's part of an epoch, so a resumed run
+/// is counted once), and the `mean_loss` of the last of them.
 fn train_cost(dir: &Path) -> (f64, f32) {
     let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
     let (mut secs, mut loss) = (0.0, f32::NAN);
@@ -499,6 +502,28 @@ pub fn eval_episodes(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run shorter than one epoch (the Doors cells of the fusion study: 2000 steps of a
+    /// 3000-step epoch) has only `segment_end` lines; a resumed one has one per call, each with
+    /// its own time.
+    #[test]
+    fn train_cost_counts_epoch_and_segment_lines() {
+        let dir = std::env::temp_dir().join(format!("fpv-train-cost-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let lines = [
+            r#"{"step":1,"epoch":1,"loss":2.0}"#,
+            r#"{"segment_end":1,"epoch":1,"mean_loss":2.0,"seconds":1.5}"#,
+            r#"{"step":2,"epoch":1,"loss":1.0}"#,
+            r#"{"epoch_end":1,"mean_loss":1.5,"seconds":2.0}"#,
+            r#"{"step":3,"epoch":2,"loss":0.5}"#,
+            r#"{"segment_end":3,"epoch":2,"mean_loss":0.5,"seconds":0.25}"#,
+        ];
+        std::fs::write(dir.join("metrics.jsonl"), lines.join("\n") + "\n").unwrap();
+        assert_eq!(train_cost(&dir), (3.75, 0.5));
+        std::fs::write(dir.join("metrics.jsonl"), lines[..2].join("\n")).unwrap();
+        assert_eq!(train_cost(&dir), (1.5, 2.0));
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     /// Every plan shipped in `studies/` resolves, with every cell's config, at its default scale
     /// and (where it has a `[paper_scale]` table) at the paper's: a renamed config field or task
