@@ -185,7 +185,6 @@ fn ensure_demo_file(plan: &ResolvedPlan, out: &Path, task: &str, noise_seed: u64
     r
 }
 
-/// Sum of the finished epochs' seconds and the last epoch's mean loss in a run's metrics.jsonl.
 /// A cell's training time and last mean loss from its `metrics.jsonl`: the `seconds` of every
 /// `epoch_end` and `segment_end` line (each covers one call's part of an epoch, so a resumed run
 /// is counted once), and the `mean_loss` of the last of them.
