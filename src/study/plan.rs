@@ -547,17 +547,25 @@ impl ResolvedPlan {
 
     /// The plan cut down to the training seeds and units that the finished cells `done` (seed,
     /// unit) cover, for a report over the shards finished so far (`fpv study --merge --partial`);
-    /// its name says which part it is. Every variant still needs a result for each of those seeds
-    /// and units: the report names any cell that is missing.
+    /// its name says which seeds each unit has (they may differ). Every variant still needs a
+    /// result for each (seed, unit) pair that has any: `StudyReport::build_partial` names a
+    /// missing one.
     pub fn covering(&self, done: &[(u64, String)]) -> ResolvedPlan {
         let seeds: Vec<u64> = self.seeds.iter().copied().filter(|s| done.iter().any(|d| d.0 == *s)).collect();
         let units: Vec<Unit> = self.units.iter().filter(|u| done.iter().any(|d| d.1 == u.name)).cloned().collect();
-        if seeds.len() == self.seeds.len() && units.len() == self.units.len() {
-            return self.clone();
+        if self.seeds.iter().all(|s| self.units.iter().all(|u| done.iter().any(|d| d.0 == *s && d.1 == u.name))) {
+            return self.clone(); // every seed of every unit: the plan itself
         }
         let tasks = self.tasks.iter().filter(|(t, _)| units.iter().any(|u| u.tasks.contains(t))).cloned().collect();
-        let names: Vec<&str> = units.iter().map(|u| u.name.as_str()).collect();
-        let name = format!("{} (partial: seeds {:?} of {:?}; {} of {} units: {})", self.name, seeds, self.seeds, units.len(), self.units.len(), names.join(", "));
+        // Which seeds each unit has (they may differ: Drawer with both seeds, Doors with one).
+        let per_unit: Vec<String> = units
+            .iter()
+            .map(|u| {
+                let s: Vec<u64> = seeds.iter().copied().filter(|s| done.iter().any(|d| d.0 == *s && d.1 == u.name)).collect();
+                format!("{} seeds {s:?}", u.name)
+            })
+            .collect();
+        let name = format!("{} (partial: {} of {} units; {}; plan seeds {:?})", self.name, units.len(), self.units.len(), per_unit.join(", "), self.seeds);
         ResolvedPlan { name, tasks, units, seeds, ..self.clone() }
     }
 

@@ -20,7 +20,8 @@ pub struct CellResult {
     pub unit: String,
     /// Optimiser steps trained.
     pub train_steps: u64,
-    /// Mean loss of the last epoch.
+    /// Mean loss of the last epoch (NaN when none was logged; JSON writes it as null).
+    #[serde(deserialize_with = "nan_if_null")]
     pub last_loss: f32,
     /// Wall seconds of training (all sessions of this cell).
     pub train_seconds: f64,
@@ -169,7 +170,8 @@ pub struct CellCost {
     pub episodes: usize,
     /// Optimiser steps.
     pub train_steps: u64,
-    /// Last epoch's mean loss.
+    /// Last epoch's mean loss (NaN, written as null, when none was logged).
+    #[serde(deserialize_with = "nan_if_null")]
     pub last_loss: f32,
     /// Training seconds.
     pub train_seconds: f64,
@@ -177,9 +179,18 @@ pub struct CellCost {
     pub eval_seconds: f64,
 }
 
+/// serde_json writes a non-finite float as `null`; read it back as NaN (a cell whose training
+/// logged no mean loss, as the Doors cells of session 13's shard 1) instead of refusing the file.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f32, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<f32>::deserialize(d)?.unwrap_or(f32::NAN))
+}
+
 fn stat(name: &str, seeds: &[u64], per_seed: &[(usize, usize)], paper: Option<(f64, String)>) -> Stat {
     let (k, n) = per_seed.iter().fold((0, 0), |(k, n), &(a, b)| (k + a, n + b));
-    let seed_rates: Vec<(u64, f64)> = seeds.iter().zip(per_seed).map(|(&s, &(a, b))| (s, a as f64 / b.max(1) as f64)).collect();
+    // Seeds without episodes here (a partial report: a group that only some seeds have reached)
+    // have no rate; in a full report every seed has episodes in every statistic.
+    let seed_rates: Vec<(u64, f64)> = seeds.iter().zip(per_seed).filter(|(_, &(_, b))| b > 0).map(|(&s, &(a, b))| (s, a as f64 / b as f64)).collect();
     let m = seed_rates.len().max(1) as f64;
     let mean = seed_rates.iter().map(|x| x.1).sum::<f64>() / m;
     let sd = if seed_rates.len() > 1 { (seed_rates.iter().map(|x| (x.1 - mean).powi(2)).sum::<f64>() / (m - 1.0)).sqrt() } else { 0.0 };
@@ -200,9 +211,23 @@ fn stat(name: &str, seeds: &[u64], per_seed: &[(usize, usize)], paper: Option<(f
 impl StudyReport {
     /// Aggregates `cells` (every cell of `plan`, any order); missing cells are an error naming them.
     pub fn build(plan: &ResolvedPlan, cells: &[CellResult], paper: &PaperNumbers) -> Result<StudyReport> {
+        Self::build_from(plan, cells, paper, false)
+    }
+
+    /// [`StudyReport::build`] for the (seed, unit) pairs that `cells` cover, which need not be
+    /// every seed of every unit (`fpv study --merge --partial`: Drawer with both seeds, Doors
+    /// with one): each statistic pools the episodes there are and its seed spread is over the
+    /// seeds it has. A pair must still hold every variant, so that the variants are compared on
+    /// the same episodes; a pair with none is left out.
+    pub fn build_partial(plan: &ResolvedPlan, cells: &[CellResult], paper: &PaperNumbers) -> Result<StudyReport> {
+        Self::build_from(plan, cells, paper, true)
+    }
+
+    fn build_from(plan: &ResolvedPlan, cells: &[CellResult], paper: &PaperNumbers, partial: bool) -> Result<StudyReport> {
         let mut missing = Vec::new();
         for c in plan.cells() {
-            if !cells.iter().any(|r| r.variant == c.variant && r.seed == c.seed && r.unit == c.unit) {
+            let pair_started = cells.iter().any(|r| r.seed == c.seed && r.unit == c.unit);
+            if (!partial || pair_started) && !cells.iter().any(|r| r.variant == c.variant && r.seed == c.seed && r.unit == c.unit) {
                 missing.push(c.label());
             }
         }
@@ -267,7 +292,15 @@ impl StudyReport {
                 }
                 Some((sum / all.len() as f64, format!("{}, groups weighted by their task counts", m.groups_source.clone().unwrap_or(m.source.clone()))))
             });
-            let average = stat("average", &plan.seeds, &count(&|_| true), avg_paper);
+            let mut average = stat("average", &plan.seeds, &count(&|_| true), avg_paper);
+            if partial {
+                // The spread of the average is over the seeds that have every unit: a seed with
+                // Drawer alone and one with Drawer and Doors have rates of different things.
+                let complete: Vec<u64> = plan.seeds.iter().copied().filter(|&s| plan.units.iter().all(|u| cells.iter().any(|c| c.seed == s && c.unit == u.name))).collect();
+                let per_seed: Vec<(usize, usize)> = count(&|_| true).into_iter().zip(&plan.seeds).map(|(kn, s)| if complete.contains(s) { kn } else { (0, 0) }).collect();
+                let spread = stat("average", &plan.seeds, &per_seed, None);
+                (average.seed_rates, average.seed_mean, average.seed_sd) = (spread.seed_rates, spread.seed_mean, spread.seed_sd);
+            }
             variants.push(VariantReport { name: v.name.clone(), paper_model: v.paper.clone(), tasks, groups: gstats, average });
         }
         let mut costs = Vec::new();
@@ -444,6 +477,59 @@ mod tests {
         assert!(e.contains("a seed 1 Drawer"), "{e}");
     }
 
+    /// `--merge --partial` over (seed, unit) pairs that are not a rectangle: Drawer with both
+    /// seeds, Doors with seed 0 only. Each group pools what it has; a pair missing one variant
+    /// is still refused.
+    #[test]
+    fn partial_report_takes_groups_with_different_seeds() {
+        let mut p = plan();
+        p.tasks.push(("OpenSingleDoor".into(), "Doors".into()));
+        p.units.push(Unit { name: "Doors".into(), tasks: vec!["OpenSingleDoor".into()] });
+        p.variants.push(ResolvedVariant { name: "b".into(), paper: None, config: String::new() });
+        let doors = |variant: &str, wins: [bool; 2]| CellResult {
+            variant: variant.into(),
+            unit: "Doors".into(),
+            episodes: (0..2).map(|e| EpisodeResult { task: "OpenSingleDoor".into(), group: "Doors".into(), episode: e, seed: 100 + e as u64, success: wins[e], steps: 5, ..Default::default() }).collect(),
+            ..cell(0, [false; 4])
+        };
+        let named = |variant: &str, c: CellResult| CellResult { variant: variant.into(), ..c };
+        let cells = vec![
+            named("a", cell(0, [true, true, true, false])),
+            named("a", cell(1, [false, false, true, true])),
+            named("b", cell(0, [false; 4])),
+            named("b", cell(1, [true; 4])),
+            doors("a", [true, false]),
+            doors("b", [true, true]),
+        ];
+        let pairs: Vec<(u64, String)> = cells.iter().map(|c| (c.seed, c.unit.clone())).collect();
+        let part = p.covering(&pairs);
+        assert_eq!((part.seeds.clone(), part.units.len()), (vec![0, 1], 2));
+        assert!(part.name.contains("Drawer seeds [0, 1], Doors seeds [0]"), "{}", part.name);
+        assert!(StudyReport::build(&part, &cells, &PaperNumbers::default()).is_err(), "the strict build needs seed 1 of Doors");
+        let r = StudyReport::build_partial(&part, &cells, &PaperNumbers::default()).unwrap();
+        let a = &r.variants[0];
+        assert_eq!((a.groups[0].successes, a.groups[0].episodes, a.groups[0].seed_rates.len()), (5, 8, 2));
+        assert_eq!((a.groups[1].successes, a.groups[1].episodes), (1, 2));
+        assert_eq!((a.groups[1].seed_rates.clone(), a.groups[1].seed_sd), (vec![(0, 0.5)], 0.0));
+        assert_eq!((a.average.successes, a.average.episodes), (6, 10));
+        // Only seed 0 has both groups: the average's spread is over it alone.
+        assert_eq!((a.average.seed_rates.clone(), a.average.seed_sd), (vec![(0, 4.0 / 6.0)], 0.0));
+        // Doors seed 0 without variant b: refused, naming the cell.
+        let e = StudyReport::build_partial(&part, &cells[..5], &PaperNumbers::default()).unwrap_err().to_string();
+        assert!(e.contains("b seed 0 Doors"), "{e}");
+    }
+
+    /// A cell that logged no mean loss (NaN, which JSON writes as null) reads back as NaN: its
+    /// shard file still merges.
+    #[test]
+    fn cell_without_a_loss_round_trips_through_json() {
+        let c = CellResult { last_loss: f32::NAN, ..cell(0, [true, false, true, true]) };
+        let text = serde_json::to_string(&c).unwrap();
+        assert!(text.contains("\"last_loss\":null"), "{text}");
+        let back: CellResult = serde_json::from_str(&text).unwrap();
+        assert!(back.last_loss.is_nan() && back.episodes == c.episodes && back.train_seconds == c.train_seconds);
+    }
+
     /// `--merge --partial`: the finished shards' cells give the table of the seeds they cover;
     /// the plain merge still refuses the missing shard, and so does any merge of another plan.
     #[test]
@@ -467,7 +553,7 @@ mod tests {
         let cells = merge_study(std::slice::from_ref(&f), &p, true).unwrap();
         let part = p.covering(&cells.iter().map(|c| (c.seed, c.unit.clone())).collect::<Vec<_>>());
         assert_eq!(part.seeds, vec![0]);
-        assert!(part.name.contains("partial: seeds [0] of [0, 1]"), "{}", part.name);
+        assert!(part.name.contains("partial: 1 of 1 units; Drawer seeds [0]; plan seeds [0, 1]"), "{}", part.name);
         let r = StudyReport::build(&part, &cells, &paper).unwrap();
         assert_eq!((r.variants[0].average.successes, r.variants[0].average.episodes), (3, 4));
         assert_eq!(r.seeds, vec![0]);

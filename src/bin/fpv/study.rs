@@ -287,8 +287,8 @@ fn read_cell(dir: &Path) -> Result<Option<CellResult>> {
     }
 }
 
-fn write_reports(out: &Path, plan: &ResolvedPlan, cells: &[CellResult], paper: &PaperNumbers) -> Result<()> {
-    let report = StudyReport::build(plan, cells, paper)?;
+fn write_reports(out: &Path, plan: &ResolvedPlan, cells: &[CellResult], paper: &PaperNumbers, partial: bool) -> Result<()> {
+    let report = if partial { StudyReport::build_partial(plan, cells, paper)? } else { StudyReport::build(plan, cells, paper)? };
     write_atomic(&out.join("study.json"), &serde_json::to_string_pretty(&report)?)?;
     write_atomic(&out.join("study.md"), &report.markdown())?;
     chart::grouped_bars_png(&report, &out.join("study.png"))?;
@@ -340,7 +340,7 @@ pub fn run(a: &StudyCmd) -> Result<()> {
     if a.merge {
         let cells = merge_study(&shard_files(&a.out.join("shards"))?, &plan, a.partial)?;
         let plan = if a.partial { plan.covering(&cells.iter().map(|c| (c.seed, c.unit.clone())).collect::<Vec<_>>()) } else { plan };
-        return write_reports(&a.out, &plan, &cells, &paper);
+        return write_reports(&a.out, &plan, &cells, &paper, a.partial);
     }
     let shard = a.shard.as_deref().map(Shard::from_arg).transpose()?.unwrap_or(Shard::ALL);
     lock_plan(&a.out, &plan, &a.plan)?;
@@ -423,7 +423,7 @@ pub fn run(a: &StudyCmd) -> Result<()> {
         println!("shard {shard}: {total} cells -> {}; when every shard is done: fpv study --plan {} --out {} --merge", p.display(), a.plan.display(), a.out.display());
         return Ok(());
     }
-    write_reports(&a.out, &plan, &results, &paper)
+    write_reports(&a.out, &plan, &results, &paper, false)
 }
 
 /// Fingerprint of a trained run: its config and EMA weights.
