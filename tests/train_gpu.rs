@@ -5,6 +5,8 @@
 //! `REQUIRE_GPU_ADAPTER=1` (as `make test` sets), where it fails.
 #![cfg(feature = "sim")]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -59,9 +61,8 @@ fn train_and_eval_on_the_gpu_match_the_cpu() {
     if !fpvnet::testutil::gpu_available() {
         return; // skipped (gpu_available panics instead when REQUIRE_GPU_ADAPTER=1)
     }
-    if fpvnet::text::TextEncoder::load_default().is_err() {
-        assert!(std::env::var("REQUIRE_MODEL").as_deref() != Ok("1"), "REQUIRE_MODEL=1 but the text model is missing");
-        return;
+    if common::text().is_none() {
+        return; // skipped (common::text panics instead when REQUIRE_MODEL=1 or CI)
     }
     let dir = tmpdir("run");
     let data = dir.join("drawer.hdf5");

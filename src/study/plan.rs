@@ -551,9 +551,10 @@ impl ResolvedPlan {
     /// result for each (seed, unit) pair that has any: `StudyReport::build_partial` names a
     /// missing one.
     pub fn covering(&self, done: &[(u64, String)]) -> ResolvedPlan {
-        let seeds: Vec<u64> = self.seeds.iter().copied().filter(|s| done.iter().any(|d| d.0 == *s)).collect();
-        let units: Vec<Unit> = self.units.iter().filter(|u| done.iter().any(|d| d.1 == u.name)).cloned().collect();
-        if self.seeds.iter().all(|s| self.units.iter().all(|u| done.iter().any(|d| d.0 == *s && d.1 == u.name))) {
+        let has = |s: u64, u: &Unit| done.iter().any(|d| d.0 == s && d.1 == u.name);
+        let seeds: Vec<u64> = self.seeds.iter().copied().filter(|&s| self.units.iter().any(|u| has(s, u))).collect();
+        let units: Vec<Unit> = self.units.iter().filter(|u| self.seeds.iter().any(|&s| has(s, u))).cloned().collect();
+        if self.seeds.iter().all(|&s| self.units.iter().all(|u| has(s, u))) {
             return self.clone(); // every seed of every unit: the plan itself
         }
         let tasks = self.tasks.iter().filter(|(t, _)| units.iter().any(|u| u.tasks.contains(t))).cloned().collect();
@@ -561,7 +562,7 @@ impl ResolvedPlan {
         let per_unit: Vec<String> = units
             .iter()
             .map(|u| {
-                let s: Vec<u64> = seeds.iter().copied().filter(|s| done.iter().any(|d| d.0 == *s && d.1 == u.name)).collect();
+                let s: Vec<u64> = seeds.iter().copied().filter(|&s| has(s, u)).collect();
                 format!("{} seeds {s:?}", u.name)
             })
             .collect();

@@ -292,12 +292,13 @@ impl StudyReport {
                 }
                 Some((sum / all.len() as f64, format!("{}, groups weighted by their task counts", m.groups_source.clone().unwrap_or(m.source.clone()))))
             });
-            let mut average = stat("average", &plan.seeds, &count(&|_| true), avg_paper);
+            let per_seed_all = count(&|_| true);
+            let mut average = stat("average", &plan.seeds, &per_seed_all, avg_paper);
             if partial {
                 // The spread of the average is over the seeds that have every unit: a seed with
                 // Drawer alone and one with Drawer and Doors have rates of different things.
                 let complete: Vec<u64> = plan.seeds.iter().copied().filter(|&s| plan.units.iter().all(|u| cells.iter().any(|c| c.seed == s && c.unit == u.name))).collect();
-                let per_seed: Vec<(usize, usize)> = count(&|_| true).into_iter().zip(&plan.seeds).map(|(kn, s)| if complete.contains(s) { kn } else { (0, 0) }).collect();
+                let per_seed: Vec<(usize, usize)> = per_seed_all.into_iter().zip(&plan.seeds).map(|(kn, s)| if complete.contains(s) { kn } else { (0, 0) }).collect();
                 let spread = stat("average", &plan.seeds, &per_seed, None);
                 (average.seed_rates, average.seed_mean, average.seed_sd) = (spread.seed_rates, spread.seed_mean, spread.seed_sd);
             }

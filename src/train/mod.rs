@@ -619,26 +619,24 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         if step == step0 {
             break; // interrupted before any step of this call
         }
+        // The call's summary line: `epoch_end` when it finished the epoch, else `segment_end`
+        // (step budget, interrupt), so that a run shorter than an epoch still records its time
+        // and mean loss (a study cell's train time and loss were 0 and null without it).
         let epoch_done = step % per_epoch == 0;
-        if epoch_done {
-            let mean = (epoch_loss.0 / epoch_loss.1.max(1) as f64) as f32;
-            if first_loss.is_nan() {
-                first_loss = mean;
-            }
-            last_loss = mean;
-            let line = serde_json::json!({"epoch_end": epoch + 1, "mean_loss": mean, "seconds": t_epoch.elapsed().as_secs_f64()});
-            log.write_all(format!("{line}\n").as_bytes()).with_context(|| format!("appending to {}", metrics.display()))?;
-            epoch_loss = (0.0, 0);
+        let mean = (epoch_loss.0 / epoch_loss.1.max(1) as f64) as f32;
+        if first_loss.is_nan() {
+            first_loss = mean;
+        }
+        last_loss = mean;
+        let seconds = t_epoch.elapsed().as_secs_f64();
+        let line = if epoch_done {
+            serde_json::json!({"epoch_end": epoch + 1, "mean_loss": mean, "seconds": seconds})
         } else {
-            last_loss = (epoch_loss.0 / epoch_loss.1.max(1) as f64) as f32;
-            if first_loss.is_nan() {
-                first_loss = last_loss;
-            }
-            // This call stops inside the epoch (step budget, interrupt): its time and the
-            // epoch's mean so far still go on record, or a run shorter than an epoch would
-            // have none (a study cell's train time and loss were 0 and null).
-            let line = serde_json::json!({"segment_end": step, "epoch": epoch + 1, "mean_loss": last_loss, "seconds": t_epoch.elapsed().as_secs_f64()});
-            log.write_all(format!("{line}\n").as_bytes()).with_context(|| format!("appending to {}", metrics.display()))?;
+            serde_json::json!({"segment_end": step, "epoch": epoch + 1, "mean_loss": mean, "seconds": seconds})
+        };
+        log.write_all(format!("{line}\n").as_bytes()).with_context(|| format!("appending to {}", metrics.display()))?;
+        if epoch_done {
+            epoch_loss = (0.0, 0);
         }
         // The log reaches the disk before the checkpoint that it must not run behind.
         crate::fsio::sync_file(&log).with_context(|| format!("syncing {}", metrics.display()))?;

@@ -287,8 +287,14 @@ fn read_cell(dir: &Path) -> Result<Option<CellResult>> {
     }
 }
 
+/// The reports of `cells`: of the whole `plan`, or with `partial` of the part they cover
+/// (`ResolvedPlan::covering`, `StudyReport::build_partial`).
 fn write_reports(out: &Path, plan: &ResolvedPlan, cells: &[CellResult], paper: &PaperNumbers, partial: bool) -> Result<()> {
-    let report = if partial { StudyReport::build_partial(plan, cells, paper)? } else { StudyReport::build(plan, cells, paper)? };
+    let report = if partial {
+        StudyReport::build_partial(&plan.covering(&cells.iter().map(|c| (c.seed, c.unit.clone())).collect::<Vec<_>>()), cells, paper)?
+    } else {
+        StudyReport::build(plan, cells, paper)?
+    };
     write_atomic(&out.join("study.json"), &serde_json::to_string_pretty(&report)?)?;
     write_atomic(&out.join("study.md"), &report.markdown())?;
     chart::grouped_bars_png(&report, &out.join("study.png"))?;
@@ -339,7 +345,6 @@ pub fn run(a: &StudyCmd) -> Result<()> {
     let gifs = Plan::load(&a.plan, a.paper_scale)?.gifs;
     if a.merge {
         let cells = merge_study(&shard_files(&a.out.join("shards"))?, &plan, a.partial)?;
-        let plan = if a.partial { plan.covering(&cells.iter().map(|c| (c.seed, c.unit.clone())).collect::<Vec<_>>()) } else { plan };
         return write_reports(&a.out, &plan, &cells, &paper, a.partial);
     }
     let shard = a.shard.as_deref().map(Shard::from_arg).transpose()?.unwrap_or(Shard::ALL);
