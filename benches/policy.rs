@@ -19,18 +19,7 @@ fn load(name: &str) -> Config {
 }
 
 fn obs(c: &Config, b: usize, dev: Device) -> (Observation, Tensor) {
-    let m = &c.model;
-    let n = 4096; // what the demos store; the model FPS-samples its own num_points
-    let f = |len: usize, s: f32| -> Vec<f32> { (0..len).map(|i| ((i as f32 * 0.618).fract() - 0.5) * s).collect() };
-    (
-        Observation {
-            points: Some(Tensor::from_vec(f(b * n * 6, 1.0), &[b, n, 6], dev).unwrap()),
-            images: Some(Tensor::from_vec(f(b * m.cameras * 3 * m.image_size * m.image_size, 2.0), &[b, m.cameras, 3, m.image_size, m.image_size], dev).unwrap()),
-            lang: Tensor::from_vec(f(b * m.text_dim, 0.1), &[b, m.text_dim], dev).unwrap(),
-            proprio: Tensor::from_vec(f(b * m.proprio_dim, 1.0), &[b, m.proprio_dim], dev).unwrap(),
-        },
-        Tensor::from_vec(f(b * m.horizon * m.action_dim, 1.0), &[b, m.horizon, m.action_dim], dev).unwrap(),
-    )
+    fpvnet::testutil::synthetic_batch(c, b, dev)
 }
 
 fn devices() -> Vec<Device> {

@@ -102,7 +102,7 @@ pub fn backward_with(root: &Tensor, grad: &Tensor) -> Result<Gradients> {
         for t in order.iter().rev() {
             let Some(g) = pending.remove(&t.id()) else { continue };
             let node = t.node().expect("topo_order only lists tensors with nodes");
-            let grads = (node.backward)(&g)?;
+            let grads = super::profile::backward(node.op, &node.inputs, || (node.backward)(&g))?;
             drop(g);
             if grads.len() != node.inputs.len() {
                 return Err(Error::invalid(
@@ -116,7 +116,7 @@ pub fn backward_with(root: &Tensor, grad: &Tensor) -> Result<Gradients> {
                     continue;
                 }
                 check_grad(node.op, input, &gi)?;
-                accumulate(&mut pending, input, gi)?;
+                super::profile::backward("(gradient accumulation)", std::slice::from_ref(input), || accumulate(&mut pending, input, gi))?;
             }
         }
         pending.retain(|id, _| leaves.contains(id));

@@ -55,6 +55,7 @@ pub fn record(
     inputs: &[&Tensor],
     backward: impl Fn(&Tensor) -> Result<Vec<Option<Tensor>>> + Send + Sync + 'static,
 ) -> Tensor {
+    profile::forward_done(op, inputs);
     if !needs_grad(inputs) {
         return out;
     }
@@ -67,6 +68,7 @@ pub fn record(
 
 mod engine;
 mod gradcheck;
+pub mod profile;
 
 pub use crate::ops::elementwise::sum_to_shape;
 pub use engine::{backward, backward_with, Gradients};

@@ -18,9 +18,38 @@ pub fn zeroed_output(n: usize) -> Vec<f32> {
 /// [`zeroed_output`] for any plain element type (`T::default()` must be all-zero bits, as for
 /// f32 and u32, so the allocation comes zeroed from the system).
 pub fn zeroed<T: Clone + Default>(n: usize) -> Vec<T> {
+    keep_freed_memory();
     let mut y = vec![T::default(); n];
     advise_huge_pages(y.as_mut_ptr() as usize, n * std::mem::size_of::<T>());
     y
+}
+
+/// Tells glibc's malloc, once per process, to keep freed memory for reuse: blocks up to 32 MB
+/// (its largest mmap threshold) come from the heap instead of fresh `mmap`s, and the heap's top is
+/// never given back to the system. With glibc's defaults a training step's activations (0.1-16
+/// MB each, freed and allocated again every step) kept returning to the kernel and faulting back
+/// in: 12 tiny-FPV-Net steps took 159k page faults and 277 ms a step, against 66k and 265 ms with
+/// these settings (BENCHMARKS.md). The cost is that the process keeps its peak heap, which a
+/// training or evaluation loop reaches again on every step anyway. Called by the CPU backend's
+/// allocation functions; a no-op elsewhere than Linux with glibc.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            extern "C" {
+                fn mallopt(param: i32, value: i32) -> i32;
+            }
+            const M_TRIM_THRESHOLD: i32 = -1;
+            const M_MMAP_THRESHOLD: i32 = -3;
+            // SAFETY: mallopt only changes the allocator's thresholds; a refused value (return 0)
+            // leaves the default, which is harmless.
+            unsafe {
+                mallopt(M_MMAP_THRESHOLD, 32 << 20);
+                mallopt(M_TRIM_THRESHOLD, i32::MAX);
+            }
+        });
+    }
 }
 
 /// Asks for transparent huge pages for a buffer of at least 4 MiB before its first touch.
@@ -49,6 +78,7 @@ fn advise_huge_pages(start: usize, bytes: usize) {
 /// as much as a simple op itself. Huge outputs get huge pages as in [`zeroed`]. Once every element
 /// is written, [`assume_init`] makes it the output.
 pub fn uninit_output(n: usize) -> Vec<MaybeUninit<f32>> {
+    keep_freed_memory();
     let mut y: Vec<MaybeUninit<f32>> = Vec::with_capacity(n);
     // SAFETY: the capacity is n, and MaybeUninit elements need no initialisation.
     unsafe { y.set_len(n) };

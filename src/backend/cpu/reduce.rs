@@ -223,6 +223,22 @@ mod tests {
     }
 
     #[test]
+    fn max_backward_scatters_to_the_argmax_only() {
+        for &(outer, n, inner) in &[(3, 1, 1), (2, 5, 1), (3, 4, 7), (1, 16, 3000)] {
+            let dy = pseudo(outer * inner, 5);
+            let argmax: Vec<u32> = (0..outer * inner).map(|j| ((j * 7 + 3) % n) as u32).collect();
+            let dx = max_backward(&dy, &argmax, outer, n, inner);
+            let mut want = vec![0f32; outer * n * inner];
+            for o in 0..outer {
+                for i in 0..inner {
+                    want[(o * n + argmax[o * inner + i] as usize) * inner + i] = dy[o * inner + i];
+                }
+            }
+            assert_eq!(dx, want, "outer {outer} n {n} inner {inner}");
+        }
+    }
+
+    #[test]
     fn max_matches_brute_force() {
         for &(outer, n, inner) in &[(5, 1, 1), (4, 33, 1), (3, 17, 6), (1, 200, 1030)] {
             // coarse values so that ties are common
@@ -244,15 +260,20 @@ mod tests {
 /// Backward of [`max`]: `dx [outer, n, inner]` is zero except `dx[o, argmax[o, i], i] = dy[o, i]`
 /// (twin of `max_backward` in `shaders/reduce_backward.wgsl`).
 pub fn max_backward(dy: &[f32], argmax: &[u32], outer: usize, n: usize, inner: usize) -> Vec<f32> {
-    let mut dx = vec![0f32; outer * n * inner];
-    for o in 0..outer {
-        for i in 0..inner {
-            let j = o * inner + i;
-            let k = argmax[j] as usize;
-            if k < n {
-                dx[(o * n + k) * inner + i] = dy[j];
+    assert!(dy.len() == outer * inner && argmax.len() == outer * inner, "max_backward: dy and argmax need outer * inner elements");
+    // Each output element is written once, in order (no zeroing pass, no scattered stores over
+    // the whole buffer): row k of slice o takes dy where the argmax is k, else 0.
+    let mut dx = super::alloc::uninit_output(outer * n * inner);
+    if inner > 0 && n > 0 {
+        let rows_per_task = (TASK_ELEMS / inner).max(1);
+        dx.par_chunks_mut(inner).with_min_len(rows_per_task).enumerate().for_each(|(row, out)| {
+            let (o, k) = (row / n, (row % n) as u32);
+            let (d, a) = (&dy[o * inner..(o + 1) * inner], &argmax[o * inner..(o + 1) * inner]);
+            for ((y, &g), &j) in out.iter_mut().zip(d).zip(a) {
+                y.write(if j == k { g } else { 0.0 });
             }
-        }
+        });
     }
-    dx
+    // SAFETY: the rows of length `inner` cover all outer * n * inner elements, each written once.
+    unsafe { super::alloc::assume_init(dx) }
 }

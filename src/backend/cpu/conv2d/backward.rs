@@ -145,6 +145,9 @@ pub fn conv2d_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
     if g.o * k == 0 || g.b * p == 0 {
         return vec![0f32; g.o * k];
     }
+    if one_gemm_weight_gradient(g) {
+        return backward_weight_one_gemm(x, dy, g);
+    }
     if winograd_eligible(g) {
         return winograd_backward_weight(x, dy, g);
     }
@@ -177,6 +180,39 @@ pub fn conv2d_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
         dw.iter_mut().zip(part).for_each(|(a, b)| *a += b);
     }
     dw
+}
+
+/// Whether [`conv2d_backward_weight`] runs as one GEMM over the whole batch: few columns (batch x
+/// output pixels at most 4096) and a gradient too large to stay in L2 (at least 2^20 floats), so
+/// that the partial sums of the other paths, each a whole gradient, cost more than the products.
+/// Measured at fpv_mlp's shapes, batch 8 (`examples/conv_shapes.rs`, BENCHMARKS.md, session 14):
+/// 512 channels at 4x4 11.7 -> 5.7 ms, the 256 -> 512 stride-2 conv 8.4 -> 3.0 ms; at the tiny
+/// config's (gradients of at most 147k floats) the one GEMM was slower everywhere (1.5-2.8x).
+pub fn one_gemm_weight_gradient(g: &Conv2dGeom) -> bool {
+    g.b * g.pixels() <= 4096 && g.o * g.depth() >= 1 << 20
+}
+
+/// The weight gradient as one GEMM `dy [o, b p] x im2col(x)^T [b p, k]` over the whole batch, for
+/// few output columns (late ResNet stages, small batches): there the partial sums of the other
+/// paths each hold a whole `[o, k]` (or Winograd's `16 o c`) gradient for only a few columns of
+/// depth, so zeroing and adding them costs more than the products. matrixmultiply threads the
+/// product over blocks of output rows, each summed over all columns in one fixed order, so the
+/// result does not depend on the thread count.
+fn backward_weight_one_gemm(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32> {
+    let (k, p) = (g.depth(), g.pixels());
+    let (n, img_len) = (g.b * p, g.c * g.h * g.w);
+    let mut col = crate::backend::cpu::alloc::scratch(k * n);
+    let mut dyt = crate::backend::cpu::alloc::scratch(g.o * n);
+    gather_dy(dy, g, (0, g.b, 0, p), &mut dyt);
+    for i in 0..g.b {
+        im2col(&x[i * img_len..][..img_len], g, 0, p, &mut col[i * p..], n);
+    }
+    let mut dw = crate::backend::cpu::alloc::uninit_output(g.o * k);
+    // SAFETY: dyt is o x n, col k x n (read transposed), dw o x k, written in full (beta 0).
+    unsafe {
+        matrixmultiply::sgemm(g.o, n, k, 1.0, dyt.as_ptr(), n as isize, 1, col.as_ptr(), 1, n as isize, 0.0, dw.as_mut_ptr() as *mut f32, k as isize, 1);
+        crate::backend::cpu::alloc::assume_init(dw)
+    }
 }
 
 #[cfg(test)]
@@ -246,8 +282,13 @@ mod backward_tests {
             ([2, 3, 6, 5], [2, 3, 2, 3], 1, 0),
             ([1, 2, 5, 5], [3, 2, 3, 3], 1, 2),
             ([1, 2, 4, 4], [3, 2, 3, 3], 3, 2),
+            // One GEMM over the batch (few columns, a gradient of 2^20 floats or more): 3x3/2
+            // and 3x3/1 (which the rule takes from Winograd).
+            ([2, 256, 7, 8], [512, 256, 3, 3], 2, 1),
+            ([1, 512, 3, 3], [256, 512, 3, 3], 1, 1),
         ] {
             let g = Conv2dGeom::new(x, w, s, p).unwrap();
+            assert_eq!(one_gemm_weight_gradient(&g), g.o * g.depth() >= 1 << 20, "{g:?}");
             let xv = rand(x.iter().product(), 1);
             let wv = rand(w.iter().product(), 2);
             let dy = rand(g.b * g.o * g.pixels(), 3);

@@ -14,7 +14,7 @@ mod gemm;
 mod im2col;
 mod winograd;
 
-pub use backward::{conv2d_backward_input, conv2d_backward_weight};
+pub use backward::{conv2d_backward_input, conv2d_backward_weight, one_gemm_weight_gradient};
 
 use super::alloc::{assume_init, uninit_output};
 use crate::backend::desc::Conv2dGeom;

@@ -1,0 +1,77 @@
+//! Where a policy's training step spends its time, op by op (`fpvnet::autograd::profile`).
+//!
+//! `cargo run --release --example profile_step -- [CONFIG] [--batch B] [--steps N] [--variant V]
+//! [--by-shape]` (CONFIG: a name under configs/, default `tiny`; B default 32; N default 5 after
+//! 2 warm-up steps; `--by-shape`: one row per op and input shapes) runs forward + backward + AdamW on the synthetic observation of `benches/policy.rs` and
+//! prints a Markdown table: each op's forward and backward milliseconds per step and share of the
+//! measured step. Forward times are the wall time between consecutive recorded ops (see the
+//! module's doc), so they include the op's own threads and nothing else on a quiet machine.
+
+use anyhow::{bail, Context, Result};
+use fpvnet::autograd::{backward, profile};
+use fpvnet::model::{Config, Policy, Variant};
+use fpvnet::optim::{AdamW, AdamWConfig};
+use fpvnet::Device;
+use rand::SeedableRng;
+use std::time::{Duration, Instant};
+
+fn main() -> Result<()> {
+    let mut args = std::env::args().skip(1);
+    let (mut name, mut batch, mut steps, mut variant, mut by_shape) = ("tiny".to_string(), 32usize, 5u64, None, false);
+    while let Some(a) = args.next() {
+        let mut val = |what: &str| args.next().with_context(|| format!("{a}: expected {what} after it"));
+        match a.as_str() {
+            "--batch" => batch = val("a batch size")?.parse().context("--batch")?,
+            "--steps" => steps = val("a step count")?.parse().context("--steps")?,
+            "--variant" => variant = Some(val("a variant name")?),
+            "--by-shape" => by_shape = true,
+            s if !s.starts_with('-') => name = s.to_string(),
+            s => bail!("unknown argument {s:?}: expected [CONFIG] [--batch B] [--steps N] [--variant V] [--by-shape]"),
+        }
+    }
+    let path = format!("{}/configs/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+    let mut cfg = Config::load(std::path::Path::new(&path)).with_context(|| format!("loading {path}"))?;
+    if let Some(v) = variant {
+        cfg.fpvnet.variant = match v.as_str() {
+            "pc_only" => Variant::PcOnly,
+            "rgb_only" => Variant::RgbOnly,
+            "concat" => Variant::Concat,
+            "cond_on_pc" => Variant::CondOnPc,
+            "cond_on_rgb" => Variant::CondOnRgb,
+            _ => bail!("--variant {v:?}: expected pc_only, rgb_only, concat, cond_on_pc or cond_on_rgb"),
+        };
+    }
+    let dev = Device::Cpu;
+    let model = Policy::new(&cfg, dev)?;
+    let b = batch;
+    let (obs, act) = fpvnet::testutil::synthetic_batch(&cfg, b, dev);
+    let mut opt = AdamW::new(model.store().trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut step = |timed: bool| -> Result<()> {
+        let loss = model.loss(&obs, &act, &mut rng)?;
+        let grads = backward(&loss)?;
+        let t0 = Instant::now();
+        opt.step(&grads)?;
+        if timed {
+            println!("  adamw {:.2} ms", 1e3 * t0.elapsed().as_secs_f64());
+        }
+        Ok(())
+    };
+    for _ in 0..2 {
+        step(false)?;
+    }
+    profile::enable(by_shape);
+    let t0 = Instant::now();
+    let mut total = Duration::ZERO;
+    for _ in 0..steps {
+        let s0 = Instant::now();
+        profile::mark();
+        step(true)?;
+        total += s0.elapsed();
+    }
+    profile::disable();
+    let rows = profile::take();
+    println!("\n{name} ({:?}), batch {b}: {:.1} ms per training step over {steps} steps ({:.1} s)\n", cfg.fpvnet.variant, 1e3 * total.as_secs_f64() / steps as f64, t0.elapsed().as_secs_f64());
+    print!("{}", profile::markdown(&rows, total, steps));
+    Ok(())
+}
