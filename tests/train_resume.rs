@@ -42,6 +42,7 @@ fn resume_continues_and_other_configs_are_refused() {
         max_steps,
         init: None,
         progress: false,
+        profile_steps: 0,
     };
     // 12 samples, batch 4 -> 3 steps per epoch. Stop mid-epoch 2 (as Ctrl-C would).
     let first = train(args(tiny_config(), false, Some(4)), &text).unwrap();
@@ -113,6 +114,7 @@ fn sugar_run_reloads_without_its_pretrained_weights_file() {
         max_steps: Some(max_steps),
         init: None,
         progress: false,
+        profile_steps: 0,
     };
     train(args(false, 2), &text).unwrap();
     std::fs::remove_file(&weights).unwrap();
@@ -135,14 +137,14 @@ fn text_width_mismatch_is_refused_up_front() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut cfg = tiny_config();
     cfg.model.text_dim = 512;
-    let args = TrainArgs { config: cfg, episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: Some(1), init: None, progress: false };
+    let args = TrainArgs { config: cfg, episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: Some(1), init: None, progress: false, profile_steps: 0 };
     let e = train(args, &text).unwrap_err().to_string();
     assert!(e.contains("text_dim = 512") && e.contains("gives 384"), "{e}");
     assert!(!dir.exists(), "nothing may be written for a refused config");
 }
 
 fn run_args(dir: &std::path::Path, cfg: Config, resume: bool, max_steps: Option<u64>) -> TrainArgs {
-    TrainArgs { config: cfg, episodes: episodes(), out: dir.to_path_buf(), device: Device::Cpu, resume, max_steps, init: None, progress: false }
+    TrainArgs { config: cfg, episodes: episodes(), out: dir.to_path_buf(), device: Device::Cpu, resume, max_steps, init: None, progress: false, profile_steps: 0 }
 }
 
 fn fresh_dir(tag: &str) -> std::path::PathBuf {
@@ -382,4 +384,27 @@ fn clouds_sampled_at_load_match_the_models_own_fps() {
     let other = Dataset::new(first, norm.clone(), emb.clone(), model.actions_per_call(), cfg.model.image_size, model.context()).unwrap();
     assert_ne!(loss(&other).to_bits(), a.to_bits(), "the loss must depend on which points the model sees");
     assert_eq!(a.to_bits(), b.to_bits(), "loss on the stored clouds {a} vs on the clouds sampled at load {b}");
+}
+
+/// `profile_steps` (`fpv train --profile N`) writes an op table of those steps, and training
+/// itself is unchanged by it: the same losses as a run without the profile.
+#[test]
+fn profile_writes_an_op_table_and_changes_nothing() {
+    let Some(text) = text() else { return };
+    let (a, b) = (fresh_dir("profile-on"), fresh_dir("profile-off"));
+    let mut args = run_args(&a, tiny_config(), false, Some(5));
+    args.profile_steps = 2;
+    train(args, &text).unwrap();
+    train(run_args(&b, tiny_config(), false, Some(5)), &text).unwrap();
+    let table = std::fs::read_to_string(a.join("profile.md")).unwrap();
+    assert!(table.contains("Op profile of 2 training steps"), "{table}");
+    for row in ["| conv2d | fwd |", "| conv2d | bwd |", "| matmul | bwd |", "| (not in an op) |"] {
+        assert!(table.contains(row), "no {row:?} row in\n{table}");
+    }
+    assert!(!b.join("profile.md").exists(), "no profile unless asked for");
+    // (step, loss bits) of every step, and the epoch ends: identical.
+    let (on, off) = (metrics_of(&a), metrics_of(&b));
+    assert_eq!(on.0.len(), 5, "{on:?}");
+    assert_eq!(on, off, "the profile must not change training");
+    let _ = (std::fs::remove_dir_all(&a), std::fs::remove_dir_all(&b));
 }

@@ -131,15 +131,24 @@ pub fn take() -> Vec<Row> {
 pub fn markdown(rows: &[Row], whole: Duration, per: u64) -> String {
     let per = per.max(1) as f64;
     let w = whole.as_secs_f64().max(1e-12);
-    let mut s = String::from("| op | inputs | pass | calls | ms per step | share |\n| --- | --- | --- | ---: | ---: | ---: |\n");
+    // The inputs column only when collected by shape.
+    let shaped = rows.iter().any(|r| !r.shapes.is_empty());
+    let mut s = String::from(if shaped {
+        "| op | inputs | pass | calls | ms per step | share |\n| --- | --- | --- | ---: | ---: | ---: |\n"
+    } else {
+        "| op | pass | calls | ms per step | share |\n| --- | --- | ---: | ---: | ---: |\n"
+    });
     let mut seen = 0.0;
     for r in rows {
         let t = r.total.as_secs_f64();
         seen += t;
         let pass = if r.phase == Phase::Forward { "fwd" } else { "bwd" };
-        s += &format!("| {} | {} | {pass} | {:.0} | {:.2} | {:.1}% |\n", r.op, r.shapes, r.calls as f64 / per, 1e3 * t / per, 100.0 * t / w);
+        let op = if shaped { format!("{} | {}", r.op, r.shapes) } else { r.op.to_string() };
+        s += &format!("| {op} | {pass} | {:.0} | {:.2} | {:.1}% |\n", r.calls as f64 / per, 1e3 * t / per, 100.0 * t / w);
     }
-    s += &format!("| (not in an op) | | | | {:.2} | {:.1}% |\n", 1e3 * (w - seen).max(0.0) / per, 100.0 * (w - seen).max(0.0) / w);
+    let rest = (w - seen).max(0.0);
+    let blank = if shaped { " |" } else { "" };
+    s += &format!("| (not in an op) |{blank} | | {:.2} | {:.1}% |\n", 1e3 * rest / per, 100.0 * rest / w);
     s
 }
 

@@ -58,6 +58,9 @@ pub struct TrainArgs {
     pub init: Option<PathBuf>,
     /// Show a progress bar.
     pub progress: bool,
+    /// Profile this many steps, op by op, after two warm-up steps of the call, and write the table
+    /// to `profile.md` in the run directory (`autograd::profile`; 0: no profile).
+    pub profile_steps: u64,
 }
 
 /// What a run's checkpoint metadata carries besides the step. The optional fields are absent in
@@ -567,6 +570,9 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     let (mut first_loss, mut last_loss) = (f32::NAN, f32::NAN);
     let mut last_ckpt = resume_from.as_ref().map(|(s, _)| *s);
     let mut interrupted = false;
+    // The op profile (`profile_steps`): steps of this call run so far, and the profiled time.
+    let (mut call_steps, mut profiled) = (0u64, std::time::Duration::ZERO);
+    let profile_window = 2..2 + args.profile_steps;
     while opt.steps() < target && !interrupted {
         let step0 = opt.steps();
         let epoch = (step0 / per_epoch) as usize;
@@ -586,6 +592,12 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             let batch = batch?;
             let t0 = Instant::now();
             let (obs, actions) = batch_to_observation(&batch, args.device)?;
+            let profiling = profile_window.contains(&call_steps);
+            if profiling && call_steps == profile_window.start {
+                crate::autograd::profile::enable(false);
+            }
+            let t_prof = Instant::now();
+            crate::autograd::profile::mark();
             let loss = model.loss(&obs, &actions, &mut rng)?;
             let lv = loss.item()?;
             if !lv.is_finite() {
@@ -603,6 +615,16 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             opt.set_lr(schedule.lr_at(opt.steps()));
             opt.step(&grads)?;
             ema.update()?;
+            if profiling {
+                if args.device == Device::Gpu {
+                    crate::backend::gpu::context()?.sync()?;
+                }
+                profiled += t_prof.elapsed();
+                if call_steps + 1 == profile_window.end {
+                    write_profile(out, profiled, args.profile_steps)?;
+                }
+            }
+            call_steps += 1;
             epoch_loss = (epoch_loss.0 + lv as f64, epoch_loss.1 + 1);
             let sps = batch.size as f64 / t0.elapsed().as_secs_f64();
             bar.inc(1);
@@ -647,6 +669,24 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     plot_loss(&metrics, &out.join("loss.png")).ok();
     let steps = opt.steps();
     Ok(TrainSummary { first_loss, last_loss, interrupted, ..summary(steps, steps - start_step) })
+}
+
+/// Stops the op profile and writes its table for `steps` steps that took `whole` to
+/// `out/profile.md`.
+fn write_profile(out: &Path, whole: std::time::Duration, steps: u64) -> Result<()> {
+    use crate::autograd::profile;
+    profile::disable();
+    let rows = profile::take();
+    let path = out.join("profile.md");
+    let text = format!(
+        "# Op profile of {steps} training steps\n\n{:.1} ms per step (forward, backward, optimiser and EMA; data loading excluded). \
+         Forward times are the wall time between consecutive ops (fpvnet::autograd::profile).\n\n{}",
+        1e3 * whole.as_secs_f64() / steps.max(1) as f64,
+        profile::markdown(&rows, whole, steps)
+    );
+    crate::fsio::atomic_write(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+    eprintln!("op profile of {steps} steps: {}", path.display());
+    Ok(())
 }
 
 /// Draws the per-step loss of `metrics.jsonl` into a PNG (log-scale y), without text so that no

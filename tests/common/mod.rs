@@ -83,7 +83,7 @@ pub struct ReloadedRun {
 pub fn train_and_reload(cfg: &Config, text: &fpvnet::text::TextEncoder, tag: &str) -> ReloadedRun {
     let dir = std::env::temp_dir().join(format!("fpvnet-{tag}-run-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let args = TrainArgs { config: cfg.clone(), episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: None, init: None, progress: false };
+    let args = TrainArgs { config: cfg.clone(), episodes: episodes(), out: dir.clone(), device: Device::Cpu, resume: false, max_steps: None, init: None, progress: false, profile_steps: 0 };
     let summary = train(args, text).unwrap();
     let (model, norm) = load_run(&dir, Device::Cpu, false).unwrap();
     let fresh = Policy::new(cfg, Device::Cpu).unwrap();

@@ -42,6 +42,10 @@ pub struct TrainCmd {
     /// run has a checkpoint (it continues from its own).
     #[arg(long, value_name = "RUN")]
     pub init: Option<PathBuf>,
+    /// Time this many optimiser steps op by op (forward and backward of every op, after two
+    /// warm-up steps) and write the table to OUT/profile.md: where a config's training time goes.
+    #[arg(long, value_name = "STEPS", default_value_t = 0)]
+    pub profile: u64,
     /// Every this many optimiser steps (and at the end), checkpoint and roll out the EMA policy
     /// on a few episodes: the success rate is printed and appended to OUT/evals.jsonl beside the
     /// loss. Training is unchanged (it resumes exactly after each evaluation).
@@ -470,16 +474,16 @@ pub fn run_train(a: &TrainCmd) -> Result<()> {
     };
     install_ctrlc();
     let s = match &evals {
-        None => train(TrainArgs { config, episodes, out: a.out.clone(), device, resume: a.resume, max_steps: a.max_steps, init: a.init.clone(), progress: true }, &text)?,
+        None => train(TrainArgs { config, episodes, out: a.out.clone(), device, resume: a.resume, max_steps: a.max_steps, init: a.init.clone(), progress: true, profile_steps: a.profile }, &text)?,
         Some(ev) => {
             // Train to the next multiple of `every`, evaluate, resume; exact resume makes the
             // weights those of one uninterrupted run.
-            let (mut resume, mut target) = (a.resume, ev.every);
+            let (mut resume, mut target, mut profile) = (a.resume, ev.every, a.profile);
             let mut total: Option<fpvnet::train::TrainSummary> = None;
             loop {
                 let max = a.max_steps.map_or(target, |m| m.min(target));
-                let s = train(TrainArgs { config: config.clone(), episodes: episodes.clone(), out: a.out.clone(), device, resume, max_steps: Some(max), init: a.init.clone(), progress: true }, &text)?;
-                resume = true;
+                let s = train(TrainArgs { config: config.clone(), episodes: episodes.clone(), out: a.out.clone(), device, resume, max_steps: Some(max), init: a.init.clone(), progress: true, profile_steps: profile }, &text)?;
+                (resume, profile) = (true, 0);
                 let mut t = total.take().unwrap_or(fpvnet::train::TrainSummary { new_steps: 0, ..s.clone() });
                 if t.new_steps == 0 {
                     t.first_loss = s.first_loss;

@@ -227,7 +227,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
                 cfg.train.epochs = s.div_ceil(per_epoch) as usize;
             }
             let resume = dir.join(fpvnet::train::MODEL_FILE).exists();
-            let s = train(TrainArgs { config: cfg.clone(), episodes, out: dir.clone(), device, resume, max_steps, init: None, progress: true }, text)
+            let s = train(TrainArgs { config: cfg.clone(), episodes, out: dir.clone(), device, resume, max_steps, init: None, progress: true, profile_steps: 0 }, text)
                 .with_context(|| format!("training cell {}", cell.label()))?;
             let finished = max_steps.map_or(s.epochs >= cfg.train.epochs, |m| s.steps >= m);
             if !finished {
