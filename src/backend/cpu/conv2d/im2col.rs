@@ -104,6 +104,20 @@ fn copy_row(dst: &mut [f32], src: &[f32]) {
     }
 }
 
+/// Columns per tile of the large-map forward: [`TILE_COLS`], except for shallow convs (depth
+/// `k` at most 256: the 7x7 stems over 3 channels), whose few output rows reuse each column only
+/// `o` times, so the columns should stay in L2 from im2col through packing to the kernel: tiles
+/// of about 192 KB. The ResNet stem at 64 px, batch 32: 3.19 -> 2.22 ms; at 128 px, batch 8: 6.15
+/// -> 5.16 ms (`examples/conv_shapes.rs`, session 14). Column tiles leave every output's sum, so the
+/// result, unchanged.
+pub(super) fn tile_cols(k: usize) -> usize {
+    if k <= 256 {
+        ((48 * 1024 / k.max(1)) / 64 * 64).clamp(64, TILE_COLS)
+    } else {
+        TILE_COLS
+    }
+}
+
 /// `c = weight [o, k] x b [k, n]` (+ bias per row), `b` and `c` row strides given.
 ///
 /// # Safety
@@ -127,16 +141,17 @@ pub(super) fn im2col_conv(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &C
     let pointwise = g.kh == 1 && g.kw == 1 && g.stride == 1 && g.padding == 0;
     if p * 2 >= TILE_COLS || pointwise {
         // Tiles are pixel ranges of one image; the GEMM writes straight into the output.
-        let per_img = p.div_ceil(TILE_COLS);
+        let tcols = if pointwise { TILE_COLS } else { tile_cols(k) };
+        let per_img = p.div_ceil(tcols);
         let items = g.b * per_img;
         let split = GemmSplit::new(g.o, k, items);
         split.run(
             items,
             // The columns come from the thread's scratch pool: im2col writes every one it hands on.
-            || scratch(if pointwise { 0 } else { k * TILE_COLS.min(p) }),
+            || scratch(if pointwise { 0 } else { k * tcols.min(p) }),
             |col, t| {
-                let (bi, p0) = (t / per_img, (t % per_img) * TILE_COLS);
-                let n = TILE_COLS.min(p - p0);
+                let (bi, p0) = (t / per_img, (t % per_img) * tcols);
+                let n = tcols.min(p - p0);
                 let img = &x[bi * img_len..][..img_len];
                 let out = out;
                 // SAFETY: tile t owns output columns p0..p0+n of image bi in every channel row.

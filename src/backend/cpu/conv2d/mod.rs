@@ -226,6 +226,8 @@ mod tests {
         // 50x50 = 2500 pixels > TILE_COLS / 2: the per-image tiled path with a partial last tile.
         check([2, 3, 50, 50], [4, 3, 3, 3], 1, 1, true);
         check([1, 4, 70, 64], [2, 4, 1, 1], 1, 0, false);
+        // The stem's shape: depth 147 takes L2-sized tiles of 320 columns (1024 = 3 x 320 + 64).
+        check([2, 3, 64, 64], [16, 3, 7, 7], 2, 3, true);
     }
 
     #[test]
