@@ -1,5 +1,6 @@
 //! Benchmarks of the `elementwise` kernel family, CPU and GPU: a unary map and its backward
-//! (tanh-GELU on 32 x 267 x 512 = 4.4M elements, the DiT MLP hidden activation), a broadcasting
+//! (tanh-GELU on 32 x 267 x 512 = 4.4M elements, the DiT MLP hidden activation, and erf-GELU,
+//! the point position MLP's and the condition encoder's), a broadcasting
 //! binary op, and `sum_to_shape` reducing a `[8544, 128]` gradient to a bias gradient `[128]`.
 
 use criterion::{Criterion, Throughput};
@@ -34,6 +35,22 @@ fn group(c: &mut Criterion, device: Device, sync: &dyn Fn()) {
     g.bench_function(format!("{tag}_gelu_tanh_backward_4.4M"), |b| {
         b.iter(|| {
             let y = ew::unary_backward(&x, &dy, Unary::GeluTanh).unwrap();
+            sync();
+            y
+        })
+    });
+    g.throughput(Throughput::Bytes(2 * bytes));
+    g.bench_function(format!("{tag}_gelu_erf_4.4M"), |b| {
+        b.iter(|| {
+            let y = ew::gelu(&x).unwrap();
+            sync();
+            y
+        })
+    });
+    g.throughput(Throughput::Bytes(3 * bytes));
+    g.bench_function(format!("{tag}_gelu_erf_backward_4.4M"), |b| {
+        b.iter(|| {
+            let y = ew::unary_backward(&x, &dy, Unary::GeluErf).unwrap();
             sync();
             y
         })

@@ -4,12 +4,30 @@
 
 use super::*;
 
-/// `dy * f'(x)` over one chunk, hot ops in loops of their own (see [`unary_chunk`]).
+/// `dy * f'(x)` over one chunk, hot ops in loops of their own (see [`unary_chunk`]), with AVX2
+/// where the CPU has it.
 fn unary_backward_chunk(o: &mut Out, x: &[f32], dy: &[f32], op: Unary) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        return unsafe { unary_backward_chunk_avx2(o, x, dy, op) };
+    }
+    unary_backward_chunk_generic(o, x, dy, op)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn unary_backward_chunk_avx2(o: &mut Out, x: &[f32], dy: &[f32], op: Unary) {
+    unary_backward_chunk_generic(o, x, dy, op)
+}
+
+#[inline(always)]
+fn unary_backward_chunk_generic(o: &mut Out, x: &[f32], dy: &[f32], op: Unary) {
     use Unary::*;
     match op {
         Relu => map2(o, x, dy, |v, d| d * unary_derivative(Relu, v)),
-        GeluTanh => map2(o, x, dy, |v, d| d * unary_derivative(GeluTanh, v)),
+        GeluTanh => map2(o, x, dy, #[inline(always)] |v, d| d * unary_derivative(GeluTanh, v)),
+        GeluErf => map2(o, x, dy, #[inline(always)] |v, d| d * unary_derivative(GeluErf, v)),
         Tanh => map2(o, x, dy, |v, d| d * unary_derivative(Tanh, v)),
         Square => map2(o, x, dy, |v, d| d * unary_derivative(Square, v)),
         _ => map2(o, x, dy, |v, d| d * unary_derivative(op, v)),
@@ -34,7 +52,7 @@ pub fn unary_derivative(op: Unary, x: f32) -> f32 {
         GeluErf => {
             // d/dx [x Phi(x)] = Phi(x) + x phi(x).
             let cdf = 0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
-            cdf + x * (-0.5 * x * x).exp() * 0.398_942_3
+            cdf + x * exp_poly(-0.5 * x * x) * 0.398_942_3
         }
         GeluTanh => {
             let c = 0.797_884_6;

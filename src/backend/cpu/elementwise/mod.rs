@@ -5,7 +5,7 @@ mod backward;
 mod math;
 
 pub use backward::{binary_backward, binary_partial, sum_to, unary_backward, unary_derivative};
-pub use math::{erf, sigmoid, softplus, tanh};
+pub use math::{erf, exp_poly, sigmoid, softplus, tanh};
 
 use super::alloc::{assume_init, uninit_output};
 use crate::backend::desc::{Binary, Side, SumToPlan, Unary};
@@ -80,12 +80,39 @@ fn map2(o: &mut Out, x: &[f32], d: &[f32], f: impl Fn(f32, f32) -> f32) {
 }
 
 /// `op` over one chunk. The hot ops get a loop of their own, in which the formula is inlined
-/// with the op known, so it vectorises (a loop that matches on `op` per element does not).
+/// with the op known, so it vectorises (a loop that matches on `op` per element does not); with
+/// AVX2 where the CPU has it (8 lanes instead of SSE2's 4; plain IEEE multiplies and adds either
+/// way, no fused multiply-adds, so both paths give the same bits).
 fn unary_chunk(o: &mut Out, x: &[f32], op: Unary) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        return unsafe { unary_chunk_avx2(o, x, op) };
+    }
+    unary_chunk_generic(o, x, op)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn unary_chunk_avx2(o: &mut Out, x: &[f32], op: Unary) {
+    unary_chunk_generic(o, x, op)
+}
+
+/// Whether the CPU has AVX2 and FMA (cached by std after the first call).
+pub(crate) fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+    #[allow(unreachable_code)]
+    false
+}
+
+#[inline(always)]
+fn unary_chunk_generic(o: &mut Out, x: &[f32], op: Unary) {
     use Unary::*;
     match op {
         Relu => map1(o, x, |v| apply_unary(Relu, v)),
-        GeluTanh => map1(o, x, |v| apply_unary(GeluTanh, v)),
+        GeluTanh => map1(o, x, #[inline(always)] |v| apply_unary(GeluTanh, v)),
+        GeluErf => map1(o, x, #[inline(always)] |v| apply_unary(GeluErf, v)),
         Tanh => map1(o, x, |v| apply_unary(Tanh, v)),
         Neg => map1(o, x, |v| apply_unary(Neg, v)),
         Square => map1(o, x, |v| apply_unary(Square, v)),
@@ -208,6 +235,22 @@ mod tests {
         for (x, want) in [(0.0f32, 0.0f32), (0.5, 0.520_499_9), (1.0, 0.842_700_8), (2.0, 0.995_322_3), (-1.0, -0.842_700_8)] {
             assert!((erf(x) - want).abs() < 3e-7, "erf({x}) = {} want {want}", erf(x));
         }
+    }
+
+    #[test]
+    fn exp_poly_matches_f64() {
+        let mut worst = 0f64;
+        for i in -870_000..=880_000 {
+            let x = i as f32 * 1e-4; // [-87, 88]
+            let want = (x as f64).exp();
+            worst = worst.max(((exp_poly(x) as f64 - want) / want).abs());
+        }
+        assert!(worst < 2e-7, "max relative error {worst:e}");
+        assert_eq!(exp_poly(0.0), 1.0);
+        assert_eq!(exp_poly(-100.0), 0.0);
+        assert_eq!(exp_poly(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp_poly(100.0), f32::INFINITY);
+        assert!(exp_poly(f32::NAN).is_nan());
     }
 
     #[test]
