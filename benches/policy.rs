@@ -19,7 +19,7 @@ fn load(name: &str) -> Config {
 }
 
 fn obs(c: &Config, b: usize, dev: Device) -> (Observation, Tensor) {
-    fpvnet::testutil::synthetic_batch(c, b, dev)
+    Observation::synthetic(c, b, dev).unwrap()
 }
 
 fn devices() -> Vec<Device> {

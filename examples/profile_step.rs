@@ -9,7 +9,7 @@
 
 use anyhow::{bail, Context, Result};
 use fpvnet::autograd::{backward, profile};
-use fpvnet::model::{Config, Policy, Variant};
+use fpvnet::model::{Config, Observation, Policy, Variant};
 use fpvnet::optim::{AdamW, AdamWConfig};
 use fpvnet::Device;
 use rand::SeedableRng;
@@ -44,7 +44,7 @@ fn main() -> Result<()> {
     let dev = Device::Cpu;
     let model = Policy::new(&cfg, dev)?;
     let b = batch;
-    let (obs, act) = fpvnet::testutil::synthetic_batch(&cfg, b, dev);
+    let (obs, act) = Observation::synthetic(&cfg, b, dev)?;
     let mut opt = AdamW::new(model.store().trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let mut step = |timed: bool| -> Result<()> {

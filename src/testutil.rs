@@ -1,5 +1,4 @@
-//! What the tests and benches share: seeded random data ([`Rng`], [`rand_vec`], [`rand_tensor`],
-//! a policy batch [`synthetic_batch`]),
+//! What the tests and benches share: seeded random data ([`Rng`], [`rand_vec`], [`rand_tensor`]),
 //! whether to run GPU checks ([`gpu_available`], [`gpu_wanted`]) and a median timer
 //! ([`median_secs`]). Built for the library's own unit tests (`cfg(test)`) and with the
 //! non-default `testutil` feature, which `kernels-tests` and this package's dev-dependency on
@@ -126,21 +125,3 @@ mod tests {
     }
 }
 
-/// A deterministic batch of `b` observations and action chunks at the sizes of config `c` (clouds
-/// of 4096 points as the demos store them; the model FPS-samples its own `num_points`): what the
-/// policy benches and `examples/profile_step.rs` train and infer on.
-pub fn synthetic_batch(c: &crate::model::Config, b: usize, dev: Device) -> (crate::model::Observation, Tensor) {
-    let m = &c.model;
-    let n = 4096;
-    let f = |len: usize, s: f32| -> Vec<f32> { (0..len).map(|i| ((i as f32 * 0.618).fract() - 0.5) * s).collect() };
-    let t = |v: Vec<f32>, shape: &[usize]| Tensor::from_vec(v, shape, dev).expect("shape matches length");
-    (
-        crate::model::Observation {
-            points: Some(t(f(b * n * 6, 1.0), &[b, n, 6])),
-            images: Some(t(f(b * m.cameras * 3 * m.image_size * m.image_size, 2.0), &[b, m.cameras, 3, m.image_size, m.image_size])),
-            lang: t(f(b * m.text_dim, 0.1), &[b, m.text_dim]),
-            proprio: t(f(b * m.proprio_dim, 1.0), &[b, m.proprio_dim]),
-        },
-        t(f(b * m.horizon * m.action_dim, 1.0), &[b, m.horizon, m.action_dim]),
-    )
-}

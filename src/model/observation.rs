@@ -30,6 +30,25 @@ pub struct Observation {
 }
 
 impl Observation {
+    /// A deterministic batch of `b` single-frame observations and action chunks `[b, horizon,
+    /// action_dim]` at the sizes of config `c` (clouds of 4096 points as the demos store them;
+    /// the model FPS-samples its own `num_points`): synthetic inputs for the policy benches and
+    /// `examples/profile_step.rs`, not data to learn from.
+    pub fn synthetic(c: &super::Config, b: usize, dev: Device) -> Result<(Observation, Tensor)> {
+        let m = &c.model;
+        let n = 4096;
+        let f = |len: usize, s: f32| -> Vec<f32> { (0..len).map(|i| ((i as f32 * 0.618).fract() - 0.5) * s).collect() };
+        Ok((
+            Observation {
+                points: Some(Tensor::from_vec(f(b * n * 6, 1.0), &[b, n, 6], dev)?),
+                images: Some(Tensor::from_vec(f(b * m.cameras * 3 * m.image_size * m.image_size, 2.0), &[b, m.cameras, 3, m.image_size, m.image_size], dev)?),
+                lang: Tensor::from_vec(f(b * m.text_dim, 0.1), &[b, m.text_dim], dev)?,
+                proprio: Tensor::from_vec(f(b * m.proprio_dim, 1.0), &[b, m.proprio_dim], dev)?,
+            },
+            Tensor::from_vec(f(b * m.horizon * m.action_dim, 1.0), &[b, m.horizon, m.action_dim], dev)?,
+        ))
+    }
+
     /// Frames per sample: `proprio` rows per `lang` row (1 for a single-step observation); an
     /// error when `proprio` is not a whole number of frames per sample.
     pub fn frames(&self) -> Result<usize> {
