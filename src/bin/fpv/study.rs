@@ -335,7 +335,9 @@ fn install_ctrlc() {
         if STOP.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
         }
-        eprintln!("\ninterrupted: checkpointing the running cell (Ctrl-C again to quit now); run the same command to resume");
+        eprintln!(
+            "\ninterrupted: checkpointing the running cell (a cell being evaluated finishes its episodes first, up to a few minutes; Ctrl-C again to quit now and redo that evaluation later); run the same command to resume"
+        );
     });
 }
 
