@@ -175,7 +175,8 @@ mod tests {
         }
         let md = markdown(&rows, Duration::from_millis(10), 1);
         assert!(md.contains("| (not in an op) |"), "{md}");
-        assert!(take().is_empty(), "take clears the table");
+        // (Whether `take` leaves the table empty cannot be asserted here: the library's other
+        // tests run ops on other threads of this process while the profile is on.)
         enable(true);
         let _ = ew::square(&x).unwrap();
         disable();
