@@ -2,8 +2,8 @@
 //!
 //! `cargo run --release --example profile_step -- [CONFIG] [--batch B] [--steps N] [--variant V]
 //! [--by-shape]` (CONFIG: a name under configs/, default `tiny`; B default 32; N default 5 after
-//! 2 warm-up steps; `--by-shape`: one row per op and input shapes) runs forward + backward + AdamW on the synthetic observation of `benches/policy.rs` and
-//! prints a Markdown table: each op's forward and backward milliseconds per step and share of the
+//! 2 warm-up steps; `--by-shape`: one row per op and input shapes) runs forward + backward +
+//! AdamW on `Observation::synthetic` (the policy benches' batch) and prints a Markdown table: each op's forward and backward milliseconds per step and share of the
 //! measured step. Forward times are the wall time between consecutive recorded ops (see the
 //! module's doc), so they include the op's own threads and nothing else on a quiet machine.
 
@@ -13,7 +13,7 @@ use fpvnet::model::{Config, Observation, Policy, Variant};
 use fpvnet::optim::{AdamW, AdamWConfig};
 use fpvnet::Device;
 use rand::SeedableRng;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
@@ -47,31 +47,23 @@ fn main() -> Result<()> {
     let (obs, act) = Observation::synthetic(&cfg, b, dev)?;
     let mut opt = AdamW::new(model.store().trainable(), AdamWConfig { lr: 1e-4, ..AdamWConfig::default() });
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let mut step = |timed: bool| -> Result<()> {
+    let mut step = || -> Result<()> {
         let loss = model.loss(&obs, &act, &mut rng)?;
-        let grads = backward(&loss)?;
-        let t0 = Instant::now();
-        opt.step(&grads)?;
-        if timed {
-            println!("  adamw {:.2} ms", 1e3 * t0.elapsed().as_secs_f64());
-        }
+        opt.step(&backward(&loss)?)?;
         Ok(())
     };
     for _ in 0..2 {
-        step(false)?;
+        step()?;
     }
     profile::enable(by_shape);
     let t0 = Instant::now();
-    let mut total = Duration::ZERO;
     for _ in 0..steps {
-        let s0 = Instant::now();
-        profile::mark();
-        step(true)?;
-        total += s0.elapsed();
+        step()?;
     }
+    let total = t0.elapsed();
     profile::disable();
     let rows = profile::take();
-    println!("\n{name} ({:?}), batch {b}: {:.1} ms per training step over {steps} steps ({:.1} s)\n", cfg.fpvnet.variant, 1e3 * total.as_secs_f64() / steps as f64, t0.elapsed().as_secs_f64());
+    println!("\n{name} ({:?}), batch {b}: {:.1} ms per training step over {steps} steps\n", cfg.fpvnet.variant, 1e3 * total.as_secs_f64() / steps as f64);
     print!("{}", profile::markdown(&rows, total, steps));
     Ok(())
 }

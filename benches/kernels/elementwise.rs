@@ -23,38 +23,24 @@ fn group(c: &mut Criterion, device: Device, sync: &dyn Fn()) {
     let dy = rand(&[32, 267, 512], 2, device);
     // Bytes: every input read and the output written once.
     let bytes = (32 * 267 * 512 * 4) as u64;
-    g.throughput(Throughput::Bytes(2 * bytes));
-    g.bench_function(format!("{tag}_gelu_tanh_4.4M"), |b| {
-        b.iter(|| {
-            let y = ew::gelu_tanh(&x).unwrap();
-            sync();
-            y
-        })
-    });
-    g.throughput(Throughput::Bytes(3 * bytes));
-    g.bench_function(format!("{tag}_gelu_tanh_backward_4.4M"), |b| {
-        b.iter(|| {
-            let y = ew::unary_backward(&x, &dy, Unary::GeluTanh).unwrap();
-            sync();
-            y
-        })
-    });
-    g.throughput(Throughput::Bytes(2 * bytes));
-    g.bench_function(format!("{tag}_gelu_erf_4.4M"), |b| {
-        b.iter(|| {
-            let y = ew::gelu(&x).unwrap();
-            sync();
-            y
-        })
-    });
-    g.throughput(Throughput::Bytes(3 * bytes));
-    g.bench_function(format!("{tag}_gelu_erf_backward_4.4M"), |b| {
-        b.iter(|| {
-            let y = ew::unary_backward(&x, &dy, Unary::GeluErf).unwrap();
-            sync();
-            y
-        })
-    });
+    for (name, op) in [("gelu_tanh", Unary::GeluTanh), ("gelu_erf", Unary::GeluErf)] {
+        g.throughput(Throughput::Bytes(2 * bytes));
+        g.bench_function(format!("{tag}_{name}_4.4M"), |b| {
+            b.iter(|| {
+                let y = ew::unary(&x, op).unwrap();
+                sync();
+                y
+            })
+        });
+        g.throughput(Throughput::Bytes(3 * bytes));
+        g.bench_function(format!("{tag}_{name}_backward_4.4M"), |b| {
+            b.iter(|| {
+                let y = ew::unary_backward(&x, &dy, op).unwrap();
+                sync();
+                y
+            })
+        });
+    }
     let bias = rand(&[512], 3, device);
     g.throughput(Throughput::Bytes(2 * bytes));
     g.bench_function(format!("{tag}_add_broadcast_row_4.4M"), |b| {

@@ -69,11 +69,11 @@ pub fn mark() {
 }
 
 /// The shapes key of `inputs` when collecting by shape.
-fn shapes(inputs: &[&crate::Tensor]) -> String {
+fn shapes<'a>(inputs: impl IntoIterator<Item = &'a crate::Tensor>) -> String {
     if !BY_SHAPE.load(Ordering::Relaxed) {
         return String::new();
     }
-    inputs.iter().map(|t| format!("{:?}", t.shape())).collect::<Vec<_>>().join(" ")
+    inputs.into_iter().map(|t| format!("{:?}", t.shape())).collect::<Vec<_>>().join(" ")
 }
 
 fn add(op: &'static str, shapes: String, phase: Phase, dt: Duration) {
@@ -92,7 +92,7 @@ pub(crate) fn forward_done(op: &'static str, inputs: &[&crate::Tensor]) {
     let now = Instant::now();
     let prev = LAST.with(|l| l.replace(Some(now)));
     if let Some(prev) = prev {
-        add(op, shapes(inputs), Phase::Forward, now - prev);
+        add(op, shapes(inputs.iter().copied()), Phase::Forward, now - prev);
     }
 }
 
@@ -105,17 +105,11 @@ pub(crate) fn backward<R>(op: &'static str, inputs: &[crate::Tensor], f: impl Fn
     let prev = IN_BACKWARD.with(|b| b.replace(true));
     let t0 = Instant::now();
     let r = f();
-    backward_done(op, inputs, t0.elapsed());
+    add(op, shapes(inputs), Phase::Backward, t0.elapsed());
     IN_BACKWARD.with(|b| b.set(prev));
     // The next forward op starts counting now, not at the last op before the backward pass.
     mark();
     r
-}
-
-fn backward_done(op: &'static str, inputs: &[crate::Tensor], dt: Duration) {
-    if enabled() {
-        add(op, shapes(&inputs.iter().collect::<Vec<_>>()), Phase::Backward, dt);
-    }
 }
 
 /// The rows collected since [`enable`], longest first; the table is cleared.

@@ -596,8 +596,10 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             if profiling && call_steps == profile_window.start {
                 crate::autograd::profile::enable(false);
             }
-            let t_prof = Instant::now();
-            crate::autograd::profile::mark();
+            let t_prof = profiling.then(|| {
+                crate::autograd::profile::mark();
+                Instant::now()
+            });
             let loss = model.loss(&obs, &actions, &mut rng)?;
             let lv = loss.item()?;
             if !lv.is_finite() {
@@ -615,7 +617,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
             opt.set_lr(schedule.lr_at(opt.steps()));
             opt.step(&grads)?;
             ema.update()?;
-            if profiling {
+            if let Some(t_prof) = t_prof {
                 if args.device == Device::Gpu {
                     crate::backend::gpu::context()?.sync()?;
                 }

@@ -43,13 +43,6 @@ unsafe fn gated_chunk_avx2(x: &[f32], y: &[f32], out: &mut [f32], r0: usize, l: 
     gated_chunk(x, y, out, r0, l, d, gate)
 }
 
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
-    #[allow(unreachable_code)]
-    false
-}
-
 /// `LN(x) * (1 + scale[b]) + shift[b]` for `x` `[B, L, D]` and `shift`, `scale` `[B, D]`; the
 /// layer norm has no affine part and the biased variance (statistics as `cpu::layer_norm`).
 pub fn adaln(x: &[f32], l: usize, d: usize, shift: &[f32], scale: &[f32], eps: f32) -> Vec<f32> {
@@ -59,7 +52,7 @@ pub fn adaln(x: &[f32], l: usize, d: usize, shift: &[f32], scale: &[f32], eps: f
     }
     let nt = x.len() >= NT_MIN_ELEMS;
     let rows_per_task = (TASK_ELEMS / d).max(1);
-    let avx2 = has_avx2();
+    let avx2 = super::has_avx2_fma();
     y.par_chunks_mut(rows_per_task * d).zip(x.par_chunks(rows_per_task * d)).enumerate().for_each(|(t, (yc, xc))| {
         let r0 = t * rows_per_task;
         staged(yc, nt, |yc| {
@@ -83,7 +76,7 @@ pub fn gated_residual(x: &[f32], y: &[f32], l: usize, d: usize, gate: &[f32]) ->
     }
     let nt = x.len() >= NT_MIN_ELEMS;
     let rows_per_task = (TASK_ELEMS / d).max(1);
-    let avx2 = has_avx2();
+    let avx2 = super::has_avx2_fma();
     let n = rows_per_task * d;
     out.par_chunks_mut(n).zip(x.par_chunks(n).zip(y.par_chunks(n))).enumerate().for_each(|(t, (oc, (xc, yc)))| {
         let r0 = t * rows_per_task;

@@ -216,7 +216,7 @@ fn chunk(x: &[f32], y: &mut [f32], job: Job) {
     // a `target_feature` function, and would run the row loops without AVX2
     staged(y, job.nt, |y| {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if crate::backend::cpu::has_avx2_fma() {
             // SAFETY: the features the function is compiled for were detected at run time.
             return unsafe { chunk_avx2(x, y, job) };
         }
@@ -431,7 +431,7 @@ unsafe fn rows_backward_avx2(x: &[f32], gy: &[f32], dx: &mut [MaybeUninit<f32>],
 #[allow(clippy::too_many_arguments)]
 pub fn rows_backward_fast(x: &[f32], gy: &[f32], dx: &mut [MaybeUninit<f32>], d: usize, w: Option<&[f32]>, eps: f32, rms: bool, dw: &mut [f32], db: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if crate::backend::cpu::has_avx2_fma() {
         // SAFETY: the features the function is compiled for were detected at run time.
         return unsafe { rows_backward_avx2(x, gy, dx, d, w, eps, rms, dw, db) };
     }

@@ -17,3 +17,12 @@ pub mod fps;
 pub mod knn;
 pub mod layout;
 pub mod adamw;
+
+/// Whether this CPU has AVX2 and FMA, the features of the kernels' `*_avx2` variants (std caches
+/// the detection after the first call); false on other architectures.
+pub(crate) fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+    #[allow(unreachable_code)]
+    false
+}

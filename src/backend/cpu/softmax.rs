@@ -113,7 +113,7 @@ unsafe fn rows_avx2(x: &[f32], y: &mut [f32], d: usize, log: bool) {
 
 fn rows(x: &[f32], y: &mut [f32], d: usize, log: bool) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if crate::backend::cpu::has_avx2_fma() {
         // SAFETY: the features the function is compiled for were detected at run time.
         return unsafe { rows_avx2(x, y, d, log) };
     }

@@ -73,7 +73,7 @@ pub(super) fn backward_chunked(
     }
     let scale = 1.0 / (d as f32).sqrt();
     #[cfg(target_arch = "x86_64")]
-    let fast = fast && d.is_multiple_of(8) && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    let fast = fast && d.is_multiple_of(8) && crate::backend::cpu::has_avx2_fma();
     let rpc = l.div_ceil(want.min(l.div_ceil(8)).max(1));
     let nc = l.div_ceil(rpc);
     let task = |z: usize, r0: usize, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32], bufs: &mut [Vec<f32>; 5]| {

@@ -36,7 +36,7 @@ pub fn attention(sh: &AttnShape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&
     let scale = 1.0 / (d as f32).sqrt();
     #[cfg(target_arch = "x86_64")]
     {
-        if d % 8 == 0 && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if d % 8 == 0 && crate::backend::cpu::has_avx2_fma() {
             fused::attention(sh, scale, q, k, v, mask, out);
             return;
         }

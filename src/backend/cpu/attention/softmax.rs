@@ -6,7 +6,7 @@
 pub(super) fn softmax_rows(scores: &mut [f32], s: usize, mask: Option<&[u32]>, sums: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if crate::backend::cpu::has_avx2_fma() {
             // SAFETY: the CPU supports the features the function is compiled for (checked above).
             unsafe { softmax_rows_avx2(scores, s, mask, sums) };
             return;

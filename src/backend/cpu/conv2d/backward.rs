@@ -2,6 +2,7 @@
 //! GPU twin: `shaders/conv2d_backward.wgsl`.
 
 use super::gemm::{sgemm_serial, GemmSplit};
+use crate::backend::cpu::alloc::{assume_init, scratch, uninit_output};
 use super::im2col::{im2col, TILE_COLS};
 use super::winograd::winograd_backward_weight;
 use super::{conv2d, winograd_eligible, OutPtr};
@@ -201,17 +202,16 @@ pub fn one_gemm_weight_gradient(g: &Conv2dGeom) -> bool {
 fn backward_weight_one_gemm(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32> {
     let (k, p) = (g.depth(), g.pixels());
     let (n, img_len) = (g.b * p, g.c * g.h * g.w);
-    let mut col = crate::backend::cpu::alloc::scratch(k * n);
-    let mut dyt = crate::backend::cpu::alloc::scratch(g.o * n);
+    let (mut col, mut dyt) = (scratch(k * n), scratch(g.o * n));
     gather_dy(dy, g, (0, g.b, 0, p), &mut dyt);
     for i in 0..g.b {
         im2col(&x[i * img_len..][..img_len], g, 0, p, &mut col[i * p..], n);
     }
-    let mut dw = crate::backend::cpu::alloc::uninit_output(g.o * k);
+    let mut dw = uninit_output(g.o * k);
     // SAFETY: dyt is o x n, col k x n (read transposed), dw o x k, written in full (beta 0).
     unsafe {
         matrixmultiply::sgemm(g.o, n, k, 1.0, dyt.as_ptr(), n as isize, 1, col.as_ptr(), 1, n as isize, 0.0, dw.as_mut_ptr() as *mut f32, k as isize, 1);
-        crate::backend::cpu::alloc::assume_init(dw)
+        assume_init(dw)
     }
 }
 

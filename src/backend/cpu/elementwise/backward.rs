@@ -8,7 +8,7 @@ use super::*;
 /// where the CPU has it.
 fn unary_backward_chunk(o: &mut Out, x: &[f32], dy: &[f32], op: Unary) {
     #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
+    if crate::backend::cpu::has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
         return unsafe { unary_backward_chunk_avx2(o, x, dy, op) };
     }

@@ -85,7 +85,7 @@ fn map2(o: &mut Out, x: &[f32], d: &[f32], f: impl Fn(f32, f32) -> f32) {
 /// way, no fused multiply-adds, so both paths give the same bits).
 fn unary_chunk(o: &mut Out, x: &[f32], op: Unary) {
     #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
+    if super::has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
         return unsafe { unary_chunk_avx2(o, x, op) };
     }
@@ -96,14 +96,6 @@ fn unary_chunk(o: &mut Out, x: &[f32], op: Unary) {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn unary_chunk_avx2(o: &mut Out, x: &[f32], op: Unary) {
     unary_chunk_generic(o, x, op)
-}
-
-/// Whether the CPU has AVX2 and FMA (cached by std after the first call).
-pub(crate) fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
-    #[allow(unreachable_code)]
-    false
 }
 
 #[inline(always)]
