@@ -1,12 +1,12 @@
-//! Batched GEMM on the CPU over `matrixmultiply::sgemm` (strided, so transposes cost nothing).
+//! Batched GEMM on the CPU over [`super::sgemm::sgemm`] (strided, so transposes cost nothing).
 //! GPU twin: `shaders/matmul.wgsl` (same layouts, same fused bias).
 
 use crate::backend::desc::Gemm;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-/// matrixmultiply only threads a product when `m*k + k*n` reaches 2^14 per thread (2 threads need
-/// 2^15); below that it runs on one thread and a batch is better spread over rayon's threads.
+/// The GEMM only threads a product when `m*k + k*n` reaches 2^15 (and it has 2M multiply-adds);
+/// below that it runs on one thread and a batch is better spread over rayon's threads.
 const MM_THREAD_FACTOR: usize = 1 << 15;
 
 /// C = alpha * A B + beta * C for one strided product, C row-major with row stride `rsc`.
@@ -76,7 +76,7 @@ unsafe fn sgemm_strided_ptr(
     // SAFETY: every index the GEMM touches is within the slices (asserted above); the caller
     // guarantees C's validity and that nothing aliases it.
     unsafe {
-        matrixmultiply::sgemm(
+        crate::backend::cpu::sgemm::sgemm(
             m,
             k,
             n,
@@ -136,8 +136,8 @@ pub fn gemm(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [May
     }
     let bs = g.b_batch_stride();
     let item = |i: usize, c: &mut [MaybeUninit<f32>]| gemm_one(&g, &a[i * mk..(i + 1) * mk], &b[i * bs..i * bs + kn], bias, c);
-    // Small products in a batch: rayon over items (matrixmultiply would run each single-threaded
-    // anyway, so there is no oversubscription). Large ones: sequential, matrixmultiply threads.
+    // Small products in a batch: rayon over items (the GEMM would run each single-threaded
+    // anyway). Large ones: in order, the GEMM threads each.
     if g.batch > 1 && mk + kn < MM_THREAD_FACTOR {
         out.par_chunks_mut(mn).enumerate().for_each(|(i, c)| item(i, c));
     } else {
@@ -153,10 +153,10 @@ const DEEP_MIN_K: usize = 2048;
 /// same on every machine.
 const DEEP_CHUNKS: usize = 8;
 
-/// One product with `k` far larger than `m` and `n`: matrixmultiply threads such a product over
-/// its rows or columns, which ran slower than one thread here (73 vs 97 GFLOP/s for 128 x 32768
-/// x 64). Instead [`DEEP_CHUNKS`] depth ranges go to rayon, each multiplied on its own thread in
-/// depth blocks small enough that matrixmultiply does not thread them, and the partial products
+/// One product with `k` far larger than `m` and `n`: a GEMM threads such a product over its rows
+/// or columns, which ran slower than one thread here (matrixmultiply, before `sgemm`: 73 vs 97
+/// GFLOP/s for 128 x 32768 x 64). Instead [`DEEP_CHUNKS`] depth ranges go to rayon, each
+/// multiplied on its own thread in depth blocks small enough that the GEMM does not thread them, and the partial products
 /// are added in order (onto the bias rows, if any). Writes every element of `out`.
 fn gemm_deep(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
     let (m, k, n) = (g.m, g.k, g.n);
@@ -248,7 +248,7 @@ mod tests {
 
     #[test]
     fn large_batch_and_large_matrix_paths() {
-        // Exercises rayon over many small items and matrixmultiply's own threads on a big one.
+        // Exercises rayon over many small items and the GEMM's own split on a big one.
         check(Gemm { batch: 64, m: 9, k: 12, n: 10, trans_a: false, trans_b: true, b_batched: true }, true);
         check(Gemm { batch: 1, m: 200, k: 190, n: 210, trans_a: true, trans_b: false, b_batched: true }, false);
         // Deep products (depth chunks on rayon), with a depth that does not divide evenly.

@@ -16,6 +16,7 @@ pub mod pool;
 pub mod fps;
 pub mod knn;
 pub mod layout;
+pub mod sgemm;
 pub mod adamw;
 
 /// Whether this CPU has AVX2 and FMA, the features of the kernels' `*_avx2` variants (std caches

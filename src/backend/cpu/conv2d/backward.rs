@@ -196,9 +196,9 @@ pub fn one_gemm_weight_gradient(g: &Conv2dGeom) -> bool {
 /// The weight gradient as one GEMM `dy [o, b p] x im2col(x)^T [b p, k]` over the whole batch, for
 /// few output columns (late ResNet stages, small batches): there the partial sums of the other
 /// paths each hold a whole `[o, k]` (or Winograd's `16 o c`) gradient for only a few columns of
-/// depth, so zeroing and adding them costs more than the products. matrixmultiply threads the
-/// product over blocks of output rows, each summed over all columns in one fixed order, so the
-/// result does not depend on the thread count.
+/// depth, so zeroing and adding them costs more than the products. The GEMM splits the product
+/// over blocks of output rows and columns, each summed over all of its depth in one fixed order,
+/// so the result does not depend on the thread count.
 fn backward_weight_one_gemm(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32> {
     let (k, p) = (g.depth(), g.pixels());
     let (n, img_len) = (g.b * p, g.c * g.h * g.w);
@@ -210,7 +210,7 @@ fn backward_weight_one_gemm(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32> {
     let mut dw = uninit_output(g.o * k);
     // SAFETY: dyt is o x n, col k x n (read transposed), dw o x k, written in full (beta 0).
     unsafe {
-        matrixmultiply::sgemm(g.o, n, k, 1.0, dyt.as_ptr(), n as isize, 1, col.as_ptr(), 1, n as isize, 0.0, dw.as_mut_ptr() as *mut f32, k as isize, 1);
+        crate::backend::cpu::sgemm::sgemm(g.o, n, k, 1.0, dyt.as_ptr(), n as isize, 1, col.as_ptr(), 1, n as isize, 0.0, dw.as_mut_ptr() as *mut f32, k as isize, 1);
         assume_init(dw)
     }
 }

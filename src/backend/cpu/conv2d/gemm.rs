@@ -1,20 +1,20 @@
 //! How the convolution GEMMs share the cores: items over rayon with each GEMM on its thread, or
-//! items in order with matrixmultiply threading each GEMM ([`GemmSplit`]), and a GEMM that never
+//! items in order with the GEMM splitting each product over rayon ([`GemmSplit`]), and a GEMM that never
 //! threads ([`sgemm_serial`]) for the deterministic weight-gradient partial sums.
 
 use rayon::prelude::*;
 
-/// Largest `m*k + k*n` that matrixmultiply multiplies on the calling thread: from 2^15 on it
-/// splits a product over its own pool of threads.
+/// Largest `m*k + k*n` that the GEMM (`cpu::sgemm`) always multiplies on the calling thread: from
+/// 2^15 on it may split a product over rayon (matrixmultiply's rule, which it keeps).
 pub(super) const MM_SERIAL: usize = (1 << 15) - 1;
 
 /// How a loop over work items shares the cores with the `m x k` by `k x n` GEMMs it runs.
-/// Called from rayon tasks that already occupy every core, a GEMM that matrixmultiply threads
-/// can oversubscribe them (the ResNet stem ran 3x slower). So with enough items, the items go to
+/// Called from rayon tasks that already occupy every core, a GEMM that threads itself competes
+/// with them (with matrixmultiply's own pool the ResNet stem ran 3x slower). So with enough items, the items go to
 /// rayon and each GEMM runs in column blocks small enough to stay on the calling thread (blocks
 /// of columns leave every output's summation, and so the result, unchanged), unless the product
-/// is too deep for useful blocks; with few items, the items run in order and matrixmultiply
-/// threads each GEMM itself.
+/// is too deep for useful blocks; with few items, the items run in order and the GEMM splits
+/// itself.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct GemmSplit {
     /// Items in parallel on rayon.
@@ -30,8 +30,7 @@ impl GemmSplit {
         if cols >= 64 && enough {
             GemmSplit { par: true, cols }
         } else if enough {
-            // Too deep for column blocks: items still on rayon, each GEMM as matrixmultiply
-            // decides (measured faster than items in order, 3.8 vs 4.6 ms for a 64 -> 128 3x3/2
+            // Too deep for column blocks: items still on rayon, each GEMM as it decides (measured faster than items in order, 3.8 vs 4.6 ms for a 64 -> 128 3x3/2
             // conv at 64 px).
             GemmSplit { par: true, cols: usize::MAX }
         } else {
@@ -39,17 +38,17 @@ impl GemmSplit {
         }
     }
 
-    /// `C = alpha A B + beta C` (strides as `matrixmultiply::sgemm`, C's column stride 1) in
+    /// `C = alpha A B + beta C` (strides as `cpu::sgemm::sgemm`, C's column stride 1) in
     /// blocks of `self.cols` columns.
     ///
     /// # Safety
-    /// As `matrixmultiply::sgemm` for the whole product.
+    /// As `cpu::sgemm::sgemm` for the whole product.
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn sgemm(&self, m: usize, k: usize, n: usize, alpha: f32, a: *const f32, rsa: usize, csa: usize, b: *const f32, rsb: usize, csb: usize, beta: f32, c: *mut f32, rsc: usize) {
         let mut j0 = 0;
         while j0 < n {
             let nn = self.cols.min(n - j0);
-            matrixmultiply::sgemm(m, k, nn, alpha, a, rsa as isize, csa as isize, b.add(j0 * csb), rsb as isize, csb as isize, beta, c.add(j0), rsc as isize, 1);
+            crate::backend::cpu::sgemm::sgemm(m, k, nn, alpha, a, rsa as isize, csa as isize, b.add(j0 * csb), rsb as isize, csb as isize, beta, c.add(j0), rsc as isize, 1);
             j0 += nn;
         }
     }
@@ -72,7 +71,7 @@ impl GemmSplit {
 /// the sizes alone and the result the same on every machine.
 ///
 /// # Safety
-/// As `matrixmultiply::sgemm` for the whole product (C's column stride 1).
+/// As `cpu::sgemm::sgemm` for the whole product (C's column stride 1).
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn sgemm_serial(m: usize, k: usize, n: usize, alpha: f32, a: *const f32, rsa: usize, csa: usize, b: *const f32, rsb: usize, csb: usize, beta: f32, c: *mut f32, rsc: usize) {
     let nb = n.clamp(1, 256);
@@ -84,7 +83,7 @@ pub(super) unsafe fn sgemm_serial(m: usize, k: usize, n: usize, alpha: f32, a: *
         loop {
             let kk = kb.min(k - k0);
             let b0 = if k0 == 0 { beta } else { 1.0 };
-            matrixmultiply::sgemm(m, kk, nn, alpha, a.add(k0 * csa), rsa as isize, csa as isize, b.add(k0 * rsb + j0 * csb), rsb as isize, csb as isize, b0, c.add(j0), rsc as isize, 1);
+            crate::backend::cpu::sgemm::sgemm(m, kk, nn, alpha, a.add(k0 * csa), rsa as isize, csa as isize, b.add(k0 * rsb + j0 * csb), rsb as isize, csb as isize, b0, c.add(j0), rsc as isize, 1);
             k0 += kk;
             if k0 >= k {
                 break;

@@ -1,5 +1,5 @@
 //! The im2col + GEMM convolution: im2col over column tiles that fit in cache, then
-//! `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input directly as the GEMM's
+//! the backend's GEMM (`cpu::sgemm`); unpadded stride-1 1x1 convs read the input directly as the GEMM's
 //! right operand.
 
 use super::gemm::GemmSplit;

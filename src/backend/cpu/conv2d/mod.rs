@@ -2,9 +2,9 @@
 //! channels use Winograd F(2x2, 3x3) (2.25x fewer multiplies; the CPU is GEMM-bound, so this is
 //! the lever that matters), for the forward, the input gradient (the forward of the flipped
 //! kernel) and the weight gradient alike; other convs im2col over column tiles that fit in
-//! cache, then `matrixmultiply::sgemm`; unpadded stride-1 1x1 convs read the input directly as
-//! the GEMM's right operand. Work items go to rayon with each GEMM kept on its thread where its
-//! shape allows, or run in order with matrixmultiply threading the GEMM.
+//! cache, then the backend's GEMM (`cpu::sgemm`); unpadded stride-1 1x1 convs read the input
+//! directly as the GEMM's right operand. Work items go to rayon with each GEMM kept on its thread
+//! where its shape allows, or run in order with the GEMM splitting itself over rayon.
 //! Files: `winograd.rs`, `im2col.rs` (the two algorithms), `gemm.rs` (how their GEMMs share the
 //! cores), `backward.rs` (input and weight gradients); which algorithm runs is decided once, by
 //! [`algorithm`]. GPU twin: `shaders/conv2d.wgsl` (direct implicit GEMM).

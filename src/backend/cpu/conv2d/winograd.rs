@@ -33,7 +33,7 @@ pub(super) fn winograd_3x3(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &
             plan.per_position(m, plan.ms, |xi, mx| {
                 // SAFETY: mx holds o rows of tc >= n floats; u and v hold the slices named above.
                 unsafe {
-                    matrixmultiply::sgemm(
+                    crate::backend::cpu::sgemm::sgemm(
                         o, c, n, 1.0,
                         u.as_ptr().add(xi * us), c as isize, 1,
                         v.as_ptr().add(xi * plan.vs) as *const f32, tc as isize, 1,
@@ -137,7 +137,7 @@ impl WinoPlan {
         let whole = tiles * 2 <= target;
         // Whole images per item: as many as fit the target, but at most a quarter of the batch
         // (so that there are items for every thread) as long as the GEMMs keep 16 columns (one
-        // AVX-512 panel of matrixmultiply).
+        // 16-column panel of the GEMM).
         let quarter = g.b.div_ceil(4).max(1);
         let ipi = (target / tiles).min(g.b.max(1)).min(if quarter * tiles >= 16 { quarter } else { 16usize.div_ceil(tiles) }).max(1);
         let (rows, ipi) = if whole { (th, ipi) } else { ((target / tw).clamp(1, th), 1) };
