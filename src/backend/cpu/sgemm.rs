@@ -216,42 +216,49 @@ mod avx2 {
         }
     }
 
-    /// One task: rows `i0..i1`, column panels `q0..q1` of the current column block (packed B in
-    /// `bpack`, panels of `kc * NR`), depth block `p0..p0+kc`, `beta` already the block's.
+    /// One task: rows `i0..i1` and columns `j0..j1` of the product, over the whole depth in
+    /// blocks of [`KC`] (in order, so each element's sum is the same whatever the split) and
+    /// column blocks of at most [`NC`]; it packs the B panels it needs itself.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn block(g: &Operands, i0: usize, i1: usize, q0: usize, q1: usize, jc: usize, n_end: usize, p0: usize, kc: usize, bpack: &[f32], alpha: f32, beta: f32) {
-        let pack_all = q1 - q0 >= PACK_A_MIN_PANELS;
-        let mut apack = vec![0f32; if pack_all { (i1 - i0).div_ceil(MR) * MR * kc } else { MR * kc }];
-        if pack_all {
-            let mut i = i0;
-            while i < i1 {
-                let mr = MR.min(i1 - i);
-                let off = (i - i0) / MR * MR * kc;
-                pack_a(g, i, mr, p0, kc, &mut apack[off..off + MR * kc]);
-                i += mr;
+    unsafe fn task(g: &Operands, k: usize, i0: usize, i1: usize, j0: usize, j1: usize, alpha: f32, beta: f32) {
+        let mut bpack = vec![0f32; KC.min(k) * NC.min(j1 - j0).div_ceil(NR) * NR];
+        let mut apack = vec![0f32; (i1 - i0).div_ceil(MR) * MR * KC.min(k)];
+        let (a, c) = (g.a.0 as *const f32, g.c.0);
+        let mut jc = j0;
+        while jc < j1 {
+            let nc = NC.min(j1 - jc);
+            let panels = nc.div_ceil(NR);
+            let pack_all = panels >= PACK_A_MIN_PANELS;
+            let mut p0 = 0;
+            while p0 < k {
+                let kc = KC.min(k - p0);
+                let blk_beta = if p0 == 0 { beta } else { 1.0 };
+                for (q, dst) in bpack.chunks_mut(kc * NR).take(panels).enumerate() {
+                    let j = jc + q * NR;
+                    pack_b(g, p0, kc, j, NR.min(jc + nc - j), dst);
+                }
+                let mut i = i0;
+                while i < i1 {
+                    let mr = MR.min(i1 - i);
+                    let slot = &mut apack[(i - i0) / MR * MR * kc..][..MR * kc];
+                    // A's rows: packed, or in place when all six rows exist (the edge panel is
+                    // packed).
+                    let (ap, ars, acs) = if pack_all || mr < MR {
+                        pack_a(g, i, mr, p0, kc, slot);
+                        (slot.as_ptr(), 1, MR)
+                    } else {
+                        (a.add(i * g.rsa + p0 * g.csa), g.rsa, g.csa)
+                    };
+                    for q in 0..panels {
+                        let j = jc + q * NR;
+                        kernel(kc, ap, ars, acs, bpack.as_ptr().add(q * kc * NR), c.add(i * g.rsc + j * g.csc), g.rsc, g.csc, mr, NR.min(jc + nc - j), alpha, blk_beta);
+                    }
+                    i += mr;
+                }
+                p0 += kc;
             }
-        }
-        let a = g.a.0 as *const f32;
-        let c = g.c.0;
-        let mut i = i0;
-        while i < i1 {
-            let mr = MR.min(i1 - i);
-            // A's rows: packed, or in place when all six rows exist (the edge panel is packed).
-            let (ap, ars, acs) = if pack_all {
-                (apack.as_ptr().add((i - i0) / MR * MR * kc), 1, MR)
-            } else if mr == MR {
-                (a.add(i * g.rsa + p0 * g.csa), g.rsa, g.csa)
-            } else {
-                pack_a(g, i, mr, p0, kc, &mut apack);
-                (apack.as_ptr(), 1, MR)
-            };
-            for q in q0..q1 {
-                let j = jc + q * NR;
-                let nr = NR.min(n_end - j);
-                kernel(kc, ap, ars, acs, bpack.as_ptr().add(q * kc * NR), c.add(i * g.rsc + j * g.csc), g.rsc, g.csc, mr, nr, alpha, beta);
-            }
-            i += mr;
+            jc += nc;
         }
     }
 
@@ -339,57 +346,35 @@ mod avx2 {
             }
             return;
         }
-        let mut bpack: Vec<f32> = Vec::new();
-        let mut jc = 0;
-        while jc < n {
-            let nc = NC.min(n - jc);
-            let panels = nc.div_ceil(NR);
-            let mut p0 = 0;
-            while p0 < k {
-                let kc = KC.min(k - p0);
-                let blk_beta = if p0 == 0 { beta } else { 1.0 };
-                bpack.resize(panels * kc * NR, 0.0);
-                let packer = |q: usize, dst: &mut [f32]| pack_b(g, p0, kc, jc + q * NR, NR.min(jc + nc - (jc + q * NR)), dst);
-                if par && panels > 1 {
-                    bpack.par_chunks_mut(kc * NR).enumerate().for_each(|(q, d)| packer(q, d));
-                } else {
-                    bpack.chunks_mut(kc * NR).enumerate().for_each(|(q, d)| packer(q, d));
-                }
-                let bp = &bpack[..];
-                if par {
-                    // Enough rows: row blocks of whole micro-tiles, a multiple of the thread
-                    // count (balanced), at most MC rows each. Few rows: one row block, and the
-                    // column panels split over the threads.
-                    let (mc, col_split) = if m.div_ceil(MR) >= 2 * threads {
-                        let blocks = m.div_ceil(MC).div_ceil(threads) * threads;
-                        (m.div_ceil(blocks).div_ceil(MR) * MR, 1)
-                    } else {
-                        (m, threads.min(panels))
-                    };
-                    let row_blocks = m.div_ceil(mc);
-                    let per = panels.div_ceil(col_split);
-                    let tasks = row_blocks * col_split;
-                    (0..tasks).into_par_iter().for_each(|t| {
-                        let (rb, cs) = (t / col_split, t % col_split);
-                        let (i0, q0) = (rb * mc, cs * per);
-                        let (i1, q1) = ((i0 + mc).min(m), (q0 + per).min(panels));
-                        if q0 < q1 {
-                            // SAFETY: as the caller's; each task writes its own tiles of C.
-                            unsafe { block(g, i0, i1, q0, q1, jc, jc + nc, p0, kc, bp, alpha, blk_beta) };
-                        }
-                    });
-                } else {
-                    let mut i0 = 0;
-                    while i0 < m {
-                        let i1 = (i0 + MC).min(m);
-                        block(g, i0, i1, 0, panels, jc, jc + nc, p0, kc, bp, alpha, blk_beta);
-                        i0 = i1;
-                    }
-                }
-                p0 += kc;
+        if !par {
+            // Row blocks of at most MC rows, so that each packed A block stays in L2.
+            let mut i0 = 0;
+            while i0 < m {
+                let i1 = (i0 + MC).min(m);
+                task(g, k, i0, i1, 0, n, alpha, beta);
+                i0 = i1;
             }
-            jc += nc;
+            return;
         }
+        // Enough rows: row blocks of whole micro-tiles, a multiple of the thread count (balanced),
+        // at most MC rows each. Few rows: one row block, and the column panels split over the
+        // threads. One fork and join per product; each task walks the whole depth.
+        let panels = n.div_ceil(NR);
+        let (mc, col_split) = if m.div_ceil(MR) >= 2 * threads {
+            let blocks = m.div_ceil(MC).div_ceil(threads) * threads;
+            (m.div_ceil(blocks).div_ceil(MR) * MR, 1)
+        } else {
+            (m, threads.min(panels))
+        };
+        let row_blocks = m.div_ceil(mc);
+        let per = panels.div_ceil(col_split) * NR;
+        (0..row_blocks * col_split).into_par_iter().for_each(|t| {
+            let (i0, j0) = (t / col_split * mc, t % col_split * per);
+            if j0 < n {
+                // SAFETY: as the caller's; each task writes its own tiles of C.
+                unsafe { task(g, k, i0, (i0 + mc).min(m), j0, (j0 + per).min(n), alpha, beta) };
+            }
+        });
     }
 }
 
