@@ -39,13 +39,14 @@ pub fn winograd_eligible(g: &Conv2dGeom) -> bool {
 /// flipped kernel) is chosen: Winograd for eligible convs when the batch is big enough to pay
 /// for transforming the weights (`16 o c` floats per call) with GEMMs only `b x tiles` columns
 /// wide, im2col otherwise. Measured per call at ResNet-18's stage shapes on the 2-vCPU AMD EPYC
-/// VM (`cargo run --release --example conv_algorithms`, BENCHMARKS.md, session 13): at batch 1
-/// im2col is faster at every stage (Winograd 1.1-4.5x slower; 512 channels at 4x4 5.1 vs 1.2 ms),
-/// from batch 2 Winograd wins once the columns reach 32 and `o c / 2048` (512 channels at 4x4:
-/// 0.76x at batch 32, 1.23x slower at batch 8).
+/// VM (`cargo run --release --example conv_algorithms`, BENCHMARKS.md, sessions 13 and 15): from
+/// batch 2 Winograd wins once the columns reach 32 and `o c / 2048` (512 channels at 4x4: 0.76x
+/// at batch 32, 1.23x slower at batch 8); at batch 1, since the backend's own GEMM (session 15),
+/// it wins from 64 channels on the same column rule (64 channels at 32x32: 0.45-0.57x of im2col's
+/// time, 128 at 16x16: 0.76-0.92x, on 2 threads) and loses below (16 at 16x16: 1.2-1.9x).
 pub fn algorithm(g: &Conv2dGeom) -> Algorithm {
     let cols = g.b * g.ho.div_ceil(2) * g.wo.div_ceil(2);
-    if winograd_eligible(g) && g.b >= 2 && cols >= (g.o * g.c / 2048).max(32) {
+    if winograd_eligible(g) && (g.b >= 2 || g.c >= 64) && cols >= (g.o * g.c / 2048).max(32) {
         Algorithm::Winograd
     } else {
         Algorithm::Im2col
@@ -204,9 +205,11 @@ mod tests {
     #[test]
     fn forward_algorithm_follows_batch_and_tiles() {
         let pick = |b: usize, c: usize, s: usize| algorithm(&Conv2dGeom::new([b, c, s, s], [c, c, 3, 3], 1, 1).unwrap());
-        // Batch 1 (a rollout's inference): im2col at every ResNet-18 stage of a 128 px view.
-        for (c, s) in [(64, 32), (128, 16), (256, 8), (512, 4)] {
-            assert_eq!(pick(1, c, s), Algorithm::Im2col, "b1 {c}@{s}");
+        // Batch 1 (a rollout's inference): Winograd for the first two ResNet-18 stages of a 128 px
+        // view (64 and 128 channels, 256 and 64 tiles), im2col for the last two (16 and 4 tiles)
+        // and for the tiny preset's narrow stages.
+        for (c, s, alg) in [(64, 32, Algorithm::Winograd), (128, 16, Algorithm::Winograd), (256, 8, Algorithm::Im2col), (512, 4, Algorithm::Im2col), (16, 16, Algorithm::Im2col), (32, 8, Algorithm::Im2col)] {
+            assert_eq!(pick(1, c, s), alg, "b1 {c}@{s}");
         }
         // A training batch: Winograd at the tiny preset's stages (16 ch at 16x16 .. 128 at 2x2).
         for (c, s) in [(16, 16), (32, 8), (64, 4), (128, 2)] {
