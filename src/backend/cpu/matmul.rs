@@ -155,25 +155,21 @@ const DEEP_CHUNKS: usize = 8;
 
 /// One product with `k` far larger than `m` and `n`: a GEMM threads such a product over its rows
 /// or columns, which ran slower than one thread here (matrixmultiply, before `sgemm`: 73 vs 97
-/// GFLOP/s for 128 x 32768 x 64). Instead [`DEEP_CHUNKS`] depth ranges go to rayon, each
-/// multiplied on its own thread in depth blocks small enough that the GEMM does not thread them, and the partial products
-/// are added in order (onto the bias rows, if any). Writes every element of `out`.
+/// GFLOP/s for 128 x 32768 x 64). Instead [`DEEP_CHUNKS`] depth ranges go to rayon, each one
+/// GEMM (which may split itself further: its sums do not depend on how), and the partial
+/// products are added in order (onto the bias rows, if any). Writes every element of `out`.
 fn gemm_deep(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
     let (m, k, n) = (g.m, g.k, g.n);
     let (rsa, csa) = g.a_strides();
     let (rsb, csb) = g.b_strides();
     let chunk = k.div_ceil(DEEP_CHUNKS);
-    let block = ((1 << 15) - 1) / (m + n);
     let partials: Vec<Vec<f32>> = (0..DEEP_CHUNKS)
         .into_par_iter()
         .map(|ch| {
             let mut c = vec![0f32; m * n];
-            let mut k0 = ch * chunk;
-            let end = ((ch + 1) * chunk).min(k);
-            while k0 < end {
-                let kk = block.max(1).min(end - k0);
-                sgemm_strided(m, kk, n, 1.0, &a[k0 * csa..], rsa, csa, &b[k0 * rsb..], rsb, csb, 1.0, &mut c, n);
-                k0 += kk;
+            let (k0, end) = ((ch * chunk).min(k), ((ch + 1) * chunk).min(k));
+            if end > k0 {
+                sgemm_strided(m, end - k0, n, 1.0, &a[k0 * csa..], rsa, csa, &b[k0 * rsb..], rsb, csb, 0.0, &mut c, n);
             }
             c
         })
