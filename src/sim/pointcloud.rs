@@ -165,140 +165,25 @@ pub fn farthest_point_sampling_naive(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
     out
 }
 
-/// Farthest point sampling of `min(n, M)` indices, exact (same output as the naive definition).
-///
-/// Points are bucketed into a uniform grid (about 16 per cell) with tight per-cell boxes, and a
-/// tournament tree over the cells keeps the global argmax. After picking a point whose distance to
-/// the chosen set is R², only cells within R of it can change (every other point already has a
-/// distance ≤ R² to the set), and of those only cells whose largest distance exceeds their box's
-/// distance to the pick. Float rounding is monotonic, so the box bound never skips a point whose
-/// distance would drop: the result is bit-identical to the naive loop, at a small fraction of its
-/// cost once the samples get dense.
-// Replaced by the compute core's `fpvnet::ops::fps` once it exists (GPU path and shared semantics).
+/// Farthest point sampling of `min(n, M)` indices: the compute core's CPU FPS
+/// (`backend::cpu::fps::fps_one`, Morton-ordered blocks with exact box bounds; 1.3-2x faster
+/// than the grid FPS this module had, and the same picks). It equals the naive definition
+/// whenever a point at a positive distance is left; once only duplicates of chosen points
+/// remain, it picks the remaining duplicates (lowest index first) instead of choosing a point
+/// again, so `n = M` is always a permutation.
 pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
-    let m = xyz.len();
-    let n = n.min(m);
+    let n = n.min(xyz.len());
     if n == 0 {
         return Vec::new();
     }
-    // One pass for bounds and finiteness (f32::min/max skip NaN, so check separately).
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    let mut finite = true;
-    for p in xyz {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-            finite &= p[k].is_finite();
-        }
-    }
-    if !finite {
-        // The grid needs finite coordinates; the definition does not.
+    if !xyz.iter().all(|p| p.iter().all(|v| v.is_finite())) {
+        // The blocks need finite coordinates; the definition does not.
         return farthest_point_sampling_naive(xyz, n);
     }
-    let ext: [f32; 3] = std::array::from_fn(|k| (hi[k] - lo[k]).max(1e-6));
-    let target_cells = (m / 16).clamp(1, 1 << 15) as f32;
-    let side = (ext[0] * ext[1] * ext[2] / target_cells).cbrt();
-    let g: [usize; 3] = std::array::from_fn(|k| ((ext[k] / side).ceil() as usize).clamp(1, 128));
-    let ncell = g[0] * g[1] * g[2];
-    let scale: [f32; 3] = std::array::from_fn(|k| g[k] as f32 / ext[k]);
-    let axis = |k: usize, x: f32| -> usize { (((x - lo[k]) * scale[k]).max(0.0) as usize).min(g[k] - 1) };
-    let cell_of = |p: &[f32; 3]| ((axis(2, p[2]) * g[1] + axis(1, p[1])) * g[0] + axis(0, p[0])) as u32;
-    // Counting sort into cells, structure of arrays; within a cell the original order is kept.
-    let cells: Vec<u32> = xyz.iter().map(cell_of).collect();
-    let mut start = vec![0usize; ncell + 1];
-    for &c in &cells {
-        start[c as usize + 1] += 1;
-    }
-    for c in 0..ncell {
-        start[c + 1] += start[c];
-    }
-    let mut fill = start.clone();
-    let mut order = vec![0u32; m];
-    let (mut xs, mut ys, mut zs) = (vec![0f32; m], vec![0f32; m], vec![0f32; m]);
-    let mut bmin = vec![[f32::INFINITY; 3]; ncell];
-    let mut bmax = vec![[f32::NEG_INFINITY; 3]; ncell];
-    for (i, (&c, p)) in cells.iter().zip(xyz).enumerate() {
-        let c = c as usize;
-        let s = fill[c];
-        fill[c] += 1;
-        order[s] = i as u32;
-        (xs[s], ys[s], zs[s]) = (p[0], p[1], p[2]);
-        for k in 0..3 {
-            bmin[c][k] = bmin[c][k].min(p[k]);
-            bmax[c][k] = bmax[c][k].max(p[k]);
-        }
-    }
-    // Tournament tree over cells: leaf = (largest distance in the cell, its lowest original index).
-    let leaves = ncell.next_power_of_two();
-    const EMPTY: (f32, u32) = (f32::NEG_INFINITY, u32::MAX);
-    let mut tree = vec![EMPTY; 2 * leaves];
-    let better = |a: (f32, u32), b: (f32, u32)| if a.0 > b.0 || (a.0 == b.0 && a.1 < b.1) { a } else { b };
-    for c in 0..ncell {
-        if start[c + 1] > start[c] {
-            tree[leaves + c] = (f32::INFINITY, order[start[c]]);
-        }
-    }
-    for i in (1..leaves).rev() {
-        tree[i] = better(tree[2 * i], tree[2 * i + 1]);
-    }
-    let mut dist = vec![f32::INFINITY; m];
-    let mut out = Vec::with_capacity(n);
-    let mut cur = 0usize;
-    for it in 0..n {
-        out.push(cur);
-        if it + 1 == n {
-            break;
-        }
-        let p = xyz[cur];
-        // The pick's own distance is the current maximum: no point farther than it can change.
-        let r2 = tree[1].0;
-        let (c0, c1): ([usize; 3], [usize; 3]) = if r2.is_finite() {
-            let r = r2.sqrt() * (1.0 + 1e-5) + 1e-7;
-            (std::array::from_fn(|k| axis(k, p[k] - r)), std::array::from_fn(|k| axis(k, p[k] + r)))
-        } else {
-            ([0; 3], [g[0] - 1, g[1] - 1, g[2] - 1])
-        };
-        for cz in c0[2]..=c1[2] {
-            for cy in c0[1]..=c1[1] {
-                for cx in c0[0]..=c1[0] {
-                    let c = (cz * g[1] + cy) * g[0] + cx;
-                    let (s0, s1) = (start[c], start[c + 1]);
-                    if s0 == s1 {
-                        continue;
-                    }
-                    let (b0, b1) = (bmin[c], bmax[c]);
-                    let gx = (b0[0] - p[0]).max(0.0).max(p[0] - b1[0]);
-                    let gy = (b0[1] - p[1]).max(0.0).max(p[1] - b1[1]);
-                    let gz = (b0[2] - p[2]).max(0.0).max(p[2] - b1[2]);
-                    if tree[leaves + c].0 <= gx * gx + gy * gy + gz * gz {
-                        continue;
-                    }
-                    // Three branch-free passes (update, max, first index of the max) vectorise;
-                    // one fused loop with a running argmax does not.
-                    let (cx_, cy_, cz_) = (&xs[s0..s1], &ys[s0..s1], &zs[s0..s1]);
-                    let dc = &mut dist[s0..s1];
-                    for j in 0..dc.len() {
-                        let (dx, dy, dz) = (cx_[j] - p[0], cy_[j] - p[1], cz_[j] - p[2]);
-                        let d = dx * dx + dy * dy + dz * dz;
-                        dc[j] = if d < dc[j] { d } else { dc[j] };
-                    }
-                    let mx = dc.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
-                    // Cell members are in increasing original index: the first max is the lowest.
-                    let j = dc.iter().position(|&x| x == mx).unwrap_or(0);
-                    let best = (mx, order[s0 + j]);
-                    let mut i = leaves + c;
-                    tree[i] = best;
-                    while i > 1 {
-                        i /= 2;
-                        tree[i] = better(tree[2 * i], tree[2 * i + 1]);
-                    }
-                }
-            }
-        }
-        cur = tree[1].1 as usize;
-    }
-    out
+    let flat: Vec<f32> = xyz.iter().flatten().copied().collect();
+    let mut out = vec![0u32; n];
+    crate::backend::cpu::fps::fps_one(&flat, xyz.len(), 3, 0, &mut out);
+    out.into_iter().map(|i| i as usize).collect()
 }
 
 /// Voxel pre-filter: indices (increasing) of the lowest-index point of each occupied cube of side
@@ -555,7 +440,15 @@ mod tests {
             for p in pts.iter_mut().take(m / 3) {
                 p[2] = 0.25;
             }
-            assert_eq!(farthest_point_sampling(&pts, n), farthest_point_sampling_naive(&pts, n), "m={m} n={n}");
+            let fast = farthest_point_sampling(&pts, n);
+            if n < m {
+                assert_eq!(fast, farthest_point_sampling_naive(&pts, n), "m={m} n={n}");
+            } else {
+                // Only duplicates of chosen points left at the end: every point exactly once.
+                let mut sorted = fast.clone();
+                sorted.sort_unstable();
+                assert_eq!(sorted, (0..m).collect::<Vec<_>>(), "m={m} n={n}: not a permutation");
+            }
         }
         // Starts at 0; the farthest of a line is its far end.
         let line: Vec<[f32; 3]> = (0..11).map(|i| [i as f32, 0.0, 0.0]).collect();
