@@ -13,6 +13,9 @@ const R: usize = 6;
 /// Query rows per rayon task when there are too few heads to keep every thread busy.
 const ROW_CHUNK: usize = 48;
 
+/// Largest `bh * l * s * d` (about half the multiply-adds) run on the calling thread.
+const SERIAL_MAX: usize = 1 << 19;
+
 pub(super) fn attention(sh: &AttnShape, scale: f32, q: &[f32], k: &[f32], v: &[f32], mask: Option<&[u32]>, out: &mut [f32]) {
     let AttnShape { bh, l, s, d } = *sh;
     // Columns of K^T and of the score strip, padded so every block is whole 8-lane vectors.
@@ -27,7 +30,15 @@ pub(super) fn attention(sh: &AttnShape, scale: f32, q: &[f32], k: &[f32], v: &[f
         // SAFETY: avx2 and fma were detected by the caller; lengths are checked inside.
         unsafe { rows_avx2(rows, s, sp, d, scale, &qh[r0 * d..(r0 + rows) * d], kt, vh, mrows, strip, o) };
     };
-    if bh >= 4 * rayon::current_num_threads() {
+    if bh * l * s * d <= SERIAL_MAX {
+        // Too little work to pay for a fork and join (B = 1 in the tiny denoiser: 4 heads of 76
+        // tokens, about 10 us of arithmetic): every head in turn on this thread.
+        let (mut kt, mut strip) = (vec![0f32; d * sp], Vec::new());
+        for (h, o) in out.chunks_mut(l * d).enumerate() {
+            transpose_keys(head(h).1, d, sp, &mut kt);
+            run(h, 0, &kt, &mut strip, o);
+        }
+    } else if bh >= 4 * rayon::current_num_threads() {
         // Enough heads to occupy every thread: one task per head, K^T in per-thread scratch.
         out.par_chunks_mut(l * d).enumerate().for_each_init(
             || (Vec::new(), Vec::new()),
