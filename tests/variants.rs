@@ -57,6 +57,9 @@ fn all_configs() -> Vec<(String, Config)> {
     }
     v.push(("CondOnRgb/Maxpool".into(), tiny(Variant::CondOnRgb, ImageTokens::Local8x8, CondVector::Maxpool)));
     v.push(("CondOnRgb/Sugar".into(), tiny_sugar(Variant::CondOnRgb)));
+    let mut film = tiny(Variant::CondOnRgb, ImageTokens::Local8x8, CondVector::Cls);
+    film.fpvnet.point_lang_film = true;
+    v.push(("CondOnRgb/PointLangFilm".into(), film));
     v
 }
 
@@ -115,4 +118,36 @@ fn sugar_config_builds_the_sugar_encoder() {
     assert!(model.store.get("point_encoder.blocks.1.attn.qkv.weight").is_some());
     assert!(model.store.get("point_encoder.encoder.second_conv.1.running_var").is_some());
     assert!(model.store.all().iter().all(|p| !p.name().starts_with("point_encoder.psi")));
+}
+
+#[test]
+fn point_lang_film_starts_as_the_identity_and_learns() {
+    let plain = tiny(Variant::CondOnRgb, ImageTokens::Local8x8, CondVector::Cls);
+    let mut c = plain.clone();
+    c.fpvnet.point_lang_film = true;
+    // Off: not in a saved config (so existing configs and study fingerprints are unchanged).
+    assert!(!plain.to_toml().contains("point_lang_film"));
+    assert!(c.to_toml().contains("point_lang_film = true"));
+    let (a, b) = (FpvNet::new(&plain, Device::Cpu).unwrap(), FpvNet::new(&c, Device::Cpu).unwrap());
+    assert!(a.store.get("point_film.weight").is_none());
+    assert!(b.store.get("point_film.weight").is_some());
+    // Zero-initialised and built last: the same context and condition as without it, bit for bit.
+    let (obs, actions) = batch(&c, 2);
+    let (ca, _) = no_grad(|| a.encode(&obs, false)).unwrap();
+    let (cb, _) = no_grad(|| b.encode(&obs, false)).unwrap();
+    assert_eq!(ca.to_vec_f32().unwrap(), cb.to_vec_f32().unwrap());
+    // The loss reaches its weights (from the second step: the zero-initialised action head
+    // passes no gradient to anything before it at the first).
+    let mut opt = AdamW::new(b.store.trainable(), AdamWConfig { lr: 1e-3, weight_decay: 0.0, ..AdamWConfig::default() });
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    for _ in 0..3 {
+        opt.step(&backward(&b.loss(&obs, &actions, &mut rng).unwrap()).unwrap()).unwrap();
+    }
+    let w = b.store.get("point_film.weight").unwrap().value().to_vec_f32().unwrap();
+    assert!(w.iter().any(|x| *x != 0.0) && w.iter().all(|x| x.is_finite()), "point_film.weight did not move");
+    // Only where there are point tokens.
+    let mut bad = tiny(Variant::RgbOnly, ImageTokens::Local8x8, CondVector::Cls);
+    bad.fpvnet.point_lang_film = true;
+    let e = bad.validate("bad").unwrap_err().to_string();
+    assert!(e.contains("point_lang_film") && e.contains("rgb_only"), "{e}");
 }

@@ -175,6 +175,13 @@ pub struct FpvNetConfig {
     /// Optional SUGAR weights: a safetensors file named as `model::sugar` documents, loaded when
     /// the model is built (a relative path is relative to the working directory).
     pub sugar_weights: Option<String>,
+    /// FiLM the point tokens on the instruction (not in the paper): `tokens * (1 + gamma) + beta`
+    /// with `[gamma, beta]` a zero-initialised linear map of the language embedding, so the side
+    /// or burner an instruction names can act on every point token, as it acts on the image
+    /// features through the FiLM-ResNet (EXPERIMENTS.md session 15: FPV-MLP loses the "right
+    /// drawer" episodes). Off by default, and then absent from saved configs.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub point_lang_film: bool,
 }
 
 impl Default for FpvNetConfig {
@@ -200,6 +207,7 @@ impl Default for FpvNetConfig {
             sugar_heads: 6,
             sugar_frozen_layers: 0,
             sugar_weights: None,
+            point_lang_film: false,
         }
     }
 }
@@ -219,6 +227,9 @@ impl FpvNetConfig {
         }
         if self.point_channels != 3 && self.point_channels != 6 {
             return Err(format!("fpvnet.point_channels must be 3 (xyz) or 6 (xyz+rgb), found {}", self.point_channels));
+        }
+        if self.point_lang_film && self.variant == Variant::RgbOnly {
+            return Err("fpvnet.point_lang_film needs point tokens: found variant = \"rgb_only\"".into());
         }
         if self.point_pos_frequencies > 16 {
             return Err(format!("fpvnet.point_pos_frequencies must be at most 16 (periods down to 2^-15 m), found {}", self.point_pos_frequencies));

@@ -105,6 +105,8 @@ pub struct FpvNet {
     action_out: Linear,
     context_len: usize,
     edm: Edm,
+    /// `fpvnet.point_lang_film`: language -> `[gamma, beta]` for the point tokens.
+    point_film: Option<Linear>,
 }
 
 impl FpvNet {
@@ -157,6 +159,8 @@ impl FpvNet {
                 log_loc: cfg.diffusion.sigma_loc,
                 log_scale: cfg.diffusion.sigma_scale,
             },
+            // Built last, so that it leaves every other parameter's initialisation as it was.
+            point_film: f.point_lang_film.then(|| Linear::zeros(&b.pp("point_film"), m.text_dim, 2 * d, true)).transpose()?,
             cfg: cfg.clone(),
             store,
         })
@@ -191,6 +195,15 @@ impl FpvNet {
         let pt = match &self.points {
             Some(enc) => Some(enc.forward(&need(&obs.points, "points")?, train)?),
             None => None,
+        };
+        let pt = match (pt, &self.point_film) {
+            (Some(p), Some(film)) => {
+                let gb = film.forward(&obs.lang)?;
+                let gamma = layout::reshape(&layout::slice(&gb, 1, 0, d)?, &[bsz, 1, d])?;
+                let beta = layout::reshape(&layout::slice(&gb, 1, d, 2 * d)?, &[bsz, 1, d])?;
+                Some(ew::add(&ew::mul(&p, &ew::add_scalar(&gamma, 1.0)?)?, &beta)?)
+            }
+            (p, _) => p,
         };
         let it = match &self.images {
             Some(enc) => Some(enc.forward(&need(&obs.images, "images")?, &obs.lang, train)?),
