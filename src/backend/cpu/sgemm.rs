@@ -12,10 +12,11 @@
 //! Elsewhere (no AVX2/FMA, other architectures), or with `FPV_SGEMM=matrixmultiply` in the
 //! environment, it is `matrixmultiply::sgemm`.
 //!
-//! Measured on the 2-vCPU AMD EPYC (Zen 2) VM: matrixmultiply reached 48-63 GFLOP/s on one core
-//! and 52-117 on two for the policy's shapes (BENCHMARKS.md, "Own GEMM").
-
-use rayon::prelude::*;
+//! Measured on the 2-vCPU AMD EPYC (Zen 2) VM on the policy's shapes (BENCHMARKS.md, "Own
+//! GEMM"): 71-81 GFLOP/s on one core against matrixmultiply's 55-63, and 1.15-3.5x its speed on
+//! two (the largest gains where it packed operands a few columns would reuse).
+// Everything but `sgemm` serves the x86-64 kernel; elsewhere it is matrixmultiply.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
 /// Rows of a micro-tile.
 const MR: usize = 6;
@@ -103,6 +104,7 @@ struct Operands {
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::*;
+    use rayon::prelude::*;
     use std::arch::x86_64::*;
 
     /// Packs rows `i0..i0+mr` (mr <= MR), depth `p0..p0+kc` of A into `MR`-row panels
