@@ -7,16 +7,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 GROUP=${DEMO_GROUP:-Drawer}
-DEMOS=${DEMO_DEMOS:-30}
+DEMOS=${DEMO_DEMOS:-50}
 STEPS=${DEMO_STEPS:-2000}
-EPISODES=${DEMO_EPISODES:-10}
+EPISODES=${DEMO_EPISODES:-50}
 # Three DART-perturbed demos of each kitchen (--noise-seed 0, 1, 2): EXPERIMENTS.md R0m / R2m.
 NOISE_SEEDS=${DEMO_NOISE_SEEDS:-3}
-# Epochs of the cosine schedule: 30 kitchens x 3 noise seeds x 2 tasks (90% for training) are
-# ~9,800 samples, 305 batches an epoch, so 7 epochs reach the floor of the schedule at about the
-# demo's 2000 steps (configs/tiny.toml's 18 epochs fit 60 demos; with 3x the data they would stop
-# the schedule at a third).
-EPOCHS=${DEMO_EPOCHS:-7}
+# Epochs of the cosine schedule: 50 kitchens x 3 noise seeds x 2 tasks (all for training) are
+# ~16,300 samples, ~510 batches an epoch, so 4 epochs end the schedule at about the demo's 2000
+# steps.
+EPOCHS=${DEMO_EPOCHS:-4}
+# The model (configs/demo.toml: the tiny size, point-conditioned fusion; see that file for why).
+CONFIG=${DEMO_CONFIG:-configs/demo.toml}
 DIR=${DEMO_DIR:-runs/demo}
 # Actions executed per 10-action chunk before observing again (EXPERIMENTS.md R0: 5 beat 10).
 EXECUTE="--execute ${DEMO_EXECUTE:-5}"
@@ -31,7 +32,7 @@ FPV="$DIR/fpv"
 export FPV_DEVICE=cpu
 mkdir -p "$DIR"
 start=$(date +%s)
-echo "== 1/3 collect: $DEMOS kitchens per $GROUP task (train split), $NOISE_SEEDS perturbed demos of each"
+echo "== 1/3 collect: $DEMOS kitchens per $GROUP task (train split), $NOISE_SEEDS perturbed demos of each, at the model's sizes (64 px, 1024 points)"
 if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
   # The gentle expert (EXPERIMENTS.md R0b/R2): tracking gain 0.3, motion commands capped at 0.4.
   # Each noise seed goes to its own folder first (one file per task), then into data/ as
@@ -51,11 +52,11 @@ else
   echo "   (reusing $DIR/data)"
 fi
 t_train=$(date +%s)
-echo "== 2/3 train: tiny FPV-Net, $STEPS steps on the CPU"
+echo "== 2/3 train: $CONFIG, $STEPS steps on the CPU"
 if [ -f "$DIR/run/model.safetensors" ]; then
-  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --epochs "$EPOCHS" --resume
+  $FPV train --config "$CONFIG" --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --epochs "$EPOCHS" --resume
 else
-  $FPV train --config configs/tiny.toml --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --epochs "$EPOCHS"
+  $FPV train --config "$CONFIG" --data "$DIR/data" --out "$DIR/run" --device cpu --max-steps "$STEPS" --epochs "$EPOCHS"
 fi
 t_eval=$(date +%s)
 echo "== 3/3 eval: $EPISODES episodes per $GROUP task on unseen kitchens (eval split)"
