@@ -27,7 +27,7 @@ t_build=$(date +%s)
 cargo build --release --features sim --bin fpv
 t_collect=$(date +%s)
 mkdir -p "$DIR"
-cp target/release/fpv "$DIR/fpv"
+cp "${CARGO_TARGET_DIR:-target}/release/fpv" "$DIR/fpv"
 FPV="$DIR/fpv"
 export FPV_DEVICE=cpu
 mkdir -p "$DIR"
