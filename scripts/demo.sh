@@ -39,7 +39,8 @@ if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
   # <task>-n<K>.hdf5; a folder left by an interrupted run is collected again.
   for ((k = 0; k < NOISE_SEEDS; k++)); do
     rm -rf "$DIR/collect-n$k"
-    $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --noise-seed "$k" --out "$DIR/collect-n$k" --expert-gain 0.3 --expert-max-action 0.4
+    $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --noise-seed "$k" --out "$DIR/collect-n$k" --expert-gain 0.3 --expert-max-action 0.4 \
+      --image-size 64 --points 1024 --valid-fraction 0
   done
   mkdir -p "$DIR/data"
   for ((k = 0; k < NOISE_SEEDS; k++)); do
