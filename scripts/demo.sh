@@ -13,8 +13,9 @@ EPISODES=${DEMO_EPISODES:-50}
 # Three DART-perturbed demos of each kitchen (--noise-seed 0, 1, 2): EXPERIMENTS.md R0m / R2m.
 NOISE_SEEDS=${DEMO_NOISE_SEEDS:-3}
 # Epochs of the cosine schedule: 50 kitchens x 3 noise seeds x 2 tasks (all for training) are
-# ~16,300 samples, ~510 batches an epoch, so 4 epochs end the schedule at about the demo's 2000
-# steps.
+# 18,093 samples, 566 batches an epoch; 4 epochs, of which the 2000 steps run 88%, as the fusion
+# study (it turns steps into epochs the same way). The demo files are byte-identical to that
+# study's Drawer demos, so the demo trains its cond_on_pc cell of seed 0.
 EPOCHS=${DEMO_EPOCHS:-4}
 # The model (configs/demo.toml: the tiny size, point-conditioned fusion; see that file for why).
 CONFIG=${DEMO_CONFIG:-configs/demo.toml}

@@ -60,6 +60,11 @@ fn all_configs() -> Vec<(String, Config)> {
     let mut film = tiny(Variant::CondOnRgb, ImageTokens::Local8x8, CondVector::Cls);
     film.fpvnet.point_lang_film = true;
     v.push(("CondOnRgb/PointLangFilm".into(), film));
+    for variant in [Variant::CondOnPc, Variant::Concat] {
+        let mut lc = tiny(variant, ImageTokens::Local8x8, CondVector::Cls);
+        lc.fpvnet.lang_cond = true;
+        v.push((format!("{variant:?}/LangCond"), lc));
+    }
     v
 }
 
@@ -150,4 +155,42 @@ fn point_lang_film_starts_as_the_identity_and_learns() {
     bad.fpvnet.point_lang_film = true;
     let e = bad.validate("bad").unwrap_err().to_string();
     assert!(e.contains("point_lang_film") && e.contains("rgb_only"), "{e}");
+}
+
+#[test]
+fn lang_cond_starts_as_the_identity_and_learns() {
+    // A variant with a condition vector and one without: the language term adds to the first
+    // and becomes the second's only condition.
+    for variant in [Variant::CondOnPc, Variant::Concat] {
+        let plain = tiny(variant, ImageTokens::Local8x8, CondVector::Cls);
+        let mut c = plain.clone();
+        c.fpvnet.lang_cond = true;
+        assert!(!plain.to_toml().contains("lang_cond"));
+        assert!(c.to_toml().contains("lang_cond = true"));
+        let (a, b) = (FpvNet::new(&plain, Device::Cpu).unwrap(), FpvNet::new(&c, Device::Cpu).unwrap());
+        assert!(a.store.get("lang_cond.weight").is_none());
+        assert!(b.store.get("lang_cond.weight").is_some());
+        // Zero-initialised and built last: the same context as without it, and the same
+        // condition (zeros where the plain variant has none), bit for bit.
+        let (obs, actions) = batch(&c, 2);
+        let (ca, qa) = no_grad(|| a.encode(&obs, false)).unwrap();
+        let (cb, qb) = no_grad(|| b.encode(&obs, false)).unwrap();
+        assert_eq!(ca.to_vec_f32().unwrap(), cb.to_vec_f32().unwrap());
+        let qb = qb.expect("lang_cond gives every variant a condition").to_vec_f32().unwrap();
+        match qa {
+            Some(qa) => assert_eq!(qa.to_vec_f32().unwrap(), qb, "{variant:?}"),
+            None => assert!(qb.iter().all(|x| *x == 0.0), "{variant:?}: {qb:?}"),
+        }
+        // The same samples from the same noise at initialisation.
+        let sa = a.sample(&obs, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
+        let sb = b.sample(&obs, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
+        assert_eq!(sa, sb, "{variant:?}");
+        let mut opt = AdamW::new(b.store.trainable(), AdamWConfig { lr: 1e-3, weight_decay: 0.0, ..AdamWConfig::default() });
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        for _ in 0..3 {
+            opt.step(&backward(&b.loss(&obs, &actions, &mut rng).unwrap()).unwrap()).unwrap();
+        }
+        let w = b.store.get("lang_cond.weight").unwrap().value().to_vec_f32().unwrap();
+        assert!(w.iter().any(|x| *x != 0.0) && w.iter().all(|x| x.is_finite()), "{variant:?}: lang_cond.weight did not move");
+    }
 }

@@ -182,6 +182,14 @@ pub struct FpvNetConfig {
     /// drawer" episodes). Off by default, and then absent from saved configs.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub point_lang_film: bool,
+    /// Add the instruction to the AdaLN condition of every denoiser block (not in the paper):
+    /// `c = sigma embedding (+ cond vector) + W lang`, `W` a zero-initialised linear map of the
+    /// language embedding, so the instruction modulates every token of every block instead of
+    /// reaching the policy as one context token (and through the image FiLM). Every variant can
+    /// use it. EXPERIMENTS.md session 16: each Drawer variant's policy goes to one side, whatever
+    /// the instruction says, in some cells. Off by default, and then absent from saved configs.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub lang_cond: bool,
 }
 
 impl Default for FpvNetConfig {
@@ -208,6 +216,7 @@ impl Default for FpvNetConfig {
             sugar_frozen_layers: 0,
             sugar_weights: None,
             point_lang_film: false,
+            lang_cond: false,
         }
     }
 }

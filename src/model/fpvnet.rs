@@ -107,6 +107,8 @@ pub struct FpvNet {
     edm: Edm,
     /// `fpvnet.point_lang_film`: language -> `[gamma, beta]` for the point tokens.
     point_film: Option<Linear>,
+    /// `fpvnet.lang_cond`: language -> a term of the AdaLN condition.
+    lang_cond: Option<Linear>,
 }
 
 impl FpvNet {
@@ -161,6 +163,7 @@ impl FpvNet {
             },
             // Built last, so that it leaves every other parameter's initialisation as it was.
             point_film: f.point_lang_film.then(|| Linear::zeros(&b.pp("point_film"), m.text_dim, 2 * d, true)).transpose()?,
+            lang_cond: f.lang_cond.then(|| Linear::zeros(&b.pp("lang_cond"), m.text_dim, d, true)).transpose()?,
             cfg: cfg.clone(),
             store,
         })
@@ -181,7 +184,7 @@ impl FpvNet {
     }
 
     /// Encodes an observation into context tokens `[B, T, D]` and the condition vector `[B, D]`
-    /// (zeros for variants without one). Run once per chunk; the denoiser reuses it every step.
+    /// (none for variants without one, unless `fpvnet.lang_cond` adds the instruction). Run once per chunk; the denoiser reuses it every step.
     pub fn encode(&self, obs: &Observation, train: bool) -> Result<(Tensor, Option<Tensor>)> {
         obs.expect_single_frame("fpvnet")?;
         let f = &self.cfg.fpvnet;
@@ -221,6 +224,11 @@ impl FpvNet {
                 let c = self.cond_head.as_ref().unwrap().forward(it.as_ref().unwrap())?;
                 (vec![pt.unwrap()], Some(c))
             }
+        };
+        let cond = match (&self.lang_cond, cond) {
+            (Some(lc), Some(c)) => Some(ew::add(&c, &lc.forward(&obs.lang)?)?),
+            (Some(lc), None) => Some(lc.forward(&obs.lang)?),
+            (None, c) => c,
         };
         let mut parts: Vec<&Tensor> = ctx_modal.iter().collect();
         parts.push(&lang_tok);
