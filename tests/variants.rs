@@ -194,3 +194,49 @@ fn lang_cond_starts_as_the_identity_and_learns() {
         assert!(w.iter().any(|x| *x != 0.0) && w.iter().all(|x| x.is_finite()), "{variant:?}: lang_cond.weight did not move");
     }
 }
+
+#[test]
+fn lang_guidance_combines_the_instructed_and_the_null_denoiser() {
+    let plain = tiny(Variant::CondOnPc, ImageTokens::Local8x8, CondVector::Cls);
+    let mut c = plain.clone();
+    c.fpvnet.lang_dropout = 0.5;
+    // Defaults are absent from saved configs (existing fingerprints unchanged); set, they round trip.
+    let t = plain.to_toml();
+    assert!(!t.contains("lang_dropout") && !t.contains("lang_guidance"), "{t}");
+    assert!(c.to_toml().contains("lang_dropout = 0.5"));
+    assert_eq!(Config::from_toml(&c.to_toml(), "c").unwrap().fpvnet.lang_dropout, 0.5);
+    let (obs, actions) = batch(&c, 2);
+    // Some samples train on the null instruction: the loss differs from the plain model's (same
+    // weights, same noise) and stays finite.
+    let (a, b) = (FpvNet::new(&plain, Device::Cpu).unwrap(), FpvNet::new(&c, Device::Cpu).unwrap());
+    let la = a.loss(&obs, &actions, &mut rand::rngs::StdRng::seed_from_u64(5)).unwrap().to_vec_f32().unwrap()[0];
+    let lb = b.loss(&obs, &actions, &mut rand::rngs::StdRng::seed_from_u64(5)).unwrap().to_vec_f32().unwrap()[0];
+    assert!(la.is_finite() && lb.is_finite() && la != lb, "{la} {lb}");
+    // Train a few steps so that the instruction changes the output, then check the guidance
+    // formula at w = 0 (the null instruction's samples exactly) and w = 1 (the plain sampler).
+    let mut opt = AdamW::new(b.store.trainable(), AdamWConfig { lr: 1e-3, weight_decay: 0.0, ..AdamWConfig::default() });
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    for _ in 0..4 {
+        opt.step(&backward(&b.loss(&obs, &actions, &mut rng).unwrap()).unwrap()).unwrap();
+    }
+    let mut b = b;
+    let draw = |m: &FpvNet, o: &Observation| m.sample(o, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
+    let null = Observation { lang: Tensor::zeros(obs.lang.shape(), Device::Cpu).unwrap(), ..obs.clone() };
+    let (cond, uncond) = (draw(&b, &obs), draw(&b, &null));
+    assert_ne!(cond, uncond, "the instruction does not change the samples: the check below would be empty");
+    b.set_lang_guidance(0.0).unwrap();
+    assert_eq!(draw(&b, &obs), uncond);
+    b.set_lang_guidance(2.0).unwrap();
+    let g2 = draw(&b, &obs);
+    assert!(g2.iter().all(|x| x.is_finite()) && g2 != cond && g2 != uncond);
+    b.set_lang_guidance(1.0).unwrap();
+    assert_eq!(draw(&b, &obs), cond);
+    // Refused: guidance without a null-instruction model, a negative weight, dropout 1.
+    let mut p = FpvNet::new(&plain, Device::Cpu).unwrap();
+    let e = p.set_lang_guidance(2.0).unwrap_err().to_string();
+    assert!(e.contains("lang_dropout") && e.contains("lang_guidance = 2"), "{e}");
+    assert!(b.set_lang_guidance(-1.0).unwrap_err().to_string().contains("lang_guidance"));
+    let mut bad = plain.clone();
+    bad.fpvnet.lang_dropout = 1.0;
+    assert!(bad.validate("bad").unwrap_err().to_string().contains("lang_dropout must be in [0, 1)"));
+}

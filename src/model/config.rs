@@ -190,6 +190,31 @@ pub struct FpvNetConfig {
     /// the instruction says, in some cells. Off by default, and then absent from saved configs.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub lang_cond: bool,
+    /// Classifier-free guidance on the instruction (not in the paper), training half: the
+    /// probability that a training sample sees the null instruction (a zero embedding, which
+    /// after the normaliser's centring is the training instructions' mean) instead of its own.
+    /// 0 (the default, then absent from saved configs) trains as the paper.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub lang_dropout: f32,
+    /// Classifier-free guidance, sampling half: each denoiser output is
+    /// `D(null) + w * (D(instruction) - D(null))`, so `w > 1` amplifies what the instruction
+    /// changes (`fpv eval --lang-guidance` overrides it). 1 (the default, then absent from saved
+    /// configs) samples as the paper, at the cost of one network call per step; any other value
+    /// costs two and needs a model trained with `lang_dropout > 0`.
+    #[serde(skip_serializing_if = "is_one", default = "one_f32")]
+    pub lang_guidance: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
+}
+
+fn is_one(x: &f32) -> bool {
+    *x == 1.0
+}
+
+fn one_f32() -> f32 {
+    1.0
 }
 
 impl Default for FpvNetConfig {
@@ -217,6 +242,8 @@ impl Default for FpvNetConfig {
             sugar_weights: None,
             point_lang_film: false,
             lang_cond: false,
+            lang_dropout: 0.0,
+            lang_guidance: 1.0,
         }
     }
 }
@@ -236,6 +263,18 @@ impl FpvNetConfig {
         }
         if self.point_channels != 3 && self.point_channels != 6 {
             return Err(format!("fpvnet.point_channels must be 3 (xyz) or 6 (xyz+rgb), found {}", self.point_channels));
+        }
+        if !(0.0..1.0).contains(&self.lang_dropout) {
+            return Err(format!("fpvnet.lang_dropout must be in [0, 1), found {}", self.lang_dropout));
+        }
+        if !(self.lang_guidance.is_finite() && self.lang_guidance >= 0.0) {
+            return Err(format!("fpvnet.lang_guidance must be a finite number >= 0, found {}", self.lang_guidance));
+        }
+        if self.lang_guidance != 1.0 && self.lang_dropout == 0.0 {
+            return Err(format!(
+                "fpvnet.lang_guidance = {} needs a model that has seen the null instruction: train with fpvnet.lang_dropout > 0 (found 0), or sample with lang_guidance = 1",
+                self.lang_guidance
+            ));
         }
         if self.point_lang_film && self.variant == Variant::RgbOnly {
             return Err("fpvnet.point_lang_film needs point tokens: found variant = \"rgb_only\"".into());

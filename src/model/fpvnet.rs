@@ -112,6 +112,18 @@ pub struct FpvNet {
 }
 
 impl FpvNet {
+    /// Sets `fpvnet.lang_guidance` (classifier-free guidance on the instruction at sampling;
+    /// `fpv eval --lang-guidance`): an error naming the field when the config refuses the value.
+    pub fn set_lang_guidance(&mut self, w: f32) -> Result<()> {
+        let mut f = self.cfg.fpvnet.clone();
+        f.lang_guidance = w;
+        f.check(&self.cfg.model).map_err(|e| Error::invalid("fpvnet", e))?;
+        self.cfg.fpvnet = f;
+        Ok(())
+    }
+}
+
+impl FpvNet {
     /// Builds the network for `cfg` (its `[model]` interface and `[fpvnet]` sizes) on `device`
     /// with seeded initialisation.
     pub fn new(cfg: &Config, device: Device) -> Result<FpvNet> {
@@ -259,6 +271,18 @@ impl FpvNet {
 
     /// The EDM training loss of clean normalised action chunks `actions [B, H, A]`.
     pub fn loss<R: rand::Rng + ?Sized>(&self, obs: &Observation, actions: &Tensor, rng: &mut R) -> Result<Tensor> {
+        let p = self.cfg.fpvnet.lang_dropout;
+        let dropped;
+        let obs = if p > 0.0 {
+            // Classifier-free guidance's training half: some samples see the null instruction.
+            let (bsz, dim) = (obs.lang.shape()[0], obs.lang.shape()[1]);
+            let keep: Vec<f32> = (0..bsz).flat_map(|_| std::iter::repeat_n(if rng.random::<f32>() < p { 0.0 } else { 1.0 }, dim)).collect();
+            let mask = Tensor::from_vec(keep, &[bsz, dim], obs.lang.device())?;
+            dropped = Observation { lang: ew::mul(&obs.lang, &mask)?, ..obs.clone() };
+            &dropped
+        } else {
+            obs
+        };
         let (ctx, cond) = self.encode(obs, true)?;
         self.edm.loss(actions, rng, crate::diffusion::LossWeighting::Edm, |x, cn| self.network(&ctx, cond.as_ref(), x, cn))
     }
@@ -269,8 +293,19 @@ impl FpvNet {
             let (ctx, cond) = self.encode(obs, false)?;
             let m = &self.cfg.model;
             let bsz = obs.lang.shape()[0];
-            crate::diffusion::sample(&self.edm, &[bsz, m.horizon, m.action_dim], self.cfg.diffusion.sampling_steps, ctx.device(), rng, |x, cn| {
-                self.network(&ctx, cond.as_ref(), x, cn)
+            let shape = [bsz, m.horizon, m.action_dim];
+            let w = self.cfg.fpvnet.lang_guidance;
+            if w == 1.0 {
+                return crate::diffusion::sample(&self.edm, &shape, self.cfg.diffusion.sampling_steps, ctx.device(), rng, |x, cn| self.network(&ctx, cond.as_ref(), x, cn));
+            }
+            // Classifier-free guidance: D(null) + w (D(instruction) - D(null)), the null
+            // instruction encoded once per chunk like the real one.
+            let null = Observation { lang: Tensor::zeros(obs.lang.shape(), obs.lang.device())?, ..obs.clone() };
+            let (ctx_u, cond_u) = self.encode(&null, false)?;
+            crate::diffusion::sample(&self.edm, &shape, self.cfg.diffusion.sampling_steps, ctx.device(), rng, |x, cn| {
+                let dc = self.network(&ctx, cond.as_ref(), x, cn)?;
+                let du = self.network(&ctx_u, cond_u.as_ref(), x, cn)?;
+                ew::add(&du, &ew::mul_scalar(&ew::sub(&dc, &du)?, w)?)
             })
         })
     }

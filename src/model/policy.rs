@@ -99,6 +99,18 @@ impl Policy {
     }
 }
 
+impl Policy {
+    /// Classifier-free guidance weight on the instruction at sampling (`fpvnet.lang_guidance`;
+    /// `fpv eval --lang-guidance`): FPV-Net only, and only for a model trained with
+    /// `fpvnet.lang_dropout > 0` unless `w` is 1.
+    pub fn set_lang_guidance(&mut self, w: f32) -> Result<()> {
+        match self {
+            Policy::FpvNet(m) => m.set_lang_guidance(w),
+            _ => Err(crate::Error::invalid("policy", format!("lang_guidance applies to FPV-Net only; this run's model is {:?}", self.cfg().model.architecture))),
+        }
+    }
+}
+
 impl From<FpvNet> for Policy {
     fn from(m: FpvNet) -> Policy {
         Policy::FpvNet(m)

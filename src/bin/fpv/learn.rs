@@ -325,6 +325,11 @@ pub struct EvalCmd {
     /// EXPERIMENTS.md session 10).
     #[arg(long)]
     pub fixed_noise: bool,
+    /// Classifier-free guidance weight on the instruction (FPV-Net trained with
+    /// `fpvnet.lang_dropout > 0`): each denoiser output becomes `D(null) + W (D(instruction) -
+    /// D(null))`; default: the run's `fpvnet.lang_guidance` (1, no guidance, unless set).
+    #[arg(long)]
+    pub lang_guidance: Option<f32>,
     /// The shadow expert's style, `GAIN,MAX_ACTION,APPROACH` (as `fpv collect --expert-gain`,
     /// `--expert-max-action`, `--expert-approach`), for runs whose demos do not record it or to
     /// judge against another style; default: what the training demos record.
@@ -599,7 +604,10 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     }
     let device = resolve_device(a.device.as_deref())?;
     let run = open_run(&a.run, device, true).with_context(|| format!("loading the run in {}", a.run.display()))?;
-    let (model, norm, trained_text, crop) = (run.model, run.normalizer, run.text_encoder, run.data_crop);
+    let (mut model, norm, trained_text, crop) = (run.model, run.normalizer, run.text_encoder, run.data_crop);
+    if let Some(w) = a.lang_guidance {
+        model.set_lang_guidance(w).with_context(|| format!("--lang-guidance {w}"))?;
+    }
     let data_expert = a.shadow_expert.or(run.data_expert);
     // The demos' cloud size and image size are what the model was trained on: default to them,
     // refuse other cloud sizes (FPS from another count changes the point density it sees).
