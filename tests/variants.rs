@@ -125,6 +125,22 @@ fn sugar_config_builds_the_sugar_encoder() {
     assert!(model.store.all().iter().all(|p| !p.name().starts_with("point_encoder.psi")));
 }
 
+/// `n` AdamW steps (lr 1e-3, no weight decay, noise seed 1) of `m` on one batch.
+fn train_steps(m: &FpvNet, obs: &Observation, actions: &Tensor, n: usize) {
+    let mut opt = AdamW::new(m.store.trainable(), AdamWConfig { lr: 1e-3, weight_decay: 0.0, ..AdamWConfig::default() });
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    for _ in 0..n {
+        opt.step(&backward(&m.loss(obs, actions, &mut rng).unwrap()).unwrap()).unwrap();
+    }
+}
+
+/// Parameter `name` of `m` holds a non-zero value and only finite ones (a zero-initialised
+/// parameter the loss reached).
+fn assert_moved(m: &FpvNet, name: &str) {
+    let w = m.store.get(name).unwrap().value().to_vec_f32().unwrap();
+    assert!(w.iter().any(|x| *x != 0.0) && w.iter().all(|x| x.is_finite()), "{name} did not move");
+}
+
 #[test]
 fn point_lang_film_starts_as_the_identity_and_learns() {
     let plain = tiny(Variant::CondOnRgb, ImageTokens::Local8x8, CondVector::Cls);
@@ -143,13 +159,8 @@ fn point_lang_film_starts_as_the_identity_and_learns() {
     assert_eq!(ca.to_vec_f32().unwrap(), cb.to_vec_f32().unwrap());
     // The loss reaches its weights (from the second step: the zero-initialised action head
     // passes no gradient to anything before it at the first).
-    let mut opt = AdamW::new(b.store.trainable(), AdamWConfig { lr: 1e-3, weight_decay: 0.0, ..AdamWConfig::default() });
-    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-    for _ in 0..3 {
-        opt.step(&backward(&b.loss(&obs, &actions, &mut rng).unwrap()).unwrap()).unwrap();
-    }
-    let w = b.store.get("point_film.weight").unwrap().value().to_vec_f32().unwrap();
-    assert!(w.iter().any(|x| *x != 0.0) && w.iter().all(|x| x.is_finite()), "point_film.weight did not move");
+    train_steps(&b, &obs, &actions, 3);
+    assert_moved(&b, "point_film.weight");
     // Only where there are point tokens.
     let mut bad = tiny(Variant::RgbOnly, ImageTokens::Local8x8, CondVector::Cls);
     bad.fpvnet.point_lang_film = true;
@@ -185,13 +196,8 @@ fn lang_cond_starts_as_the_identity_and_learns() {
         let sa = a.sample(&obs, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
         let sb = b.sample(&obs, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
         assert_eq!(sa, sb, "{variant:?}");
-        let mut opt = AdamW::new(b.store.trainable(), AdamWConfig { lr: 1e-3, weight_decay: 0.0, ..AdamWConfig::default() });
-        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-        for _ in 0..3 {
-            opt.step(&backward(&b.loss(&obs, &actions, &mut rng).unwrap()).unwrap()).unwrap();
-        }
-        let w = b.store.get("lang_cond.weight").unwrap().value().to_vec_f32().unwrap();
-        assert!(w.iter().any(|x| *x != 0.0) && w.iter().all(|x| x.is_finite()), "{variant:?}: lang_cond.weight did not move");
+        train_steps(&b, &obs, &actions, 3);
+        assert_moved(&b, "lang_cond.weight");
     }
 }
 
@@ -214,11 +220,7 @@ fn lang_guidance_combines_the_instructed_and_the_null_denoiser() {
     assert!(la.is_finite() && lb.is_finite() && la != lb, "{la} {lb}");
     // Train a few steps so that the instruction changes the output, then check the guidance
     // formula at w = 0 (the null instruction's samples exactly) and w = 1 (the plain sampler).
-    let mut opt = AdamW::new(b.store.trainable(), AdamWConfig { lr: 1e-3, weight_decay: 0.0, ..AdamWConfig::default() });
-    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-    for _ in 0..4 {
-        opt.step(&backward(&b.loss(&obs, &actions, &mut rng).unwrap()).unwrap()).unwrap();
-    }
+    train_steps(&b, &obs, &actions, 4);
     let mut b = b;
     let draw = |m: &FpvNet, o: &Observation| m.sample(o, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
     let null = Observation { lang: Tensor::zeros(obs.lang.shape(), Device::Cpu).unwrap(), ..obs.clone() };

@@ -112,18 +112,6 @@ pub struct FpvNet {
 }
 
 impl FpvNet {
-    /// Sets `fpvnet.lang_guidance` (classifier-free guidance on the instruction at sampling;
-    /// `fpv eval --lang-guidance`): an error naming the field when the config refuses the value.
-    pub fn set_lang_guidance(&mut self, w: f32) -> Result<()> {
-        let mut f = self.cfg.fpvnet.clone();
-        f.lang_guidance = w;
-        f.check(&self.cfg.model).map_err(|e| Error::invalid("fpvnet", e))?;
-        self.cfg.fpvnet = f;
-        Ok(())
-    }
-}
-
-impl FpvNet {
     /// Builds the network for `cfg` (its `[model]` interface and `[fpvnet]` sizes) on `device`
     /// with seeded initialisation.
     pub fn new(cfg: &Config, device: Device) -> Result<FpvNet> {
@@ -188,6 +176,16 @@ impl FpvNet {
             Some(PointTokens::Sugar(e)) => Some(e),
             _ => None,
         }
+    }
+
+    /// Sets `fpvnet.lang_guidance` (classifier-free guidance on the instruction at sampling;
+    /// `fpv eval --lang-guidance`): an error naming the field when the config refuses the value.
+    pub fn set_lang_guidance(&mut self, w: f32) -> Result<()> {
+        let mut f = self.cfg.fpvnet.clone();
+        f.lang_guidance = w;
+        f.check(&self.cfg.model).map_err(|e| Error::invalid("fpvnet", e))?;
+        self.cfg.fpvnet = f;
+        Ok(())
     }
 
     /// The EDM parameters the network was configured with.

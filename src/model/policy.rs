@@ -97,9 +97,7 @@ impl Policy {
             Policy::BcTransformer(m) => m.sample(obs),
         }
     }
-}
 
-impl Policy {
     /// Classifier-free guidance weight on the instruction at sampling (`fpvnet.lang_guidance`;
     /// `fpv eval --lang-guidance`): FPV-Net only, and only for a model trained with
     /// `fpvnet.lang_dropout > 0` unless `w` is 1.
