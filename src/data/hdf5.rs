@@ -782,6 +782,7 @@ mod tests {
             num_points: 8,
             control_freq: 20.0,
             noise_seed: 0,
+            part_shift: 0,
             crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
             expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true }),
         }

@@ -110,12 +110,21 @@ pub struct EnvArgs {
     /// kitchen.
     #[serde(default)]
     pub noise_seed: u64,
+    /// `fpv collect --part-shift`: how far the instruction's part (drawer, burner, spout
+    /// direction) was rotated from the scene seed's own choice (`sim::Env::new_shifted`). Absent
+    /// when 0, so files without it read as 0.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub part_shift: usize,
     /// The crop of the stored clouds (`fpv collect --crop`; files without it used the kitchen's).
     #[serde(default)]
     pub crop: PointCrop,
     /// How the scripted expert drove (`fpv collect --expert-*`); `None` in files older than it.
     #[serde(default)]
     pub expert: Option<ExpertRecord>,
+}
+
+fn is_zero_usize(x: &usize) -> bool {
+    *x == 0
 }
 
 /// The scripted expert's style of a demo file (`fpv collect --expert-gain`, `--expert-max-action`,

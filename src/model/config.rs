@@ -347,7 +347,8 @@ pub struct TrainConfig {
     pub ema_decay: f32,
     /// Global-norm gradient clipping (none in the paper).
     pub grad_clip: Option<f32>,
-    /// Linear warm-up steps before the constant / cosine schedule.
+    /// Linear warm-up steps before a cosine decay to 0.1 `lr`; 0 (the default) turns both off: a
+    /// constant rate.
     pub warmup_steps: usize,
     /// Seed of initialisation, batching and noise.
     pub seed: u64,

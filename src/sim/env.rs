@@ -83,6 +83,8 @@ pub struct Env {
     t: usize,
     posture: [f64; ARM_DOF],
     success_latched: bool,
+    /// [`Env::new_shifted`]'s rotation of the named part.
+    part_shift: usize,
 }
 
 fn jnt(model: &MjModel, name: &str) -> Result<usize, SimError> {
@@ -94,6 +96,15 @@ fn jnt(model: &MjModel, name: &str) -> Result<usize, SimError> {
 impl Env {
     /// Build the kitchen for `seed`/`split`, compile it, and reset `task` with randomised initial state.
     pub fn new(task: &str, seed: u64, split: Split) -> Result<Env, SimError> {
+        Env::new_shifted(task, seed, split, 0)
+    }
+
+    /// [`Env::new`], with the part the instruction names rotated by `part_shift` among the
+    /// task's choices: the drawer (left/right) of OpenDrawer and CloseDrawer, the burner of
+    /// TurnOnStove and TurnOffStove, the direction of TurnSinkSpout; other tasks ignore it. The
+    /// kitchen is the same, so demos collected with shifts 0 and 1 of one seed show the same
+    /// scene with different instructions (`fpv collect --part-shift`); 0 is [`Env::new`].
+    pub fn new_shifted(task: &str, seed: u64, split: Split, part_shift: usize) -> Result<Env, SimError> {
         let spec = tasks::task_by_name(task)?;
         let kitchen = kitchen::generate(seed, split);
         let model = MjModel::from_xml_string(&kitchen.mjcf).map_err(|e| SimError::Model(e.to_string()))?;
@@ -111,6 +122,7 @@ impl Env {
             t: 0,
             posture: robot::HOME_SEED,
             success_latched: false,
+            part_shift,
         };
         env.reset()?;
         Ok(env)
@@ -339,7 +351,7 @@ impl Env {
                     if double { format!("{verb} the cabinet doors") } else { format!("{verb} the cabinet door") };
             }
             OpenDrawer | CloseDrawer => {
-                let k = rng.below(lay.drawers.len());
+                let k = (rng.below(lay.drawers.len()) + self.part_shift) % lay.drawers.len();
                 ep.part = k;
                 let d = &lay.drawers[k];
                 let open = kind == OpenDrawer;
@@ -349,7 +361,7 @@ impl Env {
                 self.instruction = format!("{verb} the {} drawer", d.side_name);
             }
             TurnOnStove | TurnOffStove => {
-                let k = rng.below(4);
+                let k = (rng.below(4) + self.part_shift) % 4;
                 ep.part = k;
                 let on = kind == TurnOnStove;
                 for i in 0..4 {
@@ -373,7 +385,7 @@ impl Env {
                 self.instruction = if on { "turn on the sink faucet".into() } else { "turn off the sink faucet".into() };
             }
             TurnSinkSpout => {
-                ep.direction = if rng.below(2) == 0 { -1.0 } else { 1.0 };
+                ep.direction = if (rng.below(2) + self.part_shift) % 2 == 0 { -1.0 } else { 1.0 };
                 self.set_joint("sink_spout", rng.range(-0.15, 0.15))?;
                 let dir = if ep.direction < 0.0 { "left" } else { "right" };
                 self.instruction = format!("turn the sink spout to the {dir}");

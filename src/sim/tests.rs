@@ -299,3 +299,30 @@ fn funnel_approach_keeps_the_hand_above_the_handle_until_over_it_and_succeeds() 
         }
     }
 }
+
+#[test]
+fn part_shift_names_another_part_of_the_same_kitchen_and_the_expert_still_succeeds() {
+    let run = |env: &mut Env, seed: u64| {
+        let mut ex = Expert::new(env, seed);
+        loop {
+            let a = ex.action(env);
+            if env.step(&a).done {
+                return env.check_success();
+            }
+        }
+    };
+    for (task, parts) in [("OpenDrawer", 2), ("CloseDrawer", 2), ("TurnOnStove", 4), ("TurnSinkSpout", 2)] {
+        let base = Env::new(task, 4, Split::Train).unwrap();
+        let mut seen = HashSet::from([base.instruction().to_string()]);
+        for shift in 1..parts {
+            let mut env = Env::new_shifted(task, 4, Split::Train, shift).unwrap();
+            assert_eq!(env.mjcf(), base.mjcf(), "{task} shift {shift}: the kitchen changed");
+            assert!(seen.insert(env.instruction().to_string()), "{task} shift {shift}: {:?} was already named", env.instruction());
+            assert!(run(&mut env, 4), "{task} shift {shift} ({}): the expert failed", env.instruction());
+        }
+        // A full turn is the unshifted episode; tasks without named parts ignore the shift.
+        assert_eq!(Env::new_shifted(task, 4, Split::Train, parts).unwrap().instruction(), base.instruction());
+    }
+    let e = Env::new_shifted("CoffeePressButton", 4, Split::Train, 1).unwrap();
+    assert_eq!(e.instruction(), Env::new("CoffeePressButton", 4, Split::Train).unwrap().instruction());
+}

@@ -546,6 +546,16 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     } else {
         LrSchedule::Constant { lr: cfg.train.lr }
     };
+    if args.progress {
+        // Said once, because `warmup_steps = 0` also turns the decay off (a fine-tune that meant
+        // "no warm-up" ran at a constant rate: EXPERIMENTS.md, session 16).
+        match schedule {
+            LrSchedule::WarmupCosine { lr, warmup_steps, total_steps, min_lr } => {
+                eprintln!("learning rate: {warmup_steps} warm-up steps to {lr:.2e}, then a cosine down to {min_lr:.2e} at step {total_steps}")
+            }
+            LrSchedule::Constant { lr } => eprintln!("learning rate: constant {lr:.2e} (train.warmup_steps = 0 means no warm-up and no decay; set it >= 1 for the cosine)"),
+        }
+    }
     let meta = |epoch: usize, rng_words: u64, epoch_loss: (f64, usize)| RunMeta {
         config_toml: cfg_text.clone(),
         normalizer: normalizer.clone(),

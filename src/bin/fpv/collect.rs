@@ -63,6 +63,13 @@ pub struct CollectArgs {
     /// and one --seed hold several differently perturbed demos of each kitchen (DART coverage).
     #[arg(long, default_value_t = 0)]
     pub noise_seed: u64,
+    /// Rotate the part each instruction names by this many places among the task's choices, in
+    /// the same kitchens: the drawer of OpenDrawer/CloseDrawer (1 asks for the other one), the
+    /// burner of TurnOnStove/TurnOffStove (of 4), the direction of TurnSinkSpout. Files of one
+    /// --seed with shifts 0 and 1 pair every kitchen with both instructions, so that a policy
+    /// cannot tell the side from the layout alone. Other tasks ignore it.
+    #[arg(long, default_value_t = 0)]
+    pub part_shift: usize,
     /// The expert's tracking gain: the fraction of the remaining error to each target that one
     /// step asks for (lower: slower, smoother, longer demos).
     #[arg(long, default_value_t = fpvnet::sim::expert::DEFAULT_GAIN)]
@@ -249,11 +256,12 @@ pub fn parse_crop(s: &str) -> Result<Crop, String> {
     }
 }
 
-/// Builds the environment, with the valid names in the error for a bad task or split.
-pub fn make_env(task: &str, seed: u64, split: &str) -> Result<Env> {
+/// Builds the environment (its named part rotated by `part_shift`, see `--part-shift`), with the
+/// valid names in the error for a bad task or split.
+pub fn make_env(task: &str, seed: u64, split: &str, part_shift: usize) -> Result<Env> {
     let split: Split = split.parse()?;
     task_by_name(task)?;
-    Env::new(task, seed, split).with_context(|| format!("building the {task} kitchen for seed {seed}"))
+    Env::new_shifted(task, seed, split, part_shift).with_context(|| format!("building the {task} kitchen for seed {seed}"))
 }
 
 /// The scripted expert for `env` (its noise drawn from the episode's seed).
@@ -386,6 +394,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         num_points: pc.num_points,
         control_freq: CONTROL_HZ,
         noise_seed: args.noise_seed,
+        part_shift: args.part_shift,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
         expert: Some(style.record()),
     };
@@ -465,11 +474,11 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
                 break;
             }
             let results: Vec<Result<(Option<Episode>, usize)>> = if wave.len() == 1 {
-                vec![run_episode(task, wave[0], &args.split, &cams, &pc, &style, driver)]
+                vec![run_episode(task, wave[0], &args.split, args.part_shift, &cams, &pc, &style, driver)]
             } else {
                 let (cams, pc, style) = (&cams, &pc, &style);
                 std::thread::scope(|s| {
-                    let hs: Vec<_> = wave.iter().map(|&seed| s.spawn(move || run_episode(task, seed, &args.split, cams, pc, style, driver))).collect();
+                    let hs: Vec<_> = wave.iter().map(|&seed| s.spawn(move || run_episode(task, seed, &args.split, args.part_shift, cams, pc, style, driver))).collect();
                     hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("{task}: an episode thread panicked")))).collect()
                 })
             };
@@ -528,16 +537,18 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
 
 /// One expert episode with full observations and its length; `None` when the expert failed (not
 /// kept). The expert executes its noisy action; the demo stores the clean one when `style.record_clean`.
+#[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     task: &str,
     seed: u64,
     split: &str,
+    part_shift: usize,
     cams: &CameraConfig,
     pc: &PointCloudConfig,
     style: &ExpertStyle,
     driver: Option<&PolicyDriver>,
 ) -> Result<(Option<Episode>, usize)> {
-    let mut env = make_env(task, seed, split)?;
+    let mut env = make_env(task, seed, split, part_shift)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
     let mut observer = Observer::new(env.model(), cams, pc).context("opening the headless renderer")?;
     // With a policy driving (DAgger) the expert only labels: noise-free and seeded as

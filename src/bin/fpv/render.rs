@@ -43,7 +43,7 @@ pub struct RenderArgs {
 
 /// Runs `fpv render`.
 pub fn run(args: &RenderArgs) -> Result<()> {
-    let mut env = crate::collect::make_env(&args.task, args.seed, &args.split)?;
+    let mut env = crate::collect::make_env(&args.task, args.seed, &args.split, 0)?;
     let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, ..Default::default() };
     let mut observer = Observer::new(env.model(), &CameraConfig::square(args.image_size), &pc)
         .context("opening the headless renderer")?;
