@@ -150,7 +150,6 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
     add_collect("collect --crop five numbers", &["--crop", "0,0,0,1,1"], 2, &["six numbers", "found 5"]);
     add_collect("collect --crop outside the kitchen", &["--crop", "50,50,50,60,60,60"], 1, &["no point of the scene lies inside the crop box"]);
     add_collect("collect --task and --group", &["--group", "Drawer"], 2, &["--group", "cannot be used with"]);
-    add_collect("collect --resume without a .partial", &["--resume"], 1, &["--resume", "does not exist"]);
     {
         let mut c = case("collect --task Nope", &[], 1, &["Nope"]);
         c.args = vec!["collect".into(), "--task".into(), "Nope".into(), "--out".into(), s(&new_out)];
@@ -163,6 +162,11 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
     }
     let mut c = case("collect over an existing .hdf5 without --force", &[], 1, &["already exists", "--force"]);
     c.args = with_out(collect(&[]), &good);
+    cases.push(c);
+    // --resume without a .partial keeps a file finished with the same settings, and refuses one
+    // finished with others (here 1 demo, not 2) instead of touching it.
+    let mut c = case("collect --resume over a finished file of other settings", &[], 1, &["--resume", "is finished, with 1 demos", "not the 2 demos"]);
+    c.args = with_out(collect(&["--resume", "--demos", "2"]), &good);
     cases.push(c);
     let mut c = case("collect --task with --out an existing folder", &[], 1, &["is a folder", "--group"]);
     c.args = with_out(collect(&[]), &run);

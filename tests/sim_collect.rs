@@ -243,3 +243,23 @@ fn noise_seed_gives_other_demos_of_the_same_kitchens() {
     assert!(err.contains("noise_seed"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn resume_without_a_partial_collects_and_keeps_a_finished_file() {
+    // As `fpv train --resume` without a checkpoint: nothing to resume starts from the first seed,
+    // and a file that the same command finished is kept, so `--group ... --resume` goes on past
+    // the tasks an interrupted run had finished.
+    let dir = tmpdir("resume_fresh");
+    let out = dir.join("d.hdf5");
+    let first = run_ok(small_collect(&out).args(["--demos", "1", "--seed", "5", "--resume"]));
+    assert!(first.contains("1 demos"), "{first}");
+    let bytes = std::fs::read(&out).unwrap();
+    let again = run_ok(small_collect(&out).args(["--demos", "1", "--seed", "5", "--resume"]));
+    assert!(again.contains("already holds its 1 demos"), "{again}");
+    assert_eq!(std::fs::read(&out).unwrap(), bytes, "a kept file is not rewritten");
+    let other = small_collect(&out).args(["--demos", "1", "--seed", "6", "--resume"]).output().unwrap();
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success() && err.contains("is finished"), "{err}");
+    assert_eq!(std::fs::read(&out).unwrap(), bytes, "a refused --resume leaves the file as it was");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -348,7 +348,10 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         _ => bail!("give exactly one of --task NAME or --group G"),
     };
     for (_, out) in &outs {
-        if out.exists() && !args.force {
+        // A finished file with no .partial beside it goes on to `--resume`'s check (kept when
+        // the settings match, refused otherwise); every other existing file needs --force.
+        let resumes_past = args.resume && !partial_path(out).exists();
+        if out.exists() && !args.force && !resumes_past {
             bail!("{} already exists; pass --force to replace it (or choose another --out)", out.display());
         }
         if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -398,7 +401,29 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
         expert: Some(style.record()),
     };
-    if args.resume && partial_path(out).exists() {
+    // `--resume` with nothing to resume: a file that an earlier run finished with these settings
+    // is kept (so a `--group` run resumes past its finished tasks), and no file at all starts
+    // from the first seed, as `fpv train --resume` does without a checkpoint.
+    let mut resume = args.resume;
+    if resume && !partial_path(out).exists() {
+        if out.exists() {
+            let f = fpvnet::data::hdf5::DemoFile::open(out)?;
+            let stored = f.env_args()?;
+            if stored == env_args && f.len() == args.demos {
+                println!("{task}: {} already holds its {} demos (--resume); kept", out.display(), f.len());
+                return Ok(());
+            }
+            let what = if stored == env_args {
+                format!("with {} demos, not the {} demos asked for", f.len(), args.demos)
+            } else {
+                format!("with other settings: {stored:?}, not {env_args:?}")
+            };
+            bail!("--resume: {} is finished, {what}; delete it or choose another --out", out.display());
+        }
+        eprintln!("--resume: no {} yet; collecting {task} from its first seed", partial_path(out).display());
+        resume = false;
+    }
+    if resume {
         // Refuse another seed before the writer touches the file (resume drops a torn demo).
         let stored = fpvnet::data::hdf5::DemoFile::open(&partial_path(out)).and_then(|f| f.env_args());
         if let Ok(stored) = stored {
@@ -413,7 +438,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
             }
         }
     }
-    let mut writer = if args.resume {
+    let mut writer = if resume {
         DemoWriter::resume(out, &env_args)?
     } else {
         DemoWriter::create(out, &env_args)?
