@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# R2 of issue 9 beyond `make demo`'s budget: the Drawer policy of the demo recipe, trained longer,
+# on more kitchens, then one DAgger round (EXPERIMENTS.md, session 17, which measured each stage
+# on the eval split: demo 47/100, base 57, more 60, dagger: see there).
+#
+#   scripts/r2.sh collect   # the demo's 50 kitchens x 3 noise seeds per task, and 100 more kitchens
+#   scripts/r2.sh base      # configs/demo.toml, 8 full epochs (4,520 steps) -> $OUT/base
+#   scripts/r2.sh more      # base fine-tuned 3 epochs on all of it (configs/r2_ft.toml) -> $OUT/more
+#   scripts/r2.sh dagger    # 50 new kitchens per task driven by `more`, labelled by the expert
+#                           # (catch-up chunks), and `more` fine-tuned 3 epochs on everything -> $OUT/dagger
+#   scripts/r2.sh eval      # each finished run on 50 episodes per task (eval split, seed 1000000)
+#   scripts/r2.sh all       # the five in order
+#
+# Every stage can be interrupted and rerun: collection resumes (`fpv collect --resume` keeps the
+# tasks it finished), training resumes from its last checkpoint, a finished stage is skipped.
+# About 2 h on this project's 2-vCPU VMs. Environment: OUT (default runs/r2), FPV (default
+# target/release/fpv, built by `cargo build --release --features sim --bin fpv`), JOBS
+# (collect's --jobs, default every core).
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+OUT="${OUT:-runs/r2}"
+FPV="${FPV:-$ROOT/target/release/fpv}"
+export FPV_DEVICE=cpu
+stage="${1:-all}"
+# The demo's expert and sizes (scripts/demo.sh).
+EXPERT=(--split train --expert-gain 0.3 --expert-max-action 0.4 --valid-fraction 0 --image-size 64 --points 1024 ${JOBS:+--jobs "$JOBS"})
+
+collect() {
+    for k in 0 1 2; do
+        "$FPV" collect --group Drawer --demos 50 --seed 0 --noise-seed "$k" "${EXPERT[@]}" --out "$OUT/data/demos-n$k" --resume
+    done
+    "$FPV" collect --group Drawer --demos 100 --seed 50 "${EXPERT[@]}" --out "$OUT/data/more" --resume
+}
+
+demos() { echo "$OUT"/data/demos-n{0,1,2}/*.hdf5; }
+
+# train NAME ARGS...: trains $OUT/NAME, resuming its checkpoint; on a finished run `fpv train
+# --resume` trains nothing and succeeds.
+train() {
+    local name="$1"
+    shift
+    "$FPV" train "$@" --out "$OUT/$name" --device cpu --resume
+}
+
+base() {
+    # shellcheck disable=SC2046
+    train base --config configs/demo.toml --epochs 8 --data $(demos)
+}
+
+more() {
+    # shellcheck disable=SC2046
+    train more --config configs/r2_ft.toml --init "$OUT/base" --data $(demos) "$OUT"/data/more/*.hdf5
+}
+
+dagger() {
+    "$FPV" collect --policy "$OUT/more" --group Drawer --demos 50 --seed 150 "${EXPERT[@]}" --out "$OUT/data/dagger" --resume
+    # shellcheck disable=SC2046
+    train dagger --config configs/r2_ft.toml --init "$OUT/more" --data $(demos) "$OUT"/data/more/*.hdf5 "$OUT"/data/dagger/*.hdf5
+}
+
+evaluate() {
+    local name
+    for name in base more dagger; do
+        if [[ -f "$OUT/$name/model.safetensors" ]]; then
+            "$FPV" eval --run "$OUT/$name" --tasks Drawer --episodes 50 --split eval --seed 1000000 --device cpu --execute 5 --no-gif
+        fi
+    done
+}
+
+case "$stage" in
+    collect) collect ;;
+    base) base ;;
+    more) more ;;
+    dagger) dagger ;;
+    eval) evaluate ;;
+    all) collect; base; more; dagger; evaluate ;;
+    *) echo "usage: scripts/r2.sh [collect|base|more|dagger|eval|all]" >&2; exit 2 ;;
+esac
