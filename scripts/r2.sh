@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # R2 of issue 9 beyond `make demo`'s budget: the Drawer policy of the demo recipe, trained longer,
 # on more kitchens, then one DAgger round (EXPERIMENTS.md, session 17, which measured each stage
-# on the eval split: demo 47/100, base 57, more 60, dagger: see there).
+# on 200 eval-split episodes: demo 47%, base 59.5%, more 64.5%, dagger 71%).
 #
 #   scripts/r2.sh collect   # the demo's 50 kitchens x 3 noise seeds per task, and 100 more kitchens
 #   scripts/r2.sh base      # configs/demo.toml, 8 full epochs (4,520 steps) -> $OUT/base
@@ -13,7 +13,7 @@
 #
 # Every stage can be interrupted and rerun: collection resumes (`fpv collect --resume` keeps the
 # tasks it finished), training resumes from its last checkpoint, a finished stage is skipped.
-# About 2 h on this project's 2-vCPU VMs. Environment: OUT (default runs/r2), FPV (default
+# About 70 min on two threads of this 2-vCPU VM (the sum of the stages as measured). Environment: OUT (default runs/r2), FPV (default
 # target/release/fpv, built by `cargo build --release --features sim --bin fpv`), JOBS
 # (collect's --jobs, default every core).
 set -euo pipefail
