@@ -115,6 +115,17 @@ fn inject(mut child: Child, marker: &Path, fault: Fault) -> ExitStatus {
             child.kill().unwrap();
         }
         Fault::Interrupt => {
+            // A child inherits an ignored SIGINT (as every command started with `&` from a
+            // script does), and then cannot be interrupted: say so instead of failing below.
+            let ignored = std::fs::read_to_string("/proc/self/status").ok().and_then(|s| {
+                let mask = s.lines().find_map(|l| l.strip_prefix("SigIgn:"))?.trim().to_string();
+                u64::from_str_radix(&mask, 16).ok()
+            });
+            assert!(
+                ignored.is_none_or(|m| m & 2 == 0),
+                "SIGINT is ignored in this test process (inherited, e.g. from a `make test &` in a script), so no child can be \
+                 interrupted: run the tests in the foreground"
+            );
             let s = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
             assert!(s.success(), "kill -INT failed");
         }
