@@ -13,9 +13,9 @@
 #
 # Every stage can be interrupted and rerun: collection resumes (`fpv collect --resume` keeps the
 # tasks it finished), training resumes from its last checkpoint, a finished stage is skipped.
-# About 70 min on two threads of this 2-vCPU VM (the sum of the stages as measured). Environment: OUT (default runs/r2), FPV (default
-# target/release/fpv, built by `cargo build --release --features sim --bin fpv`), JOBS
-# (collect's --jobs, default every core).
+# About 70 min on two threads of this 2-vCPU VM (the sum of the stages as measured).
+# Environment: OUT (default runs/r2), FPV (default target/release/fpv, built by
+# `cargo build --release --features sim --bin fpv`), JOBS (collect's --jobs, default every core).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -23,14 +23,14 @@ OUT="${OUT:-runs/r2}"
 FPV="${FPV:-$ROOT/target/release/fpv}"
 export FPV_DEVICE=cpu
 stage="${1:-all}"
-# The demo's expert and sizes (scripts/demo.sh).
-EXPERT=(--split train --expert-gain 0.3 --expert-max-action 0.4 --valid-fraction 0 --image-size 64 --points 1024 ${JOBS:+--jobs "$JOBS"})
+# How the demo collects (scripts/demo.sh): train split, the gentle expert, the model's sizes.
+COLLECT=(--split train --expert-gain 0.3 --expert-max-action 0.4 --valid-fraction 0 --image-size 64 --points 1024 ${JOBS:+--jobs "$JOBS"})
 
 collect() {
     for k in 0 1 2; do
-        "$FPV" collect --group Drawer --demos 50 --seed 0 --noise-seed "$k" "${EXPERT[@]}" --out "$OUT/data/demos-n$k" --resume
+        "$FPV" collect --group Drawer --demos 50 --seed 0 --noise-seed "$k" "${COLLECT[@]}" --out "$OUT/data/demos-n$k" --resume
     done
-    "$FPV" collect --group Drawer --demos 100 --seed 50 "${EXPERT[@]}" --out "$OUT/data/more" --resume
+    "$FPV" collect --group Drawer --demos 100 --seed 50 "${COLLECT[@]}" --out "$OUT/data/more" --resume
 }
 
 demos() { echo "$OUT"/data/demos-n{0,1,2}/*.hdf5; }
@@ -54,7 +54,7 @@ more() {
 }
 
 dagger() {
-    "$FPV" collect --policy "$OUT/more" --group Drawer --demos 50 --seed 150 "${EXPERT[@]}" --out "$OUT/data/dagger" --resume
+    "$FPV" collect --policy "$OUT/more" --group Drawer --demos 50 --seed 150 "${COLLECT[@]}" --out "$OUT/data/dagger" --resume
     # shellcheck disable=SC2046
     train dagger --config configs/r2_ft.toml --init "$OUT/more" --data $(demos) "$OUT"/data/more/*.hdf5 "$OUT"/data/dagger/*.hdf5
 }

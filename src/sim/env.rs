@@ -257,6 +257,11 @@ impl Env {
         x
     }
 
+    /// Which of `n` parts the instruction names: the scene seed's draw, rotated by `part_shift`.
+    fn named_part(&self, rng: &mut Rng, n: usize) -> usize {
+        (rng.below(n) + self.part_shift) % n
+    }
+
     fn init_task(&mut self, rng: &mut Rng) -> Result<(), SimError> {
         use TaskKind::*;
         let lay = self.kitchen.layout.clone();
@@ -351,7 +356,7 @@ impl Env {
                     if double { format!("{verb} the cabinet doors") } else { format!("{verb} the cabinet door") };
             }
             OpenDrawer | CloseDrawer => {
-                let k = (rng.below(lay.drawers.len()) + self.part_shift) % lay.drawers.len();
+                let k = self.named_part(rng, lay.drawers.len());
                 ep.part = k;
                 let d = &lay.drawers[k];
                 let open = kind == OpenDrawer;
@@ -361,7 +366,7 @@ impl Env {
                 self.instruction = format!("{verb} the {} drawer", d.side_name);
             }
             TurnOnStove | TurnOffStove => {
-                let k = (rng.below(4) + self.part_shift) % 4;
+                let k = self.named_part(rng, 4);
                 ep.part = k;
                 let on = kind == TurnOnStove;
                 for i in 0..4 {
@@ -385,7 +390,7 @@ impl Env {
                 self.instruction = if on { "turn on the sink faucet".into() } else { "turn off the sink faucet".into() };
             }
             TurnSinkSpout => {
-                ep.direction = if (rng.below(2) + self.part_shift) % 2 == 0 { -1.0 } else { 1.0 };
+                ep.direction = if self.named_part(rng, 2) == 0 { -1.0 } else { 1.0 };
                 self.set_joint("sink_spout", rng.range(-0.15, 0.15))?;
                 let dir = if ep.direction < 0.0 { "left" } else { "right" };
                 self.instruction = format!("turn the sink spout to the {dir}");

@@ -499,11 +499,11 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
                 break;
             }
             let results: Vec<Result<(Option<Episode>, usize)>> = if wave.len() == 1 {
-                vec![run_episode(task, wave[0], &args.split, args.part_shift, &cams, &pc, &style, driver)]
+                vec![run_episode(task, wave[0], args, &cams, &pc, &style, driver)]
             } else {
                 let (cams, pc, style) = (&cams, &pc, &style);
                 std::thread::scope(|s| {
-                    let hs: Vec<_> = wave.iter().map(|&seed| s.spawn(move || run_episode(task, seed, &args.split, args.part_shift, cams, pc, style, driver))).collect();
+                    let hs: Vec<_> = wave.iter().map(|&seed| s.spawn(move || run_episode(task, seed, args, cams, pc, style, driver))).collect();
                     hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("{task}: an episode thread panicked")))).collect()
                 })
             };
@@ -561,19 +561,18 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
 }
 
 /// One expert episode with full observations and its length; `None` when the expert failed (not
-/// kept). The expert executes its noisy action; the demo stores the clean one when `style.record_clean`.
-#[allow(clippy::too_many_arguments)]
+/// kept), in the scene `args` names (`--split`, `--part-shift`). The expert executes its noisy
+/// action; the demo stores the clean one when `style.record_clean`.
 pub fn run_episode(
     task: &str,
     seed: u64,
-    split: &str,
-    part_shift: usize,
+    args: &CollectArgs,
     cams: &CameraConfig,
     pc: &PointCloudConfig,
     style: &ExpertStyle,
     driver: Option<&PolicyDriver>,
 ) -> Result<(Option<Episode>, usize)> {
-    let mut env = make_env(task, seed, split, part_shift)?;
+    let mut env = make_env(task, seed, &args.split, args.part_shift)?;
     // Each seed is a different kitchen (a different model), so the renderer is per episode.
     let mut observer = Observer::new(env.model(), cams, pc).context("opening the headless renderer")?;
     // With a policy driving (DAgger) the expert only labels: noise-free and seeded as
