@@ -16,6 +16,11 @@
 # About 70 min on two threads of this 2-vCPU VM (the sum of the stages as measured).
 # Environment: OUT (default runs/r2), FPV (default target/release/fpv, built by
 # `cargo build --release --features sim --bin fpv`), JOBS (collect's --jobs, default every core).
+# Sizes, for a quick run of the whole chain at another scale (the defaults are the measured
+# recipe): DEMOS (kitchens per task and noise seed, 50), MORE (more kitchens per task, 100),
+# DAGGER (policy-driven kitchens per task, 50), BASE_EPOCHS (8), FT_EPOCHS (the fine-tunes', 3),
+# EPISODES (eval episodes per task, 50). The smoke run of the README (2 min 42 s here, beside two study processes):
+#   OUT=runs/r2-smoke DEMOS=2 MORE=2 DAGGER=2 BASE_EPOCHS=1 FT_EPOCHS=1 EPISODES=2 scripts/r2.sh all
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -23,14 +28,19 @@ OUT="${OUT:-runs/r2}"
 FPV="${FPV:-$ROOT/target/release/fpv}"
 export FPV_DEVICE=cpu
 stage="${1:-all}"
+DEMOS="${DEMOS:-50}" MORE="${MORE:-100}" DAGGER="${DAGGER:-50}"
+BASE_EPOCHS="${BASE_EPOCHS:-8}" FT_EPOCHS="${FT_EPOCHS:-3}" EPISODES="${EPISODES:-50}"
+# The seeds of each collection follow from the sizes: demos from 0, more kitchens after them,
+# the DAgger round's after those (the measured recipe: 0-49, 50-149, 150-199).
+MORE_SEED=$DEMOS DAGGER_SEED=$((DEMOS + MORE))
 # How the demo collects (scripts/demo.sh): train split, the gentle expert, the model's sizes.
 COLLECT=(--split train --expert-gain 0.3 --expert-max-action 0.4 --valid-fraction 0 --image-size 64 --points 1024 ${JOBS:+--jobs "$JOBS"})
 
 collect() {
     for k in 0 1 2; do
-        "$FPV" collect --group Drawer --demos 50 --seed 0 --noise-seed "$k" "${COLLECT[@]}" --out "$OUT/data/demos-n$k" --resume
+        "$FPV" collect --group Drawer --demos "$DEMOS" --seed 0 --noise-seed "$k" "${COLLECT[@]}" --out "$OUT/data/demos-n$k" --resume
     done
-    "$FPV" collect --group Drawer --demos 100 --seed 50 "${COLLECT[@]}" --out "$OUT/data/more" --resume
+    "$FPV" collect --group Drawer --demos "$MORE" --seed "$MORE_SEED" "${COLLECT[@]}" --out "$OUT/data/more" --resume
 }
 
 demos() { echo "$OUT"/data/demos-n{0,1,2}/*.hdf5; }
@@ -45,25 +55,25 @@ train() {
 
 base() {
     # shellcheck disable=SC2046
-    train base --config configs/demo.toml --epochs 8 --data $(demos)
+    train base --config configs/demo.toml --epochs "$BASE_EPOCHS" --data $(demos)
 }
 
 more() {
     # shellcheck disable=SC2046
-    train more --config configs/r2_ft.toml --init "$OUT/base" --data $(demos) "$OUT"/data/more/*.hdf5
+    train more --config configs/r2_ft.toml --epochs "$FT_EPOCHS" --init "$OUT/base" --data $(demos) "$OUT"/data/more/*.hdf5
 }
 
 dagger() {
-    "$FPV" collect --policy "$OUT/more" --group Drawer --demos 50 --seed 150 "${COLLECT[@]}" --out "$OUT/data/dagger" --resume
+    "$FPV" collect --policy "$OUT/more" --group Drawer --demos "$DAGGER" --seed "$DAGGER_SEED" "${COLLECT[@]}" --out "$OUT/data/dagger" --resume
     # shellcheck disable=SC2046
-    train dagger --config configs/r2_ft.toml --init "$OUT/more" --data $(demos) "$OUT"/data/more/*.hdf5 "$OUT"/data/dagger/*.hdf5
+    train dagger --config configs/r2_ft.toml --epochs "$FT_EPOCHS" --init "$OUT/more" --data $(demos) "$OUT"/data/more/*.hdf5 "$OUT"/data/dagger/*.hdf5
 }
 
 evaluate() {
     local name
     for name in base more dagger; do
         if [[ -f "$OUT/$name/model.safetensors" ]]; then
-            "$FPV" eval --run "$OUT/$name" --tasks Drawer --episodes 50 --split eval --seed 1000000 --device cpu --execute 5 --no-gif
+            "$FPV" eval --run "$OUT/$name" --tasks Drawer --episodes "$EPISODES" --split eval --seed 1000000 --device cpu --execute 5 --no-gif
         fi
     done
 }
