@@ -43,7 +43,7 @@ use super::config::{Architecture, Config, DiffusionConfig, Dp3Config};
 use super::observation::Observation;
 use crate::diffusion::Edm;
 use crate::nn::{sinusoidal_embedding, Builder, Conv1d, GroupNorm, LayerNorm, Linear, ParamStore};
-use crate::ops::{elementwise as ew, fps, layout, reduce};
+use crate::ops::{elementwise as ew, fps, layout};
 use crate::{Device, Error, Result, Tensor};
 
 /// The EDM parameters of a config's `[diffusion]` section.
@@ -266,12 +266,7 @@ impl PointNet {
             xyz = layout::gather_rows(&xyz, &idx)?;
         }
         let n = xyz.shape()[1];
-        let mut h = layout::reshape(&xyz, &[bsz * n, 3])?;
-        for (lin, norm) in &self.mlp {
-            h = ew::relu(&norm.forward(&lin.forward(&h)?)?)?;
-        }
-        let w = h.shape()[1];
-        let pooled = reduce::max(&layout::reshape(&h, &[bsz, n, w])?, 1, false)?.0;
+        let pooled = crate::model::point::mlp_max(layout::reshape(&xyz, &[bsz * n, 3])?, &self.mlp, bsz, n)?;
         self.proj_norm.forward(&self.proj.forward(&pooled)?)
     }
 }

@@ -138,17 +138,21 @@ pub fn max(x: &[f32], outer: usize, n: usize, inner: usize) -> (Vec<f32>, Vec<u3
         );
         return (vals, idx);
     }
-    vals.par_chunks_mut(inner).zip(idx.par_chunks_mut(inner)).enumerate().for_each(|(o, (vrow, irow))| {
+    // Selects instead of a branch, so the comparison over `inner` lanes vectorises (the point
+    // encoders' max over 16 points of 128 channels: 5.6-8 ms -> see BENCHMARKS.md, session 18),
+    // and slabs batched into tasks of about TASK_ELEMS inputs instead of one rayon task each.
+    let slabs_per_task = (TASK_ELEMS / (n * inner)).max(1);
+    vals.par_chunks_mut(inner).zip(idx.par_chunks_mut(inner)).with_min_len(slabs_per_task).enumerate().for_each(|(o, (vrow, irow))| {
         let slab = &x[o * n * inner..(o + 1) * n * inner];
         vrow.copy_from_slice(&slab[..inner]);
         irow.fill(0);
         for k in 1..n {
             let src = &slab[k * inner..(k + 1) * inner];
-            for i in 0..inner {
-                if beats(src[i], vrow[i]) {
-                    vrow[i] = src[i];
-                    irow[i] = k as u32;
-                }
+            let k = k as u32;
+            for ((v, j), &s) in vrow.iter_mut().zip(irow.iter_mut()).zip(src) {
+                let b = beats(s, *v);
+                *v = if b { s } else { *v };
+                *j = if b { k } else { *j };
             }
         }
     });
@@ -240,7 +244,7 @@ mod tests {
 
     #[test]
     fn max_matches_brute_force() {
-        for &(outer, n, inner) in &[(5, 1, 1), (4, 33, 1), (3, 17, 6), (1, 200, 1030)] {
+        for &(outer, n, inner) in &[(5, 1, 1), (4, 33, 1), (3, 17, 6), (1, 200, 1030), (700, 5, 9)] {
             // coarse values so that ties are common
             let x: Vec<f32> = pseudo(outer * n * inner, 3).iter().map(|v| (v * 4.0).round()).collect();
             let (v, i) = max(&x, outer, n, inner);
