@@ -90,6 +90,9 @@ pub fn conv2d_backward_input(dy: &[f32], weight: &[f32], g: &Conv2dGeom) -> Vec<
     if g.b * img_len == 0 || k == 0 || g.o == 0 || p == 0 {
         return vec![0f32; g.b * img_len];
     }
+    if super::algorithm(g) == super::Algorithm::WholeMap {
+        return super::whole_map::backward_input(dy, weight, g);
+    }
     if g.stride == 1 && g.kh == g.kw && g.padding < g.kh {
         let (kh, kw) = (g.kh, g.kw);
         let mut wt = vec![0f32; g.c * g.o * kh * kw];
@@ -145,6 +148,9 @@ pub fn conv2d_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
     let img_len = g.c * g.h * g.w;
     if g.o * k == 0 || g.b * p == 0 {
         return vec![0f32; g.o * k];
+    }
+    if super::algorithm(g) == super::Algorithm::WholeMap {
+        return super::whole_map::backward_weight(x, dy, g);
     }
     if one_gemm_weight_gradient(g) {
         return backward_weight_one_gemm(x, dy, g);
@@ -286,6 +292,12 @@ mod backward_tests {
             // and 3x3/1 (which the rule takes from Winograd).
             ([2, 256, 7, 8], [512, 256, 3, 3], 2, 1),
             ([1, 512, 3, 3], [256, 512, 3, 3], 1, 1),
+            // Whole-map convs from the rule's batch on (one dense GEMM each way, per-pair weight
+            // GEMMs): 3x3 on 2x2 and 1x1 maps, a 3x2 kernel on a 2x1 map, 5x5/2 on 3x3.
+            ([16, 8, 2, 2], [6, 8, 3, 3], 1, 1),
+            ([17, 5, 1, 1], [4, 5, 3, 3], 1, 1),
+            ([16, 3, 2, 1], [4, 3, 3, 2], 1, 1),
+            ([16, 4, 3, 3], [5, 4, 5, 5], 1, 2),
         ] {
             let g = Conv2dGeom::new(x, w, s, p).unwrap();
             assert_eq!(one_gemm_weight_gradient(&g), g.o * g.depth() >= 1 << 20, "{g:?}");

@@ -3,18 +3,22 @@
 //! the lever that matters), for the forward, the input gradient (the forward of the flipped
 //! kernel) and the weight gradient alike; other convs im2col over column tiles that fit in
 //! cache, then the backend's GEMM (`cpu::sgemm`); unpadded stride-1 1x1 convs read the input
-//! directly as the GEMM's right operand. Work items go to rayon with each GEMM kept on its thread
-//! where its shape allows, or run in order with the GEMM splitting itself over rayon.
-//! Files: `winograd.rs`, `im2col.rs` (the two algorithms), `gemm.rs` (how their GEMMs share the
+//! directly as the GEMM's right operand; convs whose window covers the whole map (3x3 on the
+//! tiny preset's 2x2 maps) are one dense GEMM over a training batch. Work items go to rayon with
+//! each GEMM kept on its thread where its shape allows, or run in order with the GEMM splitting
+//! itself over rayon.
+//! Files: `winograd.rs`, `im2col.rs`, `whole_map.rs` (the algorithms), `gemm.rs` (how their GEMMs share the
 //! cores), `backward.rs` (input and weight gradients); which algorithm runs is decided once, by
 //! [`algorithm`]. GPU twin: `shaders/conv2d.wgsl` (direct implicit GEMM).
 
 mod backward;
 mod gemm;
 mod im2col;
+mod whole_map;
 mod winograd;
 
 pub use backward::{conv2d_backward_input, conv2d_backward_weight, one_gemm_weight_gradient};
+pub use whole_map::is_whole_map;
 
 use super::alloc::{assume_init, uninit_output};
 use crate::backend::desc::Conv2dGeom;
@@ -27,6 +31,8 @@ pub enum Algorithm {
     Winograd,
     /// im2col tiles + GEMM, or the input itself as the GEMM operand for pointwise convs (`im2col.rs`).
     Im2col,
+    /// One dense GEMM over the batch for convs whose window covers the whole map (`whole_map.rs`).
+    WholeMap,
 }
 
 /// Whether a conv can take Winograd: 3x3 stride 1 with channels enough that the GEMMs (depth
@@ -34,6 +40,12 @@ pub enum Algorithm {
 pub fn winograd_eligible(g: &Conv2dGeom) -> bool {
     g.kh == 3 && g.kw == 3 && g.stride == 1 && g.c >= 16 && g.o >= 16
 }
+
+/// Smallest batch that takes [`Algorithm::WholeMap`]. `examples/conv_algorithms` at 128 channels
+/// on 2x2 maps, one thread (BENCHMARKS.md, session 18): at batch 32 it took 0.72-1.08 ms against
+/// Winograd's 1.04-1.28; at 8 and 16 about the same as the others; at 1 and 2 it lost 4-10x to
+/// im2col, whose GEMM is a few columns wide while this one assembles the whole dense weight.
+pub const WHOLE_MAP_MIN_BATCH: usize = 16;
 
 /// The one place the forward's algorithm (and so the input gradient's, the forward of the
 /// flipped kernel) is chosen: Winograd for eligible convs when the batch is big enough to pay
@@ -44,9 +56,13 @@ pub fn winograd_eligible(g: &Conv2dGeom) -> bool {
 /// at batch 32, 1.23x slower at batch 8); at batch 1, since the backend's own GEMM (session 15),
 /// it wins from 64 channels on the same column rule (64 channels at 32x32: 0.45-0.57x of im2col's
 /// time, 128 at 16x16: 0.76-0.92x, on 2 threads) and loses below (16 at 16x16: 1.2-1.9x).
+/// Whole-map convs ([`is_whole_map`]) from [`WHOLE_MAP_MIN_BATCH`] on take [`Algorithm::WholeMap`]
+/// for all three passes (its input and weight gradients follow this choice too).
 pub fn algorithm(g: &Conv2dGeom) -> Algorithm {
     let cols = g.b * g.ho.div_ceil(2) * g.wo.div_ceil(2);
-    if winograd_eligible(g) && (g.b >= 2 || g.c >= 64) && cols >= (g.o * g.c / 2048).max(32) {
+    if is_whole_map(g) && g.b >= WHOLE_MAP_MIN_BATCH {
+        Algorithm::WholeMap
+    } else if winograd_eligible(g) && (g.b >= 2 || g.c >= 64) && cols >= (g.o * g.c / 2048).max(32) {
         Algorithm::Winograd
     } else {
         Algorithm::Im2col
@@ -62,7 +78,8 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -
 /// [`conv2d`] by the algorithm `alg` instead of the one [`algorithm`] picks (benches and tests
 /// compare the two). Winograd needs a 3x3 stride-1 geometry: others panic.
 pub fn conv2d_using(alg: Algorithm, x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
-    assert!(alg == Algorithm::Im2col || (g.kh == 3 && g.kw == 3 && g.stride == 1), "conv2d_using: Winograd needs a 3x3 stride-1 conv, found {g:?}");
+    assert!(alg != Algorithm::Winograd || (g.kh == 3 && g.kw == 3 && g.stride == 1), "conv2d_using: Winograd needs a 3x3 stride-1 conv, found {g:?}");
+    assert!(alg != Algorithm::WholeMap || is_whole_map(g), "conv2d_using: WholeMap needs a window over the whole map, found {g:?}");
     let p = g.pixels();
     let k = g.depth();
     if g.b * g.o * p == 0 {
@@ -78,6 +95,7 @@ pub fn conv2d_using(alg: Algorithm, x: &[f32], weight: &[f32], bias: Option<&[f3
     match alg {
         Algorithm::Winograd => winograd::winograd_3x3(x, weight, bias, g, out),
         Algorithm::Im2col => im2col::im2col_conv(x, weight, bias, g, out),
+        Algorithm::WholeMap => whole_map::conv(x, weight, bias, g, out.0),
     }
     // SAFETY: see above.
     unsafe { assume_init(y) }
@@ -211,10 +229,15 @@ mod tests {
         for (c, s, alg) in [(64, 32, Algorithm::Winograd), (128, 16, Algorithm::Winograd), (256, 8, Algorithm::Im2col), (512, 4, Algorithm::Im2col), (16, 16, Algorithm::Im2col), (32, 8, Algorithm::Im2col)] {
             assert_eq!(pick(1, c, s), alg, "b1 {c}@{s}");
         }
-        // A training batch: Winograd at the tiny preset's stages (16 ch at 16x16 .. 128 at 2x2).
-        for (c, s) in [(16, 16), (32, 8), (64, 4), (128, 2)] {
+        // A training batch: Winograd at the tiny preset's stages (16 ch at 16x16 .. 64 at 4x4),
+        // the dense whole-map GEMM at its last (128 at 2x2), which batch 1 leaves to im2col.
+        for (c, s) in [(16, 16), (32, 8), (64, 4)] {
             assert_eq!(pick(32, c, s), Algorithm::Winograd, "b32 {c}@{s}");
         }
+        assert_eq!(pick(32, 128, 2), Algorithm::WholeMap);
+        assert_eq!(pick(WHOLE_MAP_MIN_BATCH, 128, 2), Algorithm::WholeMap);
+        assert_ne!(pick(WHOLE_MAP_MIN_BATCH - 1, 128, 2), Algorithm::WholeMap);
+        assert_eq!(pick(1, 128, 2), Algorithm::Im2col);
         assert_eq!(pick(8, 512, 4), Algorithm::Im2col); // 32 columns of 512 x 512 GEMMs
         assert_eq!(pick(32, 512, 4), Algorithm::Winograd); // 128 columns
         assert_eq!(pick(4, 64, 4), Algorithm::Im2col); // 16 columns
@@ -222,6 +245,26 @@ mod tests {
         // Never for what Winograd cannot compute.
         assert_eq!(algorithm(&Conv2dGeom::new([32, 64, 16, 16], [64, 64, 3, 3], 2, 1).unwrap()), Algorithm::Im2col);
         assert_eq!(algorithm(&Conv2dGeom::new([32, 8, 16, 16], [64, 8, 3, 3], 1, 1).unwrap()), Algorithm::Im2col);
+    }
+
+    #[test]
+    fn whole_map_convs_are_recognised_and_match_naive() {
+        let whole = |x: [usize; 4], w: [usize; 4], s: usize, p: usize| is_whole_map(&Conv2dGeom::new(x, w, s, p).unwrap());
+        assert!(whole([1, 4, 2, 2], [4, 4, 3, 3], 1, 1));
+        assert!(whole([1, 4, 1, 1], [4, 4, 3, 3], 1, 1));
+        assert!(whole([1, 4, 3, 3], [4, 4, 5, 5], 1, 2));
+        assert!(whole([1, 4, 2, 1], [4, 4, 3, 2], 1, 1));
+        assert!(!whole([1, 4, 4, 4], [4, 4, 3, 3], 1, 1)); // corner outputs miss the far inputs
+        assert!(!whole([1, 4, 3, 3], [4, 4, 3, 3], 1, 1));
+        assert!(!whole([1, 4, 2, 2], [4, 4, 3, 3], 2, 1)); // stride 2
+        assert!(!whole([1, 4, 2, 2], [4, 4, 1, 1], 1, 0)); // 1x1: each output sees one input
+        assert!(!whole([1, 4, 2, 2], [4, 4, 3, 3], 1, 2)); // 4x4 output: far taps fall outside
+        // Forced at every batch (the rule takes it from WHOLE_MAP_MIN_BATCH on), with and without bias.
+        for (x, w, p) in [([1, 5, 2, 2], [4, 5, 3, 3], 1), ([3, 5, 2, 2], [7, 5, 3, 3], 1), ([2, 3, 1, 1], [4, 3, 3, 3], 1), ([2, 3, 2, 1], [4, 3, 3, 2], 1), ([2, 4, 3, 3], [5, 4, 5, 5], 2)] {
+            check_using(Algorithm::WholeMap, x, w, 1, p, true);
+            check_using(Algorithm::WholeMap, x, w, 1, p, false);
+        }
+        check([WHOLE_MAP_MIN_BATCH + 1, 6, 2, 2], [5, 6, 3, 3], 1, 1, true);
     }
 
     #[test]
