@@ -225,7 +225,10 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     unsafe fn task(g: &Operands, k: usize, i0: usize, i1: usize, j0: usize, j1: usize, alpha: f32, beta: f32) {
         let mut bpack = vec![0f32; KC.min(k) * NC.min(j1 - j0).div_ceil(NR) * NR];
-        let mut apack = vec![0f32; (i1 - i0).div_ceil(MR) * MR * KC.min(k)];
+        // One packed A panel at a time: each is used by every column panel right after it is
+        // packed, so it stays in L1 (a slot per row panel wrote all of A's rows out again: 8 MB
+        // for the point MLP's 32768-row products).
+        let mut apack = vec![0f32; MR * KC.min(k)];
         let (a, c) = (g.a.0 as *const f32, g.c.0);
         let mut jc = j0;
         while jc < j1 {
@@ -243,7 +246,7 @@ mod avx2 {
                 let mut i = i0;
                 while i < i1 {
                     let mr = MR.min(i1 - i);
-                    let slot = &mut apack[(i - i0) / MR * MR * kc..][..MR * kc];
+                    let slot = &mut apack[..MR * kc];
                     // A's rows: packed, or in place when all six rows exist (the edge panel is
                     // packed).
                     let (ap, ars, acs) = if pack_all || mr < MR {
