@@ -28,7 +28,7 @@ pub fn sgemm_strided(
     rsc: usize,
 ) {
     // SAFETY: c is borrowed mutably, so nothing aliases it, and it is initialised.
-    unsafe { sgemm_strided_ptr(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), c.len(), rsc) }
+    unsafe { sgemm_strided_ptr(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr(), c.len(), rsc, None) }
 }
 
 /// [`sgemm_strided`] into the `c_len` floats at `c`, which may be uninitialised when `beta` is 0
@@ -53,11 +53,15 @@ unsafe fn sgemm_strided_ptr(
     c: *mut f32,
     c_len: usize,
     rsc: usize,
+    bias: Option<&[f32]>,
 ) {
     if m == 0 || n == 0 {
         return;
     }
     assert!(c_len > (m - 1) * rsc + (n - 1), "sgemm_strided: C too small");
+    if let Some(bias) = bias {
+        assert!(bias.len() >= n, "sgemm_strided: bias too short");
+    }
     if k == 0 {
         for i in 0..m {
             for j in 0..n {
@@ -65,7 +69,8 @@ unsafe fn sgemm_strided_ptr(
                 // so it is overwritten, not scaled.
                 unsafe {
                     let p = c.add(i * rsc + j);
-                    *p = if beta == 0.0 { 0.0 } else { *p * beta };
+                    let v = if beta == 0.0 { 0.0 } else { *p * beta };
+                    *p = v + bias.map_or(0.0, |b| b[j]);
                 }
             }
         }
@@ -76,7 +81,7 @@ unsafe fn sgemm_strided_ptr(
     // SAFETY: every index the GEMM touches is within the slices (asserted above); the caller
     // guarantees C's validity and that nothing aliases it.
     unsafe {
-        crate::backend::cpu::sgemm::sgemm(
+        crate::backend::cpu::sgemm::sgemm_bias(
             m,
             k,
             n,
@@ -91,29 +96,20 @@ unsafe fn sgemm_strided_ptr(
             c,
             rsc as isize,
             1,
+            bias.map_or(std::ptr::null(), |b| b.as_ptr()),
         );
     }
 }
 
-/// One batch item: fills `c` [M, N] with bias rows (or, with no bias, lets the GEMM overwrite
-/// it) and accumulates A B into it. Every element of `c` is written.
+/// One batch item: `c [M, N] = A B (+ bias rows)`, the bias added in the GEMM's store (the same
+/// bits as accumulating onto bias rows, without writing and re-reading them). Every element of
+/// `c` is written.
 fn gemm_one(g: &Gemm, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [MaybeUninit<f32>]) {
-    let beta = match bias {
-        Some(bias) => {
-            for row in c.chunks_exact_mut(g.n) {
-                for (d, &v) in row.iter_mut().zip(bias) {
-                    d.write(v);
-                }
-            }
-            1.0
-        }
-        None => 0.0,
-    };
     let (rsa, csa) = g.a_strides();
     let (rsb, csb) = g.b_strides();
-    // SAFETY: c is borrowed mutably (no aliasing) and holds m x n floats; with beta 1 all of it
-    // was just written, with beta 0 the GEMM only writes it.
-    unsafe { sgemm_strided_ptr(g.m, g.k, g.n, 1.0, a, rsa, csa, b, rsb, csb, beta, c.as_mut_ptr() as *mut f32, c.len(), g.n) }
+    // SAFETY: c is borrowed mutably (no aliasing) and holds m x n floats, which the GEMM (beta 0)
+    // only writes.
+    unsafe { sgemm_strided_ptr(g.m, g.k, g.n, 1.0, a, rsa, csa, b, rsb, csb, 0.0, c.as_mut_ptr() as *mut f32, c.len(), g.n, bias) }
 }
 
 /// Batched C = op(A) op(B) (+ bias). `a` holds `batch` matrices of M*K, `b` holds `batch` (or one,

@@ -62,12 +62,55 @@ pub unsafe fn sgemm(
     rsc: isize,
     csc: isize,
 ) {
+    // SAFETY: the caller's contract; no bias.
+    unsafe { sgemm_bias(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, std::ptr::null()) }
+}
+
+/// [`sgemm`] plus a bias row: `C = alpha A B + beta C + bias[j]` for every row, the bias added
+/// in the micro-kernel's store (a Linear's forward no longer fills C with bias rows first and
+/// reads them back). With `beta == 0` the result is `alpha A B + bias` rounded once, the same
+/// bits as adding `A B` onto bias rows with `alpha = beta = 1`. A null `bias` is [`sgemm`].
+///
+/// # Safety
+/// As [`sgemm`]; a non-null `bias` must address `n` floats.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn sgemm_bias(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    csb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+    csc: isize,
+    bias: *const f32,
+) {
     #[cfg(target_arch = "x86_64")]
     if own_kernel() && rsa >= 0 && csa >= 0 && rsb >= 0 && csb >= 0 && rsc >= 0 && csc >= 0 {
-        let g = Operands { a: Ptr(a as *mut f32), rsa: rsa as usize, csa: csa as usize, b: Ptr(b as *mut f32), rsb: rsb as usize, csb: csb as usize, c: Ptr(c), rsc: rsc as usize, csc: csc as usize };
+        let g = Operands { a: Ptr(a as *mut f32), rsa: rsa as usize, csa: csa as usize, b: Ptr(b as *mut f32), rsb: rsb as usize, csb: csb as usize, c: Ptr(c), rsc: rsc as usize, csc: csc as usize, bias: Ptr(bias as *mut f32) };
         // SAFETY: AVX2 and FMA are present; the caller's contract covers the operands.
         unsafe { avx2::gemm(m, k, n, alpha, beta, &g) };
         return;
+    }
+    let mut beta = beta;
+    if !bias.is_null() {
+        // matrixmultiply has no bias: C = beta C + bias first, then accumulate onto it.
+        for i in 0..m {
+            for j in 0..n {
+                // SAFETY: the caller's contract covers C's m x n elements and bias's n.
+                unsafe {
+                    let p = c.offset(i as isize * rsc + j as isize * csc);
+                    *p = if beta == 0.0 { *bias.add(j) } else { beta * *p + *bias.add(j) };
+                }
+            }
+        }
+        beta = 1.0;
     }
     // SAFETY: the same contract as matrixmultiply's.
     unsafe { matrixmultiply::sgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc) }
@@ -99,6 +142,8 @@ struct Operands {
     c: Ptr,
     rsc: usize,
     csc: usize,
+    /// `n` floats added to every row of C, or null.
+    bias: Ptr,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -156,10 +201,11 @@ mod avx2 {
 
     /// The 6 x 16 micro-tile: `acc = sum over p < kc of A[i, p] * Bp[p, j]` with A's element
     /// (i, p) at `a + i*ars + p*acs` (six rows always readable) and the packed panel `bp`; then
-    /// `C = alpha acc + beta C` (C only written when `beta == 0`) for the `mr x nr` valid part.
+    /// `C = alpha acc + beta C` (C only written when `beta == 0`), plus `bias[j]` when `bias` is
+    /// not null (it points at the tile's first column), for the `mr x nr` valid part.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn kernel(kc: usize, a: *const f32, ars: usize, acs: usize, bp: *const f32, c: *mut f32, rsc: usize, csc: usize, mr: usize, nr: usize, alpha: f32, beta: f32) {
+    unsafe fn kernel(kc: usize, a: *const f32, ars: usize, acs: usize, bp: *const f32, c: *mut f32, rsc: usize, csc: usize, mr: usize, nr: usize, alpha: f32, beta: f32, bias: *const f32) {
         let (a0, a1, a2, a3, a4, a5) = (a, a.add(ars), a.add(2 * ars), a.add(3 * ars), a.add(4 * ars), a.add(5 * ars));
         let z = _mm256_setzero_ps();
         let (mut c00, mut c01, mut c10, mut c11, mut c20, mut c21) = (z, z, z, z, z, z);
@@ -192,12 +238,16 @@ mod avx2 {
         let va = _mm256_set1_ps(alpha);
         if nr == NR && csc == 1 {
             let vb = _mm256_set1_ps(beta);
+            let bv = if bias.is_null() { [z, z] } else { [_mm256_loadu_ps(bias), _mm256_loadu_ps(bias.add(8))] };
             for (i, r) in rows.iter().enumerate().take(mr) {
                 let dst = c.add(i * rsc);
                 for (h, &v) in r.iter().enumerate() {
                     let mut v = _mm256_mul_ps(va, v);
                     if beta != 0.0 {
                         v = _mm256_fmadd_ps(vb, _mm256_loadu_ps(dst.add(8 * h)), v);
+                    }
+                    if !bias.is_null() {
+                        v = _mm256_add_ps(v, bv[h]);
                     }
                     _mm256_storeu_ps(dst.add(8 * h), v);
                 }
@@ -213,7 +263,8 @@ mod avx2 {
             for j in 0..nr {
                 let dst = c.add(i * rsc + j * csc);
                 let v = tile[i * NR + j];
-                *dst = if beta == 0.0 { v } else { beta.mul_add(*dst, v) };
+                let v = if beta == 0.0 { v } else { beta.mul_add(*dst, v) };
+                *dst = if bias.is_null() { v } else { v + *bias.add(j) };
             }
         }
     }
@@ -257,7 +308,9 @@ mod avx2 {
                     };
                     for q in 0..panels {
                         let j = jc + q * NR;
-                        kernel(kc, ap, ars, acs, bpack.as_ptr().add(q * kc * NR), c.add(i * g.rsc + j * g.csc), g.rsc, g.csc, mr, NR.min(jc + nc - j), alpha, blk_beta);
+                        // The bias joins the first depth block's store, once per element.
+                        let bias = if p0 == 0 && !g.bias.0.is_null() { g.bias.0.add(j) as *const f32 } else { std::ptr::null() };
+                        kernel(kc, ap, ars, acs, bpack.as_ptr().add(q * kc * NR), c.add(i * g.rsc + j * g.csc), g.rsc, g.csc, mr, NR.min(jc + nc - j), alpha, blk_beta, bias);
                     }
                     i += mr;
                 }
@@ -308,7 +361,8 @@ mod avx2 {
                     }
                     let dst = g.c.0.add((i + h) * g.rsc + j * g.csc);
                     let v = alpha * s;
-                    *dst = if beta == 0.0 { v } else { beta.mul_add(*dst, v) };
+                    let v = if beta == 0.0 { v } else { beta.mul_add(*dst, v) };
+                    *dst = if g.bias.0.is_null() { v } else { v + *g.bias.0.add(j) };
                 }
             }
             i += if two { 2 } else { 1 };
@@ -325,7 +379,8 @@ mod avx2 {
             for i in 0..m {
                 for j in 0..n {
                     let p = g.c.0.add(i * g.rsc + j * g.csc);
-                    *p = if beta == 0.0 { 0.0 } else { *p * beta };
+                    let v = if beta == 0.0 { 0.0 } else { *p * beta };
+                    *p = if g.bias.0.is_null() { v } else { v + *g.bias.0.add(j) };
                 }
             }
             return;
@@ -442,6 +497,48 @@ mod tests {
             }
             check(m, k, n, false, false, 1, 0.5, 1.0);
             check(m, k, n, false, true, 2, -1.5, 0.25);
+        }
+    }
+
+    #[test]
+    fn bias_equals_accumulating_onto_bias_rows_bit_for_bit() {
+        // sgemm_bias with beta 0 against the old way of a Linear's forward (C filled with bias
+        // rows, then alpha = beta = 1), over the blocked path (edge tiles, depth past KC, column
+        // strides), the narrow path (n <= 4), depth 0 and threaded sizes; and beta != 0 against f64.
+        for &(m, k, n, ta, csc) in &[(5, 3, 7, false, 1), (7, 17, 17, true, 1), (13, 300, 33, false, 1), (6, 16, 16, false, 2), (9, 37, 3, false, 1), (4, 0, 5, false, 1), (268, 128, 512, false, 1), (700, 70, 40, true, 1), (1501, 1200, 4, false, 1)] {
+            let a = crate::testutil::rand_vec(m * k, 11, -1.0, 1.0);
+            let b = crate::testutil::rand_vec(k * n, 12, -1.0, 1.0);
+            let bias = crate::testutil::rand_vec(n, 13, -1.0, 1.0);
+            let (rsa, csa) = if ta { (1, m) } else { (k.max(1), 1) };
+            let rsc = n * csc + 1;
+            let mut want = vec![f32::NAN; m * rsc];
+            for i in 0..m {
+                for j in 0..n {
+                    want[i * rsc + j * csc] = bias[j];
+                }
+            }
+            let mut got = vec![f32::NAN; m * rsc];
+            unsafe {
+                sgemm(m, k, n, 1.0, a.as_ptr(), rsa as isize, csa as isize, b.as_ptr(), n as isize, 1, 1.0, want.as_mut_ptr(), rsc as isize, csc as isize);
+                sgemm_bias(m, k, n, 1.0, a.as_ptr(), rsa as isize, csa as isize, b.as_ptr(), n as isize, 1, 0.0, got.as_mut_ptr(), rsc as isize, csc as isize, bias.as_ptr());
+            }
+            for i in 0..m {
+                for j in 0..n {
+                    let (x, y) = (got[i * rsc + j * csc], want[i * rsc + j * csc]);
+                    assert!(x.to_bits() == y.to_bits(), "m{m} k{k} n{n} ta{ta} csc{csc}: C[{i},{j}] = {x} against {y}");
+                }
+            }
+            // beta != 0 with a bias: alpha A B + beta C + bias.
+            let c0 = crate::testutil::rand_vec(m * rsc, 14, -1.0, 1.0);
+            let mut c = c0.clone();
+            unsafe { sgemm_bias(m, k, n, -0.5, a.as_ptr(), rsa as isize, csa as isize, b.as_ptr(), n as isize, 1, 0.75, c.as_mut_ptr(), rsc as isize, csc as isize, bias.as_ptr()) };
+            let r = reference(m, k, n, -0.5, &a, rsa, csa, &b, n, 1, 0.75, &c0, rsc, csc);
+            for i in 0..m {
+                for j in 0..n {
+                    let (x, w) = (c[i * rsc + j * csc] as f64, r[i * n + j] + bias[j] as f64);
+                    assert!((x - w).abs() <= 1e-5 * (k as f64 + 1.0).sqrt() * (1.0 + w.abs()) + 1e-6, "m{m} k{k} n{n} beta 0.75: C[{i},{j}] = {x}, want {w}");
+                }
+            }
         }
     }
 
