@@ -39,7 +39,8 @@ BASE_EPOCHS="${BASE_EPOCHS:-8}" FT_EPOCHS="${FT_EPOCHS:-3}" EPISODES="${EPISODES
 # The seeds of each collection follow from the sizes: demos from 0, more kitchens after them,
 # each DAgger round's after those (the measured recipe: 0-49, 50-149, 150-199, 200-249, 250-349).
 MORE_SEED=$DEMOS DAGGER_SEED=$((DEMOS + MORE))
-DAGGER2_SEED=$((DAGGER_SEED + DAGGER)) DAGGER3_SEED=$((DAGGER_SEED + DAGGER + DAGGER2))
+DAGGER2_SEED=$((DAGGER_SEED + DAGGER))
+DAGGER3_SEED=$((DAGGER2_SEED + DAGGER2))
 # How the demo collects (scripts/demo.sh): train split, the gentle expert, the model's sizes.
 COLLECT=(--split train --expert-gain 0.3 --expert-max-action 0.4 --valid-fraction 0 --image-size 64 --points 1024 ${JOBS:+--jobs "$JOBS"})
 

@@ -138,9 +138,9 @@ pub fn max(x: &[f32], outer: usize, n: usize, inner: usize) -> (Vec<f32>, Vec<u3
         );
         return (vals, idx);
     }
-    // Selects instead of a branch, so the comparison over `inner` lanes vectorises (the point
-    // encoders' max over 16 points of 128 channels: 5.6-8 ms -> see BENCHMARKS.md, session 18),
-    // and slabs batched into tasks of about TASK_ELEMS inputs instead of one rayon task each.
+    // Selects instead of a branch, so the comparison over `inner` lanes vectorises, and slabs
+    // batched into tasks of about TASK_ELEMS inputs instead of one rayon task each (the point
+    // encoders' max over 16 points of 128 channels: 5.3 -> 3.6 ms, BENCHMARKS.md session 18).
     let slabs_per_task = (TASK_ELEMS / (n * inner)).max(1);
     vals.par_chunks_mut(inner).zip(idx.par_chunks_mut(inner)).with_min_len(slabs_per_task).enumerate().for_each(|(o, (vrow, irow))| {
         let slab = &x[o * n * inner..(o + 1) * n * inner];

@@ -88,13 +88,11 @@ pub(super) fn backward_input(dy: &[f32], weight: &[f32], g: &Conv2dGeom) -> Vec<
 pub(super) fn backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32> {
     let (pi, po, kk) = (g.h * g.w, g.ho * g.wo, g.kh * g.kw);
     let oc = g.o * g.c;
+    // Zeroed, so every pair accumulates (beta 1) and the taps no pair joins stay 0.
     let mut acc = vec![0f32; kk * oc];
-    let mut started = vec![false; kk];
     for q in 0..po {
         for p in 0..pi {
             let t = tap(g, q, p);
-            let beta = if started[t] { 1.0 } else { 0.0 };
-            started[t] = true;
             // SAFETY: A (o, b) = dy[b, o, q] and B (b, c) = x[b, c, p] stay inside dy and x; C is
             // tap t's o x c block of acc.
             unsafe {
@@ -102,7 +100,7 @@ pub(super) fn backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
                     g.o, g.b, g.c, 1.0,
                     dy.as_ptr().add(q), po as isize, (g.o * po) as isize,
                     x.as_ptr().add(p), (g.c * pi) as isize, pi as isize,
-                    beta,
+                    1.0,
                     acc.as_mut_ptr().add(t * oc), g.c as isize, 1,
                 );
             }
@@ -110,10 +108,8 @@ pub(super) fn backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
     }
     let mut dw = vec![0f32; oc * kk];
     for (t, block) in acc.chunks_exact(oc).enumerate() {
-        if started[t] {
-            for (j, &v) in block.iter().enumerate() {
-                dw[j * kk + t] = v;
-            }
+        for (j, &v) in block.iter().enumerate() {
+            dw[j * kk + t] = v;
         }
     }
     dw
