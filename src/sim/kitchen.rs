@@ -348,11 +348,86 @@ fn v3(p: [f64; 3]) -> String {
     format!("{:.4} {:.4} {:.4}", p[0], p[1], p[2])
 }
 
-/// Static box geom in the world body from its min/max corners.
-fn wbox(x: &mut String, name: &str, lo: [f64; 3], hi: [f64; 3], col: [f64; 3]) {
+/// The MJCF geom group of collision boxes whose look is drawn by a merged mesh instead
+/// ([`BoxMeshes`]). MuJoCo's default `mjvOption` draws groups 0-2 only, so the cameras skip them.
+pub const HIDDEN_GROUP: u32 = 3;
+
+/// Rounds to the 4 decimals the MJCF is written with, so a merged mesh's corners sit exactly on
+/// the collision box that the simulator sees.
+fn r4(v: f64) -> f64 {
+    (v * 1e4).round() / 1e4
+}
+
+/// Axis-aligned boxes of one body, merged per colour into one visual mesh each.
+///
+/// llvmpipe spends about 10 us of fixed cost on each geom MuJoCo draws, whatever its size (a
+/// kitchen view of 137 draws cost 2.3 ms at 128x128 and 1.6 ms at 32x32; BENCHMARKS.md, session
+/// 19). So every axis-aligned box of a body is written twice: as the collision box in
+/// [`HIDDEN_GROUP`] (the physics is unchanged), and as 12 triangles of a mesh that holds all the
+/// body's boxes of that colour (`class="vis"`: no contacts, no mass), which the cameras draw in
+/// one call. MuJoCo keeps a box's faces flat (its mesh normals crease at edges sharper than
+/// 45 degrees), so the merged mesh renders as the boxes did (`sim::tests`).
+#[derive(Debug, Default)]
+struct BoxMeshes {
+    /// Per colour (as written to `rgba`): corner-min and corner-max of each box.
+    boxes: Vec<(String, Vec<([f64; 3], [f64; 3])>)>,
+}
+
+impl BoxMeshes {
+    /// A box geom at `pos` with half-sizes `size` in the current body's frame.
+    fn add(&mut self, x: &mut String, name: Option<&str>, pos: [f64; 3], size: [f64; 3], col: [f64; 3]) {
+        let name = name.map(|n| format!(r#" name="{n}""#)).unwrap_or_default();
+        let colour = rgba(col);
+        let _ = writeln!(x, r#"<geom{name} type="box" pos="{}" size="{}" rgba="{colour}" group="{HIDDEN_GROUP}"/>"#, v3(pos), v3(size));
+        let (c, h) = (pos.map(r4), size.map(r4));
+        let b = ([c[0] - h[0], c[1] - h[1], c[2] - h[2]], [c[0] + h[0], c[1] + h[1], c[2] + h[2]]);
+        match self.boxes.iter_mut().find(|(k, _)| *k == colour) {
+            Some((_, v)) => v.push(b),
+            None => self.boxes.push((colour, vec![b])),
+        }
+    }
+
+    /// Writes one mesh geom per colour into the current body of `x` and its `<mesh>` asset into
+    /// `assets` (named `vis<N>`, N counting on from `assets`' meshes); empties the set.
+    fn flush(&mut self, x: &mut String, assets: &mut String) {
+        for (colour, boxes) in self.boxes.drain(..) {
+            let id = assets.matches("<mesh ").count();
+            let (mut vert, mut normal, mut face) = (String::new(), String::new(), String::new());
+            // Each face gets its own 4 vertices and their normal: MuJoCo would otherwise give a
+            // corner one normal for all the faces that meet there, and shade the box's sides
+            // as if they faced where its largest face does.
+            for (k, (lo, hi)) in boxes.iter().enumerate() {
+                // Corner i has x = hi if bit 0, y = hi if bit 1, z = hi if bit 2; each face's
+                // corners run counter-clockwise seen from outside.
+                const FACES: [([usize; 4], [i8; 3]); 6] = [
+                    ([0, 2, 3, 1], [0, 0, -1]),
+                    ([4, 5, 7, 6], [0, 0, 1]),
+                    ([0, 1, 5, 4], [0, -1, 0]),
+                    ([2, 6, 7, 3], [0, 1, 0]),
+                    ([0, 4, 6, 2], [-1, 0, 0]),
+                    ([1, 3, 7, 5], [1, 0, 0]),
+                ];
+                for (f, (quad, n)) in FACES.iter().enumerate() {
+                    for &i in quad {
+                        let p = [if i & 1 == 0 { lo[0] } else { hi[0] }, if i & 2 == 0 { lo[1] } else { hi[1] }, if i & 4 == 0 { lo[2] } else { hi[2] }];
+                        let _ = write!(vert, "{:.4} {:.4} {:.4} ", p[0], p[1], p[2]);
+                        let _ = write!(normal, "{} {} {} ", n[0], n[1], n[2]);
+                    }
+                    let b = 24 * k + 4 * f;
+                    let _ = write!(face, "{} {} {} {} {} {} ", b, b + 1, b + 2, b, b + 2, b + 3);
+                }
+            }
+            let _ = writeln!(assets, r#"<mesh name="vis{id}" vertex="{}" normal="{}" face="{}"/>"#, vert.trim_end(), normal.trim_end(), face.trim_end());
+            let _ = writeln!(x, r#"<geom class="vis" type="mesh" mesh="vis{id}" rgba="{colour}"/>"#);
+        }
+    }
+}
+
+/// Static box geom in the world body from its min/max corners (drawn by `world`'s merged mesh).
+fn wbox(x: &mut String, world: &mut BoxMeshes, name: &str, lo: [f64; 3], hi: [f64; 3], col: [f64; 3]) {
     let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0];
     let h = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0, (hi[2] - lo[2]) / 2.0];
-    let _ = writeln!(x, r#"<geom name="{name}" type="box" pos="{}" size="{}" rgba="{}"/>"#, v3(c), v3(h), rgba(col));
+    world.add(x, Some(name), c, h, col);
 }
 
 fn permutation(idx: usize) -> [SlotFixture; 4] {
@@ -598,12 +673,23 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     // scripted experts free of arm-vs-cabinet contacts (documented simplification).
     let _ = writeln!(x, r#"  <default class="arm"><geom contype="0" conaffinity="0" density="300" rgba="0.85 0.85 0.88 1"/><joint armature="0.1" damping="60"/></default>"#);
     let _ = writeln!(x, r#"  <default class="finger"><geom contype="3" conaffinity="3" friction="2 0.05 0.001" condim="4" solref="0.004 1" density="800" rgba="0.2 0.2 0.22 1"/></default>"#);
-    let _ = writeln!(x, r#"  <default class="vis"><geom contype="0" conaffinity="0"/></default>"#);
+    // Visual-only geoms: no contacts and no mass (the merged box meshes sit in moving bodies too).
+    let _ = writeln!(x, r#"  <default class="vis"><geom contype="0" conaffinity="0" density="0"/></default>"#);
+    // Sites (handles, grips, the hand's frame) are for the experts and the reward, not for the
+    // cameras: in group 3, which MuJoCo's default `mjvOption` does not draw.
+    let _ = writeln!(x, r#"  <site group="{HIDDEN_GROUP}"/>"#);
     let _ = writeln!(x, r#"</default>"#);
     let _ = writeln!(x, r#"<worldbody>"#);
+    // The world body's boxes, drawn as one mesh per colour at the end of the world body; the
+    // `<mesh>` assets of every merged set go into one `<asset>` section after it.
+    let mut world = BoxMeshes::default();
+    let mut assets = String::new();
     let _ = writeln!(x, r#"<light name="sun" directional="true" castshadow="false" pos="0 -1 3" dir="0 0.4 -1" diffuse="0.7 0.7 0.7"/>"#);
-    let _ = writeln!(x, r#"<geom name="floor" type="plane" size="3 3 0.1" rgba="0.6 0.58 0.55 1"/>"#);
-    wbox(&mut x, "backwall", [-1.2, 0.65, 0.0], [1.2, 0.7, 2.2], [0.9, 0.9, 0.88]);
+    // MuJoCo draws a plane as a grid of squares of the third size: 0.5 m squares instead of 0.1 m
+    // ones are 25 times fewer triangles (0.36 ms less per control step on llvmpipe, 3 cameras at
+    // 128 px); only the wrist view's floor shading changes, by up to 20 of 255 levels.
+    let _ = writeln!(x, r#"<geom name="floor" type="plane" size="3 3 0.5" rgba="0.6 0.58 0.55 1"/>"#);
+    wbox(&mut x, &mut world, "backwall", [-1.2, 0.65, 0.0], [1.2, 0.7, 2.2], [0.9, 0.9, 0.88]);
 
     // Cameras: two front agent views (left/right) looking at the workspace.
     for (name, px) in [("left_agentview", -0.75), ("right_agentview", 0.75)] {
@@ -638,7 +724,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     // ---- Counter: carcass, drawer zone, top slab (with a cut-out for the sink basin).
     let sink_slot = slots.iter().position(|s| *s == SlotFixture::Sink).unwrap_or(0);
     let sx = SLOT_X[sink_slot];
-    wbox(&mut x, "counter_carcass", [-0.85, 0.02, 0.0], [0.85, 0.65, 0.60], cab_col);
+    wbox(&mut x, &mut world, "counter_carcass", [-0.85, 0.02, 0.0], [0.85, 0.65, 0.60], cab_col);
     // Drawers under the two non-sink slots farthest from the robot's centre line.
     let mut dslots: Vec<usize> = (0..4).filter(|&i| i != sink_slot).collect();
     dslots.sort_by(|a, b| SLOT_X[*b].abs().partial_cmp(&SLOT_X[*a].abs()).unwrap_or(std::cmp::Ordering::Equal));
@@ -652,23 +738,25 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
             // Inner drawers are shifted outwards so the open drawer clears the robot pedestal.
             let dx = if SLOT_X[i].abs() < 0.3 { SLOT_X[i] + 0.05 * SLOT_X[i].signum() } else { SLOT_X[i] };
             let hw = 0.14;
-            wbox(&mut x, &format!("drawer{k}_fill_l"), [x0, 0.02, 0.60], [dx - hw - 0.006, 0.65, 0.86], cab_col);
-            wbox(&mut x, &format!("drawer{k}_fill_r"), [dx + hw + 0.006, 0.02, 0.60], [x1, 0.65, 0.86], cab_col);
-            wbox(&mut x, &format!("drawer{k}_back"), [dx - hw - 0.006, 0.45, 0.60], [dx + hw + 0.006, 0.65, 0.86], cab_col);
+            wbox(&mut x, &mut world, &format!("drawer{k}_fill_l"), [x0, 0.02, 0.60], [dx - hw - 0.006, 0.65, 0.86], cab_col);
+            wbox(&mut x, &mut world, &format!("drawer{k}_fill_r"), [dx + hw + 0.006, 0.02, 0.60], [x1, 0.65, 0.86], cab_col);
+            wbox(&mut x, &mut world, &format!("drawer{k}_back"), [dx - hw - 0.006, 0.45, 0.60], [dx + hw + 0.006, 0.65, 0.86], cab_col);
             let jn = format!("drawer{k}_slide");
             let hs = format!("drawer{k}_handle");
             let _ = writeln!(x, r#"<body name="drawer{k}" pos="{:.4} 0 0.73">"#, dx);
             let _ = writeln!(x, r#"<joint name="{jn}" type="slide" axis="0 -1 0" range="0 0.22" damping="8" frictionloss="1"/>"#);
-            let _ = writeln!(x, r#"<geom type="box" pos="0 0.01 0" size="{hw:.3} 0.01 0.105" rgba="{}"/>"#, rgba(cab_col));
-            let _ = writeln!(x, r#"<geom type="box" pos="0 0.22 -0.095" size="0.13 0.2 0.005" rgba="{}"/>"#, rgba(cab_col));
-            let _ = writeln!(x, r#"<geom type="box" pos="-0.125 0.22 -0.04" size="0.005 0.2 0.05" rgba="{}"/>"#, rgba(cab_col));
-            let _ = writeln!(x, r#"<geom type="box" pos="0.125 0.22 -0.04" size="0.005 0.2 0.05" rgba="{}"/>"#, rgba(cab_col));
-            let _ = writeln!(x, r#"<geom type="box" pos="0 0.415 -0.04" size="0.13 0.005 0.05" rgba="{}"/>"#, rgba(cab_col));
+            let mut parts = BoxMeshes::default();
+            parts.add(&mut x, None, [0.0, 0.01, 0.0], [hw, 0.01, 0.105], cab_col);
+            parts.add(&mut x, None, [0.0, 0.22, -0.095], [0.13, 0.2, 0.005], cab_col);
+            parts.add(&mut x, None, [-0.125, 0.22, -0.04], [0.005, 0.2, 0.05], cab_col);
+            parts.add(&mut x, None, [0.125, 0.22, -0.04], [0.005, 0.2, 0.05], cab_col);
+            parts.add(&mut x, None, [0.0, 0.415, -0.04], [0.13, 0.005, 0.05], cab_col);
             // Handle bar near the top edge: the palm then stays above the drawer front while grasping.
             let _ = writeln!(x, r#"<geom type="capsule" fromto="-0.05 -0.05 0.075 0.05 -0.05 0.075" size="0.009" rgba="{}"/>"#, rgba(metal));
             for sxh in [-0.05, 0.05] {
-                let _ = writeln!(x, r#"<geom type="box" pos="{sxh} -0.025 0.075" size="0.006 0.025 0.006" rgba="{}"/>"#, rgba(metal));
+                parts.add(&mut x, None, [sxh, -0.025, 0.075], [0.006, 0.025, 0.006], metal);
             }
+            parts.flush(&mut x, &mut assets);
             let _ = writeln!(x, r#"<site name="{hs}" pos="0 -0.05 0.075" size="0.01"/>"#);
             let _ = writeln!(x, "</body>");
             drawers.push(Drawer {
@@ -679,31 +767,31 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
             });
         } else if i == sink_slot {
             // Around the basin (x in sx +- 0.16, y in 0.2..0.5, bottom 0.76).
-            wbox(&mut x, "sinkzone_front", [x0, 0.02, 0.60], [x1, 0.19, 0.86], cab_col);
-            wbox(&mut x, "sinkzone_back", [x0, 0.51, 0.60], [x1, 0.65, 0.86], cab_col);
-            wbox(&mut x, "sinkzone_l", [x0, 0.19, 0.60], [sx - 0.17, 0.51, 0.86], cab_col);
-            wbox(&mut x, "sinkzone_r", [sx + 0.17, 0.19, 0.60], [x1, 0.51, 0.86], cab_col);
-            wbox(&mut x, "sinkzone_under", [sx - 0.17, 0.19, 0.60], [sx + 0.17, 0.51, 0.75], cab_col);
+            wbox(&mut x, &mut world, "sinkzone_front", [x0, 0.02, 0.60], [x1, 0.19, 0.86], cab_col);
+            wbox(&mut x, &mut world, "sinkzone_back", [x0, 0.51, 0.60], [x1, 0.65, 0.86], cab_col);
+            wbox(&mut x, &mut world, "sinkzone_l", [x0, 0.19, 0.60], [sx - 0.17, 0.51, 0.86], cab_col);
+            wbox(&mut x, &mut world, "sinkzone_r", [sx + 0.17, 0.19, 0.60], [x1, 0.51, 0.86], cab_col);
+            wbox(&mut x, &mut world, "sinkzone_under", [sx - 0.17, 0.19, 0.60], [sx + 0.17, 0.51, 0.75], cab_col);
         } else {
-            wbox(&mut x, &format!("zone{i}_fill"), [x0, 0.02, 0.60], [x1, 0.65, 0.86], cab_col);
+            wbox(&mut x, &mut world, &format!("zone{i}_fill"), [x0, 0.02, 0.60], [x1, 0.65, 0.86], cab_col);
         }
     }
-    wbox(&mut x, "counter_end_l", [-0.85, 0.02, 0.60], [-0.80, 0.65, 0.86], cab_col);
-    wbox(&mut x, "counter_end_r", [0.80, 0.02, 0.60], [0.85, 0.65, 0.86], cab_col);
+    wbox(&mut x, &mut world, "counter_end_l", [-0.85, 0.02, 0.60], [-0.80, 0.65, 0.86], cab_col);
+    wbox(&mut x, &mut world, "counter_end_r", [0.80, 0.02, 0.60], [0.85, 0.65, 0.86], cab_col);
     // Top slab, leaving the basin opening.
     let top_lo = COUNTER_Z - 0.04;
-    wbox(&mut x, "countertop_l", [-0.85, 0.0, top_lo], [sx - 0.16, 0.65, COUNTER_Z], top_col);
-    wbox(&mut x, "countertop_r", [sx + 0.16, 0.0, top_lo], [0.85, 0.65, COUNTER_Z], top_col);
-    wbox(&mut x, "countertop_sf", [sx - 0.16, 0.0, top_lo], [sx + 0.16, 0.2, COUNTER_Z], top_col);
-    wbox(&mut x, "countertop_sb", [sx - 0.16, 0.5, top_lo], [sx + 0.16, 0.65, COUNTER_Z], top_col);
+    wbox(&mut x, &mut world, "countertop_l", [-0.85, 0.0, top_lo], [sx - 0.16, 0.65, COUNTER_Z], top_col);
+    wbox(&mut x, &mut world, "countertop_r", [sx + 0.16, 0.0, top_lo], [0.85, 0.65, COUNTER_Z], top_col);
+    wbox(&mut x, &mut world, "countertop_sf", [sx - 0.16, 0.0, top_lo], [sx + 0.16, 0.2, COUNTER_Z], top_col);
+    wbox(&mut x, &mut world, "countertop_sb", [sx - 0.16, 0.5, top_lo], [sx + 0.16, 0.65, COUNTER_Z], top_col);
 
     // ---- Sink basin, faucet handle, spout.
     let steel = [0.75, 0.77, 0.8];
-    wbox(&mut x, "basin_floor", [sx - 0.16, 0.2, 0.75], [sx + 0.16, 0.5, 0.77], steel);
-    wbox(&mut x, "basin_wall_f", [sx - 0.16, 0.2, 0.75], [sx + 0.16, 0.21, COUNTER_Z], steel);
-    wbox(&mut x, "basin_wall_b", [sx - 0.16, 0.49, 0.75], [sx + 0.16, 0.5, COUNTER_Z], steel);
-    wbox(&mut x, "basin_wall_l", [sx - 0.16, 0.2, 0.75], [sx - 0.15, 0.5, COUNTER_Z], steel);
-    wbox(&mut x, "basin_wall_r", [sx + 0.15, 0.2, 0.75], [sx + 0.16, 0.5, COUNTER_Z], steel);
+    wbox(&mut x, &mut world, "basin_floor", [sx - 0.16, 0.2, 0.75], [sx + 0.16, 0.5, 0.77], steel);
+    wbox(&mut x, &mut world, "basin_wall_f", [sx - 0.16, 0.2, 0.75], [sx + 0.16, 0.21, COUNTER_Z], steel);
+    wbox(&mut x, &mut world, "basin_wall_b", [sx - 0.16, 0.49, 0.75], [sx + 0.16, 0.5, COUNTER_Z], steel);
+    wbox(&mut x, &mut world, "basin_wall_l", [sx - 0.16, 0.2, 0.75], [sx - 0.15, 0.5, COUNTER_Z], steel);
+    wbox(&mut x, &mut world, "basin_wall_r", [sx + 0.15, 0.2, 0.75], [sx + 0.16, 0.5, COUNTER_Z], steel);
     // The faucet handle sits on the side of the spout nearer the robot's centre line (reach).
     let hx = sx - 0.11 * sx.signum();
     let spout_axis = [sx, 0.53];
@@ -727,7 +815,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     // ---- Stove: raised top, four burners, four knobs along the front edge.
     let stx = layout_x(&slots, SlotFixture::Stove);
     let stove_top = COUNTER_Z + 0.02;
-    wbox(&mut x, "stove_top", [stx - 0.19, 0.20, COUNTER_Z], [stx + 0.19, 0.62, stove_top], [0.15, 0.15, 0.16]);
+    wbox(&mut x, &mut world, "stove_top", [stx - 0.19, 0.20, COUNTER_Z], [stx + 0.19, 0.62, stove_top], [0.15, 0.15, 0.16]);
     // Knob order left to right; each knob drives the burner named here.
     let burner_names = ["back left", "front left", "front right", "back right"];
     let burner_off = [[-0.09, 0.50], [-0.09, 0.34], [0.09, 0.34], [0.09, 0.50]];
@@ -760,13 +848,13 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     };
     let mw = [0.25, 0.25, 0.27];
     let (fx0, fx1) = ux(-0.2, 0.2);
-    wbox(&mut x, "mw_floor", [fx0, 0.26, COUNTER_Z], [fx1, 0.6, COUNTER_Z + 0.02], mw);
-    wbox(&mut x, "mw_roof", [fx0, 0.26, 1.18], [fx1, 0.6, 1.2], mw);
-    wbox(&mut x, "mw_back", [fx0, 0.58, COUNTER_Z], [fx1, 0.6, 1.2], mw);
+    wbox(&mut x, &mut world, "mw_floor", [fx0, 0.26, COUNTER_Z], [fx1, 0.6, COUNTER_Z + 0.02], mw);
+    wbox(&mut x, &mut world, "mw_roof", [fx0, 0.26, 1.18], [fx1, 0.6, 1.2], mw);
+    wbox(&mut x, &mut world, "mw_back", [fx0, 0.58, COUNTER_Z], [fx1, 0.6, 1.2], mw);
     let (a, b) = ux(-0.2, -0.19);
-    wbox(&mut x, "mw_outer", [a, 0.26, COUNTER_Z], [b, 0.6, 1.2], mw);
+    wbox(&mut x, &mut world, "mw_outer", [a, 0.26, COUNTER_Z], [b, 0.6, 1.2], mw);
     let (a, b) = ux(0.07, 0.2);
-    wbox(&mut x, "mw_panel", [a, 0.26, COUNTER_Z], [b, 0.6, 1.2], [0.12, 0.12, 0.13]);
+    wbox(&mut x, &mut world, "mw_panel", [a, 0.26, COUNTER_Z], [b, 0.6, 1.2], [0.12, 0.12, 0.13]);
     let hinge_x = mx + m * -0.195;
     // The door's bottom edge stays above a neighbouring stove top when it swings open.
     let axis = if m > 0.0 { "0 0 -1" } else { "0 0 1" };
@@ -774,8 +862,10 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let _ = writeln!(x, r#"<joint name="microwave_door" type="hinge" axis="{axis}" range="0 1.9" damping="0.5" frictionloss="1.0"/>"#);
     let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.011 0.01" size="0.1325 0.01 0.135" rgba="0.1 0.1 0.1 0.6"/>"#, m * 0.1325);
     let _ = writeln!(x, r#"<geom type="capsule" fromto="{hx:.4} -0.055 -0.1 {hx:.4} -0.055 0.1" size="0.008" rgba="{}"/>"#, rgba(metal), hx = m * 0.24);
-    let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.035 0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, m * 0.24, rgba(metal));
-    let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.035 -0.09" size="0.005 0.02 0.005" rgba="{}"/>"#, m * 0.24, rgba(metal));
+    let mut parts = BoxMeshes::default();
+    parts.add(&mut x, None, [m * 0.24, -0.035, 0.09], [0.005, 0.02, 0.005], metal);
+    parts.add(&mut x, None, [m * 0.24, -0.035, -0.09], [0.005, 0.02, 0.005], metal);
+    parts.flush(&mut x, &mut assets);
     let _ = writeln!(x, r#"<site name="microwave_door_handle" pos="{:.4} -0.055 0" size="0.01"/>"#, m * 0.24);
     let _ = writeln!(x, "</body>");
     for (k, (nm, col)) in [("microwave_start", [0.1, 0.7, 0.2]), ("microwave_stop", [0.8, 0.1, 0.1])].iter().enumerate() {
@@ -802,8 +892,8 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     // ---- Coffee machine: body at the back, overhang with spout, holder plate, top button.
     let cx = layout_x(&slots, SlotFixture::Coffee);
     let cm = [0.2, 0.2, 0.22];
-    wbox(&mut x, "coffee_body", [cx - 0.11, 0.40, COUNTER_Z], [cx + 0.11, 0.62, 1.28], cm);
-    wbox(&mut x, "coffee_overhang", [cx - 0.11, 0.32, 1.18], [cx + 0.11, 0.40, 1.28], cm);
+    wbox(&mut x, &mut world, "coffee_body", [cx - 0.11, 0.40, COUNTER_Z], [cx + 0.11, 0.62, 1.28], cm);
+    wbox(&mut x, &mut world, "coffee_overhang", [cx - 0.11, 0.32, 1.18], [cx + 0.11, 0.40, 1.28], cm);
     let _ = writeln!(x, r#"<geom name="coffee_spout" class="vis" type="cylinder" pos="{:.4} 0.35 1.165" size="0.012 0.015" rgba="0.1 0.1 0.1 1"/>"#, cx);
     let holder_top = [cx, 0.33, COUNTER_Z + 0.01];
     let _ = writeln!(x, r#"<geom name="coffee_holder" type="cylinder" pos="{:.4} 0.33 {:.4}" size="0.05 0.005" rgba="0.1 0.1 0.1 1"/>"#, cx, COUNTER_Z + 0.005);
@@ -821,13 +911,13 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let single_cx = -0.22 * sgn;
     let double_cx = 0.32 * sgn;
     let (z0, z1, y0, y1) = (1.32, 1.68, 0.33, 0.63);
-    let cab = |x: &mut String, name: &str, cxx: f64, w: f64, doors: &[(f64, f64)]| -> Cabinet {
+    let cab = |x: &mut String, world: &mut BoxMeshes, assets: &mut String, name: &str, cxx: f64, w: f64, doors: &[(f64, f64)]| -> Cabinet {
         let (xl, xr) = (cxx - w / 2.0, cxx + w / 2.0);
-        wbox(x, &format!("{name}_bottom"), [xl, y0, z0], [xr, y1, z0 + 0.02], cab_col);
-        wbox(x, &format!("{name}_top"), [xl, y0, z1 - 0.02], [xr, y1, z1], cab_col);
-        wbox(x, &format!("{name}_left"), [xl, y0, z0], [xl + 0.02, y1, z1], cab_col);
-        wbox(x, &format!("{name}_right"), [xr - 0.02, y0, z0], [xr, y1, z1], cab_col);
-        wbox(x, &format!("{name}_back"), [xl, y1 - 0.02, z0], [xr, y1, z1], cab_col);
+        wbox(x, world, &format!("{name}_bottom"), [xl, y0, z0], [xr, y1, z0 + 0.02], cab_col);
+        wbox(x, world, &format!("{name}_top"), [xl, y0, z1 - 0.02], [xr, y1, z1], cab_col);
+        wbox(x, world, &format!("{name}_left"), [xl, y0, z0], [xl + 0.02, y1, z1], cab_col);
+        wbox(x, world, &format!("{name}_right"), [xr - 0.02, y0, z0], [xr, y1, z1], cab_col);
+        wbox(x, world, &format!("{name}_back"), [xl, y1 - 0.02, z0], [xr, y1, z1], cab_col);
         let mut ds = Vec::new();
         for (k, &(hx, side)) in doors.iter().enumerate() {
             let dw = if doors.len() == 1 { w - 0.01 } else { w / 2.0 - 0.008 };
@@ -840,9 +930,11 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
             let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.01 0" size="{:.4} 0.01 0.175" rgba="{}"/>"#, side * dw / 2.0, dw / 2.0, rgba(cab_col));
             let hxl = side * (dw - 0.06);
             let _ = writeln!(x, r#"<geom type="capsule" fromto="{:.4} -0.07 -0.12 {:.4} -0.07 -0.12" size="0.009" rgba="{}"/>"#, hxl - 0.04, hxl + 0.04, rgba(metal));
+            let mut parts = BoxMeshes::default();
             for o in [-0.035, 0.035] {
-                let _ = writeln!(x, r#"<geom type="box" pos="{:.4} -0.045 -0.12" size="0.006 0.025 0.006" rgba="{}"/>"#, hxl + o, rgba(metal));
+                parts.add(x, None, [hxl + o, -0.045, -0.12], [0.006, 0.025, 0.006], metal);
             }
+            parts.flush(x, assets);
             let _ = writeln!(x, r#"<site name="{hs}" pos="{:.4} -0.07 -0.12" size="0.01"/>"#, hxl);
             let _ = writeln!(x, "</body>");
             ds.push(Door { joint: jn, handle_site: hs, hinge_xy: [hx, y0 - 0.002], side, range: 1.6 });
@@ -855,9 +947,9 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     } else {
         vec![(single_cx + sw / 2.0 - 0.004, -1.0)]
     };
-    let single_cab = cab(&mut x, "single_cab", single_cx, sw, &single_doors);
+    let single_cab = cab(&mut x, &mut world, &mut assets, "single_cab", single_cx, sw, &single_doors);
     let dw = 0.56;
-    let double_cab = cab(&mut x, "double_cab", double_cx, dw, &[(double_cx - dw / 2.0 + 0.004, 1.0), (double_cx + dw / 2.0 - 0.004, -1.0)]);
+    let double_cab = cab(&mut x, &mut world, &mut assets, "double_cab", double_cx, dw, &[(double_cx - dw / 2.0 + 0.004, 1.0), (double_cx + dw / 2.0 - 0.004, -1.0)]);
 
     // ---- Objects (free bodies); the task places them at reset, so here they start parked.
     for (i, o) in objects.iter().chain(std::iter::once(&mug)).enumerate() {
@@ -875,7 +967,9 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
         }
         let _ = writeln!(x, "</body>");
     }
+    world.flush(&mut x, &mut assets);
     let _ = writeln!(x, "</worldbody>");
+    let _ = writeln!(x, "<asset>\n{assets}</asset>");
     super::robot::write_actuators(&mut x);
     let _ = writeln!(x, "</mujoco>");
 
@@ -903,4 +997,135 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
 
 fn layout_x(slots: &[SlotFixture; 4], f: SlotFixture) -> f64 {
     SLOT_X[slots.iter().position(|s| *s == f).unwrap_or(0)]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::camera::{CameraConfig, Cameras};
+    use mujoco_rs::prelude::*;
+
+    /// A scene of touching boxes in two colours (a cabinet-like shell and its handle blocks) in
+    /// the world and in a hinged body, written either as plain box geoms or through
+    /// [`BoxMeshes`], seen by two cameras.
+    fn shell_scene(merged: bool) -> String {
+        let cab = [0.6, 0.55, 0.4];
+        let metal = [0.7, 0.7, 0.75];
+        let boxes: [([f64; 3], [f64; 3], [f64; 3]); 5] = [
+            ([-0.3, 0.0, 0.0], [-0.28, 0.3, 0.5], cab),
+            ([0.28, 0.0, 0.0], [0.3, 0.3, 0.5], cab),
+            ([-0.3, 0.0, 0.48], [0.3, 0.3, 0.5], cab),
+            ([-0.3, 0.28, 0.0], [0.3, 0.3, 0.5], cab),
+            ([-0.05, -0.05, 0.42], [0.05, 0.0, 0.45], metal),
+        ];
+        let mut x = String::from(
+            r#"<mujoco><statistic extent="2" center="0 0 0.3"/><visual><global offwidth="128" offheight="128"/><quality offsamples="0" shadowsize="0"/></visual>
+<default><default class="vis"><geom contype="0" conaffinity="0" density="0"/></default></default><worldbody>
+<light directional="true" castshadow="false" pos="0 -1 3" dir="0 0.4 -1"/>
+"#,
+        );
+        for (name, pos) in [("front", [0.25, -0.75, 0.7]), ("side", [-0.65, -0.45, 0.65])] {
+            let _ = writeln!(x, r#"<camera name="{name}" pos="{}" xyaxes="{}" fovy="55"/>"#, v3(pos), look_at(pos, [0.0, 0.15, 0.25]));
+        }
+        let (mut world, mut assets) = (BoxMeshes::default(), String::new());
+        for (k, (lo, hi, col)) in boxes.into_iter().enumerate() {
+            if merged {
+                wbox(&mut x, &mut world, &format!("b{k}"), lo, hi, col);
+            } else {
+                let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0];
+                let h = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0, (hi[2] - lo[2]) / 2.0];
+                let _ = writeln!(x, r#"<geom type="box" pos="{}" size="{}" rgba="{}"/>"#, v3(c), v3(h), rgba(col));
+            }
+        }
+        // A door in a body of its own, opened 0.5 rad, with two blocks of one colour.
+        let _ = writeln!(x, r#"<body name="door" pos="-0.3 -0.01 0.25" euler="0 0 -0.5"><joint type="hinge" axis="0 0 1"/>"#);
+        let mut door = BoxMeshes::default();
+        for (p, s, col) in [([0.3, 0.0, 0.0], [0.3, 0.01, 0.25], cab), ([0.5, -0.03, 0.1], [0.01, 0.02, 0.06], metal), ([0.5, -0.03, -0.1], [0.01, 0.02, 0.06], metal)] {
+            if merged {
+                door.add(&mut x, None, p, s, col);
+            } else {
+                let _ = writeln!(x, r#"<geom type="box" pos="{}" size="{}" rgba="{}"/>"#, v3(p), v3(s), rgba(col));
+            }
+        }
+        door.flush(&mut x, &mut assets);
+        x.push_str("</body>\n");
+        world.flush(&mut x, &mut assets);
+        let _ = write!(x, "</worldbody><asset>{assets}</asset></mujoco>");
+        x
+    }
+
+    /// MJCF `xyaxes` of a camera at `pos` looking at `target` with the world's z up.
+    fn look_at(pos: [f64; 3], target: [f64; 3]) -> String {
+        let f = [target[0] - pos[0], target[1] - pos[1], target[2] - pos[2]];
+        let n = (f[0] * f[0] + f[1] * f[1]).sqrt();
+        let r = [f[1] / n, -f[0] / n, 0.0];
+        let u = [r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]];
+        format!("{} {}", v3(r), v3(u))
+    }
+
+    fn render(xml: &str) -> (MjModel, Vec<crate::sim::camera::CameraImage>) {
+        let model = MjModel::from_xml_string(xml).unwrap();
+        let mut data = MjData::new(&model);
+        data.forward();
+        let cfg = CameraConfig { names: vec!["front".into(), "side".into()], width: 96, height: 96, ..Default::default() };
+        let views = Cameras::new(&model, &cfg).unwrap().render(&mut data).unwrap();
+        drop(data);
+        (model, views)
+    }
+
+    #[test]
+    fn merged_box_meshes_render_like_the_boxes_and_weigh_nothing() {
+        let (plain_model, plain) = render(&shell_scene(false));
+        let (merged_model, merged) = render(&shell_scene(true));
+        // 5 world boxes in 2 colours -> 2 meshes; the door's 3 boxes in 2 colours -> 2 meshes.
+        assert_eq!(merged_model.ffi().nmesh, 4);
+        let groups = merged_model.geom_group();
+        let drawn = groups.iter().filter(|&&g| g < 3).count();
+        assert_eq!((plain_model.ffi().ngeom, drawn), (8, 4), "every box hidden, one drawn mesh per body and colour");
+        assert!(groups.iter().filter(|&&g| g == HIDDEN_GROUP as i32).count() == 8);
+        // The visual meshes add no mass: the door weighs what its three boxes do.
+        let door = plain_model.name_to_id(MjtObjBase::mjOBJ_BODY, "door").unwrap();
+        let (a, b) = (plain_model.body_mass()[door], merged_model.body_mass()[door]);
+        assert!((a - b).abs() < 1e-9 * a, "door mass {a} (boxes) vs {b} (boxes + meshes)");
+        for (p, m) in plain.iter().zip(&merged) {
+            // The same surfaces at the same depths (the statistic is fixed, so near/far agree)...
+            let (far, n) = (p.far, p.depth.len());
+            let hit = p.depth.iter().filter(|&&d| d < 0.99 * far).count();
+            assert!(hit > n / 4, "{}: the boxes fill {hit} of {n} pixels", p.name);
+            let off = p.depth.iter().zip(&m.depth).filter(|(a, b)| (*a - *b).abs() > 1e-3).count();
+            assert!(off <= n / 200, "{}: {off} of {n} depth pixels differ by > 1 mm", p.name);
+            // ... in the same colours, up to the odd edge pixel.
+            let diff: Vec<i32> = p.rgb.iter().zip(&m.rgb).map(|(&a, &b)| (a as i32 - b as i32).abs()).collect();
+            let mean = diff.iter().sum::<i32>() as f64 / diff.len() as f64;
+            let big = diff.chunks(3).filter(|c| c.iter().any(|&d| d > 12)).count();
+            assert!(mean < 1.0 && big <= n / 100, "{}: mean |rgb diff| {mean:.3}, {big} of {n} pixels off by > 12", p.name);
+        }
+    }
+
+    #[test]
+    fn the_kitchens_visual_meshes_change_neither_mass_nor_motion() {
+        for (seed, split) in [(0, Split::Train), (7, Split::Eval)] {
+            let full = generate(seed, split).mjcf;
+            assert!(full.contains(r#"class="vis" type="mesh""#) && full.contains(r#"<site group="3"/>"#));
+            // The same kitchen without its merged meshes: only the (hidden) collision boxes.
+            let bare: String = full.lines().filter(|l| !l.contains(r#"class="vis" type="mesh""#)).map(|l| format!("{l}\n")).collect();
+            let (a, b) = (MjModel::from_xml_string(&full).unwrap(), MjModel::from_xml_string(&bare).unwrap());
+            assert_eq!(a.body_mass(), b.body_mass());
+            assert_eq!(a.body_inertia(), b.body_inertia());
+            // Every collision box is hidden from the cameras and drawn by a mesh instead.
+            let hidden = a.geom_group().iter().filter(|&&g| g == HIDDEN_GROUP as i32).count();
+            let mesh_boxes: usize = (0..a.ffi().nmesh as usize).map(|m| a.mesh_vertnum()[m] as usize / 24).sum();
+            assert!(hidden > 40 && hidden == mesh_boxes, "{hidden} hidden boxes, {mesh_boxes} boxes in meshes");
+            let (mut da, mut db) = (MjData::new(&a), MjData::new(&b));
+            for t in 0..300 {
+                for (k, (ca, cb)) in da.ctrl_mut().iter_mut().zip(db.ctrl_mut().iter_mut()).enumerate() {
+                    *ca = 0.3 * ((t as f64) * 0.02 + k as f64).sin();
+                    *cb = *ca;
+                }
+                da.step();
+                db.step();
+            }
+            assert_eq!(da.qpos(), db.qpos(), "seed {seed}: the meshes changed the motion");
+        }
+    }
 }
