@@ -365,8 +365,15 @@ fn r4(v: f64) -> f64 {
 /// 19). So every axis-aligned box of a body is written twice: as the collision box in
 /// [`HIDDEN_GROUP`] (the physics is unchanged), and as 12 triangles of a mesh that holds all the
 /// body's boxes of that colour (`class="vis"`: no contacts, no mass), which the cameras draw in
-/// one call. MuJoCo keeps a box's faces flat (its mesh normals crease at edges sharper than
-/// 45 degrees), so the merged mesh renders as the boxes did (`sim::tests`).
+/// one call. Each face has its own vertices and normal, so the merged mesh renders as the boxes
+/// did (`kitchen::tests`).
+/// The `<mesh>` assets the merged box sets write, named `vis0`, `vis1`, ... in order.
+#[derive(Debug, Default)]
+struct MeshAssets {
+    xml: String,
+    count: usize,
+}
+
 #[derive(Debug, Default)]
 struct BoxMeshes {
     /// Per colour (as written to `rgba`): corner-min and corner-max of each box.
@@ -388,10 +395,11 @@ impl BoxMeshes {
     }
 
     /// Writes one mesh geom per colour into the current body of `x` and its `<mesh>` asset into
-    /// `assets` (named `vis<N>`, N counting on from `assets`' meshes); empties the set.
-    fn flush(&mut self, x: &mut String, assets: &mut String) {
+    /// `assets`; empties the set.
+    fn flush(&mut self, x: &mut String, assets: &mut MeshAssets) {
         for (colour, boxes) in self.boxes.drain(..) {
-            let id = assets.matches("<mesh ").count();
+            let id = assets.count;
+            assets.count += 1;
             let (mut vert, mut normal, mut face) = (String::new(), String::new(), String::new());
             // Each face gets its own 4 vertices and their normal: MuJoCo would otherwise give a
             // corner one normal for all the faces that meet there, and shade the box's sides
@@ -417,17 +425,37 @@ impl BoxMeshes {
                     let _ = write!(face, "{} {} {} {} {} {} ", b, b + 1, b + 2, b, b + 2, b + 3);
                 }
             }
-            let _ = writeln!(assets, r#"<mesh name="vis{id}" vertex="{}" normal="{}" face="{}"/>"#, vert.trim_end(), normal.trim_end(), face.trim_end());
+            let _ = writeln!(assets.xml, r#"<mesh name="vis{id}" vertex="{}" normal="{}" face="{}"/>"#, vert.trim_end(), normal.trim_end(), face.trim_end());
             let _ = writeln!(x, r#"<geom class="vis" type="mesh" mesh="vis{id}" rgba="{colour}"/>"#);
         }
     }
 }
 
+/// Centre and half-sizes of the box with min/max corners `lo`, `hi`.
+fn centre_half(lo: [f64; 3], hi: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+    (std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0), std::array::from_fn(|k| (hi[k] - lo[k]) / 2.0))
+}
+
 /// Static box geom in the world body from its min/max corners (drawn by `world`'s merged mesh).
 fn wbox(x: &mut String, world: &mut BoxMeshes, name: &str, lo: [f64; 3], hi: [f64; 3], col: [f64; 3]) {
-    let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0];
-    let h = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0, (hi[2] - lo[2]) / 2.0];
+    let (c, h) = centre_half(lo, hi);
     world.add(x, Some(name), c, h, col);
+}
+
+/// MJCF `xyaxes` of a camera at `pos` looking at `target`, its x axis level (world z up).
+fn look_at(pos: [f64; 3], target: [f64; 3]) -> String {
+    let f = {
+        let d = [target[0] - pos[0], target[1] - pos[1], target[2] - pos[2]];
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        [d[0] / n, d[1] / n, d[2] / n]
+    };
+    let r = {
+        let c: [f64; 3] = [f[1], -f[0], 0.0];
+        let n = (c[0] * c[0] + c[1] * c[1]).sqrt();
+        [c[0] / n, c[1] / n, 0.0]
+    };
+    let u = [r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]];
+    format!("{} {}", v3(r), v3(u))
 }
 
 fn permutation(idx: usize) -> [SlotFixture; 4] {
@@ -683,7 +711,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     // The world body's boxes, drawn as one mesh per colour at the end of the world body; the
     // `<mesh>` assets of every merged set go into one `<asset>` section after it.
     let mut world = BoxMeshes::default();
-    let mut assets = String::new();
+    let mut assets = MeshAssets::default();
     let _ = writeln!(x, r#"<light name="sun" directional="true" castshadow="false" pos="0 -1 3" dir="0 0.4 -1" diffuse="0.7 0.7 0.7"/>"#);
     // MuJoCo draws a plane as a grid of squares of the third size: 0.5 m squares instead of 0.1 m
     // ones are 25 times fewer triangles (0.36 ms less per control step on llvmpipe, 3 cameras at
@@ -694,29 +722,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     // Cameras: two front agent views (left/right) looking at the workspace.
     for (name, px) in [("left_agentview", -0.75), ("right_agentview", 0.75)] {
         let pos: [f64; 3] = [px, -0.95, 1.75];
-        let target: [f64; 3] = [0.0, 0.3, 1.0];
-        let f = {
-            let d = [target[0] - pos[0], target[1] - pos[1], target[2] - pos[2]];
-            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            [d[0] / n, d[1] / n, d[2] / n]
-        };
-        let r = {
-            let c: [f64; 3] = [f[1], -f[0], 0.0];
-            let n = (c[0] * c[0] + c[1] * c[1]).sqrt();
-            [c[0] / n, c[1] / n, 0.0]
-        };
-        let u = [r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]];
-        let _ = writeln!(
-            x,
-            r#"<camera name="{name}" pos="{}" xyaxes="{:.4} {:.4} {:.4} {:.4} {:.4} {:.4}" fovy="55"/>"#,
-            v3(pos),
-            r[0],
-            r[1],
-            r[2],
-            u[0],
-            u[1],
-            u[2]
-        );
+        let _ = writeln!(x, r#"<camera name="{name}" pos="{}" xyaxes="{}" fovy="55"/>"#, v3(pos), look_at(pos, [0.0, 0.3, 1.0]));
     }
 
     super::robot::write_robot(&mut x);
@@ -911,7 +917,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     let single_cx = -0.22 * sgn;
     let double_cx = 0.32 * sgn;
     let (z0, z1, y0, y1) = (1.32, 1.68, 0.33, 0.63);
-    let cab = |x: &mut String, world: &mut BoxMeshes, assets: &mut String, name: &str, cxx: f64, w: f64, doors: &[(f64, f64)]| -> Cabinet {
+    let cab = |x: &mut String, world: &mut BoxMeshes, assets: &mut MeshAssets, name: &str, cxx: f64, w: f64, doors: &[(f64, f64)]| -> Cabinet {
         let (xl, xr) = (cxx - w / 2.0, cxx + w / 2.0);
         wbox(x, world, &format!("{name}_bottom"), [xl, y0, z0], [xr, y1, z0 + 0.02], cab_col);
         wbox(x, world, &format!("{name}_top"), [xl, y0, z1 - 0.02], [xr, y1, z1], cab_col);
@@ -969,7 +975,7 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     }
     world.flush(&mut x, &mut assets);
     let _ = writeln!(x, "</worldbody>");
-    let _ = writeln!(x, "<asset>\n{assets}</asset>");
+    let _ = writeln!(x, "<asset>\n{}</asset>", assets.xml);
     super::robot::write_actuators(&mut x);
     let _ = writeln!(x, "</mujoco>");
 
@@ -1027,13 +1033,12 @@ mod tests {
         for (name, pos) in [("front", [0.25, -0.75, 0.7]), ("side", [-0.65, -0.45, 0.65])] {
             let _ = writeln!(x, r#"<camera name="{name}" pos="{}" xyaxes="{}" fovy="55"/>"#, v3(pos), look_at(pos, [0.0, 0.15, 0.25]));
         }
-        let (mut world, mut assets) = (BoxMeshes::default(), String::new());
+        let (mut world, mut assets) = (BoxMeshes::default(), MeshAssets::default());
         for (k, (lo, hi, col)) in boxes.into_iter().enumerate() {
             if merged {
                 wbox(&mut x, &mut world, &format!("b{k}"), lo, hi, col);
             } else {
-                let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0];
-                let h = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0, (hi[2] - lo[2]) / 2.0];
+                let (c, h) = centre_half(lo, hi);
                 let _ = writeln!(x, r#"<geom type="box" pos="{}" size="{}" rgba="{}"/>"#, v3(c), v3(h), rgba(col));
             }
         }
@@ -1050,17 +1055,8 @@ mod tests {
         door.flush(&mut x, &mut assets);
         x.push_str("</body>\n");
         world.flush(&mut x, &mut assets);
-        let _ = write!(x, "</worldbody><asset>{assets}</asset></mujoco>");
+        let _ = write!(x, "</worldbody><asset>{}</asset></mujoco>", assets.xml);
         x
-    }
-
-    /// MJCF `xyaxes` of a camera at `pos` looking at `target` with the world's z up.
-    fn look_at(pos: [f64; 3], target: [f64; 3]) -> String {
-        let f = [target[0] - pos[0], target[1] - pos[1], target[2] - pos[2]];
-        let n = (f[0] * f[0] + f[1] * f[1]).sqrt();
-        let r = [f[1] / n, -f[0] / n, 0.0];
-        let u = [r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]];
-        format!("{} {}", v3(r), v3(u))
     }
 
     fn render(xml: &str) -> (MjModel, Vec<crate::sim::camera::CameraImage>) {
