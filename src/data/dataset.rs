@@ -220,12 +220,61 @@ pub struct Augment {
     pub color_jitter: f32,
     /// Standard deviation (m) of Gaussian noise on every point's xyz; 0: off.
     pub point_jitter: f32,
+    /// Probability that a sample is mirrored across the robot's centre plane (world x = 0, which
+    /// the base, the two agent cameras at x = -/+0.75 and the lights are symmetric about): the
+    /// left and right agent views swap and every view is flipped horizontally, point and hand
+    /// x are negated, the hand's orientation and the rotation commands are reflected, and
+    /// "left" and "right" swap in the instruction. A kitchen whose "right" drawer stands at
+    /// x = -0.25 becomes one whose "left" drawer stands at +0.25: the places where the named
+    /// fixture usually is stop being a shortcut (EXPERIMENTS.md, session 20). 0: off.
+    pub mirror: f32,
     /// Seed of the augmentation draws (mixed with the batch's sample ids).
     pub seed: u64,
 }
 
+/// The instruction of the mirrored scene: the words "left" and "right" swapped.
+pub fn mirror_instruction(text: &str) -> String {
+    text.split(' ').map(|w| match w {
+        "left" => "right",
+        "right" => "left",
+        w => w,
+    }).collect::<Vec<_>>().join(" ")
+}
+
+/// The index of the view that a mirror image of view `v` is taken from: the camera whose name
+/// has "left" and "right" swapped, when there is one (the agent views), else `v` itself.
+fn mirror_view(cameras: &[String], v: usize) -> usize {
+    let partner = cameras[v].replace("left", "\0").replace("right", "left").replace('\0', "right");
+    cameras.iter().position(|c| *c == partner).unwrap_or(v)
+}
+
+/// Mirrors a raw (unnormalised) proprioception row ([`proprio_vector`]): hand x negated, the
+/// orientation quaternion (w, x, y, z) reflected to (w, x, -y, -z).
+fn mirror_proprio(p: &mut [f32]) {
+    p[0] = -p[0];
+    p[5] = -p[5];
+    p[6] = -p[6];
+}
+
+/// Mirrors a raw action row (delta position, delta axis-angle, gripper): dx, ry and rz negated.
+fn mirror_action(a: &mut [f32]) {
+    a[0] = -a[0];
+    a[4] = -a[4];
+    a[5] = -a[5];
+}
+
 impl Augment {
-    /// Whether any augmentation is on.
+    /// Whether sample `id` is mirrored (a draw from the seed and the id alone, so a sample is
+    /// built the same way whenever it is built).
+    pub fn mirrors(&self, id: usize) -> bool {
+        if self.mirror <= 0.0 {
+            return false;
+        }
+        let mut st = self.seed ^ 0x3C6E_F372_FE94_F82B ^ (id as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        ((splitmix(&mut st) >> 40) as f32 / (1u64 << 24) as f32) < self.mirror
+    }
+
+    /// Whether any augmentation of [`Augment::apply`] is on (mirroring happens as a batch is built).
     pub fn active(&self) -> bool {
         self.image_shift > 0 || self.color_jitter > 0.0 || self.point_jitter > 0.0
     }
@@ -237,6 +286,9 @@ impl Augment {
         }
         if !(self.point_jitter.is_finite() && self.point_jitter >= 0.0) {
             return Err(DataError::Invalid(format!("train.augment.point_jitter must be a finite number >= 0; found {}", self.point_jitter)));
+        }
+        if !(self.mirror.is_finite() && (0.0..=1.0).contains(&self.mirror)) {
+            return Err(DataError::Invalid(format!("train.augment.mirror must be a probability in [0, 1]; found {}", self.mirror)));
         }
         if self.image_shift >= size.max(1) {
             return Err(DataError::Invalid(format!("train.augment.image_shift must be smaller than the image size {size}; found {}", self.image_shift)));
@@ -447,7 +499,19 @@ impl Dataset {
         self
     }
 
-    /// Number of samples (one per step of every episode).
+    /// The same dataset with each of the first `steps` steps of every episode sampled `repeat`
+    /// times per epoch (`train.start_steps` / `train.start_repeat`); the extra copies are
+    /// distinct sample ids, so augmentation draws differ between them.
+    pub fn with_start_repeat(mut self, steps: usize, repeat: usize) -> Dataset {
+        let extra: Vec<(usize, usize)> =
+            self.episodes.iter().enumerate().flat_map(|(i, e)| (0..e.len().min(steps)).map(move |t| (i, t))).collect();
+        for _ in 1..repeat {
+            self.index.extend_from_slice(&extra);
+        }
+        self
+    }
+
+    /// Number of samples (one per step of every episode, more with [`Dataset::with_start_repeat`]).
     pub fn len(&self) -> usize {
         self.index.len()
     }
@@ -487,17 +551,37 @@ impl Dataset {
         for &id in ids {
             let &(e, end) = self.index.get(id).ok_or_else(|| DataError::Invalid(format!("sample {id} out of range (len {})", self.len())))?;
             let ep = &self.episodes[e];
-            b.lang.extend(self.normalizer.normalize_lang(&self.embeddings[&ep.lang])?);
+            let flip = self.augment.mirrors(id);
+            let lang = if flip { mirror_instruction(&ep.lang) } else { ep.lang.clone() };
+            let emb = self.embeddings.get(&lang).ok_or_else(|| DataError::Invalid(format!("no text embedding for the mirrored instruction {lang:?}")))?;
+            b.lang.extend(self.normalizer.normalize_lang(emb)?);
             for i in 0..self.context {
                 let t = (end + i + 1).saturating_sub(self.context);
                 let at = b.points.len();
                 b.points.extend_from_slice(&ep.point_cloud[t * n * POINT_DIM..(t + 1) * n * POINT_DIM]);
-                to_point_frame(&mut b.points[at..], self.point_frame, &ep.eef_pos[t * 3..t * 3 + 3]);
+                let mut eef = [ep.eef_pos[t * 3], ep.eef_pos[t * 3 + 1], ep.eef_pos[t * 3 + 2]];
+                if flip {
+                    eef[0] = -eef[0];
+                    for pt in b.points[at..].chunks_exact_mut(POINT_DIM) {
+                        pt[0] = -pt[0];
+                    }
+                }
+                to_point_frame(&mut b.points[at..], self.point_frame, &eef);
                 for v in 0..views {
-                    let img = ep.image(v, t).ok_or_else(|| DataError::Invalid(format!("episode {e} step {t}: no image for view {v}")))?;
-                    b.images.extend(image_to_chw(img, ep.height, ep.width, s)?);
+                    let src = if flip { mirror_view(&ep.cameras, v) } else { v };
+                    let img = ep.image(src, t).ok_or_else(|| DataError::Invalid(format!("episode {e} step {t}: no image for view {src}")))?;
+                    let mut chw = image_to_chw(img, ep.height, ep.width, s)?;
+                    if flip {
+                        for row in chw.chunks_exact_mut(s) {
+                            row.reverse();
+                        }
+                    }
+                    b.images.extend(chw);
                 }
                 let mut p = proprio_row(ep, t);
+                if flip {
+                    mirror_proprio(&mut p);
+                }
                 self.normalizer.normalize_proprio(&mut p);
                 b.proprio.extend(p);
                 for k in 0..self.horizon {
@@ -507,6 +591,9 @@ impl Dataset {
                         c => (&ep.action_chunks, t * c + k),
                     };
                     let mut a = src[row * ACTION_DIM..(row + 1) * ACTION_DIM].to_vec();
+                    if flip {
+                        mirror_action(&mut a);
+                    }
                     self.normalizer.normalize_action(&mut a);
                     b.actions.extend(a);
                 }
@@ -538,6 +625,12 @@ fn splitmix(state: &mut u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
+}
+
+/// Samples per epoch of episodes of lengths `lens` when the first `start_steps` steps of each
+/// are sampled `start_repeat` times ([`Dataset::with_start_repeat`]).
+pub fn samples_per_epoch(lens: impl IntoIterator<Item = usize>, start_steps: usize, start_repeat: usize) -> usize {
+    lens.into_iter().map(|n| n + n.min(start_steps) * start_repeat.saturating_sub(1)).sum()
 }
 
 /// The sample order of one epoch: a seeded shuffle, cut into batches of `batch_size`; the last
@@ -642,6 +735,98 @@ mod tests {
     }
 
     #[test]
+    fn mirroring_reflects_the_whole_sample_and_swaps_the_sides() {
+        assert_eq!(mirror_instruction("open the left drawer"), "open the right drawer");
+        assert_eq!(mirror_instruction("turn on the front right burner"), "turn on the front left burner");
+        assert_eq!(mirror_instruction("put the leftover in the sink"), "put the leftover in the sink", "whole words only");
+        // Three views (left, right agent view, wrist), 2x2 pixels, each pixel a different value.
+        let cams: Vec<String> = ["left_agentview_image", "right_agentview_image", "eye_in_hand_image"].map(String::from).to_vec();
+        assert_eq!((0..3).map(|v| mirror_view(&cams, v)).collect::<Vec<_>>(), [1, 0, 2]);
+        let mut e = Episode::new(&cams, 2, 2);
+        e.num_points = 2;
+        e.joint_dim = 1;
+        e.state_dim = 1;
+        for i in 0..3 {
+            e.actions.extend([0.1 * i as f32, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0]);
+            for (v, img) in e.images.iter_mut().enumerate() {
+                img.extend((0..12).map(|k| (100 * v + 10 * i + k) as u8));
+            }
+            e.depths.iter_mut().for_each(|d| d.extend([1.0; 4]));
+            e.point_cloud.extend([0.3, 0.1, 0.9, 0.5, 0.5, 0.5, -0.2, 0.4, 1.0, 0.1, 0.2, 0.3]);
+            e.eef_pos.extend([0.25 + 0.01 * i as f32, -0.1, 1.0]);
+            e.eef_quat.extend([0.1, 0.7, 0.3, 0.6]);
+            e.gripper_qpos.extend([0.02, 0.02]);
+            e.joint_pos.push(0.0);
+            e.states.push(0.0);
+            e.rewards.push(0.0);
+            e.dones.push(i == 2);
+        }
+        e.lang = "open the left drawer".into();
+        let norm = Normalizer::fit(std::slice::from_ref(&e)).unwrap();
+        let emb = HashMap::from([("open the left drawer".to_string(), vec![1.0, 0.0]), ("open the right drawer".to_string(), vec![0.0, 1.0])]);
+        let plain = Dataset::new(vec![e.clone()], norm.clone(), emb.clone(), 2, 2, 1).unwrap();
+        let every = Augment { mirror: 1.0, ..Augment::default() };
+        let mirrored = Dataset::new(vec![e], norm.clone(), emb, 2, 2, 1).unwrap().with_augment(every).unwrap();
+        let (a, m) = (plain.batch(&[1]).unwrap(), mirrored.batch(&[1]).unwrap());
+        assert_eq!((a.lang.clone(), m.lang.clone()), (vec![1.0, 0.0], vec![0.0, 1.0]), "the instruction names the other side");
+        // Points: x negated, everything else kept.
+        for (p, q) in a.points.chunks(POINT_DIM).zip(m.points.chunks(POINT_DIM)) {
+            assert_eq!((q[0], &q[1..]), (-p[0], &p[1..]));
+        }
+        // Views: the mirror of the left agent view is the right one flipped left-right; the wrist view is flipped.
+        let px = |b: &Batch, v: usize, c: usize, y: usize, x: usize| b.images[((v * 3 + c) * 2 + y) * 2 + x];
+        for c in 0..3 {
+            for y in 0..2 {
+                for x in 0..2 {
+                    assert_eq!(px(&m, 0, c, y, x), px(&a, 1, c, y, 1 - x));
+                    assert_eq!(px(&m, 1, c, y, x), px(&a, 0, c, y, 1 - x));
+                    assert_eq!(px(&m, 2, c, y, x), px(&a, 2, c, y, 1 - x));
+                }
+            }
+        }
+        assert_ne!(a.images, m.images);
+        // Proprio and actions: reflected before normalisation.
+        let mut p = proprio_row(&plain.episodes[0], 1);
+        mirror_proprio(&mut p);
+        assert_eq!(&p[..7], &[-(0.25 + 0.01), -0.1, 1.0, 0.1, 0.7, -0.3, -0.6]);
+        norm.normalize_proprio(&mut p);
+        assert_eq!(m.proprio, p);
+        let mut want = Vec::new();
+        for k in 1..3 {
+            let mut r = vec![-0.1 * k as f32, 0.2, 0.3, 0.4, -0.5, -0.6, 1.0];
+            norm.normalize_action(&mut r);
+            want.extend(r);
+        }
+        for (g, w) in m.actions.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-4, "{:?} vs {want:?}", m.actions);
+        }
+        // A probability of one half mirrors about half the ids, the same ones every time.
+        let half = Augment { mirror: 0.5, seed: 3, ..Augment::default() };
+        let n = (0..1000).filter(|&i| half.mirrors(i)).count();
+        assert!((430..570).contains(&n), "{n} of 1000 mirrored");
+        assert!((0..1000).all(|i| half.mirrors(i) == half.mirrors(i)) && !Augment::default().mirrors(7));
+        assert!(Augment { mirror: 1.5, ..Augment::default() }.validate(64).is_err());
+    }
+
+    #[test]
+    fn start_repeat_samples_the_first_steps_more_often() {
+        let eps = vec![episode(5, "x"), episode(2, "x")];
+        let norm = Normalizer::fit(&eps).unwrap();
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let ds = Dataset::new(eps, norm, emb, 4, 2, 1).unwrap().with_start_repeat(3, 3);
+        // 7 steps once, plus two more copies of steps 0-2 of the first demo and 0-1 of the second.
+        assert_eq!(ds.len(), 7 + 2 * (3 + 2));
+        assert_eq!(samples_per_epoch([5, 2], 3, 3), ds.len());
+        assert_eq!(samples_per_epoch([5, 2], 3, 1), 7, "repeat 1: unchanged");
+        assert_eq!(samples_per_epoch([5, 2], 0, 4), 7, "no start steps: unchanged");
+        let count = |e: usize, t: usize| ds.index.iter().filter(|&&p| p == (e, t)).count();
+        assert_eq!((count(0, 0), count(0, 2), count(0, 3), count(0, 4), count(1, 1)), (3, 3, 1, 1, 3));
+        // A repeated id builds the same sample as the original (augmentation off).
+        let (a, b) = (ds.batch(&[0]).unwrap(), ds.batch(&[7]).unwrap());
+        assert_eq!((a.actions, a.proprio, a.points), (b.actions, b.proprio, b.points));
+    }
+
+    #[test]
     fn eef_point_frame_subtracts_the_hand_in_the_base_frame() {
         let eps = vec![episode(3, "x")];
         let norm = Normalizer::fit(&eps).unwrap();
@@ -708,7 +893,7 @@ mod tests {
         let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
         let ds = Dataset::new(eps, norm, emb, 4, 4, 1).unwrap();
         let plain = ds.batch(&[0, 3]).unwrap();
-        let aug = Augment { image_shift: 2, color_jitter: 0.2, point_jitter: 0.01, seed: 9 };
+        let aug = Augment { image_shift: 2, color_jitter: 0.2, point_jitter: 0.01, seed: 9, mirror: 0.0 };
         let ds = ds.with_augment(aug).unwrap();
         let a = ds.batch(&[0, 3]).unwrap();
         assert_eq!(a.images.len(), plain.images.len());

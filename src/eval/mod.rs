@@ -162,6 +162,30 @@ impl Report {
         (tasks, groups, row("average", k, n))
     }
 
+    /// Success by instruction, for the tasks whose episodes asked for more than one thing ("open
+    /// the left drawer" / "open the right drawer"): a policy that ignores the instruction shows up
+    /// as one strong and one weak row (EXPERIMENTS.md, sessions 16-20). Rows are named
+    /// `task: "instruction"`, in order of first appearance; empty when every task has one instruction.
+    pub fn instruction_rows(&self) -> Vec<Row> {
+        let mut out = Vec::new();
+        for t in &self.tasks {
+            let mut seen: Vec<(&str, usize, usize)> = Vec::new();
+            for e in &t.details {
+                match seen.iter_mut().find(|s| s.0 == e.instruction) {
+                    Some(s) => {
+                        s.1 += e.success as usize;
+                        s.2 += 1;
+                    }
+                    None => seen.push((&e.instruction, e.success as usize, 1)),
+                }
+            }
+            if seen.len() > 1 {
+                out.extend(seen.iter().map(|(i, k, n)| row(&format!("{}: {i:?}", t.task), *k, *n)));
+            }
+        }
+        out
+    }
+
     /// A Markdown table like the paper's Table 1 (rates in percent with the 95% interval).
     pub fn markdown(&self) -> String {
         let (tasks, groups, total) = self.rows();
@@ -180,6 +204,13 @@ impl Report {
             s += &line(r, true);
         }
         s += &line(&total, true);
+        let by = self.instruction_rows();
+        if !by.is_empty() {
+            s += "\n## By instruction\n\n| task: instruction | success | 95% CI | episodes |\n| --- | ---: | :---: | ---: |\n";
+            for r in &by {
+                s += &line(r, false);
+            }
+        }
         s
     }
 
@@ -220,7 +251,8 @@ impl Report {
     /// A plain aligned table for the terminal.
     pub fn table(&self) -> String {
         let (tasks, groups, total) = self.rows();
-        let width = tasks.iter().chain(&groups).map(|r| r.name.len()).max().unwrap_or(4).max(12);
+        let by = self.instruction_rows();
+        let width = tasks.iter().chain(&groups).chain(&by).map(|r| r.name.len()).max().unwrap_or(4).max(12);
         let mut s = format!("{:<width$}  {:>8}  {:>15}  {:>8}\n", "task", "success", "95% CI", "episodes");
         let line = |r: &Row| {
             format!(
@@ -240,13 +272,21 @@ impl Report {
         for r in groups.iter().chain(std::iter::once(&total)) {
             s += &line(r);
         }
+        if !by.is_empty() {
+            s += &"-".repeat(width + 38);
+            s.push('\n');
+            for r in &by {
+                s += &line(r);
+            }
+        }
         s
     }
 
     /// JSON with the per-task results and the computed rows.
     pub fn json(&self) -> serde_json::Value {
         let (tasks, groups, total) = self.rows();
-        serde_json::json!({"model": self.model, "split": self.split, "seed": self.seed, "results": self.tasks, "tasks": tasks, "groups": groups, "average": total})
+        let by_instruction = self.instruction_rows();
+        serde_json::json!({"model": self.model, "split": self.split, "seed": self.seed, "results": self.tasks, "tasks": tasks, "groups": groups, "average": total, "by_instruction": by_instruction})
     }
 }
 
@@ -276,5 +316,31 @@ mod tests {
         assert!(md.contains("| OpenDrawer | 75.0% |") && md.contains("| **Drawer** | 87.5% |"), "{md}");
         assert!(r.table().contains("average"));
         assert_eq!(r.json()["average"]["successes"], 7);
+        assert!(r.instruction_rows().is_empty() && !md.contains("By instruction"), "no episode details: no instruction rows");
+    }
+
+    #[test]
+    fn success_is_split_by_instruction_where_a_task_has_several() {
+        let ep = |task: &str, i: usize, ok: bool, instr: &str| EpisodeResult {
+            task: task.into(),
+            group: "Drawer".into(),
+            episode: i,
+            success: ok,
+            instruction: instr.into(),
+            ..Default::default()
+        };
+        let (l, r) = ("open the left drawer", "open the right drawer");
+        let eps = vec![ep("OpenDrawer", 0, true, l), ep("OpenDrawer", 1, false, r), ep("OpenDrawer", 2, true, l), ep("OpenDrawer", 3, true, r), ep("CloseDrawer", 0, true, "close it")];
+        let tasks = [("OpenDrawer".to_string(), "Drawer".to_string()), ("CloseDrawer".to_string(), "Drawer".to_string())];
+        let rep = Report::from_episodes("m", "eval", 0, &tasks, &eps);
+        let by = rep.instruction_rows();
+        // CloseDrawer has one instruction: no rows for it.
+        let got: Vec<(&str, usize, usize)> = by.iter().map(|r| (r.name.as_str(), r.successes, r.episodes)).collect();
+        assert_eq!(got, [("OpenDrawer: \"open the left drawer\"", 2, 2), ("OpenDrawer: \"open the right drawer\"", 1, 2)]);
+        let md = rep.markdown();
+        assert!(md.contains("## By instruction") && md.contains("| OpenDrawer: \"open the right drawer\" | 50.0% |"), "{md}");
+        let table = rep.table();
+        assert!(table.lines().any(|l| l.starts_with("OpenDrawer: \"open the left drawer\"") && l.contains("100.0%")), "{table}");
+        assert_eq!(rep.json()["by_instruction"][1]["successes"], 1);
     }
 }

@@ -354,6 +354,14 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Training-time image and point-cloud augmentation (`[train.augment]`; off by default).
     pub augment: crate::data::dataset::Augment,
+    /// The first `start_steps` steps of every demo appear `start_repeat` times in an epoch
+    /// (0 / 1, the defaults: every step once). Before the hand has moved, the instruction alone
+    /// says which fixture to go for (which drawer, which burner); later the hand's position says
+    /// it too. Those start states are a few percent of the samples, so a run may never learn to
+    /// read the instruction (EXPERIMENTS.md, session 20).
+    pub start_steps: usize,
+    /// How many times each of the first `start_steps` steps is sampled per epoch (at least 1).
+    pub start_repeat: usize,
 }
 
 impl Default for TrainConfig {
@@ -368,6 +376,8 @@ impl Default for TrainConfig {
             warmup_steps: 0,
             seed: 0,
             augment: Default::default(),
+            start_steps: 0,
+            start_repeat: 1,
         }
     }
 }
@@ -696,6 +706,9 @@ impl Config {
         if self.train.batch_size == 0 || !(self.train.lr > 0.0) {
             return bad(format!("train.batch_size ({}) and train.lr ({}) must be positive", self.train.batch_size, self.train.lr));
         }
+        if self.train.start_repeat == 0 {
+            return bad("train.start_repeat must be at least 1 (1: the first train.start_steps steps are sampled once, like every other step), found 0".into());
+        }
         if m.architecture == Architecture::Dp3 {
             self.dp3.check().or_else(bad)?;
         }
@@ -770,6 +783,8 @@ mod tests {
         Config::from_toml("[model]\narchitecture = \"dp3\"\nnum_points = 64\n", "d.toml").unwrap();
         let e = Config::from_toml("[model]\nnum_points = 64\n", "f.toml").unwrap_err().to_string();
         assert!(e.contains("fpvnet.num_groups (256)") && e.contains("model.num_points (64)"), "{e}");
+        let e = Config::from_toml("[train]\nstart_steps = 10\nstart_repeat = 0\n", "s.toml").unwrap_err().to_string();
+        assert!(e.contains("s.toml") && e.contains("train.start_repeat") && e.contains("found 0"), "{e}");
     }
 
     #[test]

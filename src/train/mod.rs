@@ -8,7 +8,7 @@
 //! shadows), `ema.safetensors` (EMA weights, what `fpv eval` uses) — these three are one
 //! checkpoint set, replaced together ([`crate::fsio::write_set`]) — `metrics.jsonl`, `loss.png`.
 
-use crate::data::dataset::{epoch_batches, spawn_loader, Batch, Dataset, Normalizer};
+use crate::data::dataset::{epoch_batches, samples_per_epoch, spawn_loader, Batch, Dataset, Normalizer};
 use crate::data::{Episode, ACTION_DIM};
 use crate::model::{Config, Observation, Policy};
 use crate::nn::checkpoint::{checkpoint_bytes, load_checkpoint, read_checkpoint_meta, CheckpointMeta};
@@ -127,10 +127,16 @@ pub fn batch_to_observation(b: &Batch, device: Device) -> crate::Result<(Observa
 
 /// Frozen text embeddings of every instruction in `episodes`.
 pub fn embed_instructions(episodes: &[Episode], encoder: &crate::text::TextEncoder) -> Result<HashMap<String, Vec<f32>>> {
+    embed_texts(episodes.iter().map(|e| e.lang.clone()), encoder)
+}
+
+/// Frozen text embeddings of `texts` (each once).
+fn embed_texts(texts: impl IntoIterator<Item = String>, encoder: &crate::text::TextEncoder) -> Result<HashMap<String, Vec<f32>>> {
     let mut out = HashMap::new();
-    for e in episodes {
-        if !out.contains_key(&e.lang) {
-            out.insert(e.lang.clone(), encoder.encode(&e.lang).with_context(|| format!("embedding {:?}", e.lang))?);
+    for t in texts {
+        if !out.contains_key(&t) {
+            let v = encoder.encode(&t).with_context(|| format!("embedding {t:?}"))?;
+            out.insert(t, v);
         }
     }
     Ok(out)
@@ -423,7 +429,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     }
     // What the checkpoints record about the data (the episodes themselves move into the dataset).
     let (data_points, data_image_size, data_crop, data_expert) = (first.file_points(), first.height, first.crop, first.expert);
-    let samples: usize = args.episodes.iter().map(|e| e.len()).sum();
+    let samples = samples_per_epoch(args.episodes.iter().map(|e| e.len()), cfg.train.start_steps, cfg.train.start_repeat);
     let per_epoch = batches_per_epoch(samples, cfg.train.batch_size);
     if per_epoch == 0 {
         bail!("the demos hold no samples to train on");
@@ -497,7 +503,10 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
     if let Some((dir, _, _)) = &init {
         load_checkpoint(&dir.join(EMA_FILE), model.store())?;
     }
-    let embeddings = embed_instructions(&args.episodes, text)?;
+    // Mirrored samples ask for the other side: their instructions are embedded (and centred) too.
+    let mirror = cfg.train.augment.mirror > 0.0;
+    let texts = args.episodes.iter().flat_map(|e| [Some(e.lang.clone()), mirror.then(|| crate::data::dataset::mirror_instruction(&e.lang))]).flatten();
+    let embeddings = embed_texts(texts, text)?;
     let trainable = model.store().trainable();
     let mut opt = AdamW::new(
         trainable.clone(),
@@ -538,6 +547,7 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
         // Moved, not copied: a training set can be most of the machine's memory.
         Dataset::new(args.episodes, normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
             .with_augment(cfg.train.augment)?
+            .with_start_repeat(cfg.train.start_steps, cfg.train.start_repeat)
             .with_point_frame(cfg.model.point_frame)
             .with_points(if reads_points(cfg) { cfg.model.num_points } else { 0 }),
     );

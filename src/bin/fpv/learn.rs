@@ -470,7 +470,14 @@ pub fn run_train(a: &TrainCmd) -> Result<()> {
     let device = resolve_device(a.device.as_deref())?;
     let episodes = load_episodes(&a.data, &config)?;
     let samples: usize = episodes.iter().map(|e| e.len()).sum();
-    eprintln!("training `{}` on {} ({} demos, {samples} samples) -> {}", config.name, device.describe(), episodes.len(), a.out.display());
+    let t = &config.train;
+    let per_epoch = fpvnet::data::dataset::samples_per_epoch(episodes.iter().map(|e| e.len()), t.start_steps, t.start_repeat);
+    let repeat = if per_epoch != samples {
+        format!(", {per_epoch} an epoch with the first {} steps of each demo {}x", t.start_steps, t.start_repeat)
+    } else {
+        String::new()
+    };
+    eprintln!("training `{}` on {} ({} demos, {samples} samples{repeat}) -> {}", config.name, device.describe(), episodes.len(), a.out.display());
     let text = fpvnet::text::TextEncoder::load_default().context("loading the text encoder (run `make setup`)")?;
     let evals = match a.eval_every {
         Some(0) => bail!("--eval-every 0: expected a number of steps >= 1 (leave it out to evaluate never)"),
