@@ -221,9 +221,10 @@ pub struct Augment {
     /// Standard deviation (m) of Gaussian noise on every point's xyz; 0: off.
     pub point_jitter: f32,
     /// Probability that a sample is mirrored across the robot's centre plane (world x = 0, which
-    /// the base, the two agent cameras at x = -/+0.75 and the lights are symmetric about): the
-    /// left and right agent views swap and every view is flipped horizontally, point and hand
-    /// x are negated, the hand's orientation and the rotation commands are reflected, and
+    /// the base, the arm at its home pose, the two agent cameras at x = -/+0.75 and the lights
+    /// are symmetric about): the left and right agent views swap and every view is flipped
+    /// horizontally (the wrist camera too: it sits on the hand's axis of symmetry), point and
+    /// hand x are negated, the hand's orientation and the rotation commands are reflected, and
     /// "left" and "right" swap in the instruction. A kitchen whose "right" drawer stands at
     /// x = -0.25 becomes one whose "left" drawer stands at +0.25: the places where the named
     /// fixture usually is stop being a shortcut (EXPERIMENTS.md, session 20). 0: off.
@@ -248,15 +249,19 @@ fn mirror_view(cameras: &[String], v: usize) -> usize {
     cameras.iter().position(|c| *c == partner).unwrap_or(v)
 }
 
-/// Mirrors a raw (unnormalised) proprioception row ([`proprio_vector`]): hand x negated, the
-/// orientation quaternion (w, x, y, z) reflected to (w, x, -y, -z).
+/// Mirrors a raw (unnormalised) proprioception row ([`proprio_vector`]): hand x negated, and the
+/// hand orientation R becomes M R N, M the world's reflection of x and N the hand's own
+/// reflection of y (the finger axis: palm, fingers and the wrist camera on the hand's x axis are
+/// symmetric under it, so the reflected hand is this proper rotation, and a top-down hand at the
+/// usual yaw keeps its orientation). As a quaternion, (w, x, y, z) becomes (z, -y, -x, w).
 fn mirror_proprio(p: &mut [f32]) {
     p[0] = -p[0];
-    p[5] = -p[5];
-    p[6] = -p[6];
+    let [w, x, y, z] = [p[3], p[4], p[5], p[6]];
+    p[3..7].copy_from_slice(&[z, -y, -x, w]);
 }
 
-/// Mirrors a raw action row (delta position, delta axis-angle, gripper): dx, ry and rz negated.
+/// Mirrors a raw action row (delta position, delta axis-angle, gripper): dx, ry and rz negated
+/// (the rotation command is applied in the world frame, `goal = dR R`, so dR becomes M dR M).
 fn mirror_action(a: &mut [f32]) {
     a[0] = -a[0];
     a[4] = -a[4];
@@ -788,9 +793,15 @@ mod tests {
         // Proprio and actions: reflected before normalisation.
         let mut p = proprio_row(&plain.episodes[0], 1);
         mirror_proprio(&mut p);
-        assert_eq!(&p[..7], &[-(0.25 + 0.01), -0.1, 1.0, 0.1, 0.7, -0.3, -0.6]);
+        assert_eq!(&p[..7], &[-(0.25 + 0.01), -0.1, 1.0, 0.6, -0.3, -0.7, 0.1]);
         norm.normalize_proprio(&mut p);
         assert_eq!(m.proprio, p);
+        // A hand whose x axis points along world y and z down (quaternion (0, s, s, 0)) is its own
+        // mirror image: the quaternion only changes sign.
+        let s2 = std::f32::consts::FRAC_1_SQRT_2;
+        let mut q = vec![0.0, 0.0, 0.0, 0.0, s2, s2, 0.0, 0.0, 0.0];
+        mirror_proprio(&mut q);
+        assert_eq!(&q[3..7], &[0.0, -s2, -s2, 0.0]);
         let mut want = Vec::new();
         for k in 1..3 {
             let mut r = vec![-0.1 * k as f32, 0.2, 0.3, 0.4, -0.5, -0.6, 1.0];
