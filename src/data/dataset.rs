@@ -557,8 +557,15 @@ impl Dataset {
             let &(e, end) = self.index.get(id).ok_or_else(|| DataError::Invalid(format!("sample {id} out of range (len {})", self.len())))?;
             let ep = &self.episodes[e];
             let flip = self.augment.mirrors(id);
-            let lang = if flip { mirror_instruction(&ep.lang) } else { ep.lang.clone() };
-            let emb = self.embeddings.get(&lang).ok_or_else(|| DataError::Invalid(format!("no text embedding for the mirrored instruction {lang:?}")))?;
+            // Allocates only for a mirrored sample (the plain path keeps no per-sample String).
+            let mirrored;
+            let lang = if flip {
+                mirrored = mirror_instruction(&ep.lang);
+                &mirrored
+            } else {
+                &ep.lang
+            };
+            let emb = self.embeddings.get(lang).ok_or_else(|| DataError::Invalid(format!("no text embedding for the mirrored instruction {lang:?}")))?;
             b.lang.extend(self.normalizer.normalize_lang(emb)?);
             for i in 0..self.context {
                 let t = (end + i + 1).saturating_sub(self.context);
