@@ -13,10 +13,10 @@ EPISODES=${DEMO_EPISODES:-50}
 # Three DART-perturbed demos of each kitchen (--noise-seed 0, 1, 2): EXPERIMENTS.md R0m / R2m.
 NOISE_SEEDS=${DEMO_NOISE_SEEDS:-3}
 # Epochs of the cosine schedule: 50 kitchens x 3 noise seeds x 2 tasks (all for training) are
-# 18,093 samples, 566 batches an epoch; 4 epochs, of which the 2000 steps run 88%, as the fusion
-# study (it turns steps into epochs the same way). The demo files are byte-identical to that
-# study's Drawer demos, so the demo trains its cond_on_pc cell of seed 0.
-EPOCHS=${DEMO_EPOCHS:-4}
+# 18,093 samples, plus the first 10 steps of each demo twice more (configs/demo.toml's
+# start_repeat) 24,093, 752 batches an epoch; 3 epochs, of which the 2000 steps run 89%.
+# The demo files are byte-identical to the fusion study's Drawer demos.
+EPOCHS=${DEMO_EPOCHS:-3}
 # The model (configs/demo.toml: the tiny size, point-conditioned fusion; see that file for why).
 CONFIG=${DEMO_CONFIG:-configs/demo.toml}
 DIR=${DEMO_DIR:-runs/demo}

@@ -4,7 +4,9 @@
 # on 200 eval-split episodes: demo 47%, base 59.5%, more 64.5%, dagger 71%).
 #
 #   scripts/r2.sh collect   # the demo's 50 kitchens x 3 noise seeds per task, and 100 more kitchens
-#   scripts/r2.sh base      # configs/demo.toml, 8 full epochs (4,520 steps) -> $OUT/base
+#   scripts/r2.sh base      # configs/demo.toml, 8 full epochs -> $OUT/base (measured at 4,520
+#                           # steps, before demo.toml sampled the start states 3 times; with them
+#                           # 8 epochs are 6,024 steps: the chain is not measured that way)
 #   scripts/r2.sh more      # base fine-tuned 3 epochs on all of it (configs/r2_ft.toml) -> $OUT/more
 #   scripts/r2.sh dagger    # 50 new kitchens per task driven by `more`, labelled by the expert
 #                           # (catch-up chunks), and `more` fine-tuned 3 epochs on everything -> $OUT/dagger
