@@ -189,41 +189,65 @@ pub fn farthest_point_sampling(xyz: &[[f32; 3]], n: usize) -> Vec<usize> {
 /// Voxel pre-filter: indices (increasing) of the lowest-index point of each occupied cube of side
 /// `cell` metres, the grid anchored at the cloud's lower corner. Non-finite points are dropped.
 pub fn voxel_filter(xyz: &[[f32; 3]], cell: f32) -> Vec<u32> {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for p in xyz.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
+    VoxelCloud::new(xyz).filter(cell)
+}
+
+/// The finite points of a cloud as offsets from its lower corner, with their indices: what every
+/// [`voxel_filter`] pass of [`voxel_presample`] reads, computed once instead of once per pass.
+struct VoxelCloud {
+    /// The cloud's box: `hi - lo` per axis (lower corner at the origin of `pts`).
+    extent: [f32; 3],
+    /// (index, point - lower corner) of each finite point, in index order.
+    pts: Vec<(u32, [f32; 3])>,
+}
+
+impl VoxelCloud {
+    fn new(xyz: &[[f32; 3]]) -> VoxelCloud {
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        let finite = |p: &[f32; 3]| p.iter().all(|v| v.is_finite());
+        for p in xyz.iter().filter(|p| finite(p)) {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
         }
+        let pts = xyz
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| finite(p))
+            .map(|(i, p)| (i as u32, std::array::from_fn(|k| p[k] - lo[k])))
+            .collect();
+        VoxelCloud { extent: std::array::from_fn(|k| hi[k] - lo[k]), pts }
     }
-    if !(lo[0] <= hi[0]) {
-        return Vec::new();
-    }
-    // A dense occupancy bitmap over the cloud's box: one bit a cell, at most 2^27 cells (16 MiB);
-    // a coarser cell where the box would need more.
-    let need = |c: f32| -> [usize; 3] { std::array::from_fn(|k| ((hi[k] - lo[k]) / c) as usize + 1) };
-    let mut cell = cell.max(1e-6);
-    while need(cell).iter().map(|&g| g as f64).product::<f64>() > (1u64 << 27) as f64 {
-        cell *= 1.25;
-    }
-    let g = need(cell);
-    let inv = 1.0 / cell;
-    let mut bits = vec![0u64; (g[0] * g[1] * g[2]).div_ceil(64)];
-    let mut out = Vec::new();
-    for (i, p) in xyz.iter().enumerate() {
-        if !p.iter().all(|v| v.is_finite()) {
-            continue;
+
+    /// [`voxel_filter`] at side `cell`.
+    fn filter(&self, cell: f32) -> Vec<u32> {
+        if self.pts.is_empty() {
+            return Vec::new();
         }
-        let ix: [usize; 3] = std::array::from_fn(|k| (((p[k] - lo[k]) * inv) as usize).min(g[k] - 1));
-        let c = (ix[2] * g[1] + ix[1]) * g[0] + ix[0];
-        let (w, b) = (c / 64, 1u64 << (c % 64));
-        if bits[w] & b == 0 {
-            bits[w] |= b;
-            out.push(i as u32);
+        // A dense occupancy bitmap over the cloud's box: one bit a cell, at most 2^27 cells
+        // (16 MiB); a coarser cell where the box would need more.
+        let need = |c: f32| -> [usize; 3] { std::array::from_fn(|k| (self.extent[k] / c) as usize + 1) };
+        let mut cell = cell.max(1e-6);
+        while need(cell).iter().map(|&g| g as f64).product::<f64>() > (1u64 << 27) as f64 {
+            cell *= 1.25;
         }
+        let g = need(cell);
+        let inv = 1.0 / cell;
+        let mut bits = vec![0u64; (g[0] * g[1] * g[2]).div_ceil(64)];
+        let mut out = Vec::new();
+        for &(i, d) in &self.pts {
+            let ix: [usize; 3] = std::array::from_fn(|k| ((d[k] * inv) as usize).min(g[k] - 1));
+            let c = (ix[2] * g[1] + ix[1]) * g[0] + ix[0];
+            let (w, b) = (c / 64, 1u64 << (c % 64));
+            if bits[w] & b == 0 {
+                bits[w] |= b;
+                out.push(i);
+            }
+        }
+        out
     }
-    out
 }
 
 /// The FPS candidates for keeping `n` of `xyz`: every index when `factor` is 0 or the cloud has at
@@ -239,10 +263,11 @@ pub fn voxel_presample(xyz: &[[f32; 3]], n: usize, factor: usize) -> Vec<u32> {
     if factor == 0 || n == 0 || m <= target + target / 3 {
         return all();
     }
+    let cloud = VoxelCloud::new(xyz);
     let mut cell = 0.02f32;
     let mut best: Option<Vec<u32>> = None;
     for _ in 0..6 {
-        let kept = voxel_filter(xyz, cell);
+        let kept = cloud.filter(cell);
         let c = kept.len();
         let good = c >= n;
         if good && (c as f64) <= 1.5 * target as f64 && (c as f64) >= target as f64 / 1.5 {
