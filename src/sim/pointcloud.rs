@@ -203,21 +203,21 @@ struct VoxelCloud {
 
 impl VoxelCloud {
     fn new(xyz: &[[f32; 3]]) -> VoxelCloud {
+        let mut pts: Vec<(u32, [f32; 3])> =
+            xyz.iter().enumerate().filter(|(_, p)| p.iter().all(|v| v.is_finite())).map(|(i, &p)| (i as u32, p)).collect();
         let mut lo = [f32::INFINITY; 3];
         let mut hi = [f32::NEG_INFINITY; 3];
-        let finite = |p: &[f32; 3]| p.iter().all(|v| v.is_finite());
-        for p in xyz.iter().filter(|p| finite(p)) {
+        for (_, p) in &pts {
             for k in 0..3 {
                 lo[k] = lo[k].min(p[k]);
                 hi[k] = hi[k].max(p[k]);
             }
         }
-        let pts = xyz
-            .iter()
-            .enumerate()
-            .filter(|(_, p)| finite(p))
-            .map(|(i, p)| (i as u32, std::array::from_fn(|k| p[k] - lo[k])))
-            .collect();
+        for (_, p) in &mut pts {
+            for k in 0..3 {
+                p[k] -= lo[k];
+            }
+        }
         VoxelCloud { extent: std::array::from_fn(|k| hi[k] - lo[k]), pts }
     }
 
