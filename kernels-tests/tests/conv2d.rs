@@ -52,6 +52,17 @@ fn parity_tiles_past_64_channels_and_pixels() {
     case([2, 19, 9, 11], [70, 19, 3, 3], 1, 1, true, 8);
 }
 
+#[test]
+fn parity_shallow_convs_the_cpu_runs_direct() {
+    if !gpu_available() {
+        return;
+    }
+    // The CPU's direct path (at most 16 input channels, 9+ taps, 8+ outputs): a stem-like 7x7/2
+    // with 13 outputs (a partial tile of 6 channels) and 16 channels at 3x3.
+    case([2, 3, 17, 16], [13, 3, 7, 7], 2, 3, true, 9);
+    case([1, 16, 9, 18], [8, 16, 3, 3], 1, 1, false, 10);
+}
+
 fn err(r: fpvnet::Result<Tensor>) -> String {
     r.expect_err("expected an error").to_string()
 }
@@ -108,6 +119,9 @@ fn gradients_match_cpu_and_stay_on_gpu() {
         ([2, 6, 9, 8], [7, 6, 3, 3], 2, 1, 43),
         ([2, 6, 9, 7], [5, 6, 1, 1], 2, 0, 44),
         ([1, 3, 6, 5], [2, 3, 2, 3], 1, 0, 45),
+        // The CPU's direct forward and weight gradient (output rows of 8 pixels).
+        ([2, 3, 18, 16], [9, 3, 7, 7], 2, 3, 46),
+        ([2, 8, 6, 8], [16, 8, 3, 3], 1, 1, 47),
     ] {
         let ins = [rand_tensor(&xs, seed), rand_tensor(&ws, seed + 1), rand_tensor(&[ws[0]], seed + 2)];
         parity(&format!("d conv2d x {xs:?} w {ws:?} s{s} p{p}"), &ins, 1e-4, 1e-3, |t| {

@@ -152,6 +152,9 @@ pub fn conv2d_backward_weight(x: &[f32], dy: &[f32], g: &Conv2dGeom) -> Vec<f32>
     if super::algorithm(g) == super::Algorithm::WholeMap {
         return super::whole_map::backward_weight(x, dy, g);
     }
+    if super::direct::weight_eligible(g) {
+        return super::direct::backward_weight(x, dy, g);
+    }
     if one_gemm_weight_gradient(g) {
         return backward_weight_one_gemm(x, dy, g);
     }
@@ -298,6 +301,14 @@ mod backward_tests {
             ([17, 5, 1, 1], [4, 5, 3, 3], 1, 1),
             ([16, 3, 2, 1], [4, 3, 3, 2], 1, 1),
             ([16, 4, 3, 3], [5, 4, 5, 5], 1, 2),
+            // Direct weight gradients (at most 16 input channels, 9+ taps, 8+ outputs, wo % 8 ==
+            // 0): the 64 px stem, 13 outputs (a partial tile of 6), an odd depth (3 x 5 x 5),
+            // stride 3, 16 channels at stride 2, more images than partial sums.
+            ([3, 3, 64, 64], [16, 3, 7, 7], 2, 3),
+            ([2, 2, 16, 15], [13, 2, 5, 5], 1, 2),
+            ([2, 3, 23, 24], [8, 3, 5, 5], 3, 2),
+            ([2, 16, 16, 16], [32, 16, 3, 3], 2, 1),
+            ([19, 1, 8, 8], [8, 1, 3, 3], 1, 1),
         ] {
             let g = Conv2dGeom::new(x, w, s, p).unwrap();
             assert_eq!(one_gemm_weight_gradient(&g), g.o * g.depth() >= 1 << 20, "{g:?}");
@@ -305,6 +316,9 @@ mod backward_tests {
             let wv = rand(w.iter().product(), 2);
             let dy = rand(g.b * g.o * g.pixels(), 3);
             let (dx, dw) = naive(&xv, &wv, &dy, &g);
+            if g.c <= 16 && g.kh * g.kw >= 9 && g.depth() <= 256 && g.o >= 8 && g.wo % 8 == 0 && crate::backend::cpu::has_avx2_fma() {
+                assert!(super::super::direct::weight_eligible(&g), "{g:?} should take the direct weight gradient");
+            }
             close(&conv2d_backward_input(&dy, &wv, &g), &dx, &format!("dx {g:?}"));
             close(&conv2d_backward_weight(&xv, &dy, &g), &dw, &format!("dw {g:?}"));
         }

@@ -1,4 +1,6 @@
-//! 2-D convolution on the CPU (NCHW, groups = 1, zero padding). 3x3 stride-1 convs with enough
+//! 2-D convolution on the CPU (NCHW, groups = 1, zero padding). Shallow convs (at most 16
+//! input channels, 9+ taps: the ResNet stems, the tiny ResNets' first stage) run direct, from
+//! one padded copy of each image, for the forward and the weight gradient. 3x3 stride-1 convs with enough
 //! channels use Winograd F(2x2, 3x3) (2.25x fewer multiplies; the CPU is GEMM-bound, so this is
 //! the lever that matters), for the forward, the input gradient (the forward of the flipped
 //! kernel) and the weight gradient alike; other convs im2col over column tiles that fit in
@@ -7,11 +9,12 @@
 //! tiny preset's 2x2 maps) are one dense GEMM over a training batch. Work items go to rayon with
 //! each GEMM kept on its thread where its shape allows, or run in order with the GEMM splitting
 //! itself over rayon.
-//! Files: `winograd.rs`, `im2col.rs`, `whole_map.rs` (the algorithms), `gemm.rs` (how their GEMMs share the
+//! Files: `direct.rs`, `winograd.rs`, `im2col.rs`, `whole_map.rs` (the algorithms), `gemm.rs` (how their GEMMs share the
 //! cores), `backward.rs` (input and weight gradients); which algorithm runs is decided once, by
 //! [`algorithm`]. GPU twin: `shaders/conv2d.wgsl` (direct implicit GEMM).
 
 mod backward;
+mod direct;
 mod gemm;
 mod im2col;
 mod whole_map;
@@ -27,6 +30,8 @@ use std::mem::MaybeUninit;
 /// How a convolution (its forward, and its weight gradient) is computed on the CPU.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Algorithm {
+    /// Direct, from zero-padded phase rows of each image (`direct.rs`): few input channels.
+    Direct,
     /// Winograd F(2x2, 3x3) (`winograd.rs`).
     Winograd,
     /// im2col tiles + GEMM, or the input itself as the GEMM operand for pointwise convs (`im2col.rs`).
@@ -57,16 +62,25 @@ pub const WHOLE_MAP_MIN_BATCH: usize = 16;
 /// it wins from 64 channels on the same column rule (64 channels at 32x32: 0.45-0.57x of im2col's
 /// time, 128 at 16x16: 0.76-0.92x, on 2 threads) and loses below (16 at 16x16: 1.2-1.9x).
 /// Whole-map convs ([`is_whole_map`]) from [`WHOLE_MAP_MIN_BATCH`] on take [`Algorithm::WholeMap`]
-/// for all three passes (its input and weight gradients follow this choice too).
+/// for all three passes (its input and weight gradients follow this choice too). Shallow convs
+/// ([`direct_eligible`]: at most 16 input channels, 9+ taps, depth at most 256, 8+ outputs)
+/// take [`Algorithm::Direct`] on CPUs with AVX2 + FMA, ahead of Winograd.
 pub fn algorithm(g: &Conv2dGeom) -> Algorithm {
     let cols = g.b * g.ho.div_ceil(2) * g.wo.div_ceil(2);
     if is_whole_map(g) && g.b >= WHOLE_MAP_MIN_BATCH {
         Algorithm::WholeMap
+    } else if direct::eligible(g) {
+        Algorithm::Direct
     } else if winograd_eligible(g) && (g.b >= 2 || g.c >= 64) && cols >= (g.o * g.c / 2048).max(32) {
         Algorithm::Winograd
     } else {
         Algorithm::Im2col
     }
+}
+
+/// Whether [`Algorithm::Direct`] can compute this conv on this CPU (see [`algorithm`]).
+pub fn direct_eligible(g: &Conv2dGeom) -> bool {
+    direct::eligible(g)
 }
 
 /// `y[b, o, oy, ox] = bias[o] + sum_{c, ki, kj} x[b, c, oy*s + ki - p, ox*s + kj - p] * w[o, c, ki, kj]`
@@ -80,6 +94,7 @@ pub fn conv2d(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -
 pub fn conv2d_using(alg: Algorithm, x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
     assert!(alg != Algorithm::Winograd || (g.kh == 3 && g.kw == 3 && g.stride == 1), "conv2d_using: Winograd needs a 3x3 stride-1 conv, found {g:?}");
     assert!(alg != Algorithm::WholeMap || is_whole_map(g), "conv2d_using: WholeMap needs a window over the whole map, found {g:?}");
+    assert!(alg != Algorithm::Direct || direct::eligible(g), "conv2d_using: Direct needs at most 16 input channels, 9+ taps, 8+ outputs and AVX2, found {g:?}");
     let p = g.pixels();
     let k = g.depth();
     if g.b * g.o * p == 0 {
@@ -93,6 +108,7 @@ pub fn conv2d_using(alg: Algorithm, x: &[f32], weight: &[f32], bias: Option<&[f3
     let mut y = uninit_output(g.b * g.o * p);
     let out = OutPtr(y.as_mut_ptr() as *mut f32);
     match alg {
+        Algorithm::Direct => direct::conv(x, weight, bias, g, out),
         Algorithm::Winograd => winograd::winograd_3x3(x, weight, bias, g, out),
         Algorithm::Im2col => im2col::im2col_conv(x, weight, bias, g, out),
         Algorithm::WholeMap => whole_map::conv(x, weight, bias, g, out.0),
@@ -221,18 +237,52 @@ mod tests {
     }
 
     #[test]
+    fn direct_matches_naive() {
+        // The stems (64 and 128 px; batch 1 in row bands), partial register tiles (13 outputs;
+        // widths not a multiple of 16), strides 1-3, paddings 0-3, 1 to 16 input channels.
+        let shapes: [([usize; 4], [usize; 4], usize, usize); 8] = [
+            ([2, 3, 64, 64], [16, 3, 7, 7], 2, 3),
+            ([1, 3, 128, 128], [8, 3, 7, 7], 2, 3),
+            ([2, 2, 17, 13], [13, 2, 3, 3], 1, 1),
+            ([3, 1, 9, 11], [8, 1, 5, 5], 3, 2),
+            ([2, 3, 23, 21], [8, 3, 7, 7], 2, 0),
+            ([1, 4, 7, 40], [12, 4, 3, 4], 2, 1),
+            ([3, 16, 16, 16], [16, 16, 3, 3], 1, 1),
+            ([2, 16, 9, 16], [32, 16, 3, 3], 2, 1),
+        ];
+        for (x, w, s, p) in shapes {
+            let g = Conv2dGeom::new(x, w, s, p).unwrap();
+            if !crate::backend::cpu::has_avx2_fma() {
+                assert!(!direct_eligible(&g));
+                continue;
+            }
+            assert_eq!(algorithm(&g), Algorithm::Direct, "{g:?}");
+            check_using(Algorithm::Direct, x, w, s, p, true);
+            check_using(Algorithm::Direct, x, w, s, p, false);
+        }
+        // Not for 17+ input channels, fewer than 9 taps or fewer than 8 outputs.
+        assert_ne!(algorithm(&Conv2dGeom::new([2, 17, 9, 9], [8, 17, 3, 3], 1, 1).unwrap()), Algorithm::Direct);
+        assert_ne!(algorithm(&Conv2dGeom::new([2, 4, 9, 9], [8, 4, 1, 1], 1, 0).unwrap()), Algorithm::Direct);
+        assert_ne!(algorithm(&Conv2dGeom::new([2, 3, 9, 9], [7, 3, 3, 3], 1, 1).unwrap()), Algorithm::Direct);
+    }
+
+    #[test]
     fn forward_algorithm_follows_batch_and_tiles() {
         let pick = |b: usize, c: usize, s: usize| algorithm(&Conv2dGeom::new([b, c, s, s], [c, c, 3, 3], 1, 1).unwrap());
         // Batch 1 (a rollout's inference): Winograd for the first two ResNet-18 stages of a 128 px
         // view (64 and 128 channels, 256 and 64 tiles), im2col for the last two (16 and 4 tiles)
         // and for the tiny preset's narrow stages.
-        for (c, s, alg) in [(64, 32, Algorithm::Winograd), (128, 16, Algorithm::Winograd), (256, 8, Algorithm::Im2col), (512, 4, Algorithm::Im2col), (16, 16, Algorithm::Im2col), (32, 8, Algorithm::Im2col)] {
+        for (c, s, alg) in [(64, 32, Algorithm::Winograd), (128, 16, Algorithm::Winograd), (256, 8, Algorithm::Im2col), (512, 4, Algorithm::Im2col), (32, 8, Algorithm::Im2col)] {
             assert_eq!(pick(1, c, s), alg, "b1 {c}@{s}");
         }
-        // A training batch: Winograd at the tiny preset's stages (16 ch at 16x16 .. 64 at 4x4),
+        // A training batch: Winograd at the tiny preset's stages from 32 ch at 8x8 to 64 at 4x4,
         // the dense whole-map GEMM at its last (128 at 2x2), which batch 1 leaves to im2col.
-        for (c, s) in [(16, 16), (32, 8), (64, 4)] {
+        for (c, s) in [(32, 8), (64, 4)] {
             assert_eq!(pick(32, c, s), Algorithm::Winograd, "b32 {c}@{s}");
+        }
+        // The first stage (16 channels) goes direct at every batch where the CPU allows.
+        for b in [1, 32] {
+            assert_eq!(pick(b, 16, 16) == Algorithm::Direct, crate::backend::cpu::has_avx2_fma(), "b{b} 16@16");
         }
         assert_eq!(pick(32, 128, 2), Algorithm::WholeMap);
         assert_eq!(pick(WHOLE_MAP_MIN_BATCH, 128, 2), Algorithm::WholeMap);
@@ -244,7 +294,7 @@ mod tests {
         assert_eq!(pick(8, 64, 4), Algorithm::Winograd); // 32 columns, small weights
         // Never for what Winograd cannot compute.
         assert_eq!(algorithm(&Conv2dGeom::new([32, 64, 16, 16], [64, 64, 3, 3], 2, 1).unwrap()), Algorithm::Im2col);
-        assert_eq!(algorithm(&Conv2dGeom::new([32, 8, 16, 16], [64, 8, 3, 3], 1, 1).unwrap()), Algorithm::Im2col);
+        assert_ne!(algorithm(&Conv2dGeom::new([32, 8, 16, 16], [64, 8, 3, 3], 1, 1).unwrap()), Algorithm::Winograd);
     }
 
     #[test]
