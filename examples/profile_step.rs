@@ -1,9 +1,11 @@
 //! Where a policy's training step spends its time, op by op (`fpvnet::autograd::profile`).
 //!
 //! `cargo run --release --example profile_step -- [CONFIG] [--batch B] [--steps N] [--variant V]
-//! [--by-shape] [--infer]` (CONFIG: a name under configs/, default `tiny`; B default 32; N default
-//! 5 after 2 warm-up steps; `--by-shape`: one row per op and input shapes; `--infer`: time
-//! `Policy::sample` at batch B, default 1, instead of a training step, as the inference bench)
+//! [--by-shape] [--infer] [--off-pool]` (CONFIG: a name under configs/, default `tiny`; B default
+//! 32; N default 5 after 2 warm-up steps; `--by-shape`: one row per op and input shapes; `--infer`:
+//! time `Policy::sample` at batch B, default 1, instead of a training step, as the inference bench;
+//! `--off-pool`: run on the main thread instead of a rayon worker, as `fpv train` did before
+//! `backend::cpu::on_pool`)
 //! runs forward + backward + AdamW on `Observation::synthetic` (the policy benches' batch) and
 //! prints a Markdown table: each op's forward and backward milliseconds per step and share of the
 //! measured step. Forward times are the wall time between consecutive recorded ops (see the
@@ -18,6 +20,14 @@ use rand::SeedableRng;
 use std::time::Instant;
 
 fn main() -> Result<()> {
+    if std::env::args().any(|a| a == "--off-pool") {
+        run()
+    } else {
+        fpvnet::backend::cpu::on_pool(run)
+    }
+}
+
+fn run() -> Result<()> {
     let mut args = std::env::args().skip(1);
     let (mut name, mut batch, mut steps, mut variant, mut by_shape, mut infer) = ("tiny".to_string(), None, 5u64, None, false, false);
     while let Some(a) = args.next() {
@@ -28,8 +38,9 @@ fn main() -> Result<()> {
             "--variant" => variant = Some(val("a variant name")?),
             "--by-shape" => by_shape = true,
             "--infer" => infer = true,
+            "--off-pool" => {}
             s if !s.starts_with('-') => name = s.to_string(),
-            s => bail!("unknown argument {s:?}: expected [CONFIG] [--batch B] [--steps N] [--variant V] [--by-shape] [--infer]"),
+            s => bail!("unknown argument {s:?}: expected [CONFIG] [--batch B] [--steps N] [--variant V] [--by-shape] [--infer] [--off-pool]"),
         }
     }
     let path = format!("{}/configs/{name}.toml", env!("CARGO_MANIFEST_DIR"));

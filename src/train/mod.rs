@@ -407,7 +407,15 @@ fn batches_per_epoch(samples: usize, batch_size: usize) -> u64 {
 /// position, same optimiser and EMA state, so its weights are bit-identical to a run that was
 /// never interrupted, and `metrics.jsonl` is cut back to the checkpoint first, so that every
 /// step is logged once.
+///
+/// The loop runs on a worker of its own rayon pool (`backend::cpu::on_pool`), where the CPU
+/// kernels' parallel loops start without a hand-off to another thread.
 pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSummary> {
+    crate::backend::cpu::on_pool(move || train_here(args, text))
+}
+
+/// [`train`] on the calling thread.
+fn train_here(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSummary> {
     let cfg = &args.config;
     if text.dim() != cfg.model.text_dim {
         bail!(
