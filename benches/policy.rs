@@ -36,7 +36,15 @@ fn sync(dev: Device) {
     }
 }
 
+/// The pool the timed calls run on: `fpv train` runs its loop on a rayon worker
+/// (`backend::cpu::on_pool`) and `fpv eval` its episodes, so the benches do too (one hand-off per
+/// iteration instead of one per op).
+fn pool() -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new().stack_size(8 << 20).build().unwrap()
+}
+
 fn inference(c: &mut Criterion) {
+    let pool = pool();
     let mut g = c.benchmark_group("policy_inference");
     g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
     for dev in devices() {
@@ -47,9 +55,11 @@ fn inference(c: &mut Criterion) {
             let mut rng = rand::rngs::StdRng::seed_from_u64(0);
             g.bench_function(format!("{name}/{dev:?}/b1_4ddim"), |bch| {
                 bch.iter(|| {
-                    let a = model.sample(&o, &mut rng).unwrap();
-                    sync(dev);
-                    a
+                    pool.install(|| {
+                        let a = model.sample(&o, &mut rng).unwrap();
+                        sync(dev);
+                        a
+                    })
                 })
             });
         }
@@ -58,6 +68,7 @@ fn inference(c: &mut Criterion) {
 }
 
 fn train_step(c: &mut Criterion) {
+    let pool = pool();
     let mut g = c.benchmark_group("policy_train_step");
     g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(5));
     for dev in devices() {
@@ -73,10 +84,12 @@ fn train_step(c: &mut Criterion) {
             let mut rng = rand::rngs::StdRng::seed_from_u64(0);
             g.bench_function(format!("{label}/{dev:?}/b{b}"), |bch| {
                 bch.iter(|| {
-                    let loss = model.loss(&o, &a, &mut rng).unwrap();
-                    let grads = backward(&loss).unwrap();
-                    opt.step(&grads).unwrap();
-                    sync(dev);
+                    pool.install(|| {
+                        let loss = model.loss(&o, &a, &mut rng).unwrap();
+                        let grads = backward(&loss).unwrap();
+                        opt.step(&grads).unwrap();
+                        sync(dev);
+                    })
                 })
             });
         }
