@@ -8,15 +8,18 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 GROUP=${DEMO_GROUP:-Drawer}
 DEMOS=${DEMO_DEMOS:-50}
-STEPS=${DEMO_STEPS:-2000}
+# 3000 steps since session 22, when the training step got faster (direct shallow convs, the loop
+# on a rayon worker): over four training seeds 3000 steps beat 2000 (EXPERIMENTS.md, session 22).
+STEPS=${DEMO_STEPS:-3000}
 EPISODES=${DEMO_EPISODES:-50}
 # Three DART-perturbed demos of each kitchen (--noise-seed 0, 1, 2): EXPERIMENTS.md R0m / R2m.
 NOISE_SEEDS=${DEMO_NOISE_SEEDS:-3}
 # Epochs of the cosine schedule: 50 kitchens x 3 noise seeds x 2 tasks (all for training) are
 # 18,093 samples, plus the first 10 steps of each demo twice more (configs/demo.toml's
-# start_repeat) 24,093, 752 batches an epoch; 3 epochs, of which the 2000 steps run 89%.
+# start_repeat) 24,093, 752 batches an epoch; 4 epochs (3,008 batches), of which the 3000 steps
+# run all but the last 8 batches.
 # The demo files are byte-identical to the fusion study's Drawer demos.
-EPOCHS=${DEMO_EPOCHS:-3}
+EPOCHS=${DEMO_EPOCHS:-4}
 # The model (configs/demo.toml: the tiny size, point-conditioned fusion; see that file for why).
 CONFIG=${DEMO_CONFIG:-configs/demo.toml}
 DIR=${DEMO_DIR:-runs/demo}
