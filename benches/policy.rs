@@ -40,7 +40,7 @@ fn sync(dev: Device) {
 /// (`backend::cpu::on_pool`) and `fpv eval` its episodes, so the benches do too (one hand-off per
 /// iteration instead of one per op).
 fn pool() -> rayon::ThreadPool {
-    rayon::ThreadPoolBuilder::new().stack_size(8 << 20).build().unwrap()
+    fpvnet::backend::cpu::worker_pool().unwrap()
 }
 
 fn inference(c: &mut Criterion) {

@@ -29,11 +29,17 @@ pub mod adamw;
 /// loader, a channel) and that itself uses rayon never waits for `f`'s workers. Falls back to
 /// running `f` here if the pool cannot be built.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    // Worker threads get the main thread's stack size (8 MiB) rather than std's 2 MiB default.
-    match rayon::ThreadPoolBuilder::new().stack_size(8 << 20).thread_name(|i| format!("fpv-cpu-{i}")).build() {
+    match worker_pool() {
         Ok(pool) => pool.install(f),
         Err(_) => f(),
     }
+}
+
+/// The pool [`on_pool`] runs on (`RAYON_NUM_THREADS` threads, else one per core), for callers
+/// that run many calls on it (the policy benches). Worker threads get the main thread's stack
+/// size (8 MiB) rather than std's 2 MiB default.
+pub fn worker_pool() -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new().stack_size(8 << 20).thread_name(|i| format!("fpv-cpu-{i}")).build()
 }
 
 /// Whether this CPU has AVX2 and FMA, the features of the kernels' `*_avx2` variants (std caches
