@@ -784,7 +784,7 @@ mod tests {
             noise_seed: 0,
             part_shift: 0,
             crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
-            expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true }),
+            expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true, push: false }),
         }
     }
 

@@ -137,6 +137,10 @@ pub struct ExpertRecord {
     pub max_action: f64,
     /// Whether the Drawer tasks approached the handle along the funnel (`--expert-approach funnel`).
     pub funnel: bool,
+    /// Whether CloseDrawer pushed the drawer front instead of grasping the handle
+    /// (`--expert-approach push`; absent in files written before it existed).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub push: bool,
 }
 
 /// Component order of a stored quaternion.

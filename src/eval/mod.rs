@@ -66,6 +66,16 @@ pub struct EpisodeResult {
     /// Distance (m) from the hand to that stage's target at the end (None when finished).
     #[serde(default)]
     pub target_dist: Option<f64>,
+    /// How far the policy's states got through the script by the script's own conditions: the
+    /// stages finished before any stage ran out of its steps (`stage` alone cannot say it: a
+    /// stage that times out hands over to the next, so a hand that never came near a drawer
+    /// handle still ends a 250-step episode in stage 3). `None` in files written before it.
+    #[serde(default)]
+    pub reached: Option<usize>,
+    /// The hand's closest approach (m) to the position target of the first stage not reached
+    /// (None when every stage was, or in older files).
+    #[serde(default)]
+    pub reach_dist: Option<f64>,
     /// Root mean square difference between the policy's motion commands and the shadow expert's
     /// (in the training demos' style when they record it), in action units ([-1, 1] per component), over the episode.
     #[serde(default)]
@@ -224,18 +234,26 @@ impl Report {
             if fails.is_empty() {
                 continue;
             }
+            // Files from before `reached` existed say only where the script stood at the end.
+            let by_reached = fails.iter().all(|e| e.reached.is_some());
             let mut hist = vec![0usize; fails[0].stages + 1];
             for e in &fails {
-                if let Some(h) = hist.get_mut(e.stage) {
+                if let Some(h) = hist.get_mut(if by_reached { e.reached.unwrap_or(0) } else { e.stage }) {
                     *h += 1;
                 }
             }
-            let hist: Vec<String> = hist.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, n)| format!("stage {i}: {n}")).collect();
-            s += &format!("{}: {} failures; expert stage at the end ({} stages): {}\n", t.task, fails.len(), fails[0].stages, hist.join(", "));
+            let hist: Vec<String> = hist.iter().enumerate().filter(|(_, &n)| n > 0).map(|(i, n)| format!("{i}: {n}")).collect();
+            let what = if by_reached { "stages of the expert's script reached" } else { "expert stage at the end" };
+            s += &format!("{}: {} failures; {what} ({} stages): {}\n", t.task, fails.len(), fails[0].stages, hist.join(", "));
             for e in fails {
                 let dist = e.target_dist.map_or("-".to_string(), |d| format!("{d:.3} m"));
+                let reached = match (e.reached, e.reach_dist) {
+                    (Some(r), Some(d)) => format!("reached {r}/{}, closest {d:.3} m to stage {r}'s target; ", e.stages),
+                    (Some(r), None) => format!("reached {r}/{}; ", e.stages),
+                    _ => String::new(),
+                };
                 s += &format!(
-                    "  seed {} ({:?}): stage {}/{}, {dist} from its target, action rmse {:.3}, gripper agreement {:.0}%\n",
+                    "  seed {} ({:?}): {reached}at the end stage {}/{}, {dist} from its target, action rmse {:.3}, gripper agreement {:.0}%\n",
                     e.seed,
                     e.instruction,
                     e.stage,

@@ -77,7 +77,18 @@ pub fn shadow_expert(env: &Env, seed: u64, record: Option<ExpertRecord>) -> Expe
     let e = Expert::new(env, seed).with_noise(0.0);
     match record {
         None => e,
-        Some(r) => e.with_gain(r.gain).with_max_action(r.max_action).with_approach(env, if r.funnel { Approach::Funnel } else { Approach::Waypoints }),
+        Some(r) => e.with_gain(r.gain).with_max_action(r.max_action).with_approach(env, record_approach(&r)),
+    }
+}
+
+/// The approach a demo file's expert record names.
+pub fn record_approach(r: &ExpertRecord) -> Approach {
+    if r.push {
+        Approach::Push
+    } else if r.funnel {
+        Approach::Funnel
+    } else {
+        Approach::Waypoints
     }
 }
 
@@ -190,7 +201,10 @@ fn rollout(
                 let target_dist = shadow.current_target(&env).map(|(p, _)| {
                     round6((0..3).map(|i| (p[i] - hand[i]).powi(2)).sum::<f64>().sqrt())
                 });
+                let (reached, reach_dist) = shadow.reached();
                 return Ok(EpisodeResult {
+                    reached: Some(reached),
+                    reach_dist: reach_dist.map(round6),
                     task: spec.name.into(),
                     group: spec.group.into(),
                     episode,

@@ -70,6 +70,13 @@ pub struct Expert {
     max_action: f64,
     approach: Approach,
     catch_up: bool,
+    /// Stages finished by their own condition before any stage ran out of steps (see
+    /// [`Expert::reached`]).
+    reached: usize,
+    /// Whether a stage has run out of its steps.
+    timed_out: bool,
+    /// The hand's closest approach so far to the target of stage `reached`.
+    reach_dist: f64,
 }
 
 /// How the expert approaches a part it grasps (`fpv collect --expert-approach`; Drawer tasks only
@@ -86,6 +93,35 @@ pub enum Approach {
     /// the hand's position, so a hand a few cm off sideways stays above the part and is led in,
     /// rather than descending beside it.
     Funnel,
+    /// CloseDrawer only (every other task as [`Approach::Waypoints`]): no grasp. The closed hand
+    /// goes to a point 10 cm in front of the handle at its height (by way of a point 7 cm above
+    /// that) and pushes the drawer home. A hand a few cm off the handle in any direction still
+    /// meets the drawer front, where the grasp needs the fingers around the 18 mm bar within 6 mm.
+    Push,
+}
+
+impl Approach {
+    /// The names `fpv collect --expert-approach` takes, in declaration order.
+    pub const NAMES: [&'static str; 3] = ["waypoints", "funnel", "push"];
+
+    /// The approach of a name in [`Approach::NAMES`].
+    pub fn parse(s: &str) -> anyhow::Result<Approach> {
+        match s {
+            "waypoints" => Ok(Approach::Waypoints),
+            "funnel" => Ok(Approach::Funnel),
+            "push" => Ok(Approach::Push),
+            _ => anyhow::bail!("expected one of {:?}, found {s:?}", Approach::NAMES),
+        }
+    }
+
+    /// Its name in [`Approach::NAMES`].
+    pub fn name(self) -> &'static str {
+        match self {
+            Approach::Waypoints => "waypoints",
+            Approach::Funnel => "funnel",
+            Approach::Push => "push",
+        }
+    }
 }
 
 /// Height gained per metre of horizontal distance by the [`Approach::Funnel`] target.
@@ -171,6 +207,9 @@ impl Expert {
             max_action: 1.0,
             approach: Approach::Waypoints,
             catch_up: false,
+            reached: 0,
+            timed_out: false,
+            reach_dist: f64::INFINITY,
         }
     }
 
@@ -228,6 +267,7 @@ impl Expert {
         self.idx = 0;
         self.steps_in_stage = 0;
         self.frozen = None;
+        (self.reached, self.timed_out, self.reach_dist) = (0, false, f64::INFINITY);
         self
     }
 
@@ -240,6 +280,17 @@ impl Expert {
     /// Index of the current stage and the number of stages (for traces).
     pub fn progress(&self) -> (usize, usize) {
         (self.idx, self.stages.len())
+    }
+
+    /// How far the states seen so far got through the script honestly: the number of stages that
+    /// finished by their own condition (target reached, steps waited, drawer open) before the
+    /// first stage ran out of steps, and the hand's closest approach to the position target of
+    /// the next stage (the first not reached; `None` when every stage was). [`Expert::progress`]
+    /// alone cannot say this: a stage that runs out of steps hands over to the next one, so a
+    /// shadow expert that watched a hand wander for 250 steps stands in stage 3 of a drawer
+    /// script (120 + 120 + 8 steps) without the hand ever having been near the handle.
+    pub fn reached(&self) -> (usize, Option<f64>) {
+        (self.reached, (self.reached < self.stages.len()).then_some(self.reach_dist))
     }
 
     /// The current stage's target (position, hand yaw), for traces.
@@ -312,6 +363,15 @@ impl Expert {
                 Until::Cond(c) => c(env),
             };
             let done = done || (self.catch_up && self.on_path_to_next(env, p, &r));
+            if !self.timed_out && self.reached == self.idx {
+                self.reach_dist = self.reach_dist.min(math::norm(math::sub(tp, p)));
+                if done {
+                    self.reached += 1;
+                    self.reach_dist = f64::INFINITY;
+                } else if self.steps_in_stage >= st.max_steps {
+                    self.timed_out = true;
+                }
+            }
             if done || self.steps_in_stage >= st.max_steps {
                 if self.idx + 1 < self.stages.len() {
                     self.frozen = None;
@@ -320,6 +380,13 @@ impl Expert {
                 self.steps_in_stage = 0;
             } else {
                 break;
+            }
+        }
+        if self.timed_out {
+            // The script moved on without that stage; keep measuring the hand against its target
+            // (evaluated now: a frozen target is the one it would freeze to now).
+            if let Some(s) = self.stages.get(self.reached) {
+                self.reach_dist = self.reach_dist.min(math::norm(math::sub((s.target)(env).0, p)));
             }
         }
         let st = match self.stages.get(self.idx).or(self.stages.last()) {
@@ -667,8 +734,33 @@ fn build(env: &Env, approach: Approach) -> Vec<Stage> {
             } else {
                 Rc::new(move |e: &Env| e.joint_qpos(&j) < 0.015 * tr)
             };
+            if approach == Approach::Push && !open {
+                // The closed hand in front of the handle, 7 cm above that first so that it comes
+                // down in front of the open drawer, not onto it; then it pushes towards a point
+                // 8 cm behind the (moving) handle until the drawer is shut, and backs off.
+                let hs = d.handle_site.clone();
+                let front: TargetFn = Rc::new(move |e: &Env| {
+                    let p = e.site_pos(&hs);
+                    ([p[0], p[1] - 0.10, p[2]], 0.0)
+                });
+                let hs = d.handle_site.clone();
+                let front_hi: TargetFn = Rc::new(move |e: &Env| {
+                    let p = e.site_pos(&hs);
+                    ([p[0], p[1] - 0.10, p[2] + 0.07], 0.0)
+                });
+                let hs = d.handle_site.clone();
+                let push: TargetFn = Rc::new(move |e: &Env| {
+                    let p = e.site_pos(&hs);
+                    ([p[0], p[1] + 0.08, p[2]], 0.0)
+                });
+                out.push(mv(front_hi, CLOSE, 0.02));
+                out.push(mv(front.clone(), CLOSE, 0.015));
+                out.push(until(push, CLOSE, done, 150));
+                out.push(mv(front, CLOSE, 0.02));
+                return out;
+            }
             match approach {
-                Approach::Waypoints => {
+                Approach::Waypoints | Approach::Push => {
                     out.push(mv(above.clone(), g_open, 0.015));
                     out.push(mv(at.clone(), g_open, 0.006));
                 }

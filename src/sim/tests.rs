@@ -326,3 +326,72 @@ fn part_shift_names_another_part_of_the_same_kitchen_and_the_expert_still_succee
     let e = Env::new_shifted("CoffeePressButton", 4, Split::Train, 1).unwrap();
     assert_eq!(e.instruction(), Env::new("CoffeePressButton", 4, Split::Train).unwrap().instruction());
 }
+
+#[test]
+fn push_closes_the_drawer_with_the_closed_hand_and_never_grasps() {
+    use super::expert::Approach;
+    // The demos' style (gain 0.3, capped at 0.4, the default noise) on both splits, both drawers.
+    let mut sides = HashSet::new();
+    for (seed, split) in [(0u64, Split::Train), (1, Split::Train), (2, Split::Train), (3, Split::Train), (5, Split::Eval), (6, Split::Eval)] {
+        let mut env = Env::new("CloseDrawer", seed, split).unwrap();
+        sides.insert(env.instruction().to_string());
+        let handle = env.layout().drawers[env.episode().part].handle_site.clone();
+        let mut ex = Expert::new(&env, seed).with_gain(0.3).with_max_action(0.4).with_approach(&env, Approach::Push);
+        let mut behind = f64::NEG_INFINITY;
+        let success = loop {
+            let a = ex.actions(&env);
+            assert_eq!(a.clean[6], 1.0, "seed {seed} t={}: the hand stays closed", env.t());
+            let (h, p) = (env.eef_pose().0, env.site_pos(&handle));
+            if ex.progress().0 >= 2 {
+                // Pushing (the hand starts over the counter, behind every handle).
+                behind = behind.max(h[1] - p[1]);
+            }
+            let r = env.step(&a.executed);
+            if r.done {
+                break r.success;
+            }
+        };
+        assert!(success, "CloseDrawer seed {seed} {split} ({}): the pushing expert failed at t={}", env.instruction(), env.t());
+        // It pushed: the hand's centre stayed in front of the bar (a grasp puts it on the bar).
+        assert!(behind < -0.01, "seed {seed}: the hand's centre came within {behind:.3} m of the bar's line");
+    }
+    assert_eq!(sides.len(), 2, "both drawers were asked for: {sides:?}");
+    // OpenDrawer cannot be pushed open: the push style grasps it as the waypoint one does.
+    let env = Env::new("OpenDrawer", 0, Split::Train).unwrap();
+    let (mut w, mut p) = (Expert::new(&env, 0), Expert::new(&env, 0).with_approach(&env, Approach::Push));
+    assert_eq!(w.actions(&env), p.actions(&env));
+    assert_eq!(w.progress(), p.progress());
+}
+
+#[test]
+fn reached_counts_only_the_stages_the_hand_really_got_through() {
+    // A hand that never moves: every stage of the drawer script times out in turn, so the
+    // script's stage at the horizon is 3, but nothing was reached, and the closest approach to
+    // the first target (above the handle) is where the hand started from.
+    let mut env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let mut shadow = Expert::new(&env, 3).with_noise(0.0).with_gain(0.3).with_max_action(0.4);
+    let first = shadow.current_target(&env).unwrap().0;
+    let start = env.eef_pose().0;
+    let idle = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+    while !env.step(&idle).done {
+        shadow.actions(&env);
+    }
+    assert_eq!(shadow.progress().0, 3, "the timeouts carried the script to the pull stage");
+    let (reached, dist) = shadow.reached();
+    assert_eq!(reached, 0);
+    let d0 = ((0..3).map(|i| (first[i] - start[i]).powi(2)).sum::<f64>()).sqrt();
+    let d = dist.unwrap();
+    assert!((d - d0).abs() < 0.02 && d > 0.1, "closest approach {d:.3} m, start {d0:.3} m from the first target");
+    // The expert driving itself reaches the handle (above it, down, the grasp's wait) and is
+    // pulling when the drawer counts as open.
+    let mut env = Env::new("OpenDrawer", 3, Split::Train).unwrap();
+    let mut ex = Expert::new(&env, 3).with_gain(0.3).with_max_action(0.4);
+    loop {
+        let a = ex.actions(&env);
+        if env.step(&a.executed).done {
+            break;
+        }
+    }
+    assert!(env.check_success());
+    assert_eq!(ex.reached().0, 3, "above, at the handle, the wait: {:?}", ex.reached());
+}

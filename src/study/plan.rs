@@ -83,7 +83,7 @@ pub struct Plan {
     /// Cap on each motion component of the expert's command (`--expert-max-action`).
     #[serde(default = "default_expert_max_action")]
     pub expert_max_action: f64,
-    /// How the expert approaches a handle: `waypoints` or `funnel` (`--expert-approach`).
+    /// How the expert approaches a handle: `waypoints`, `funnel` or `push` (`--expert-approach`).
     #[serde(default = "default_expert_approach")]
     pub expert_approach: String,
     /// Differently perturbed demos of each kitchen: one file per noise seed 0..N
@@ -170,7 +170,7 @@ pub struct CollectStyle {
     pub expert_gain: f64,
     /// Cap on each motion component of its command.
     pub expert_max_action: f64,
-    /// `waypoints` or `funnel`.
+    /// `waypoints`, `funnel` or `push`.
     pub expert_approach: String,
     /// Noise seeds 0..N, one demo file per task each.
     pub noise_seeds: u64,
@@ -418,8 +418,8 @@ impl Plan {
         if !(self.expert_max_action > 0.0 && self.expert_max_action <= 1.0) {
             bail!("expert_max_action: expected a cap in (0, 1], found {}", self.expert_max_action);
         }
-        if self.expert_approach != "waypoints" && self.expert_approach != "funnel" {
-            bail!("expert_approach: expected \"waypoints\" or \"funnel\", found {:?}", self.expert_approach);
+        if !crate::sim::expert::Approach::NAMES.contains(&self.expert_approach.as_str()) {
+            bail!("expert_approach: expected one of {:?}, found {:?}", crate::sim::expert::Approach::NAMES, self.expert_approach);
         }
         if !(0.0..1.0).contains(&self.valid_fraction) {
             bail!("valid_fraction: expected a fraction in [0, 1), found {}", self.valid_fraction);

@@ -79,9 +79,11 @@ pub struct CollectArgs {
     #[arg(long, default_value_t = 1.0)]
     pub expert_max_action: f64,
     /// How the expert approaches the handle (Drawer tasks; others always use waypoints):
-    /// `waypoints` (a point above it, then down) or `funnel` (one target that descends as the
-    /// hand comes over the handle: a continuous command, see `sim::expert::Approach`).
-    #[arg(long, default_value = "waypoints", value_parser = ["waypoints", "funnel"])]
+    /// `waypoints` (a point above it, then down), `funnel` (one target that descends as the
+    /// hand comes over the handle: a continuous command) or `push` (waypoints for OpenDrawer;
+    /// CloseDrawer pushes the drawer front with the closed hand, no grasp); see
+    /// `sim::expert::Approach`.
+    #[arg(long, default_value = "waypoints", value_parser = Approach::NAMES)]
     pub expert_approach: String,
     /// Replace an existing output file (without it, an existing `.hdf5` is never overwritten).
     #[arg(long)]
@@ -192,7 +194,7 @@ pub struct ExpertStyle {
 impl ExpertStyle {
     /// What the demo file records of this style (`env_args.expert`).
     pub fn record(&self) -> fpvnet::data::ExpertRecord {
-        fpvnet::data::ExpertRecord { gain: self.gain, max_action: self.max_action, funnel: self.approach == Approach::Funnel }
+        fpvnet::data::ExpertRecord { gain: self.gain, max_action: self.max_action, funnel: self.approach == Approach::Funnel, push: self.approach == Approach::Push }
     }
 
     /// The seed of the expert's noise in the attempt of scene seed `seed`: the scene seed itself
@@ -228,7 +230,7 @@ impl CollectArgs {
             );
         }
         Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean", noise_seed: self.noise_seed,
-            approach: if self.expert_approach == "funnel" { Approach::Funnel } else { Approach::Waypoints },
+            approach: Approach::parse(&self.expert_approach).context("--expert-approach")?,
         })
     }
 }

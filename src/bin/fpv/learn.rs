@@ -585,18 +585,14 @@ fn write_atomic(path: &Path, text: &str) -> Result<()> {
 /// Parses `--shadow-expert GAIN,MAX_ACTION,APPROACH`.
 pub fn parse_expert_style(s: &str) -> std::result::Result<fpvnet::data::ExpertRecord, String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    let bad = || format!("--shadow-expert `{s}`: expected GAIN,MAX_ACTION,APPROACH with GAIN and MAX_ACTION in [0.01, 1] and APPROACH `waypoints` or `funnel`, e.g. 0.3,0.4,waypoints");
+    let bad = || format!("--shadow-expert `{s}`: expected GAIN,MAX_ACTION,APPROACH with GAIN and MAX_ACTION in [0.01, 1] and APPROACH `waypoints`, `funnel` or `push`, e.g. 0.3,0.4,waypoints");
     let [g, m, a] = parts[..] else { return Err(bad()) };
     let (gain, max_action) = (g.parse::<f64>().map_err(|_| bad())?, m.parse::<f64>().map_err(|_| bad())?);
     if !(0.01..=1.0).contains(&gain) || !(0.01..=1.0).contains(&max_action) {
         return Err(bad());
     }
-    let funnel = match a {
-        "funnel" => true,
-        "waypoints" => false,
-        _ => return Err(bad()),
-    };
-    Ok(fpvnet::data::ExpertRecord { gain, max_action, funnel })
+    let approach = fpvnet::sim::expert::Approach::parse(a).map_err(|_| bad())?;
+    Ok(fpvnet::data::ExpertRecord { gain, max_action, funnel: approach == fpvnet::sim::expert::Approach::Funnel, push: approach == fpvnet::sim::expert::Approach::Push })
 }
 
 /// Runs `fpv eval`.
@@ -656,7 +652,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
     match data_expert {
-        Some(e) => eprintln!("shadow expert: {} (gain {}, commands capped at {}, {} approach)", if a.shadow_expert.is_some() { "--shadow-expert" } else { "the demos'" }, e.gain, e.max_action, if e.funnel { "funnel" } else { "waypoint" }),
+        Some(e) => eprintln!("shadow expert: {} (gain {}, commands capped at {}, {} approach)", if a.shadow_expert.is_some() { "--shadow-expert" } else { "the demos'" }, e.gain, e.max_action, fpvnet::eval::rollout::record_approach(&e).name()),
         None => eprintln!("shadow expert: the defaults (the training demos do not record their expert; --shadow-expert sets it)"),
     }
     if a.drive_expert {
