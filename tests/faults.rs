@@ -341,6 +341,27 @@ fn eval_drive_expert_uses_the_demos_expert() {
     }
 }
 
+/// `fpv collect --expert-approach push`: CloseDrawer is demonstrated by pushing, and the file says
+/// so (evaluation's shadow expert then judges in that style); an unknown approach is refused.
+#[test]
+fn collect_records_the_push_approach() {
+    let out = root().join("push.hdf5");
+    let _ = std::fs::remove_file(&out);
+    let mut c = collect_cmd(&out, 1);
+    c.args(["--expert-approach", "push", "--expert-gain", "0.3", "--expert-max-action", "0.4"]);
+    run_ok(c);
+    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    assert_eq!(f.env_args().unwrap().expert, Some(fpvnet::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: false, push: true }));
+    let ep = f.read_demo(0).unwrap();
+    assert!(ep.actions.chunks(7).all(|a| a[6] == 1.0), "the pushing expert keeps the hand closed");
+    let mut bad = collect_cmd(&root().join("spiral.hdf5"), 1);
+    bad.args(["--expert-approach", "spiral"]);
+    let o = bad.output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("spiral") && err.contains("push"), "{err}");
+}
+
 /// `fpv collect --policy RUN` (DAgger): the run's policy drives, the episode is kept whether or
 /// not it succeeds, and its file records the labelling expert. The barely trained policy of the
 /// reference run does not retrace the expert's demo of the same kitchen.
@@ -356,7 +377,7 @@ fn collect_with_a_policy_keeps_its_episodes() {
     run_ok(c);
     let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
     assert_eq!(f.len(), 1, "every policy episode is kept (one attempt, one demo)");
-    assert_eq!(f.env_args().unwrap().expert, Some(fpvnet::data::ExpertRecord { gain: 0.8, max_action: 1.0, funnel: false }));
+    assert_eq!(f.env_args().unwrap().expert, Some(fpvnet::data::ExpertRecord { gain: 0.8, max_action: 1.0, funnel: false, push: false }));
     let policy_ep = f.read_demo(0).unwrap();
     let expert_ep = fpvnet::data::hdf5::DemoFile::open(demos()).unwrap().read_demo(0).unwrap();
     assert_eq!(policy_ep.seed, Some(0));
