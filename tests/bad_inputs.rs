@@ -358,7 +358,7 @@ fn bad_inputs_are_refused_clearly_and_change_nothing() {
         ("eval --episodes -3", vec!["--episodes", "-3"], 2, vec!["unexpected argument '-3'"]),
         ("eval --shadow-expert gain 2", vec!["--shadow-expert", "2,0.4,waypoints"], 2, vec!["--shadow-expert `2,0.4,waypoints`", "GAIN and MAX_ACTION in [0.01, 1]"]),
         ("eval --shadow-expert two fields", vec!["--shadow-expert", "0.3,0.4"], 2, vec!["expected GAIN,MAX_ACTION,APPROACH"]),
-        ("eval --shadow-expert bad approach", vec!["--shadow-expert", "0.3,0.4,spiral"], 2, vec!["APPROACH `waypoints` or `funnel`"]),
+        ("eval --shadow-expert bad approach", vec!["--shadow-expert", "0.3,0.4,spiral"], 2, vec!["APPROACH `waypoints`, `funnel` or `push`"]),
     ];
     for (what, extra, code, expect) in eval_arg_cases {
         let mut c = case(what, &[], code, &[]);
