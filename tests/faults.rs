@@ -330,7 +330,7 @@ fn eval_drive_expert_uses_the_demos_expert() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{c:?} failed:\n{err}");
     // collect_cmd uses collect's default expert: gain 0.8, commands capped at 1, waypoints.
-    assert!(err.contains("shadow expert: the demos' (gain 0.8, commands capped at 1, waypoint approach)"), "{err}");
+    assert!(err.contains("shadow expert: the demos' (gain 0.8, commands capped at 1, waypoints approach)"), "{err}");
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     let eps = r["episodes"].as_array().unwrap();
     assert_eq!(eps.len(), 2);
