@@ -15,10 +15,11 @@ EPISODES=${DEMO_EPISODES:-50}
 # Three DART-perturbed demos of each kitchen (--noise-seed 0, 1, 2): EXPERIMENTS.md R0m / R2m.
 NOISE_SEEDS=${DEMO_NOISE_SEEDS:-3}
 # Epochs of the cosine schedule: 50 kitchens x 3 noise seeds x 2 tasks (all for training) are
-# 18,093 samples, plus the first 10 steps of each demo twice more (configs/demo.toml's
-# start_repeat) 24,093, 752 batches an epoch; 4 epochs (3,008 batches), of which the 3000 steps
-# run all but the last 8 batches.
-# The demo files are byte-identical to the fusion study's Drawer demos.
+# 16,590 samples (OpenDrawer 9,017, CloseDrawer pushed shut in 7,573), plus the first 10 steps of
+# each demo twice more (configs/demo.toml's start_repeat) 22,590, 705 full batches an epoch; the 4
+# epochs end at step 2,820, before STEPS (with the grasping CloseDrawer demos before session 23:
+# 752 batches an epoch, 3000 of 3,008 steps).
+# The OpenDrawer demos hold the fusion study's Drawer demos' samples; CloseDrawer's are new.
 EPOCHS=${DEMO_EPOCHS:-4}
 # The model (configs/demo.toml: the tiny size, point-conditioned fusion; see that file for why).
 CONFIG=${DEMO_CONFIG:-configs/demo.toml}
@@ -37,14 +38,26 @@ export FPV_DEVICE=cpu
 mkdir -p "$DIR"
 start=$(date +%s)
 echo "== 1/3 collect: $DEMOS kitchens per $GROUP task (train split), $NOISE_SEEDS perturbed demos of each, at the model's sizes (64 px, 1024 points)"
+# The gentle expert (EXPERIMENTS.md R0b/R2): tracking gain 0.3, motion commands capped at 0.4;
+# CloseDrawer pushes the drawer shut with the closed hand instead of grasping its handle (session
+# 23: the grasp needs the hand on the bar within 6 mm, and the policy missed it by 2-6 cm).
+COLLECT_ARGS="--group $GROUP --demos $DEMOS --split train --seed 0 --expert-gain 0.3 --expert-max-action 0.4 --expert-approach push --image-size 64 --points 1024 --valid-fraction 0 (noise seeds 0..$NOISE_SEEDS)"
+if [ -d "$DIR/data" ] && [ "$(cat "$DIR/data/COLLECT_ARGS" 2>/dev/null)" != "$COLLECT_ARGS" ]; then
+  # Data from another version of this script (or other knobs), and the run trained on them: kept,
+  # moved aside, never reused for this recipe.
+  old="$DIR/old-$(date +%Y%m%d-%H%M%S)"
+  mkdir -p "$old"
+  mv "$DIR/data" "$old/"
+  [ -d "$DIR/run" ] && mv "$DIR/run" "$old/"
+  echo "   $DIR/data was collected with other settings: moved, with its run, to $old"
+fi
 if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
-  # The gentle expert (EXPERIMENTS.md R0b/R2): tracking gain 0.3, motion commands capped at 0.4.
   # Each noise seed goes to its own folder first (one file per task), then into data/ as
   # <task>-n<K>.hdf5; a folder left by an interrupted run is collected again.
   for ((k = 0; k < NOISE_SEEDS; k++)); do
     rm -rf "$DIR/collect-n$k"
     $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --noise-seed "$k" --out "$DIR/collect-n$k" --expert-gain 0.3 --expert-max-action 0.4 \
-      --image-size 64 --points 1024 --valid-fraction 0
+      --expert-approach push --image-size 64 --points 1024 --valid-fraction 0
   done
   mkdir -p "$DIR/data"
   for ((k = 0; k < NOISE_SEEDS; k++)); do
@@ -53,6 +66,7 @@ if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
     done
     rmdir "$DIR/collect-n$k"
   done
+  echo "$COLLECT_ARGS" > "$DIR/data/COLLECT_ARGS"
 else
   echo "   (reusing $DIR/data)"
 fi
