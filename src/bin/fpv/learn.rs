@@ -685,7 +685,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     }
     let failures = report.failures();
     if !failures.is_empty() {
-        print!("where the failures stopped (the scripted expert's stage on the policy's states):\n{failures}");
+        print!("where the failures stopped (a noise-free scripted expert watching the policy's states):\n{failures}");
     }
     let md = if failures.is_empty() { report.markdown() } else { format!("{}\n## Failures\n\n```\n{failures}```\n", report.markdown()) };
     fpvnet::fsio::fault_point("eval:results");
