@@ -143,6 +143,24 @@ pub struct ExpertRecord {
     pub push: bool,
 }
 
+impl ExpertRecord {
+    /// The record of an expert with this gain, cap and approach.
+    pub fn new(gain: f64, max_action: f64, approach: crate::sim::spec::Approach) -> ExpertRecord {
+        use crate::sim::spec::Approach;
+        ExpertRecord { gain, max_action, funnel: approach == Approach::Funnel, push: approach == Approach::Push }
+    }
+
+    /// The approach the record names.
+    pub fn approach(&self) -> crate::sim::spec::Approach {
+        use crate::sim::spec::Approach;
+        match (self.push, self.funnel) {
+            (true, _) => Approach::Push,
+            (false, true) => Approach::Funnel,
+            (false, false) => Approach::Waypoints,
+        }
+    }
+}
+
 /// Component order of a stored quaternion.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]

@@ -22,7 +22,6 @@ use crate::sim::camera::CameraConfig;
 use crate::sim::env::Env;
 use crate::sim::Expert;
 use crate::data::{ExpertRecord, PointCrop};
-use crate::sim::expert::Approach;
 use crate::sim::pointcloud::{Aabb, Observation, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
 use crate::sim::tasks::TaskSpec;
 use crate::sim::Split;
@@ -77,18 +76,7 @@ pub fn shadow_expert(env: &Env, seed: u64, record: Option<ExpertRecord>) -> Expe
     let e = Expert::new(env, seed).with_noise(0.0);
     match record {
         None => e,
-        Some(r) => e.with_gain(r.gain).with_max_action(r.max_action).with_approach(env, record_approach(&r)),
-    }
-}
-
-/// The approach a demo file's expert record names.
-pub fn record_approach(r: &ExpertRecord) -> Approach {
-    if r.push {
-        Approach::Push
-    } else if r.funnel {
-        Approach::Funnel
-    } else {
-        Approach::Waypoints
+        Some(r) => e.with_gain(r.gain).with_max_action(r.max_action).with_approach(env, r.approach()),
     }
 }
 

@@ -79,50 +79,7 @@ pub struct Expert {
     reach_dist: f64,
 }
 
-/// How the expert approaches a part it grasps (`fpv collect --expert-approach`; Drawer tasks only
-/// so far, every other task always uses waypoints).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum Approach {
-    /// A waypoint above the part, then straight down once within its tolerance: the command
-    /// jumps at that switch, so what the expert does 2 cm from the waypoint depends on a hidden
-    /// stage (the demos before 2026-12-16 evening).
-    #[default]
-    Waypoints,
-    /// One stage whose target is the part raised by [`FUNNEL_SLOPE`] times the hand's horizontal
-    /// distance from it (at most the waypoint height): the command is one continuous function of
-    /// the hand's position, so a hand a few cm off sideways stays above the part and is led in,
-    /// rather than descending beside it.
-    Funnel,
-    /// CloseDrawer only (every other task as [`Approach::Waypoints`]): no grasp. The closed hand
-    /// goes to a point 10 cm in front of the handle at its height (by way of a point 7 cm above
-    /// that) and pushes the drawer home. A hand a few cm off the handle in any direction still
-    /// meets the drawer front, where the grasp needs the fingers around the 18 mm bar within 6 mm.
-    Push,
-}
-
-impl Approach {
-    /// The names `fpv collect --expert-approach` takes, in declaration order.
-    pub const NAMES: [&'static str; 3] = ["waypoints", "funnel", "push"];
-
-    /// The approach of a name in [`Approach::NAMES`].
-    pub fn parse(s: &str) -> anyhow::Result<Approach> {
-        match s {
-            "waypoints" => Ok(Approach::Waypoints),
-            "funnel" => Ok(Approach::Funnel),
-            "push" => Ok(Approach::Push),
-            _ => anyhow::bail!("expected one of {:?}, found {s:?}", Approach::NAMES),
-        }
-    }
-
-    /// Its name in [`Approach::NAMES`].
-    pub fn name(self) -> &'static str {
-        match self {
-            Approach::Waypoints => "waypoints",
-            Approach::Funnel => "funnel",
-            Approach::Push => "push",
-        }
-    }
-}
+pub use super::spec::Approach;
 
 /// Height gained per metre of horizontal distance by the [`Approach::Funnel`] target.
 pub const FUNNEL_SLOPE: f64 = 1.5;
@@ -132,6 +89,12 @@ pub const DEFAULT_GAIN: f64 = 0.8;
 
 fn fixed(p: [f64; 3], yaw: f64) -> TargetFn {
     Rc::new(move |_| (p, yaw))
+}
+
+/// A target that follows site `site` (a moving part's) at offset `d`, hand yaw 0.
+fn site_offset(site: &str, d: [f64; 3]) -> TargetFn {
+    let site = site.to_string();
+    Rc::new(move |e: &Env| (math::add(e.site_pos(&site), d), 0.0))
 }
 
 fn mv(target: TargetFn, grip: f64, tol: f64) -> Stage {
@@ -715,19 +678,10 @@ fn build(env: &Env, approach: Approach) -> Vec<Stage> {
             let d = lay.drawers[ep.part].clone();
             let open = kind == OpenDrawer;
             let g_open = robot::grip_for_opening(0.028);
-            let hs = d.handle_site.clone();
-            let at: TargetFn = Rc::new(move |e: &Env| (e.site_pos(&hs), 0.0));
-            let hs = d.handle_site.clone();
-            let above: TargetFn = Rc::new(move |e: &Env| {
-                let p = e.site_pos(&hs);
-                ([p[0], p[1], p[2] + 0.07], 0.0)
-            });
-            let hs = d.handle_site.clone();
-            let dy = if open { -0.06 } else { 0.06 };
-            let pull: TargetFn = Rc::new(move |e: &Env| {
-                let p = e.site_pos(&hs);
-                ([p[0], p[1] + dy, p[2]], 0.0)
-            });
+            let hs = d.handle_site.as_str();
+            let at = site_offset(hs, [0.0, 0.0, 0.0]);
+            let above = site_offset(hs, [0.0, 0.0, 0.07]);
+            let pull = site_offset(hs, [0.0, if open { -0.06 } else { 0.06 }, 0.0]);
             let (j, tr) = (d.joint.clone(), d.travel);
             let done: CondFn = if open {
                 Rc::new(move |e: &Env| e.joint_qpos(&j) > 0.95 * tr)
@@ -738,24 +692,10 @@ fn build(env: &Env, approach: Approach) -> Vec<Stage> {
                 // The closed hand in front of the handle, 7 cm above that first so that it comes
                 // down in front of the open drawer, not onto it; then it pushes towards a point
                 // 8 cm behind the (moving) handle until the drawer is shut, and backs off.
-                let hs = d.handle_site.clone();
-                let front: TargetFn = Rc::new(move |e: &Env| {
-                    let p = e.site_pos(&hs);
-                    ([p[0], p[1] - 0.10, p[2]], 0.0)
-                });
-                let hs = d.handle_site.clone();
-                let front_hi: TargetFn = Rc::new(move |e: &Env| {
-                    let p = e.site_pos(&hs);
-                    ([p[0], p[1] - 0.10, p[2] + 0.07], 0.0)
-                });
-                let hs = d.handle_site.clone();
-                let push: TargetFn = Rc::new(move |e: &Env| {
-                    let p = e.site_pos(&hs);
-                    ([p[0], p[1] + 0.08, p[2]], 0.0)
-                });
-                out.push(mv(front_hi, CLOSE, 0.02));
+                let front = site_offset(hs, [0.0, -0.10, 0.0]);
+                out.push(mv(site_offset(hs, [0.0, -0.10, 0.07]), CLOSE, 0.02));
                 out.push(mv(front.clone(), CLOSE, 0.015));
-                out.push(until(push, CLOSE, done, 150));
+                out.push(until(site_offset(hs, [0.0, 0.08, 0.0]), CLOSE, done, 150));
                 out.push(mv(front, CLOSE, 0.02));
                 return out;
             }

@@ -418,8 +418,8 @@ impl Plan {
         if !(self.expert_max_action > 0.0 && self.expert_max_action <= 1.0) {
             bail!("expert_max_action: expected a cap in (0, 1], found {}", self.expert_max_action);
         }
-        if !crate::sim::expert::Approach::NAMES.contains(&self.expert_approach.as_str()) {
-            bail!("expert_approach: expected one of {:?}, found {:?}", crate::sim::expert::Approach::NAMES, self.expert_approach);
+        if !crate::sim::spec::Approach::NAMES.contains(&self.expert_approach.as_str()) {
+            bail!("expert_approach: expected one of {:?}, found {:?}", crate::sim::spec::Approach::NAMES, self.expert_approach);
         }
         if !(0.0..1.0).contains(&self.valid_fraction) {
             bail!("valid_fraction: expected a fraction in [0, 1), found {}", self.valid_fraction);

@@ -194,7 +194,7 @@ pub struct ExpertStyle {
 impl ExpertStyle {
     /// What the demo file records of this style (`env_args.expert`).
     pub fn record(&self) -> fpvnet::data::ExpertRecord {
-        fpvnet::data::ExpertRecord { gain: self.gain, max_action: self.max_action, funnel: self.approach == Approach::Funnel, push: self.approach == Approach::Push }
+        fpvnet::data::ExpertRecord::new(self.gain, self.max_action, self.approach)
     }
 
     /// The seed of the expert's noise in the attempt of scene seed `seed`: the scene seed itself

@@ -591,8 +591,8 @@ pub fn parse_expert_style(s: &str) -> std::result::Result<fpvnet::data::ExpertRe
     if !(0.01..=1.0).contains(&gain) || !(0.01..=1.0).contains(&max_action) {
         return Err(bad());
     }
-    let approach = fpvnet::sim::expert::Approach::parse(a).map_err(|_| bad())?;
-    Ok(fpvnet::data::ExpertRecord { gain, max_action, funnel: approach == fpvnet::sim::expert::Approach::Funnel, push: approach == fpvnet::sim::expert::Approach::Push })
+    let approach = fpvnet::sim::spec::Approach::parse(a).map_err(|_| bad())?;
+    Ok(fpvnet::data::ExpertRecord::new(gain, max_action, approach))
 }
 
 /// Runs `fpv eval`.
@@ -652,7 +652,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
     match data_expert {
-        Some(e) => eprintln!("shadow expert: {} (gain {}, commands capped at {}, {} approach)", if a.shadow_expert.is_some() { "--shadow-expert" } else { "the demos'" }, e.gain, e.max_action, fpvnet::eval::rollout::record_approach(&e).name()),
+        Some(e) => eprintln!("shadow expert: {} (gain {}, commands capped at {}, {} approach)", if a.shadow_expert.is_some() { "--shadow-expert" } else { "the demos'" }, e.gain, e.max_action, e.approach().name()),
         None => eprintln!("shadow expert: the defaults (the training demos do not record their expert; --shadow-expert sets it)"),
     }
     if a.drive_expert {
