@@ -362,6 +362,34 @@ fn collect_records_the_push_approach() {
     assert!(err.contains("spiral") && err.contains("push"), "{err}");
 }
 
+/// `fpv collect --detour K`: a demo starts with a sideways detour that the file labels with the
+/// expert's own command. The same kitchens and expert noise as the reference demos, so each
+/// demo's first label is theirs (same state, clean command) while the hand's next position is
+/// not wherever a detour was drawn (each attempt draws 0..=15 steps: both at 0 has p = 1/256).
+#[test]
+fn collect_detour_executes_sideways_and_records_the_expert() {
+    let out = root().join("detour.hdf5");
+    let _ = std::fs::remove_file(&out);
+    let mut c = collect_cmd(&out, 2);
+    c.args(["--detour", "15"]);
+    run_ok(c);
+    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    assert_eq!(f.env_args().unwrap().detour, 15);
+    let reference = fpvnet::data::hdf5::DemoFile::open(demos()).unwrap();
+    assert_eq!(reference.env_args().unwrap().detour, 0);
+    let mut detoured = 0;
+    for i in 0..2 {
+        let (d, r) = (f.read_demo(i).unwrap(), reference.read_demo(i).unwrap());
+        assert_eq!(d.seed, r.seed, "demo {i}: the detour made the expert fail its kitchen");
+        assert_eq!(d.actions[..7], r.actions[..7], "demo {i}: the first label must be the expert's clean command");
+        let moved = (0..3).map(|k| (d.eef_pos[3 + k] - r.eef_pos[3 + k]).abs()).fold(0f32, f32::max);
+        if moved > 1e-3 {
+            detoured += 1;
+        }
+    }
+    assert!(detoured > 0, "neither demo detoured");
+}
+
 /// `fpv collect --policy RUN` (DAgger): the run's policy drives, the episode is kept whether or
 /// not it succeeds, and its file records the labelling expert. The barely trained policy of the
 /// reference run does not retrace the expert's demo of the same kitchen.

@@ -783,6 +783,7 @@ mod tests {
             control_freq: 20.0,
             noise_seed: 0,
             part_shift: 0,
+            detour: 0,
             crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
             expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true, push: false }),
         }

@@ -115,6 +115,10 @@ pub struct EnvArgs {
     /// when 0, so files without it read as 0.
     #[serde(default, skip_serializing_if = "is_zero_usize")]
     pub part_shift: usize,
+    /// `fpv collect --detour K`: each demo began with a sideways detour of up to K steps whose
+    /// states are labelled with the expert's command. Absent when 0.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub detour: usize,
     /// The crop of the stored clouds (`fpv collect --crop`; files without it used the kitchen's).
     #[serde(default)]
     pub crop: PointCrop,

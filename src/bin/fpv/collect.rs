@@ -70,6 +70,15 @@ pub struct CollectArgs {
     /// cannot tell the side from the layout alone. Other tasks ignore it.
     #[arg(long, default_value_t = 0)]
     pub part_shift: usize,
+    /// Start each demo with a detour: for its first k steps (k drawn per attempt from 0..=K) the
+    /// hand is driven as if to a part on a random side (sideways at --expert-max-action, out
+    /// from the counter and down), while the demo records what the expert would command from
+    /// each of those states. The data then shows the way to the named part
+    /// from a hand that set off towards another one, so the instruction decides every step's
+    /// label rather than only the first few (the side a policy takes is otherwise settled in its
+    /// first chunk and never corrected). 0 (the default): no detour.
+    #[arg(long, default_value_t = 0, value_name = "K")]
+    pub detour: usize,
     /// The expert's tracking gain: the fraction of the remaining error to each target that one
     /// step asks for (lower: slower, smoother, longer demos).
     #[arg(long, default_value_t = fpvnet::sim::expert::DEFAULT_GAIN)]
@@ -189,6 +198,8 @@ pub struct ExpertStyle {
     pub noise_seed: u64,
     /// `--expert-approach`.
     pub approach: Approach,
+    /// `--detour`: the longest initial detour, in steps.
+    pub detour: usize,
 }
 
 impl ExpertStyle {
@@ -205,6 +216,24 @@ impl ExpertStyle {
             0 => seed,
             n => seed ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15).rotate_left(17),
         }
+    }
+
+    /// The initial detour of the attempt of scene seed `seed` (`--detour`): its length in steps
+    /// (0..=K) and the position command it executes, per component within the expert's cap as
+    /// the expert's own first steps are: sideways at the cap to a random side, out from the
+    /// counter (-y, 50-100% of the cap) and down (0-100%), the way the expert sets off towards a
+    /// part on that side. (Random directions over the counter made the expert fail one attempt
+    /// in five: the hand starts above the counter's front edge, among its fixtures.) Drawn from
+    /// the noise seed too, so files of several noise seeds detour differently in one kitchen.
+    pub fn detour(&self, seed: u64) -> (usize, [f64; 3]) {
+        if self.detour == 0 {
+            return (0, [0.0; 3]);
+        }
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(self.noise_rng_seed(seed) ^ 0xDE70_0125);
+        let k = rand::Rng::random_range(&mut rng, 0..=self.detour);
+        let sx = if rand::Rng::random_bool(&mut rng, 0.5) { 1.0 } else { -1.0 };
+        let (y, z): (f64, f64) = (rand::Rng::random_range(&mut rng, 0.5..=1.0), rand::Rng::random_range(&mut rng, 0.0..=1.0));
+        (k, [sx, -y, -z].map(|x| x * self.max_action))
     }
 }
 
@@ -231,6 +260,7 @@ impl CollectArgs {
         }
         Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean", noise_seed: self.noise_seed,
             approach: Approach::parse(&self.expert_approach).context("--expert-approach")?,
+            detour: self.detour,
         })
     }
 }
@@ -400,6 +430,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         control_freq: CONTROL_HZ,
         noise_seed: args.noise_seed,
         part_shift: args.part_shift,
+        detour: args.detour,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
         expert: Some(style.record()),
     };
@@ -595,6 +626,9 @@ pub fn run_episode(
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed ^ 0xDA66);
     // --takeover K: the step at which the expert takes the policy's place (and recording starts).
     let takeover_at = driver.and_then(|d| d.takeover).map(|k| rand::Rng::random_range(&mut rng, 1..=k));
+    // --detour: the first `detour_steps` executed position commands go sideways (the expert's
+    // own noise on top); the demo still records the expert's clean command.
+    let (detour_steps, detour) = if driver.is_some() { (0, [0.0; 3]) } else { style.detour(seed) };
     loop {
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
         // A cloud of zeros means that no depth pixel fell inside the crop box: refuse rather
@@ -615,6 +649,13 @@ pub fn run_episode(
         let (executed, action) = match agent.as_mut().filter(|_| policy_acts) {
             // Taken over from a policy: the noise-free shadow acts (the drift is the perturbation).
             None if takeover_at.is_some() => (a.clean, a.clean),
+            None if env.t() < detour_steps => {
+                let mut ex = a.executed;
+                for i in 0..3 {
+                    ex[i] = (detour[i] as f32 + a.executed[i] - a.clean[i]).clamp(-1.0, 1.0);
+                }
+                (ex, a.clean)
+            }
             None => (a.executed, if style.record_clean { a.clean } else { a.executed }),
             Some((d, agent)) => {
                 if queue.is_empty() {
