@@ -76,7 +76,9 @@ pub struct CollectArgs {
     /// each of those states. The data then shows the way to the named part
     /// from a hand that set off towards another one, so the instruction decides every step's
     /// label rather than only the first few (the side a policy takes is otherwise settled in its
-    /// first chunk and never corrected). 0 (the default): no detour.
+    /// first chunk and never corrected). Measured on the Drawer demo recipe with K = 15 it made
+    /// policies worse (50.5% against 66.75%, EXPERIMENTS.md session 24), and the expert failed
+    /// 4-24% of the detoured attempts (not kept). 0 (the default): no detour.
     #[arg(long, default_value_t = 0, value_name = "K")]
     pub detour: usize,
     /// The expert's tracking gain: the fraction of the remaining error to each target that one
