@@ -388,6 +388,13 @@ fn collect_detour_executes_sideways_and_records_the_expert() {
         }
     }
     assert!(detoured > 0, "neither demo detoured");
+    // With a policy driving (DAgger) there is no detour to make: refused, not silently recorded.
+    let mut both = collect_cmd(&root().join("detour-policy.hdf5"), 1);
+    both.args(["--detour", "3", "--policy"]).arg(root().join("any-run"));
+    let o = both.output().unwrap();
+    assert!(!o.status.success(), "--detour with --policy was accepted");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--detour") && err.contains("--policy"), "{err}");
 }
 
 /// `fpv collect --policy RUN` (DAgger): the run's policy drives, the episode is kept whether or

@@ -78,8 +78,9 @@ pub struct CollectArgs {
     /// label rather than only the first few (the side a policy takes is otherwise settled in its
     /// first chunk and never corrected). Measured on the Drawer demo recipe with K = 15 it made
     /// policies worse (50.5% against 66.75%, EXPERIMENTS.md session 24), and the expert failed
-    /// 4-24% of the detoured attempts (not kept). 0 (the default): no detour.
-    #[arg(long, default_value_t = 0, value_name = "K")]
+    /// 4-24% of the detoured attempts (not kept). 0 (the default): no detour. Not with --policy
+    /// (the policy drives there).
+    #[arg(long, default_value_t = 0, value_name = "K", conflicts_with = "policy")]
     pub detour: usize,
     /// The expert's tracking gain: the fraction of the remaining error to each target that one
     /// step asks for (lower: slower, smoother, longer demos).
@@ -227,7 +228,7 @@ impl ExpertStyle {
     /// part on that side. (Random directions over the counter made the expert fail one attempt
     /// in five: the hand starts above the counter's front edge, among its fixtures.) Drawn from
     /// the noise seed too, so files of several noise seeds detour differently in one kitchen.
-    pub fn detour(&self, seed: u64) -> (usize, [f64; 3]) {
+    pub fn detour(&self, seed: u64) -> (usize, [f32; 3]) {
         if self.detour == 0 {
             return (0, [0.0; 3]);
         }
@@ -235,7 +236,7 @@ impl ExpertStyle {
         let k = rand::Rng::random_range(&mut rng, 0..=self.detour);
         let sx = if rand::Rng::random_bool(&mut rng, 0.5) { 1.0 } else { -1.0 };
         let (y, z): (f64, f64) = (rand::Rng::random_range(&mut rng, 0.5..=1.0), rand::Rng::random_range(&mut rng, 0.0..=1.0));
-        (k, [sx, -y, -z].map(|x| x * self.max_action))
+        (k, [sx, -y, -z].map(|x| (x * self.max_action) as f32))
     }
 }
 
@@ -432,7 +433,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         control_freq: CONTROL_HZ,
         noise_seed: args.noise_seed,
         part_shift: args.part_shift,
-        detour: args.detour,
+        detour: style.detour,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
         expert: Some(style.record()),
     };
@@ -630,7 +631,7 @@ pub fn run_episode(
     let takeover_at = driver.and_then(|d| d.takeover).map(|k| rand::Rng::random_range(&mut rng, 1..=k));
     // --detour: the first `detour_steps` executed position commands go sideways (the expert's
     // own noise on top); the demo still records the expert's clean command.
-    let (detour_steps, detour) = if driver.is_some() { (0, [0.0; 3]) } else { style.detour(seed) };
+    let (detour_steps, detour) = style.detour(seed);
     loop {
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
         // A cloud of zeros means that no depth pixel fell inside the crop box: refuse rather
@@ -654,7 +655,7 @@ pub fn run_episode(
             None if env.t() < detour_steps => {
                 let mut ex = a.executed;
                 for i in 0..3 {
-                    ex[i] = (detour[i] as f32 + a.executed[i] - a.clean[i]).clamp(-1.0, 1.0);
+                    ex[i] = (detour[i] + a.executed[i] - a.clean[i]).clamp(-1.0, 1.0);
                 }
                 (ex, a.clean)
             }
