@@ -53,6 +53,7 @@ fn batch(c: &Config, b: usize, frames: usize) -> (Observation, Tensor) {
         images: Some(tensor(&[rows, m.cameras, 3, s, s], 2, 1.0)),
         lang: tensor(&[b, m.text_dim], 3, 0.1),
         proprio: tensor(&[rows, m.proprio_dim], 4, 1.0),
+        goal: None,
     };
     (obs, tensor(&[b, frames, m.action_dim], 5, 1.0))
 }

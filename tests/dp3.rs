@@ -50,6 +50,7 @@ fn batch(c: &Config, b: usize, n: usize) -> (Observation, Tensor) {
         images: None,
         lang: tensor(&[b, m.text_dim], 3, 0.1),
         proprio: tensor(&[b, m.proprio_dim], 4, 1.0),
+        goal: None,
     };
     (obs, tensor(&[b, m.horizon, m.action_dim], 5, 1.0))
 }

@@ -42,6 +42,7 @@ fn batch(c: &Config, b: usize) -> (Observation, Tensor) {
         images: Some(Tensor::from_vec(rand(b * m.cameras * 3 * m.image_size * m.image_size, 2, 1.0), &[b, m.cameras, 3, m.image_size, m.image_size], dev).unwrap()),
         lang: Tensor::from_vec(rand(b * m.text_dim, 3, 0.1), &[b, m.text_dim], dev).unwrap(),
         proprio: Tensor::from_vec(rand(b * m.proprio_dim, 4, 1.0), &[b, m.proprio_dim], dev).unwrap(),
+        goal: None,
     };
     let actions = Tensor::from_vec(rand(b * m.horizon * m.action_dim, 5, 1.0), &[b, m.horizon, m.action_dim], dev).unwrap();
     (obs, actions)
@@ -199,6 +200,57 @@ fn lang_cond_starts_as_the_identity_and_learns() {
         train_steps(&b, &obs, &actions, 3);
         assert_moved(&b, "lang_cond.weight");
     }
+}
+
+#[test]
+fn aux_goal_adds_its_weighted_error_and_the_head_learns_the_goal() {
+    let plain = tiny(Variant::CondOnPc, ImageTokens::Local8x8, CondVector::Cls);
+    let mut c = plain.clone();
+    c.fpvnet.aux_goal = 0.5;
+    assert!(!plain.to_toml().contains("aux_goal"));
+    assert!(c.to_toml().contains("aux_goal = 0.5"));
+    let (a, b) = (FpvNet::new(&plain, Device::Cpu).unwrap(), FpvNet::new(&c, Device::Cpu).unwrap());
+    assert!(a.store.get("goal_head.0.weight").is_none() && b.store.get("goal_head.2.weight").is_some());
+    // Goals for 3 samples: the third has weight 0 (a policy-driven episode).
+    let (mut obs, actions) = batch(&c, 3);
+    let goal = vec![0.5, -1.0, 0.25, 1.0, -0.5, 1.0, 0.0, 1.0, 9.0, 9.0, 9.0, 0.0];
+    obs.goal = Some(Tensor::from_vec(goal.clone(), &[3, 4], Device::Cpu).unwrap());
+    // Built last: the EDM part of the loss is the plain model's, bit for bit; the total adds
+    // 0.5 times the weighted mean squared error of the head's prediction.
+    let loss = |m: &FpvNet| no_grad(|| m.loss(&obs, &actions, &mut rand::rngs::StdRng::seed_from_u64(7))).unwrap().item().unwrap();
+    let (la, lb) = (loss(&a), loss(&b));
+    let (ctx, cond) = no_grad(|| b.encode(&obs, true)).unwrap();
+    let pred = no_grad(|| b.goal_prediction(&ctx, cond.as_ref())).unwrap().to_vec_f32().unwrap();
+    assert_eq!(pred.len(), 9);
+    let err: f32 = (0..2).map(|i| (0..3).map(|k| (pred[3 * i + k] - goal[4 * i + k]).powi(2)).sum::<f32>()).sum::<f32>() / 9.0;
+    assert!((lb - (la + 0.5 * err)).abs() < 1e-5 * (1.0 + lb.abs()), "{lb} vs {la} + 0.5 * {err}");
+    // A model with aux_goal needs the goals; the others ignore them.
+    let mut no_goal = obs.clone();
+    no_goal.goal = None;
+    let e = b.loss(&no_goal, &actions, &mut rand::rngs::StdRng::seed_from_u64(7)).err().expect("goals required").to_string();
+    assert!(e.contains("aux_goal"), "{e}");
+    assert!(a.loss(&no_goal, &actions, &mut rand::rngs::StdRng::seed_from_u64(7)).is_ok());
+    // Training lowers the head's error (the weight-0 sample is not fitted).
+    let goal_err = |m: &FpvNet| {
+        no_grad(|| {
+            let (ctx, cond) = m.encode(&obs, true)?;
+            m.goal_loss(&ctx, cond.as_ref(), obs.goal.as_ref().unwrap())
+        })
+        .unwrap()
+        .item()
+        .unwrap()
+    };
+    let before = goal_err(&b);
+    train_steps(&b, &obs, &actions, 20);
+    let after = goal_err(&b);
+    assert!(after < 0.5 * before, "goal error {before} -> {after}");
+    // Only variants with a condition vector; a negative weight is refused.
+    let mut bad = tiny(Variant::Concat, ImageTokens::Local8x8, CondVector::Cls);
+    bad.fpvnet.aux_goal = 1.0;
+    assert!(bad.validate("bad").unwrap_err().to_string().contains("aux_goal"));
+    let mut neg = plain.clone();
+    neg.fpvnet.aux_goal = -1.0;
+    assert!(neg.validate("neg").unwrap_err().to_string().contains("aux_goal"));
 }
 
 #[test]

@@ -391,6 +391,10 @@ pub struct Batch {
     pub actions: Vec<f32>,
     /// Chunk length.
     pub horizon: usize,
+    /// `[B, 4]`: per sample, its episode's last hand position (normalised as the proprioception's
+    /// xyz, mirrored with the sample) and a weight, 1 for an expert demo, 0 for a policy-driven
+    /// episode (its end is not a goal): the target of `fpvnet.aux_goal`.
+    pub goal: Vec<f32>,
 }
 
 /// Demonstrations indexed by (episode, step), with the statistics and text embeddings they need.
@@ -411,6 +415,8 @@ pub struct Dataset {
     pub augment: Augment,
     /// The origin of the points in a batch ([`PointFrame::Base`] unless set).
     pub point_frame: PointFrame,
+    /// Normalised action targets are clipped to `[-action_clip, action_clip]` (0: not clipped).
+    pub action_clip: f32,
 }
 
 /// Samples every cloud of `e` down to `num_points` by farthest point sampling, once, instead of
@@ -493,7 +499,7 @@ impl Dataset {
         }
         image_to_chw(&vec![0; first.height * first.width * 3], first.height, first.width, image_size)?;
         let index = episodes.iter().enumerate().flat_map(|(i, e)| (0..e.len()).map(move |t| (i, t))).collect();
-        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context, augment: Augment::default(), point_frame: PointFrame::Base })
+        Ok(Dataset { episodes, index, normalizer, embeddings, horizon, image_size, context, augment: Augment::default(), point_frame: PointFrame::Base, action_clip: 0.0 })
     }
 
     /// The same dataset with every cloud sampled down to `num_points` ([`sample_points`]).
@@ -552,6 +558,7 @@ impl Dataset {
             proprio: Vec::with_capacity(rows * PROPRIO_DIM),
             actions: Vec::with_capacity(rows * self.horizon * ACTION_DIM),
             horizon: self.horizon,
+            goal: Vec::with_capacity(ids.len() * 4),
         };
         for &id in ids {
             let &(e, end) = self.index.get(id).ok_or_else(|| DataError::Invalid(format!("sample {id} out of range (len {})", self.len())))?;
@@ -567,6 +574,14 @@ impl Dataset {
             };
             let emb = self.embeddings.get(lang).ok_or_else(|| DataError::Invalid(format!("no text embedding for the mirrored instruction {lang:?}")))?;
             b.lang.extend(self.normalizer.normalize_lang(emb)?);
+            let last = ep.len() - 1;
+            let mut g = proprio_row(ep, last);
+            if flip {
+                mirror_proprio(&mut g);
+            }
+            self.normalizer.normalize_proprio(&mut g);
+            b.goal.extend_from_slice(&g[..3]);
+            b.goal.push(if ep.chunk_len == 0 { 1.0 } else { 0.0 });
             for i in 0..self.context {
                 let t = (end + i + 1).saturating_sub(self.context);
                 let at = b.points.len();
@@ -607,12 +622,21 @@ impl Dataset {
                         mirror_action(&mut a);
                     }
                     self.normalizer.normalize_action(&mut a);
+                    if self.action_clip > 0.0 {
+                        a.iter_mut().for_each(|v| *v = v.clamp(-self.action_clip, self.action_clip));
+                    }
                     b.actions.extend(a);
                 }
             }
         }
         self.augment.apply(&mut b, ids);
         Ok(b)
+    }
+
+    /// The same dataset with its normalised action targets clipped to `[-clip, clip]` (0: off).
+    pub fn with_action_clip(mut self, clip: f32) -> Dataset {
+        self.action_clip = clip;
+        self
     }
 
     /// The same dataset with `augment` applied to every batch; an error when a setting is out of
@@ -744,6 +768,50 @@ mod tests {
         // Chunks shorter than the model's horizon are refused, naming both lengths.
         let err = Dataset::new(eps, norm, emb, 6, 2, 1).err().expect("chunks shorter than the horizon").to_string();
         assert!(err.contains("chunk of 5 actions") && err.contains("predicts 6"), "{err}");
+    }
+
+    #[test]
+    fn action_clip_bounds_the_normalised_targets() {
+        // Actions 0, 1, 2, 30 on the first component: 30 is ~1.7 std out of this normaliser.
+        let mut e = episode(4, "x");
+        e.actions[3 * 7] = 30.0;
+        let norm = Normalizer::fit(std::slice::from_ref(&e)).unwrap();
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let plain = Dataset::new(vec![e.clone()], norm.clone(), emb.clone(), 4, 2, 1).unwrap();
+        let clipped = Dataset::new(vec![e], norm, emb, 4, 2, 1).unwrap().with_action_clip(1.0);
+        let (a, c) = (plain.batch(&[0]).unwrap().actions, clipped.batch(&[0]).unwrap().actions);
+        assert!(a.iter().any(|v| v.abs() > 1.0), "{a:?}");
+        for (x, y) in a.iter().zip(&c) {
+            assert_eq!(*y, x.clamp(-1.0, 1.0));
+        }
+    }
+
+    #[test]
+    fn every_sample_carries_its_demos_last_hand_position_as_goal() {
+        // Two plain demos of different lengths and a DAgger episode: a sample's goal is its own
+        // episode's last hand position (normalised like proprio), weight 1; the DAgger one weight 0.
+        let mut dagger = episode(3, "x");
+        dagger.chunk_len = 4;
+        dagger.action_chunks = vec![0.0; 3 * 4 * 7];
+        let eps = vec![episode(4, "x"), episode(2, "x"), dagger];
+        let norm = Normalizer::fit(&eps).unwrap();
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let ds = Dataset::new(eps, norm.clone(), emb.clone(), 4, 2, 1).unwrap();
+        let b = ds.batch(&[0, 3, 4, 6]).unwrap();
+        let goal = |last_x: f32, w: f32| {
+            let mut p = vec![last_x, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+            norm.normalize_proprio(&mut p);
+            vec![p[0], p[1], p[2], w]
+        };
+        let want: Vec<f32> = [goal(3.0, 1.0), goal(3.0, 1.0), goal(1.0, 1.0), goal(2.0, 0.0)].concat();
+        assert_eq!(b.goal, want, "samples 0 and 3 of demo 0 (ends at x = 3), 4 of demo 1 (x = 1), 6 of the DAgger episode");
+        // A mirrored sample's goal is mirrored: x negated before normalisation.
+        let m = Dataset::new(vec![episode(4, "x")], norm.clone(), emb, 4, 2, 1).unwrap().with_augment(Augment { mirror: 1.0, ..Augment::default() });
+        let m = m.unwrap().batch(&[1]).unwrap();
+        let mut p = vec![-3.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        norm.normalize_proprio(&mut p);
+        assert_eq!(&m.goal[..3], &p[..3]);
+        assert_eq!(m.goal[3], 1.0);
     }
 
     #[test]

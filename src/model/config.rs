@@ -203,6 +203,16 @@ pub struct FpvNetConfig {
     /// costs two and needs a model trained with `lang_dropout > 0`.
     #[serde(skip_serializing_if = "is_one", default = "one_f32")]
     pub lang_guidance: f32,
+    /// An auxiliary goal head (not in the paper), training only: a 2-layer MLP reads the
+    /// condition vector and the projected instruction and predicts where the demo's hand ends
+    /// (its normalised position at the demo's last step), and `aux_goal` times its squared error
+    /// is added to the EDM loss. It asks the scene's condition vector to show where each part is
+    /// and the instruction to pick one, the two things the Drawer policies get wrong
+    /// (EXPERIMENTS.md session 25). Policy-driven (DAgger) episodes carry no goal. Needs a
+    /// variant with a condition vector (`cond_on_pc`, `cond_on_rgb`). 0 (the default, then absent
+    /// from saved configs) trains as the paper; sampling never uses the head.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub aux_goal: f32,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -244,6 +254,7 @@ impl Default for FpvNetConfig {
             lang_cond: false,
             lang_dropout: 0.0,
             lang_guidance: 1.0,
+            aux_goal: 0.0,
         }
     }
 }
@@ -275,6 +286,12 @@ impl FpvNetConfig {
                 "fpvnet.lang_guidance = {} needs a model that has seen the null instruction: train with fpvnet.lang_dropout > 0 (found 0), or sample with lang_guidance = 1",
                 self.lang_guidance
             ));
+        }
+        if !(self.aux_goal.is_finite() && self.aux_goal >= 0.0) {
+            return Err(format!("fpvnet.aux_goal must be a finite number >= 0, found {}", self.aux_goal));
+        }
+        if self.aux_goal > 0.0 && !matches!(self.variant, Variant::CondOnPc | Variant::CondOnRgb) {
+            return Err(format!("fpvnet.aux_goal reads the condition vector: it needs variant \"cond_on_pc\" or \"cond_on_rgb\", found {:?}", self.variant));
         }
         if self.point_lang_film && self.variant == Variant::RgbOnly {
             return Err("fpvnet.point_lang_film needs point tokens: found variant = \"rgb_only\"".into());
@@ -362,6 +379,13 @@ pub struct TrainConfig {
     pub start_steps: usize,
     /// How many times each of the first `start_steps` steps is sampled per epoch (at least 1).
     pub start_repeat: usize,
+    /// Clip every normalised action target to `[-action_clip, action_clip]` (in standard
+    /// deviations of the normaliser; 0, the default and then absent from saved configs: no
+    /// clipping). DAgger labels can hold rotation corrections 15-25 std out, where the demos
+    /// hold the hand's orientation, and those few per cent of the labels dominate a squared-error
+    /// loss (EXPERIMENTS.md session 25).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub action_clip: f32,
 }
 
 impl Default for TrainConfig {
@@ -378,6 +402,7 @@ impl Default for TrainConfig {
             augment: Default::default(),
             start_steps: 0,
             start_repeat: 1,
+            action_clip: 0.0,
         }
     }
 }
@@ -705,6 +730,9 @@ impl Config {
         }
         if self.train.batch_size == 0 || !(self.train.lr > 0.0) {
             return bad(format!("train.batch_size ({}) and train.lr ({}) must be positive", self.train.batch_size, self.train.lr));
+        }
+        if !(self.train.action_clip.is_finite() && self.train.action_clip >= 0.0) {
+            return bad(format!("train.action_clip must be a finite number >= 0 (0: no clipping), found {}", self.train.action_clip));
         }
         if self.train.start_repeat == 0 {
             return bad("train.start_repeat must be at least 1 (1: the first train.start_steps steps are sampled once, like every other step), found 0".into());

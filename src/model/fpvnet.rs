@@ -109,6 +109,8 @@ pub struct FpvNet {
     point_film: Option<Linear>,
     /// `fpvnet.lang_cond`: language -> a term of the AdaLN condition.
     lang_cond: Option<Linear>,
+    /// `fpvnet.aux_goal`: [condition vector, instruction token] -> the demo's final hand position.
+    goal_head: Option<(Linear, Linear)>,
 }
 
 impl FpvNet {
@@ -164,6 +166,9 @@ impl FpvNet {
             // Built last, so that it leaves every other parameter's initialisation as it was.
             point_film: f.point_lang_film.then(|| Linear::zeros(&b.pp("point_film"), m.text_dim, 2 * d, true)).transpose()?,
             lang_cond: f.lang_cond.then(|| Linear::zeros(&b.pp("lang_cond"), m.text_dim, d, true)).transpose()?,
+            goal_head: (f.aux_goal > 0.0)
+                .then(|| -> Result<(Linear, Linear)> { Ok((Linear::new(&b.pp("goal_head.0"), 2 * d, d, true)?, Linear::new(&b.pp("goal_head.2"), d, 3, true)?)) })
+                .transpose()?,
             cfg: cfg.clone(),
             store,
         })
@@ -282,7 +287,38 @@ impl FpvNet {
             obs
         };
         let (ctx, cond) = self.encode(obs, true)?;
-        self.edm.loss(actions, rng, crate::diffusion::LossWeighting::Edm, |x, cn| self.network(&ctx, cond.as_ref(), x, cn))
+        let loss = self.edm.loss(actions, rng, crate::diffusion::LossWeighting::Edm, |x, cn| self.network(&ctx, cond.as_ref(), x, cn))?;
+        let w = self.cfg.fpvnet.aux_goal;
+        match (&obs.goal, w > 0.0) {
+            (Some(goal), true) => ew::add(&loss, &ew::mul_scalar(&self.goal_loss(&ctx, cond.as_ref(), goal)?, w)?),
+            (None, true) => Err(Error::invalid("fpvnet", "fpvnet.aux_goal > 0 needs the demos' goals in the observation (Observation::goal)")),
+            _ => Ok(loss),
+        }
+    }
+
+    /// `fpvnet.aux_goal`'s head: the predicted normalised final hand position `[B, 3]` from the
+    /// condition vector and the instruction's context token (`ctx` and `cond` from
+    /// [`FpvNet::encode`]).
+    pub fn goal_prediction(&self, ctx: &Tensor, cond: Option<&Tensor>) -> Result<Tensor> {
+        let (l1, l2) = self.goal_head.as_ref().ok_or_else(|| Error::invalid("fpvnet", "the goal head exists only with fpvnet.aux_goal > 0"))?;
+        let cond = cond.ok_or_else(|| Error::invalid("fpvnet", "the goal head needs a condition vector"))?;
+        let (bsz, t, d) = (ctx.shape()[0], ctx.shape()[1], ctx.shape()[2]);
+        // The context ends with [instruction token, proprio token].
+        let lang = layout::reshape(&layout::slice(ctx, 1, t - 2, t - 1)?, &[bsz, d])?;
+        l2.forward(&ew::silu(&l1.forward(&layout::concat(&[cond, &lang], 1)?)?)?)
+    }
+
+    /// The weighted squared error of [`FpvNet::goal_prediction`] against `goal [B, 4]` (xyz and
+    /// a weight, [`Observation::goal`]): `sum_b w_b |pred_b - xyz_b|^2 / (3 B)`.
+    pub fn goal_loss(&self, ctx: &Tensor, cond: Option<&Tensor>, goal: &Tensor) -> Result<Tensor> {
+        let bsz = ctx.shape()[0];
+        if goal.shape() != [bsz, 4] {
+            return Err(Error::shape("fpvnet", format!("expected goals [{bsz}, 4] (xyz, weight), found {:?}", goal.shape())));
+        }
+        let pred = self.goal_prediction(ctx, cond)?;
+        let err = ew::square(&ew::sub(&pred, &layout::slice(goal, 1, 0, 3)?)?)?;
+        let weighted = ew::mul(&err, &layout::slice(goal, 1, 3, 4)?)?;
+        ew::mul_scalar(&reduce::sum_all(&weighted)?, 1.0 / (3 * bsz) as f32)
     }
 
     /// Samples normalised action chunks `[B, H, A]` with the configured DDIM steps (no autodiff).

@@ -27,6 +27,10 @@ pub struct Observation {
     pub lang: Tensor,
     /// Proprioception `[B, proprio_dim]` (`[B * frames, proprio_dim]` with history).
     pub proprio: Tensor,
+    /// Training only, for `fpvnet.aux_goal`: `[B, 4]`, the hand's normalised position at the end
+    /// of each sample's demo (xyz, normalised like the proprioception's) and a weight, 1 for an
+    /// expert demo and 0 for a policy-driven episode (which has no goal). None elsewhere.
+    pub goal: Option<Tensor>,
 }
 
 impl Observation {
@@ -44,6 +48,7 @@ impl Observation {
                 images: Some(Tensor::from_vec(f(b * m.cameras * 3 * m.image_size * m.image_size, 2.0), &[b, m.cameras, 3, m.image_size, m.image_size], dev)?),
                 lang: Tensor::from_vec(f(b * m.text_dim, 0.1), &[b, m.text_dim], dev)?,
                 proprio: Tensor::from_vec(f(b * m.proprio_dim, 1.0), &[b, m.proprio_dim], dev)?,
+                goal: None,
             },
             Tensor::from_vec(f(b * m.horizon * m.action_dim, 1.0), &[b, m.horizon, m.action_dim], dev)?,
         ))
@@ -100,6 +105,7 @@ impl Observation {
             images: Some(Tensor::from_vec(images, &[rows, views, 3, image_size, image_size], device)?),
             lang: Tensor::from_vec(lang, &[size, text_dim], device)?,
             proprio: Tensor::from_vec(proprio, &[rows, PROPRIO_DIM], device)?,
+            goal: None,
         })
     }
 }

@@ -119,8 +119,10 @@ pub struct TrainSummary {
 /// Turns a host batch into model inputs on `device`: the observation (with `b.frames` frames per
 /// sample, laid out as `Observation` documents) and the actions `[B, frames * H, ACTION_DIM]` (the
 /// chunk `[B, H, 7]` for one frame, the per-frame actions `[B, C, 7]` for the BC-Transformer's H = 1).
+/// The observation carries the batch's goals (`Observation::goal`, used by `fpvnet.aux_goal`).
 pub fn batch_to_observation(b: &Batch, device: Device) -> crate::Result<(Observation, Tensor)> {
-    let obs = Observation::from_host(b.size, b.frames, b.points.clone(), b.num_points, b.images.clone(), b.views, b.image_size, b.lang.clone(), b.proprio.clone(), device)?;
+    let mut obs = Observation::from_host(b.size, b.frames, b.points.clone(), b.num_points, b.images.clone(), b.views, b.image_size, b.lang.clone(), b.proprio.clone(), device)?;
+    obs.goal = Some(Tensor::from_vec(b.goal.clone(), &[b.size, 4], device)?);
     let actions = Tensor::from_vec(b.actions.clone(), &[b.size, b.frames * b.horizon, ACTION_DIM], device)?;
     Ok((obs, actions))
 }
@@ -556,6 +558,7 @@ fn train_here(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainS
         Dataset::new(args.episodes, normalizer.clone(), embeddings, horizon, cfg.model.image_size, context)?
             .with_augment(cfg.train.augment)?
             .with_start_repeat(cfg.train.start_steps, cfg.train.start_repeat)
+            .with_action_clip(cfg.train.action_clip)
             .with_point_frame(cfg.model.point_frame)
             .with_points(if reads_points(cfg) { cfg.model.num_points } else { 0 }),
     );
