@@ -294,3 +294,40 @@ fn lang_guidance_combines_the_instructed_and_the_null_denoiser() {
     bad.fpvnet.lang_dropout = 1.0;
     assert!(bad.validate("bad").unwrap_err().to_string().contains("lang_dropout must be in [0, 1)"));
 }
+
+#[test]
+fn an_ensemble_averages_its_members_denoisers() {
+    use fpvnet::model::Policy;
+    let c = tiny(Variant::CondOnPc, ImageTokens::Local8x8, CondVector::Cls);
+    let mut c2 = c.clone();
+    c2.train.seed = 7;
+    let (obs, actions) = batch(&c, 2);
+    // The action head starts at zero (every untrained model denoises alike): train each first.
+    let trained = |cfg: &Config| {
+        let m = FpvNet::new(cfg, Device::Cpu).unwrap();
+        train_steps(&m, &obs, &actions, 3);
+        m
+    };
+    let draw = |p: &Policy| p.sample(&obs, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
+    let alone = draw(&Policy::from(trained(&c)));
+    let other = draw(&Policy::from(trained(&c2)));
+    assert_ne!(alone, other, "the two members sample alike: the checks below would be empty");
+    // One member is that member; two identical members sample exactly as one.
+    let one = Policy::ensemble(vec![Policy::from(trained(&c))]).unwrap();
+    assert!(matches!(one, Policy::FpvNet(_)));
+    assert_eq!(draw(&one), alone);
+    let twins = Policy::ensemble(vec![Policy::from(trained(&c)), Policy::from(trained(&c))]).unwrap();
+    assert!(matches!(twins, Policy::Ensemble(_)));
+    assert_eq!(draw(&twins), alone);
+    // Two different members give a third chunk, finite.
+    let pair = Policy::ensemble(vec![Policy::from(trained(&c)), Policy::from(trained(&c2))]).unwrap();
+    let mixed = draw(&pair);
+    assert!(mixed.iter().all(|x| x.is_finite()) && mixed != alone && mixed != other);
+    // It only samples; members of another interface are refused by name.
+    assert!(pair.loss(&obs, &actions, &mut rand::rngs::StdRng::seed_from_u64(1)).unwrap_err().to_string().contains("only samples"));
+    let mut longer = c.clone();
+    longer.model.horizon = c.model.horizon + 2;
+    let e = Policy::ensemble(vec![Policy::from(trained(&c)), Policy::from(FpvNet::new(&longer, Device::Cpu).unwrap())]).err().expect("refused").to_string();
+    assert!(e.contains("member 1") && e.contains("[model]"), "{e}");
+    assert!(Policy::ensemble(vec![]).err().expect("refused").to_string().contains("at least one member"));
+}

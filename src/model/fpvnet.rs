@@ -321,6 +321,34 @@ impl FpvNet {
         ew::mul_scalar(&reduce::sum_all(&weighted)?, 1.0 / (3 * bsz) as f32)
     }
 
+    /// Samples normalised action chunks `[B, H, A]` from an ensemble: the DDIM steps of
+    /// `members[0]`'s config, each denoiser output the mean of every member's (each encodes the
+    /// observation once per chunk, as [`FpvNet::sample`] does). The members must share the
+    /// `[model]` and `[diffusion]` sections and the data statistics ([`super::Policy::ensemble`]
+    /// checks the first two, `fpv eval --ensemble` the third); one member samples exactly as
+    /// [`FpvNet::sample`].
+    pub fn sample_ensemble<R: rand::Rng + ?Sized>(members: &[FpvNet], obs: &Observation, rng: &mut R) -> Result<Tensor> {
+        let first = members.first().ok_or_else(|| Error::invalid("fpvnet", "an ensemble of no members".to_string()))?;
+        crate::autograd::no_grad(|| {
+            let encoded = members.iter().map(|m| m.encode(obs, false)).collect::<Result<Vec<_>>>()?;
+            let m = &first.cfg.model;
+            let shape = [obs.lang.shape()[0], m.horizon, m.action_dim];
+            let scale = 1.0 / members.len() as f32;
+            crate::diffusion::sample(&first.edm, &shape, first.cfg.diffusion.sampling_steps, encoded[0].0.device(), rng, |x, cn| {
+                let mut sum: Option<Tensor> = None;
+                for (net, (ctx, cond)) in members.iter().zip(&encoded) {
+                    let d = net.network(ctx, cond.as_ref(), x, cn)?;
+                    sum = Some(match sum {
+                        None => d,
+                        Some(s) => ew::add(&s, &d)?,
+                    });
+                }
+                let sum = sum.expect("at least one member");
+                if members.len() == 1 { Ok(sum) } else { ew::mul_scalar(&sum, scale) }
+            })
+        })
+    }
+
     /// Samples normalised action chunks `[B, H, A]` with the configured DDIM steps (no autodiff).
     pub fn sample<R: rand::Rng + ?Sized>(&self, obs: &Observation, rng: &mut R) -> Result<Tensor> {
         crate::autograd::no_grad(|| {

@@ -10,7 +10,7 @@ use super::fpvnet::FpvNet;
 use super::observation::Observation;
 use crate::diffusion::Edm;
 use crate::nn::ParamStore;
-use crate::{Device, Result, Tensor};
+use crate::{Device, Error, Result, Tensor};
 
 /// A trainable, sampleable policy of any architecture.
 pub enum Policy {
@@ -20,6 +20,10 @@ pub enum Policy {
     Dp3(Dp3),
     /// The BC-Transformer (GMM) baseline.
     BcTransformer(BcTransformer),
+    /// Several FPV-Net runs of one interface, sampled as one policy (`fpv eval --ensemble`): every
+    /// denoiser call averages the members' outputs ([`FpvNet::sample_ensemble`]). Built by
+    /// [`Policy::ensemble`]; it only samples.
+    Ensemble(Vec<FpvNet>),
 }
 
 impl Policy {
@@ -32,21 +36,53 @@ impl Policy {
         })
     }
 
-    /// The configuration it was built from.
+    /// An ensemble of FPV-Net policies (see [`Policy::Ensemble`]); one member gives back that
+    /// member. An error naming the difference when a member is another architecture or its
+    /// interface (`[model]`, `[diffusion]`) differs from the first's, or when guidance is set.
+    pub fn ensemble(members: Vec<Policy>) -> Result<Policy> {
+        let mut nets = Vec::with_capacity(members.len());
+        for (i, p) in members.into_iter().enumerate() {
+            let Policy::FpvNet(m) = p else {
+                return Err(Error::invalid("ensemble", format!("member {i}: expected an FPV-Net run, found {:?}", p.cfg().model.architecture)));
+            };
+            if m.cfg.fpvnet.lang_guidance != 1.0 {
+                return Err(Error::invalid("ensemble", format!("member {i}: expected no instruction guidance (lang_guidance 1), found {}", m.cfg.fpvnet.lang_guidance)));
+            }
+            if let Some(first) = nets.first() {
+                let first: &FpvNet = first;
+                if m.cfg.model != first.cfg.model {
+                    return Err(Error::invalid("ensemble", format!("member {i}: its [model] section differs from member 0's: {:?} against {:?}", m.cfg.model, first.cfg.model)));
+                }
+                if m.cfg.diffusion != first.cfg.diffusion {
+                    return Err(Error::invalid("ensemble", format!("member {i}: its [diffusion] section differs from member 0's: {:?} against {:?}", m.cfg.diffusion, first.cfg.diffusion)));
+                }
+            }
+            nets.push(m);
+        }
+        match nets.len() {
+            0 => Err(Error::invalid("ensemble", "expected at least one member, found none".to_string())),
+            1 => Ok(Policy::FpvNet(nets.pop().unwrap())),
+            _ => Ok(Policy::Ensemble(nets)),
+        }
+    }
+
+    /// The configuration it was built from (an ensemble's first member's).
     pub fn cfg(&self) -> &Config {
         match self {
             Policy::FpvNet(m) => &m.cfg,
             Policy::Dp3(m) => &m.cfg,
             Policy::BcTransformer(m) => &m.cfg,
+            Policy::Ensemble(ms) => &ms[0].cfg,
         }
     }
 
-    /// All parameters and buffers, named.
+    /// All parameters and buffers, named (an ensemble's first member's).
     pub fn store(&self) -> &ParamStore {
         match self {
             Policy::FpvNet(m) => &m.store,
             Policy::Dp3(m) => &m.store,
             Policy::BcTransformer(m) => &m.store,
+            Policy::Ensemble(ms) => &ms[0].store,
         }
     }
 
@@ -54,6 +90,7 @@ impl Policy {
     pub fn edm(&self) -> Option<&Edm> {
         match self {
             Policy::FpvNet(m) => Some(m.edm()),
+            Policy::Ensemble(ms) => Some(ms[0].edm()),
             Policy::Dp3(m) => Some(m.edm()),
             Policy::BcTransformer(_) => None,
         }
@@ -85,6 +122,7 @@ impl Policy {
             Policy::FpvNet(m) => m.loss(obs, actions, rng),
             Policy::Dp3(m) => m.loss(obs, actions, rng),
             Policy::BcTransformer(m) => m.loss(obs, actions),
+            Policy::Ensemble(_) => Err(Error::invalid("ensemble", "an ensemble only samples; train its members one by one".to_string())),
         }
     }
 
@@ -95,6 +133,7 @@ impl Policy {
             Policy::FpvNet(m) => m.sample(obs, rng),
             Policy::Dp3(m) => m.sample(obs, rng),
             Policy::BcTransformer(m) => m.sample(obs),
+            Policy::Ensemble(ms) => FpvNet::sample_ensemble(ms, obs, rng),
         }
     }
 
@@ -104,6 +143,7 @@ impl Policy {
     pub fn set_lang_guidance(&mut self, w: f32) -> Result<()> {
         match self {
             Policy::FpvNet(m) => m.set_lang_guidance(w),
+            Policy::Ensemble(_) if w == 1.0 => Ok(()),
             _ => Err(crate::Error::invalid("policy", format!("lang_guidance applies to FPV-Net only; this run's model is {:?}", self.cfg().model.architecture))),
         }
     }

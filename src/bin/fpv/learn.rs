@@ -330,6 +330,11 @@ pub struct EvalCmd {
     /// D(null))`; default: the run's `fpvnet.lang_guidance` (1, no guidance, unless set).
     #[arg(long)]
     pub lang_guidance: Option<f32>,
+    /// Other runs sampled together with --run as one policy: comma-separated run directories of
+    /// FPV-Net models trained on the same data (same `[model]`, `[diffusion]` and data
+    /// statistics, e.g. other training seeds); every denoiser output is the mean of the members'.
+    #[arg(long, value_delimiter = ',')]
+    pub ensemble: Vec<PathBuf>,
     /// The shadow expert's style, `GAIN,MAX_ACTION,APPROACH` (as `fpv collect --expert-gain`,
     /// `--expert-max-action`, `--expert-approach`), for runs whose demos do not record it or to
     /// judge against another style; default: what the training demos record.
@@ -610,6 +615,25 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let (mut model, norm, trained_text, crop) = (run.model, run.normalizer, run.text_encoder, run.data_crop);
     if let Some(w) = a.lang_guidance {
         model.set_lang_guidance(w).with_context(|| format!("--lang-guidance {w}"))?;
+    }
+    if !a.ensemble.is_empty() {
+        let mut members = vec![model];
+        for dir in &a.ensemble {
+            let other = open_run(dir, device, true).with_context(|| format!("loading the --ensemble run in {}", dir.display()))?;
+            let what = |field: &str| format!("--ensemble {}: its {field} differs from --run {}'s; ensemble members must be trained on the same data", dir.display(), a.run.display());
+            if other.normalizer != norm {
+                bail!("{}", what("data statistics (normaliser)"));
+            }
+            if other.text_encoder != trained_text {
+                bail!("{}", what("text encoder"));
+            }
+            if (other.data_points, other.data_image_size, &other.data_crop) != (run.data_points, run.data_image_size, &crop) {
+                bail!("{}", what("demos' cloud size, image size or crop"));
+            }
+            members.push(other.model);
+        }
+        model = fpvnet::model::Policy::ensemble(members).context("--ensemble")?;
+        eprintln!("ensemble of {} runs: {} and {}", a.ensemble.len() + 1, a.run.display(), a.ensemble.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "));
     }
     let data_expert = a.shadow_expert.or(run.data_expert);
     // The demos' cloud size and image size are what the model was trained on: default to them,
