@@ -299,6 +299,15 @@ pub struct Step {
     pub plan: Vec<[f32; ACTION_DIM]>,
 }
 
+/// [`Episode::stalls`]: the hand's displacement (m) over [`STALL_LOOKAHEAD`] steps below which a
+/// step stands still.
+pub const STALL_MOVE: f32 = 0.005;
+/// [`Episode::stalls`]: how many steps ahead the displacement is measured.
+pub const STALL_LOOKAHEAD: usize = 5;
+/// [`Episode::stalls`]: the label (action units, 0.2 = 1 cm per step) a standing step must
+/// command on some position axis to be a stall.
+pub const STALL_LABEL: f32 = 0.2;
+
 /// A whole demonstration as flat, time-major buffers (the shapes of the HDF5 datasets).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Episode {
@@ -529,6 +538,69 @@ impl Episode {
         Ok(())
     }
 
+    /// The steps of a DAgger episode (one with [`Episode::action_chunks`]) where the policy
+    /// stalled: the hand moves less than [`STALL_MOVE`] m over the next [`STALL_LOOKAHEAD`]
+    /// steps while the step's label commands at least [`STALL_LABEL`] on a position axis. The
+    /// policy, not the label, acted, so such a stretch repeats one state with one label for tens
+    /// to hundreds of steps (EXPERIMENTS.md session 26). All `false` for a plain demo.
+    pub fn stalls(&self) -> Vec<bool> {
+        let t = self.len();
+        if self.chunk_len == 0 || self.eef_pos.len() != t * 3 {
+            return vec![false; t];
+        }
+        (0..t)
+            .map(|i| {
+                // The last steps have no full look-ahead: never stalls.
+                let j = i + STALL_LOOKAHEAD;
+                if j >= t {
+                    return false;
+                }
+                let moved = (0..3).map(|k| (self.eef_pos[3 * j + k] - self.eef_pos[3 * i + k]).powi(2)).sum::<f32>().sqrt();
+                let label = &self.action_chunks[i * self.chunk_len * ACTION_DIM..][..3];
+                moved < STALL_MOVE && label.iter().any(|a| a.abs() >= STALL_LABEL)
+            })
+            .collect()
+    }
+
+    /// Keeps only the steps `t` with `keep[t]` (every per-step buffer; the widths stay), e.g. to
+    /// drop a DAgger episode's stalls. Each step of a DAgger episode is its own training sample
+    /// (its label is its own chunk), so removing steps changes no other step's target; a plain
+    /// demo learns from its next actions, so this is for DAgger episodes only. An error when
+    /// `keep` is not one flag per step or would keep nothing.
+    pub fn retain_steps(&mut self, keep: &[bool]) -> Result<()> {
+        let t = self.len();
+        if keep.len() != t {
+            return Err(DataError::Invalid(format!("retain_steps: expected {t} flags (one per step), found {}", keep.len())));
+        }
+        if !keep.iter().any(|&k| k) {
+            return Err(DataError::Invalid("retain_steps: every step would be dropped".into()));
+        }
+        fn filter<T: Copy>(v: &mut Vec<T>, t: usize, keep: &[bool]) {
+            if v.is_empty() {
+                return;
+            }
+            let w = v.len() / t;
+            *v = keep.iter().enumerate().filter(|(_, &k)| k).flat_map(|(i, _)| v[i * w..(i + 1) * w].iter().copied()).collect();
+        }
+        for b in &mut self.images {
+            filter(b, t, keep);
+        }
+        for b in &mut self.depths {
+            filter(b, t, keep);
+        }
+        filter(&mut self.actions, t, keep);
+        filter(&mut self.point_cloud, t, keep);
+        filter(&mut self.eef_pos, t, keep);
+        filter(&mut self.eef_quat, t, keep);
+        filter(&mut self.gripper_qpos, t, keep);
+        filter(&mut self.joint_pos, t, keep);
+        filter(&mut self.states, t, keep);
+        filter(&mut self.rewards, t, keep);
+        filter(&mut self.dones, t, keep);
+        filter(&mut self.action_chunks, t, keep);
+        self.validate()
+    }
+
     /// The state at step `t` (a slice of width `state_dim`), or `None` past the end.
     pub fn state(&self, t: usize) -> Option<&[f64]> {
         let s = self.state_dim;
@@ -583,6 +655,47 @@ mod tests {
         ep.push(&planned).unwrap();
         assert_eq!((ep.chunk_len, ep.action_chunks.len()), (3, 21));
         ep.validate().unwrap();
+    }
+
+    #[test]
+    fn a_dagger_episodes_stalls_are_found_and_dropped() {
+        // Hand at x = 0, 0.01, ... for steps 0-3, then standing at 0.03 for steps 4-11 while the
+        // label says +0.4 (x); the last 3 steps move again. Each step's label carries its own
+        // index as its z rotation so the kept steps can be told apart.
+        let mut ep = Episode::new(&["cam".to_string()], 2, 3);
+        let xs = [0.0, 0.01, 0.02, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.05, 0.07, 0.09];
+        for (i, &x) in xs.iter().enumerate() {
+            let mut s = step(5, 2);
+            s.proprio.eef_pos = [x, 0.0, 0.0];
+            s.action = [0.4, 0.0, 0.0, 0.0, 0.0, i as f32, -1.0];
+            s.plan = vec![s.action; 2];
+            s.frames[0].rgb = vec![i as u8; 18];
+            ep.push(&s).unwrap();
+        }
+        let stalls = ep.stalls();
+        // Step t stalls when |x(t + 5) - x(t)| < 5 mm: steps 3-6 (0.03 -> 0.03); step 7 sees 0.05;
+        // steps 10-14 have no full look-ahead.
+        let want: Vec<bool> = (0..15).map(|t| (3..=6).contains(&t)).collect();
+        assert_eq!(stalls, want);
+        // A small label is not a stall; a plain demo has none.
+        let mut quiet = ep.clone();
+        quiet.action_chunks.iter_mut().step_by(ACTION_DIM).for_each(|a| *a = 0.1);
+        assert!(quiet.stalls().iter().all(|&s| !s));
+        let mut plain = ep.clone();
+        plain.action_chunks.clear();
+        plain.chunk_len = 0;
+        assert!(plain.stalls().iter().all(|&s| !s));
+        // Dropping steps 4-6 keeps every buffer aligned.
+        let keep: Vec<bool> = (0..15).map(|t| !(4..=6).contains(&t)).collect();
+        ep.retain_steps(&keep).unwrap();
+        assert_eq!(ep.len(), 12);
+        let ids: Vec<u8> = (0..12).map(|t| ep.image(0, t).unwrap()[0]).collect();
+        assert_eq!(ids, [0, 1, 2, 3, 7, 8, 9, 10, 11, 12, 13, 14]);
+        let label_ids: Vec<f32> = (0..12).map(|t| ep.action_chunks[t * 2 * ACTION_DIM + 5]).collect();
+        assert_eq!(label_ids, ids.iter().map(|&i| i as f32).collect::<Vec<_>>());
+        assert_eq!(ep.eef_pos[3 * 4], 0.03);
+        assert!(ep.retain_steps(&[true; 3]).unwrap_err().to_string().contains("expected 12 flags"));
+        assert!(ep.retain_steps(&[false; 12]).unwrap_err().to_string().contains("every step"));
     }
 
     #[test]

@@ -386,6 +386,13 @@ pub struct TrainConfig {
     /// loss (EXPERIMENTS.md session 25).
     #[serde(skip_serializing_if = "is_zero")]
     pub action_clip: f32,
+    /// DAgger episodes only (`fpv collect --policy`): keep one sample of each stretch of stalled
+    /// steps (the hand stands still while the label commands motion, [`crate::data::Episode::stalls`])
+    /// and drop the rest. A round's OpenDrawer files hold 22-27% such samples, the same state and
+    /// label repeated while the policy hovers (EXPERIMENTS.md session 26). Default off, and then
+    /// absent from saved configs.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub drop_stalls: bool,
 }
 
 impl Default for TrainConfig {
@@ -403,6 +410,7 @@ impl Default for TrainConfig {
             start_steps: 0,
             start_repeat: 1,
             action_clip: 0.0,
+            drop_stalls: false,
         }
     }
 }
@@ -790,6 +798,11 @@ mod tests {
         let s = Config::from_toml("name = \"s\"\n[fpvnet]\npoint_encoder = \"sugar\"\nsugar_layers = 2\n", "<s>").unwrap();
         assert!(s.to_toml().contains("sugar_layers = 2"), "{}", s.to_toml());
         assert_eq!(Config::from_toml(&s.to_toml(), "<rt>").unwrap(), s);
+        // Options that default off stay out of saved configs (fingerprints of old runs unchanged).
+        assert!(!text.contains("drop_stalls") && !text.contains("action_clip"), "{text}");
+        let ds = Config::from_toml("name = \"ds\"\n[train]\ndrop_stalls = true\naction_clip = 4.0\n", "<ds>").unwrap();
+        assert!(ds.train.drop_stalls && ds.to_toml().contains("drop_stalls = true") && ds.to_toml().contains("action_clip = 4"), "{}", ds.to_toml());
+        assert_eq!(Config::from_toml(&ds.to_toml(), "<rt>").unwrap(), ds);
         let e = Config::from_toml("[model]\nobs_horizon = 2\n", "h.toml").unwrap_err().to_string();
         assert!(e.contains("obs_horizon must be 1") && e.contains("found 2"), "{e}");
     }

@@ -402,6 +402,20 @@ fn batches_per_epoch(samples: usize, batch_size: usize) -> u64 {
     epoch_batches(samples, batch_size, 0, 0, true).len() as u64
 }
 
+/// `train.drop_stalls`: in every DAgger episode, keeps the first step of each stretch of
+/// [`crate::data::Episode::stalls`] and drops the others; returns (dropped, DAgger steps before).
+fn drop_stalls(episodes: &mut [crate::data::Episode]) -> Result<(usize, usize)> {
+    let (mut dropped, mut total) = (0, 0);
+    for e in episodes.iter_mut().filter(|e| e.chunk_len > 0) {
+        let stalls = e.stalls();
+        let keep: Vec<bool> = (0..stalls.len()).map(|t| !(stalls[t] && t > 0 && stalls[t - 1])).collect();
+        total += keep.len();
+        dropped += keep.iter().filter(|&&k| !k).count();
+        e.retain_steps(&keep)?;
+    }
+    Ok((dropped, total))
+}
+
 /// Trains; returns when the epochs (or `max_steps`) are done, or on Ctrl-C after a checkpoint.
 ///
 /// A run resumed from any checkpoint (one per epoch, one on Ctrl-C or at `max_steps`) continues
@@ -417,7 +431,11 @@ pub fn train(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSu
 }
 
 /// [`train`] on the calling thread.
-fn train_here(args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSummary> {
+fn train_here(mut args: TrainArgs, text: &crate::text::TextEncoder) -> Result<TrainSummary> {
+    if args.config.train.drop_stalls {
+        let (dropped, total) = drop_stalls(&mut args.episodes)?;
+        eprintln!("train.drop_stalls: dropped {dropped} of {total} DAgger samples (stalls after the first of each stretch)");
+    }
     let cfg = &args.config;
     if text.dim() != cfg.model.text_dim {
         bail!(
