@@ -229,9 +229,24 @@ pub struct Augment {
     /// x = -0.25 becomes one whose "left" drawer stands at +0.25: the places where the named
     /// fixture usually is stop being a shortcut (EXPERIMENTS.md, session 20). 0: off.
     pub mirror: f32,
+    /// Probability that a sample's RGB channels are permuted (one of the five other orders, drawn
+    /// uniformly; the same for every view and frame of the sample): a cream, brown or blue
+    /// kitchen becomes a green, red or purple one. The eval split's colour schemes (green and red
+    /// cabinets) never appear in training, and the push policies solved 76-93% of unseen
+    /// train-split kitchens against 63-69% of eval ones (EXPERIMENTS.md session 26). 0: off (the
+    /// default, then absent from saved configs).
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub channel_shuffle: f32,
     /// Seed of the augmentation draws (mixed with the batch's sample ids).
     pub seed: u64,
 }
+
+fn is_zero_f32(x: &f32) -> bool {
+    *x == 0.0
+}
+
+/// The channel orders [`Augment::channel_shuffle`] draws from (the identity first, never drawn).
+const CHANNEL_ORDERS: [[usize; 3]; 6] = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
 
 /// The instruction of the mirrored scene: the words "left" and "right" swapped.
 pub fn mirror_instruction(text: &str) -> String {
@@ -281,7 +296,7 @@ impl Augment {
 
     /// Whether any augmentation of [`Augment::apply`] is on (mirroring happens as a batch is built).
     pub fn active(&self) -> bool {
-        self.image_shift > 0 || self.color_jitter > 0.0 || self.point_jitter > 0.0
+        self.image_shift > 0 || self.color_jitter > 0.0 || self.point_jitter > 0.0 || self.channel_shuffle > 0.0
     }
 
     /// Errors unless every setting is finite and in range for images of side `size`.
@@ -291,6 +306,9 @@ impl Augment {
         }
         if !(self.point_jitter.is_finite() && self.point_jitter >= 0.0) {
             return Err(DataError::Invalid(format!("train.augment.point_jitter must be a finite number >= 0; found {}", self.point_jitter)));
+        }
+        if !(self.channel_shuffle.is_finite() && (0.0..=1.0).contains(&self.channel_shuffle)) {
+            return Err(DataError::Invalid(format!("train.augment.channel_shuffle must be a probability in [0, 1]; found {}", self.channel_shuffle)));
         }
         if !(self.mirror.is_finite() && (0.0..=1.0).contains(&self.mirror)) {
             return Err(DataError::Invalid(format!("train.augment.mirror must be a probability in [0, 1]; found {}", self.mirror)));
@@ -313,6 +331,12 @@ impl Augment {
         let plane = s * s;
         let mut tmp = vec![0f32; plane];
         for sample in 0..b.size {
+            // Drawn only when on, so the other augmentations' draws stay as they were.
+            let order = if self.channel_shuffle > 0.0 && uniform() < self.channel_shuffle {
+                Some(CHANNEL_ORDERS[1 + ((uniform() * 5.0) as usize).min(4)])
+            } else {
+                None
+            };
             for v in 0..views {
                 let p = self.image_shift as i64;
                 let (dx, dy) = if p > 0 {
@@ -344,6 +368,17 @@ impl Augment {
                             for x in chan.iter_mut() {
                                 let px = (((*x * sd + m) - mean) * contrast + mean) * bright;
                                 *x = (px.clamp(0.0, 1.0) - m) / sd;
+                            }
+                        }
+                    }
+                    if let Some(order) = order {
+                        // Channel c of the result is channel order[c] of the view, in [0, 1]
+                        // pixel units (each channel has its own normalisation).
+                        let view = &mut b.images[img..img + 3 * plane];
+                        for i in 0..plane {
+                            let px: [f32; 3] = std::array::from_fn(|c| view[c * plane + i] * IMAGE_STD[c] + IMAGE_MEAN[c]);
+                            for c in 0..3 {
+                                view[c * plane + i] = (px[order[c]] - IMAGE_MEAN[c]) / IMAGE_STD[c];
                             }
                         }
                     }
@@ -971,6 +1006,44 @@ mod tests {
     }
 
     #[test]
+    fn channel_shuffle_permutes_a_samples_colours_alike_in_every_view() {
+        // Two views whose channels differ (R, G, B are distinct ramps), eight samples.
+        let mut e = episode(8, "x");
+        e.cameras = vec!["a".into(), "b".into()];
+        let ramp: Vec<u8> = (0..8 * 16).flat_map(|i| [(i % 97) as u8, (50 + i % 89) as u8, (200 - i % 83) as u8]).collect();
+        e.images = vec![ramp.clone(), ramp.iter().map(|v| v / 2).collect()];
+        e.depths = vec![Vec::new(), Vec::new()];
+        let eps = vec![e];
+        let norm = Normalizer::fit(&eps).unwrap();
+        let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
+        let ds = Dataset::new(eps.clone(), norm.clone(), emb.clone(), 4, 4, 1).unwrap();
+        let ids: Vec<usize> = (0..8).collect();
+        let plain = ds.batch(&ids).unwrap();
+        let off = Dataset::new(eps, norm, emb, 4, 4, 1).unwrap().with_augment(Augment { seed: 5, ..Augment::default() }).unwrap();
+        assert_eq!(off.batch(&ids).unwrap().images, plain.images, "off: unchanged");
+        let on = ds.with_augment(Augment { channel_shuffle: 1.0, seed: 5, ..Augment::default() }).unwrap();
+        let b = on.batch(&ids).unwrap();
+        let plane = 16;
+        let px = |imgs: &[f32], sample: usize, view: usize, c: usize, i: usize| imgs[((sample * 2 + view) * 3 + c) * plane + i] * IMAGE_STD[c] + IMAGE_MEAN[c];
+        let mut seen = std::collections::HashSet::new();
+        for sample in 0..8 {
+            // The one order that maps the plain view onto the augmented one, for both views.
+            let order = CHANNEL_ORDERS.iter().find(|o| {
+                (0..2).all(|v| (0..3).all(|c| (0..plane).all(|i| (px(&b.images, sample, v, c, i) - px(&plain.images, sample, v, o[c], i)).abs() < 1e-5)))
+            });
+            let order = order.unwrap_or_else(|| panic!("sample {sample}: not a channel permutation of the plain views"));
+            assert_ne!(*order, CHANNEL_ORDERS[0], "sample {sample}: probability 1 must permute");
+            seen.insert(*order);
+        }
+        assert!(seen.len() >= 2, "eight samples drew a single order: {seen:?}");
+        assert!(Augment { channel_shuffle: 1.5, ..Augment::default() }.validate(4).is_err());
+        // Off is absent from a saved config; on, it round-trips.
+        assert!(!toml::to_string(&Augment::default()).unwrap().contains("channel_shuffle"));
+        let a = Augment { channel_shuffle: 0.5, ..Augment::default() };
+        assert_eq!(toml::from_str::<Augment>(&toml::to_string(&a).unwrap()).unwrap(), a);
+    }
+
+    #[test]
     fn augmentation_keeps_shapes_and_ranges_and_is_seeded_by_the_ids() {
         let mut eps = vec![episode(6, "x")];
         // A gradient image so that a shift changes pixel values.
@@ -979,7 +1052,7 @@ mod tests {
         let emb = HashMap::from([("x".to_string(), vec![0.5, 0.25])]);
         let ds = Dataset::new(eps, norm, emb, 4, 4, 1).unwrap();
         let plain = ds.batch(&[0, 3]).unwrap();
-        let aug = Augment { image_shift: 2, color_jitter: 0.2, point_jitter: 0.01, seed: 9, mirror: 0.0 };
+        let aug = Augment { image_shift: 2, color_jitter: 0.2, point_jitter: 0.01, seed: 9, mirror: 0.0, channel_shuffle: 0.0 };
         let ds = ds.with_augment(aug).unwrap();
         let a = ds.batch(&[0, 3]).unwrap();
         assert_eq!(a.images.len(), plain.images.len());
