@@ -325,25 +325,20 @@ impl FpvNet {
     /// `members[0]`'s config, each denoiser output the mean of every member's (each encodes the
     /// observation once per chunk, as [`FpvNet::sample`] does). The members must share the
     /// `[model]` and `[diffusion]` sections and the data statistics ([`super::Policy::ensemble`]
-    /// checks the first two, `fpv eval --ensemble` the third); one member samples exactly as
-    /// [`FpvNet::sample`].
-    pub fn sample_ensemble<R: rand::Rng + ?Sized>(members: &[FpvNet], obs: &Observation, rng: &mut R) -> Result<Tensor> {
-        let first = members.first().ok_or_else(|| Error::invalid("fpvnet", "an ensemble of no members".to_string()))?;
+    /// checks the first two, `fpv eval --ensemble` the third). [`FpvNet::sample`] without
+    /// guidance is the ensemble of the model alone.
+    pub fn sample_ensemble<R: rand::Rng + ?Sized>(members: &[&FpvNet], obs: &Observation, rng: &mut R) -> Result<Tensor> {
+        let first = *members.first().ok_or_else(|| Error::invalid("fpvnet", "an ensemble of no members".to_string()))?;
         crate::autograd::no_grad(|| {
             let encoded = members.iter().map(|m| m.encode(obs, false)).collect::<Result<Vec<_>>>()?;
             let m = &first.cfg.model;
             let shape = [obs.lang.shape()[0], m.horizon, m.action_dim];
             let scale = 1.0 / members.len() as f32;
             crate::diffusion::sample(&first.edm, &shape, first.cfg.diffusion.sampling_steps, encoded[0].0.device(), rng, |x, cn| {
-                let mut sum: Option<Tensor> = None;
-                for (net, (ctx, cond)) in members.iter().zip(&encoded) {
-                    let d = net.network(ctx, cond.as_ref(), x, cn)?;
-                    sum = Some(match sum {
-                        None => d,
-                        Some(s) => ew::add(&s, &d)?,
-                    });
+                let mut sum = first.network(&encoded[0].0, encoded[0].1.as_ref(), x, cn)?;
+                for (net, (ctx, cond)) in members.iter().zip(&encoded).skip(1) {
+                    sum = ew::add(&sum, &net.network(ctx, cond.as_ref(), x, cn)?)?;
                 }
-                let sum = sum.expect("at least one member");
                 if members.len() == 1 { Ok(sum) } else { ew::mul_scalar(&sum, scale) }
             })
         })
@@ -351,15 +346,15 @@ impl FpvNet {
 
     /// Samples normalised action chunks `[B, H, A]` with the configured DDIM steps (no autodiff).
     pub fn sample<R: rand::Rng + ?Sized>(&self, obs: &Observation, rng: &mut R) -> Result<Tensor> {
+        let w = self.cfg.fpvnet.lang_guidance;
+        if w == 1.0 {
+            return Self::sample_ensemble(&[self], obs, rng);
+        }
         crate::autograd::no_grad(|| {
             let (ctx, cond) = self.encode(obs, false)?;
             let m = &self.cfg.model;
             let bsz = obs.lang.shape()[0];
             let shape = [bsz, m.horizon, m.action_dim];
-            let w = self.cfg.fpvnet.lang_guidance;
-            if w == 1.0 {
-                return crate::diffusion::sample(&self.edm, &shape, self.cfg.diffusion.sampling_steps, ctx.device(), rng, |x, cn| self.network(&ctx, cond.as_ref(), x, cn));
-            }
             // Classifier-free guidance: D(null) + w (D(instruction) - D(null)), the null
             // instruction encoded once per chunk like the real one.
             let null = Observation { lang: Tensor::zeros(obs.lang.shape(), obs.lang.device())?, ..obs.clone() };

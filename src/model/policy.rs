@@ -133,7 +133,7 @@ impl Policy {
             Policy::FpvNet(m) => m.sample(obs, rng),
             Policy::Dp3(m) => m.sample(obs, rng),
             Policy::BcTransformer(m) => m.sample(obs),
-            Policy::Ensemble(ms) => FpvNet::sample_ensemble(ms, obs, rng),
+            Policy::Ensemble(ms) => FpvNet::sample_ensemble(&ms.iter().collect::<Vec<_>>(), obs, rng),
         }
     }
 
