@@ -235,10 +235,15 @@ pub struct Augment {
     /// cabinets) never appear in training, and the push policies solved 76-93% of unseen
     /// train-split kitchens against 63-69% of eval ones (EXPERIMENTS.md session 26). 0: off (the
     /// default, then absent from saved configs).
-    #[serde(skip_serializing_if = "crate::model::config::is_zero")]
+    #[serde(skip_serializing_if = "is_zero_f32")]
     pub channel_shuffle: f32,
     /// Seed of the augmentation draws (mixed with the batch's sample ids).
     pub seed: u64,
+}
+
+// `data` sits below `model` (tests/layering.rs), so it cannot use `model::config::is_zero`.
+fn is_zero_f32(x: &f32) -> bool {
+    *x == 0.0
 }
 
 /// The channel orders [`Augment::channel_shuffle`] draws from (the identity first, never drawn).

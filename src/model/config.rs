@@ -215,7 +215,7 @@ pub struct FpvNetConfig {
     pub aux_goal: f32,
 }
 
-pub(crate) fn is_zero(x: &f32) -> bool {
+fn is_zero(x: &f32) -> bool {
     *x == 0.0
 }
 
