@@ -41,6 +41,9 @@ pub struct EvalArgs {
     pub episodes: usize,
     /// Scene split (eval: kitchens and objects never seen in training).
     pub split: Split,
+    /// A diagnostic: the colours and object sizes of this split on `split`'s layouts
+    /// (`sim::kitchen::generate_with_appearance`); `None`: `split`'s own.
+    pub appearance: Option<Split>,
     /// Scene seed of the first episode; episode i of every task uses `seed + i`.
     pub seed: u64,
     /// Side of the rendered views (the demos' size; the model box-filters to its own).
@@ -69,6 +72,22 @@ pub struct EvalArgs {
     /// function of what it sees and does not switch between the modes of its action distribution
     /// from one chunk to the next (`fpv eval --fixed-noise`).
     pub fixed_noise: bool,
+}
+
+/// A split as results name it: `eval`, or `eval (train appearance)` for `split`'s layouts in
+/// another split's appearance ([`EvalArgs::appearance`]).
+pub fn split_label(split: Split, appearance: Option<Split>) -> String {
+    match appearance {
+        Some(a) if a != split => format!("{split} ({a} appearance)"),
+        _ => split.to_string(),
+    }
+}
+
+impl EvalArgs {
+    /// [`split_label`] of these arguments.
+    pub fn split_label(&self) -> String {
+        split_label(self.split, self.appearance)
+    }
 }
 
 /// The scripted expert of `env` without noise, in the style `record` says (defaults when `None`).
@@ -131,7 +150,8 @@ fn rollout(
     mut frames: Option<&mut Vec<Vec<u8>>>,
 ) -> Result<EpisodeResult> {
     let seed = args.seed + episode as u64;
-    let mut env = Env::new(spec.name, seed, args.split).with_context(|| format!("{} seed {seed}", spec.name))?;
+    let appearance = args.appearance.unwrap_or(args.split);
+    let mut env = Env::new_with_appearance(spec.name, seed, args.split, 0, appearance).with_context(|| format!("{} seed {seed}", spec.name))?;
     let mut observer = observer(&env, args.render_size, args.num_points, args.crop)?;
     let mut agent = Agent::new(model, norm, &text.encode(env.instruction())?, args.device)?;
     let noise_seed = seed ^ 0xE7A1;
@@ -255,7 +275,7 @@ pub fn all_jobs(args: &EvalArgs) -> Vec<(usize, usize)> {
 pub fn evaluate(model: &Policy, norm: &Normalizer, text: &TextEncoder, args: &EvalArgs, progress: bool) -> Result<Report> {
     let episodes = evaluate_jobs(model, norm, text, args, &all_jobs(args), progress)?;
     let tasks: Vec<(String, String)> = args.tasks.iter().map(|s| (s.name.to_string(), s.group.to_string())).collect();
-    Ok(Report::from_episodes(&model.cfg().name, &args.split.to_string(), args.seed, &tasks, &episodes))
+    Ok(Report::from_episodes(&model.cfg().name, &args.split_label(), args.seed, &tasks, &episodes))
 }
 
 /// Runs the episodes `jobs` (task index into `args.tasks`, episode index; scene seed

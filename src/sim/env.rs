@@ -105,8 +105,16 @@ impl Env {
     /// kitchen is the same, so demos collected with shifts 0 and 1 of one seed show the same
     /// scene with different instructions (`fpv collect --part-shift`); 0 is [`Env::new`].
     pub fn new_shifted(task: &str, seed: u64, split: Split, part_shift: usize) -> Result<Env, SimError> {
+        Env::new_with_appearance(task, seed, split, part_shift, split)
+    }
+
+    /// [`Env::new_shifted`] in the kitchen of [`kitchen::generate_with_appearance`]: `split`'s
+    /// layout in `appearance`'s colours and object sizes (a diagnostic, `fpv eval --appearance`).
+    /// The robot's home pose and the task's draws (which part, which object) depend on the seed and
+    /// the task only, as in `split`'s own kitchen.
+    pub fn new_with_appearance(task: &str, seed: u64, split: Split, part_shift: usize, appearance: Split) -> Result<Env, SimError> {
         let spec = tasks::task_by_name(task)?;
-        let kitchen = kitchen::generate(seed, split);
+        let kitchen = kitchen::generate_with_appearance(seed, split, appearance);
         let model = MjModel::from_xml_string(&kitchen.mjcf).map_err(|e| SimError::Model(e.to_string()))?;
         let data = MjData::new(Box::new(model));
         let ids = RobotIds::resolve(data.model()).map_err(|n| SimError::Model(format!("robot lacks {n}")))?;

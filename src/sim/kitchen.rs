@@ -657,12 +657,22 @@ fn make_object(name: &str, c: Category, split: Split, rng: &mut Rng, used_colour
 
 /// Generate the kitchen for `seed` in `split`.
 pub fn generate(seed: u64, split: Split) -> Kitchen {
+    generate_with_appearance(seed, split, split)
+}
+
+/// [`generate`] with the layout (fixture order, wall-cabinet mirroring, hinge side) of `split` and
+/// the appearance (cabinet / counter / handle colour scheme, object colours and sizes) of
+/// `appearance`. Both draw the same random numbers, so a seed's layout is the same whatever the
+/// appearance: `generate_with_appearance(s, Eval, Train)` is seed `s`'s eval kitchen in training
+/// colours. A diagnostic (`fpv eval --appearance`) that tells the two halves of the split's shift
+/// apart; demos and the benchmark always use [`generate`].
+pub fn generate_with_appearance(seed: u64, split: Split, appearance: Split) -> Kitchen {
     let mut rng = Rng::derive(seed, 0x6B69_7463);
     let styles = split_styles(split);
     let style = styles[rng.below(styles.len())];
     let slots = permutation((style / 2) as usize);
     let mirror = style % 2 == 1;
-    let schemes: &[[[f64; 3]; 3]] = match split {
+    let schemes: &[[[f64; 3]; 3]] = match appearance {
         Split::Train => &TRAIN_SCHEMES,
         Split::Eval => &EVAL_SCHEMES,
     };
@@ -675,8 +685,8 @@ pub fn generate(seed: u64, split: Split) -> Kitchen {
     rng.shuffle(&mut cats);
     let mut used_colours = Vec::new();
     let objects: Vec<ObjectInfo> =
-        (0..NUM_OBJECTS).map(|i| make_object(&format!("obj{i}"), cats[i], split, &mut rng, &mut used_colours)).collect();
-    let mut mug = make_object("mug", Category::Cup, split, &mut rng, &mut Vec::new());
+        (0..NUM_OBJECTS).map(|i| make_object(&format!("obj{i}"), cats[i], appearance, &mut rng, &mut used_colours)).collect();
+    let mut mug = make_object("mug", Category::Cup, appearance, &mut rng, &mut Vec::new());
     mug.half_width = 0.034 * mug.scale;
     mug.height = 0.09 * mug.scale;
 

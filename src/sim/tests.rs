@@ -71,6 +71,33 @@ fn train_and_eval_are_disjoint() {
 }
 
 #[test]
+fn another_appearance_keeps_the_layout_and_changes_only_the_colours_and_sizes() {
+    let carcass = |m: &str| {
+        let i = m.find("name=\"counter_carcass\"").unwrap();
+        let j = m[i..].find("rgba=\"").unwrap() + i + 6;
+        m[j..j + 17].to_string()
+    };
+    let train_colours: HashSet<String> = (0..50u64).map(|s| carcass(&kitchen::generate(s, Split::Train).mjcf)).collect();
+    for seed in [0u64, 3, 17, 1_000_000, 1_000_001] {
+        let own = kitchen::generate(seed, Split::Eval);
+        let mixed = kitchen::generate_with_appearance(seed, Split::Eval, Split::Train);
+        assert_eq!(kitchen::generate_with_appearance(seed, Split::Eval, Split::Eval).mjcf, own.mjcf, "seed {seed}");
+        assert_eq!((mixed.layout.style, mixed.layout.slots), (own.layout.style, own.layout.slots), "seed {seed}: the layout moved");
+        let sides = |k: &kitchen::Kitchen| k.layout.drawers.iter().map(|d| (d.joint.clone(), d.side_name)).collect::<Vec<_>>();
+        assert_eq!(sides(&mixed), sides(&own), "seed {seed}");
+        assert!(split_styles(Split::Eval).contains(&mixed.layout.style));
+        assert!(train_colours.contains(&carcass(&mixed.mjcf)), "seed {seed}: {} is not a training colour", carcass(&mixed.mjcf));
+        assert!(!train_colours.contains(&carcass(&own.mjcf)), "seed {seed}");
+        // Training sizes are 0.90-0.99, eval ones 1.01-1.08.
+        for o in mixed.layout.objects.iter().chain(std::iter::once(&mixed.layout.mug)) {
+            assert!(o.scale < 1.0, "seed {seed}: {} has an eval size", o.instance_key());
+        }
+        assert!(own.layout.objects.iter().all(|o| o.scale > 1.0), "seed {seed}");
+        MjModel::from_xml_string(&mixed.mjcf).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+    }
+}
+
+#[test]
 fn unknown_task_and_split_errors_are_helpful() {
     let e = Env::new("MakeTea", 0, Split::Train).err().map(|e| e.to_string()).unwrap_or_default();
     assert!(e.contains("MakeTea") && e.contains("OpenDrawer") && e.contains("CoffeeServeMug"), "{e}");

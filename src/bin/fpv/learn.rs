@@ -236,6 +236,7 @@ impl TrainingEval {
             tasks: self.tasks.clone(),
             episodes: self.episodes,
             split: self.split,
+            appearance: None,
             seed: self.seed,
             render_size: self.render_size,
             num_points: self.num_points,
@@ -292,6 +293,12 @@ pub struct EvalCmd {
     /// Scene seed of the first episode (episode i uses seed + i).
     #[arg(long, default_value_t = 1_000_000)]
     pub seed: u64,
+    /// Diagnostic: draw the colours (cabinets, counter, handles, objects) and object sizes from
+    /// this split (train or eval) while --split keeps choosing the layouts (fixture order, wall
+    /// cabinets, hinge side), to tell the two halves of the eval split's shift apart. The layouts
+    /// and initial states are the same as without it. Default: --split's own.
+    #[arg(long)]
+    pub appearance: Option<String>,
     /// Rendered view size (default: the training demos' image size).
     #[arg(long)]
     pub render_size: Option<usize>,
@@ -604,6 +611,7 @@ pub fn parse_expert_style(s: &str) -> std::result::Result<fpvnet::data::ExpertRe
 pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let tasks = parse_tasks(&a.tasks)?;
     let split = a.split.parse()?;
+    let appearance: Option<fpvnet::sim::Split> = a.appearance.as_deref().map(|s| s.parse()).transpose().context("--appearance")?;
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -672,9 +680,12 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
             bail!("--execute must be between 1 and the model's chunk length {}; found {n}", model.actions_per_call());
         }
     }
-    let out = a.out.clone().unwrap_or_else(|| a.run.join(format!("eval-{}", a.split)));
+    let out = a.out.clone().unwrap_or_else(|| match appearance {
+        Some(ap) if ap != split => a.run.join(format!("eval-{}-{ap}-appearance", a.split)),
+        _ => a.run.join(format!("eval-{}", a.split)),
+    });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, a.split, a.seed, device.describe());
+    eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, fpvnet::eval::rollout::split_label(split, appearance), a.seed, device.describe());
     match data_expert {
         Some(e) => eprintln!("shadow expert: {} (gain {}, commands capped at {}, {} approach)", if a.shadow_expert.is_some() { "--shadow-expert" } else { "the demos'" }, e.gain, e.max_action, e.approach().name()),
         None => eprintln!("shadow expert: the defaults (the training demos do not record their expert; --shadow-expert sets it)"),
@@ -686,6 +697,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         tasks,
         episodes: a.episodes,
         split,
+        appearance,
         seed: a.seed,
         render_size,
         num_points: points,
