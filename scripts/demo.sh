@@ -37,11 +37,14 @@ FPV="$DIR/fpv"
 export FPV_DEVICE=cpu
 mkdir -p "$DIR"
 start=$(date +%s)
-echo "== 1/3 collect: $DEMOS kitchens per $GROUP task (train split), $NOISE_SEEDS perturbed demos of each, at the model's sizes (64 px, 1024 points)"
+echo "== 1/3 collect: $DEMOS kitchens per $GROUP task (train split), $NOISE_SEEDS perturbed demos of each, at the model's sizes (64 px, 1024 points of the counter front)"
 # The gentle expert (EXPERIMENTS.md R0b/R2): tracking gain 0.3, motion commands capped at 0.4;
 # CloseDrawer pushes the drawer shut with the closed hand instead of grasping its handle (session
 # 23: the grasp needs the hand on the bar within 6 mm, and the policy missed it by 2-6 cm).
-COLLECT_ARGS="--group $GROUP --demos $DEMOS --split train --seed 0 --expert-gain 0.3 --expert-max-action 0.4 --expert-approach push --image-size 64 --points 1024 --valid-fraction 0 (noise seeds 0..$NOISE_SEEDS)"
+# The counter-front crop (session 27): the clouds hold the drawers, the cabinet fronts and the
+# hand, not the fixtures behind them; over four training seeds 79.25% against 74.1% with the whole
+# kitchen's cloud (800 paired eval episodes, McNemar p = 0.007; EXPERIMENTS.md, session 27).
+COLLECT_ARGS="--group $GROUP --demos $DEMOS --split train --seed 0 --expert-gain 0.3 --expert-max-action 0.4 --expert-approach push --image-size 64 --points 1024 --crop counter --valid-fraction 0 (noise seeds 0..$NOISE_SEEDS)"
 if [ -d "$DIR/data" ] && [ "$(cat "$DIR/data/COLLECT_ARGS" 2>/dev/null)" != "$COLLECT_ARGS" ]; then
   # Data from another version of this script (or other knobs), and the run trained on them: kept,
   # moved aside, never reused for this recipe.
@@ -57,7 +60,7 @@ if [ ! -d "$DIR/data" ] || [ -z "$(ls "$DIR"/data/*.hdf5 2>/dev/null)" ]; then
   for ((k = 0; k < NOISE_SEEDS; k++)); do
     rm -rf "$DIR/collect-n$k"
     $FPV collect --group "$GROUP" --demos "$DEMOS" --split train --seed 0 --noise-seed "$k" --out "$DIR/collect-n$k" --expert-gain 0.3 --expert-max-action 0.4 \
-      --expert-approach push --image-size 64 --points 1024 --valid-fraction 0
+      --expert-approach push --image-size 64 --points 1024 --crop counter --valid-fraction 0
   done
   mkdir -p "$DIR/data"
   for ((k = 0; k < NOISE_SEEDS; k++)); do

@@ -56,10 +56,20 @@ impl std::str::FromStr for Aabb {
     }
 }
 
-/// The kitchen's workspace in the robot base frame (base at world (0, -0.25, 0.8), unrotated):
+/// The kitchen's workspace in the robot base frame (base at world `spec::ROBOT_BASE_POS`, unrotated):
 /// the counter run (world x ±0.85), fixtures below and wall cabinets above it, the arm; it drops
 /// the floor (world z < 0.05) and the back wall (world y >= 0.63), which carry no task information.
 pub const KITCHEN_WORKSPACE: Aabb = Aabb { min: [-0.9, -0.7, -0.75], max: [0.9, 0.88, 1.3] };
+
+/// The counter front in the robot base frame (`fpv collect --crop counter`): the drawers and cabinet
+/// fronts (world x ±0.9, z 0.45-1.25), the front 23 cm of the counter top and the 30 cm an open
+/// drawer travels towards the robot (world y -0.65 to 0.25), and the hand's home pose above it. It
+/// drops what stands behind the counter front: most of the sink basin and the stove, the
+/// microwave but for its door's handle bar, the coffee machine, the wall cabinets and the back
+/// wall, which tell the fixture order apart but not where a drawer is. `make demo`'s recipe on the Drawer group: 79.25% of
+/// 800 eval episodes against 74.1% with the kitchen crop, four training seeds each (EXPERIMENTS.md,
+/// session 27).
+pub const COUNTER_FRONT: Aabb = Aabb { min: [-0.9, -0.45, -0.35], max: [0.9, 0.45, 0.45] };
 
 /// How to build the stored point cloud.
 #[derive(Debug, Clone, PartialEq)]

@@ -98,6 +98,37 @@ fn another_appearance_keeps_the_layout_and_changes_only_the_colours_and_sizes() 
 }
 
 #[test]
+fn the_counter_front_crop_holds_the_drawers_and_the_hand_but_not_the_fixtures_behind() {
+    use super::pointcloud::COUNTER_FRONT;
+    let base = |p: [f64; 3]| {
+        let b = spec::ROBOT_BASE_POS;
+        [(p[0] - b[0]) as f32, (p[1] - b[1]) as f32, (p[2] - b[2]) as f32]
+    };
+    for split in [Split::Train, Split::Eval] {
+        for seed in [0u64, 1, 2, 5, 11, 1_000_000, 1_000_003] {
+            for task in ["OpenDrawer", "CloseDrawer"] {
+                let env = Env::new(task, seed, split).unwrap();
+                for d in &env.layout().drawers {
+                    let h = env.site_pos(&d.handle_site);
+                    assert!(COUNTER_FRONT.contains(base(h)), "{task} seed {seed} {split}: the {} drawer's handle at {h:?}", d.side_name);
+                }
+                let (eef, _) = env.eef_pose();
+                assert!(COUNTER_FRONT.contains(base(eef)), "{task} seed {seed} {split}: the hand at {eef:?}");
+                // The microwave's chamber and the coffee machine's button stay out; the microwave
+                // door's handle bar (world y 0.205) is the one part of a fixture behind the front
+                // that reaches into the crop.
+                let m = &env.layout().microwave.interior;
+                let chamber = [(m.lo[0] + m.hi[0]) / 2.0, (m.lo[1] + m.hi[1]) / 2.0, (m.lo[2] + m.hi[2]) / 2.0];
+                for (what, p) in [("the microwave chamber", chamber), ("the coffee button", env.site_pos("coffee_button_btn"))] {
+                    assert!(!COUNTER_FRONT.contains(base(p)), "{task} seed {seed} {split}: {what} at {p:?} is inside");
+                }
+                assert!(COUNTER_FRONT.contains(base(env.site_pos("microwave_door_handle"))));
+            }
+        }
+    }
+}
+
+#[test]
 fn unknown_task_and_split_errors_are_helpful() {
     let e = Env::new("MakeTea", 0, Split::Train).err().map(|e| e.to_string()).unwrap_or_default();
     assert!(e.contains("MakeTea") && e.contains("OpenDrawer") && e.contains("CoffeeServeMug"), "{e}");

@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use fpvnet::data::hdf5::{partial_path, DemoWriter};
 use fpvnet::data::{EnvArgs, Episode, Frame, Proprio, Step};
 use fpvnet::sim::camera::CameraConfig;
-use fpvnet::sim::pointcloud::{Aabb, Observer, PointCloudConfig, KITCHEN_WORKSPACE};
+use fpvnet::sim::pointcloud::{Aabb, Observer, PointCloudConfig, COUNTER_FRONT, KITCHEN_WORKSPACE};
 use fpvnet::sim::{task_by_name, tasks_in_group, Env, Expert, Split, CONTROL_HZ};
 use fpvnet::sim::expert::Approach;
 
@@ -42,7 +42,9 @@ pub struct CollectArgs {
     /// Points per stored point cloud.
     #[arg(long, default_value_t = 4096)]
     pub points: usize,
-    /// Workspace crop in the robot base frame: xmin,ymin,zmin,xmax,ymax,zmax (metres), or `none`.
+    /// Workspace crop in the robot base frame: `kitchen` (the whole workspace), `counter` (the
+    /// counter front: drawers, cabinet fronts and the hand, without the fixtures behind them),
+    /// xmin,ymin,zmin,xmax,ymax,zmax (metres), or `none`.
     #[arg(long, default_value = "kitchen", value_parser = parse_crop)]
     pub crop: Crop,
     /// Continue `<out>.partial` left by an interrupted run instead of starting over.
@@ -272,10 +274,12 @@ impl CollectArgs {
 #[derive(Debug, Clone, Copy)]
 pub struct Crop(pub Option<Aabb>);
 
-/// Parses `--crop`: `kitchen` (the default workspace), `none`, or six comma-separated numbers.
+/// Parses `--crop`: `kitchen` (the default workspace), `counter` (the counter front,
+/// `COUNTER_FRONT`), `none`, or six comma-separated numbers.
 pub fn parse_crop(s: &str) -> Result<Crop, String> {
     match s {
         "kitchen" => Ok(Crop(Some(KITCHEN_WORKSPACE))),
+        "counter" => Ok(Crop(Some(COUNTER_FRONT))),
         "none" => Ok(Crop(None)),
         _ => {
             let b = s.parse::<Aabb>()?;

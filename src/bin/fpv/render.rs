@@ -33,7 +33,8 @@ pub struct RenderArgs {
     /// Points in the point cloud picture.
     #[arg(long, default_value_t = 4096)]
     pub points: usize,
-    /// Workspace crop in the robot base frame: xmin,ymin,zmin,xmax,ymax,zmax (metres), or `none`.
+    /// Workspace crop in the robot base frame: `kitchen`, `counter` (see `fpv collect --crop`),
+    /// xmin,ymin,zmin,xmax,ymax,zmax (metres), or `none`.
     #[arg(long, default_value = "kitchen", value_parser = parse_crop)]
     pub crop: Crop,
     /// Expert steps to run before rendering (0: the initial state).
