@@ -295,8 +295,8 @@ pub struct EvalCmd {
     pub seed: u64,
     /// Diagnostic: draw the colours (cabinets, counter, handles, objects) and object sizes from
     /// this split (train or eval) while --split keeps choosing the layouts (fixture order, wall
-    /// cabinets, hinge side), to tell the two halves of the eval split's shift apart. The layouts
-    /// and initial states are the same as without it. Default: --split's own.
+    /// cabinets, hinge side), to tell the two halves of the eval split's shift apart. The layouts,
+    /// the robot's start and the task's draws are the same as without it. Default: --split's own.
     #[arg(long)]
     pub appearance: Option<String>,
     /// Rendered view size (default: the training demos' image size).
