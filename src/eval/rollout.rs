@@ -41,9 +41,9 @@ pub struct EvalArgs {
     pub episodes: usize,
     /// Scene split (eval: kitchens and objects never seen in training).
     pub split: Split,
-    /// A diagnostic: the colours and object sizes of this split on `split`'s layouts
-    /// (`sim::kitchen::generate_with_appearance`); `None`: `split`'s own.
-    pub appearance: Option<Split>,
+    /// Whose colours and object sizes the kitchens wear: `split` itself, or (a diagnostic,
+    /// `sim::kitchen::generate_with_appearance`) the other split's on `split`'s layouts.
+    pub appearance: Split,
     /// Scene seed of the first episode; episode i of every task uses `seed + i`.
     pub seed: u64,
     /// Side of the rendered views (the demos' size; the model box-filters to its own).
@@ -76,10 +76,11 @@ pub struct EvalArgs {
 
 /// A split as results name it: `eval`, or `eval (train appearance)` for `split`'s layouts in
 /// another split's appearance ([`EvalArgs::appearance`]).
-pub fn split_label(split: Split, appearance: Option<Split>) -> String {
-    match appearance {
-        Some(a) if a != split => format!("{split} ({a} appearance)"),
-        _ => split.to_string(),
+pub fn split_label(split: Split, appearance: Split) -> String {
+    if appearance == split {
+        split.to_string()
+    } else {
+        format!("{split} ({appearance} appearance)")
     }
 }
 
@@ -150,8 +151,7 @@ fn rollout(
     mut frames: Option<&mut Vec<Vec<u8>>>,
 ) -> Result<EpisodeResult> {
     let seed = args.seed + episode as u64;
-    let appearance = args.appearance.unwrap_or(args.split);
-    let mut env = Env::new_with_appearance(spec.name, seed, args.split, 0, appearance).with_context(|| format!("{} seed {seed}", spec.name))?;
+    let mut env = Env::new_with_appearance(spec.name, seed, args.split, 0, args.appearance).with_context(|| format!("{} seed {seed}", spec.name))?;
     let mut observer = observer(&env, args.render_size, args.num_points, args.crop)?;
     let mut agent = Agent::new(model, norm, &text.encode(env.instruction())?, args.device)?;
     let noise_seed = seed ^ 0xE7A1;

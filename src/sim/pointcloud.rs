@@ -66,9 +66,9 @@ pub const KITCHEN_WORKSPACE: Aabb = Aabb { min: [-0.9, -0.7, -0.75], max: [0.9, 
 /// drawer travels towards the robot (world y -0.65 to 0.25), and the hand's home pose above it. It
 /// drops what stands behind the counter front: most of the sink basin and the stove, the
 /// microwave but for its door's handle bar, the coffee machine, the wall cabinets and the back
-/// wall, which tell the fixture order apart but not where a drawer is. `make demo`'s recipe on the Drawer group: 79.25% of
-/// 800 eval episodes against 74.1% with the kitchen crop, four training seeds each (EXPERIMENTS.md,
-/// session 27).
+/// wall, which tell the fixture order apart but not where a drawer is. `make demo`'s recipe on
+/// the Drawer group: 79.25% of 800 eval episodes against 74.1% with the kitchen crop, four
+/// training seeds each (EXPERIMENTS.md, session 27).
 pub const COUNTER_FRONT: Aabb = Aabb { min: [-0.9, -0.45, -0.35], max: [0.9, 0.45, 0.45] };
 
 /// How to build the stored point cloud.

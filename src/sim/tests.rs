@@ -57,27 +57,20 @@ fn train_and_eval_are_disjoint() {
     assert!(st.len() > 10 && se.len() > 3, "too few styles: {} {}", st.len(), se.len());
     assert!(ct.len() >= 15, "only {} categories seen", ct.len());
     // Colours of cabinets/counters differ too (disjoint scheme palettes).
-    let colours = |split: Split| -> HashSet<String> {
-        (0..50u64)
-            .map(|s| {
-                let m = kitchen::generate(s, split).mjcf;
-                let i = m.find("name=\"counter_carcass\"").unwrap();
-                let j = m[i..].find("rgba=\"").unwrap() + i + 6;
-                m[j..j + 17].to_string()
-            })
-            .collect()
-    };
+    let colours = |split: Split| -> HashSet<String> { (0..50u64).map(|s| carcass_rgba(&kitchen::generate(s, split).mjcf)).collect() };
     assert!(colours(Split::Train).is_disjoint(&colours(Split::Eval)));
+}
+
+/// The counter carcass's colour in a kitchen's MJCF (the cabinet colour of its scheme).
+fn carcass_rgba(mjcf: &str) -> String {
+    let i = mjcf.find("name=\"counter_carcass\"").unwrap();
+    let j = mjcf[i..].find("rgba=\"").unwrap() + i + 6;
+    mjcf[j..j + 17].to_string()
 }
 
 #[test]
 fn another_appearance_keeps_the_layout_and_changes_only_the_colours_and_sizes() {
-    let carcass = |m: &str| {
-        let i = m.find("name=\"counter_carcass\"").unwrap();
-        let j = m[i..].find("rgba=\"").unwrap() + i + 6;
-        m[j..j + 17].to_string()
-    };
-    let train_colours: HashSet<String> = (0..50u64).map(|s| carcass(&kitchen::generate(s, Split::Train).mjcf)).collect();
+    let train_colours: HashSet<String> = (0..50u64).map(|s| carcass_rgba(&kitchen::generate(s, Split::Train).mjcf)).collect();
     for seed in [0u64, 3, 17, 1_000_000, 1_000_001] {
         let own = kitchen::generate(seed, Split::Eval);
         let mixed = kitchen::generate_with_appearance(seed, Split::Eval, Split::Train);
@@ -86,8 +79,8 @@ fn another_appearance_keeps_the_layout_and_changes_only_the_colours_and_sizes() 
         let sides = |k: &kitchen::Kitchen| k.layout.drawers.iter().map(|d| (d.joint.clone(), d.side_name)).collect::<Vec<_>>();
         assert_eq!(sides(&mixed), sides(&own), "seed {seed}");
         assert!(split_styles(Split::Eval).contains(&mixed.layout.style));
-        assert!(train_colours.contains(&carcass(&mixed.mjcf)), "seed {seed}: {} is not a training colour", carcass(&mixed.mjcf));
-        assert!(!train_colours.contains(&carcass(&own.mjcf)), "seed {seed}");
+        assert!(train_colours.contains(&carcass_rgba(&mixed.mjcf)), "seed {seed}: {} is not a training colour", carcass_rgba(&mixed.mjcf));
+        assert!(!train_colours.contains(&carcass_rgba(&own.mjcf)), "seed {seed}");
         // Training sizes are 0.90-0.99, eval ones 1.01-1.08.
         for o in mixed.layout.objects.iter().chain(std::iter::once(&mixed.layout.mug)) {
             assert!(o.scale < 1.0, "seed {seed}: {} has an eval size", o.instance_key());
@@ -117,8 +110,7 @@ fn the_counter_front_crop_holds_the_drawers_and_the_hand_but_not_the_fixtures_be
                 // The microwave's chamber and the coffee machine's button stay out; the microwave
                 // door's handle bar (world y 0.205) is the one part of a fixture behind the front
                 // that reaches into the crop.
-                let m = &env.layout().microwave.interior;
-                let chamber = [(m.lo[0] + m.hi[0]) / 2.0, (m.lo[1] + m.hi[1]) / 2.0, (m.lo[2] + m.hi[2]) / 2.0];
+                let chamber = env.layout().microwave.interior.center();
                 for (what, p) in [("the microwave chamber", chamber), ("the coffee button", env.site_pos("coffee_button_btn"))] {
                     assert!(!COUNTER_FRONT.contains(base(p)), "{task} seed {seed} {split}: {what} at {p:?} is inside");
                 }

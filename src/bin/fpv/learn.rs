@@ -236,7 +236,7 @@ impl TrainingEval {
             tasks: self.tasks.clone(),
             episodes: self.episodes,
             split: self.split,
-            appearance: None,
+            appearance: self.split,
             seed: self.seed,
             render_size: self.render_size,
             num_points: self.num_points,
@@ -611,7 +611,7 @@ pub fn parse_expert_style(s: &str) -> std::result::Result<fpvnet::data::ExpertRe
 pub fn run_eval(a: &EvalCmd) -> Result<()> {
     let tasks = parse_tasks(&a.tasks)?;
     let split = a.split.parse()?;
-    let appearance: Option<fpvnet::sim::Split> = a.appearance.as_deref().map(|s| s.parse()).transpose().context("--appearance")?;
+    let appearance: fpvnet::sim::Split = a.appearance.as_deref().map(|s| s.parse()).transpose().context("--appearance")?.unwrap_or(split);
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -680,9 +680,9 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
             bail!("--execute must be between 1 and the model's chunk length {}; found {n}", model.actions_per_call());
         }
     }
-    let out = a.out.clone().unwrap_or_else(|| match appearance {
-        Some(ap) if ap != split => a.run.join(format!("eval-{}-{ap}-appearance", a.split)),
-        _ => a.run.join(format!("eval-{}", a.split)),
+    let out = a.out.clone().unwrap_or_else(|| {
+        let suffix = if appearance == split { String::new() } else { format!("-{appearance}-appearance") };
+        a.run.join(format!("eval-{split}{suffix}"))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     eprintln!("evaluating `{}` on {} tasks x {} episodes ({} split, seeds from {}) on {}", model.cfg().name, tasks.len(), a.episodes, fpvnet::eval::rollout::split_label(split, appearance), a.seed, device.describe());

@@ -246,11 +246,12 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         bail!("cell {} was trained with text encoder {trained_text}, the one loaded now is {}", cell.label(), text.fingerprint());
     }
     let specs: Vec<&'static TaskSpec> = unit.tasks.iter().map(|t| task_by_name(t)).collect::<Result<_, _>>()?;
+    let split: fpvnet::sim::Split = plan.split.parse()?;
     let args = EvalArgs {
         tasks: specs,
         episodes: plan.episodes,
-        split: plan.split.parse()?,
-        appearance: None,
+        split,
+        appearance: split,
         seed: plan.eval_seed,
         render_size: plan.image_size,
         num_points: plan.points,
