@@ -331,3 +331,44 @@ fn an_ensemble_averages_its_members_denoisers() {
     assert!(e.contains("member 1") && e.contains("[model]"), "{e}");
     assert!(Policy::ensemble(vec![]).err().expect("refused").to_string().contains("at least one member"));
 }
+
+#[test]
+fn image_views_reads_only_the_named_views() {
+    let mut c = tiny(Variant::CondOnPc, ImageTokens::Local8x8, CondVector::Cls);
+    assert!(!c.to_toml().contains("image_views"), "the default is absent from saved configs");
+    c.fpvnet.image_views = Some(vec![1]);
+    c.validate("views").unwrap();
+    assert!(Config::from_toml(&c.to_toml(), "c").unwrap().fpvnet.image_views == Some(vec![1]));
+    let model = FpvNet::new(&c, Device::Cpu).unwrap();
+    // One FiLM-ResNet, named by the stored view it reads.
+    let names: Vec<String> = model.store.all().iter().map(|p| p.name().to_string()).collect();
+    assert!(names.iter().any(|n| n.starts_with("image_encoder.views.1.")), "{names:?}");
+    assert!(!names.iter().any(|n| n.starts_with("image_encoder.views.0.")), "{names:?}");
+    let (obs, actions) = batch(&c, 2);
+    // AdaLN-zero blocks ignore the context at initialisation: train a few steps first.
+    train_steps(&model, &obs, &actions, 4);
+    let draw = |o: &Observation| model.sample(o, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap().to_vec_f32().unwrap();
+    let base = draw(&obs);
+    // Changing view 0 changes nothing; changing view 1 changes the samples.
+    let m = &c.model;
+    let per_view = 3 * m.image_size * m.image_size;
+    let with_view = |v: usize| {
+        let mut px = obs.images.as_ref().unwrap().to_vec_f32().unwrap();
+        for b in 0..2 {
+            let at = (b * m.cameras + v) * per_view;
+            for x in &mut px[at..at + per_view] {
+                *x = -*x + 0.3;
+            }
+        }
+        Observation { images: Some(Tensor::from_vec(px, obs.images.as_ref().unwrap().shape(), Device::Cpu).unwrap()), ..obs.clone() }
+    };
+    assert_eq!(draw(&with_view(0)), base);
+    assert_ne!(draw(&with_view(1)), base);
+    // Out of range, repeated, unordered or empty lists are refused with what was found.
+    for bad in [vec![2], vec![1, 1], vec![1, 0], vec![]] {
+        let mut b = c.clone();
+        b.fpvnet.image_views = Some(bad.clone());
+        let e = b.validate("bad").unwrap_err().to_string();
+        assert!(e.contains("fpvnet.image_views") && e.contains(&format!("{bad:?}")), "{e}");
+    }
+}

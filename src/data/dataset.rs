@@ -517,6 +517,13 @@ impl Dataset {
                     first.file_points()
                 )));
             }
+            if e.mask_images != first.mask_images {
+                return Err(DataError::Invalid(format!(
+                    "episode {i}'s images were {} to the crop, episode 0's {}; expected one kind for all training demos (collect them all with or all without --mask-images)",
+                    if e.mask_images { "masked" } else { "not masked" },
+                    if first.mask_images { "were" } else { "were not" }
+                )));
+            }
             if e.crop != first.crop {
                 return Err(DataError::Invalid(format!(
                     "episode {i}'s clouds were cropped to {:?}, episode 0's to {:?}; expected one crop for all training demos (collect them with one --crop)",
@@ -1083,7 +1090,17 @@ mod tests {
     fn mismatched_episodes_and_missing_text_are_errors() {
         let eps = vec![episode(2, "x")];
         let norm = Normalizer::fit(&eps).unwrap();
-        let e = Dataset::new(eps, norm, HashMap::new(), 4, 2, 1).err().unwrap().to_string();
+        let e = Dataset::new(eps.clone(), norm.clone(), HashMap::new(), 4, 2, 1).err().unwrap().to_string();
         assert!(e.contains("no text embedding") && e.contains("\"x\""), "{e}");
+        // Demos of another crop or another image masking do not mix.
+        let emb: HashMap<String, Vec<f32>> = [("x".to_string(), vec![0.5; 4])].into();
+        let mut masked = eps[0].clone();
+        masked.mask_images = true;
+        let e = Dataset::new(vec![eps[0].clone(), masked], norm.clone(), emb.clone(), 4, 2, 1).err().unwrap().to_string();
+        assert!(e.contains("episode 1's images were masked") && e.contains("--mask-images"), "{e}");
+        let mut other = eps[0].clone();
+        other.crop = crate::data::PointCrop::None;
+        let e = Dataset::new(vec![eps[0].clone(), other], norm, emb, 4, 2, 1).err().unwrap().to_string();
+        assert!(e.contains("episode 1's clouds were cropped to None"), "{e}");
     }
 }

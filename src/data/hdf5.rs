@@ -437,6 +437,8 @@ pub struct DemoFile {
     demos: Vec<String>,
     /// The crop its `env_args` record (the default for files whose `env_args` are not ours).
     crop: super::PointCrop,
+    /// Whether its `env_args` say the images were masked to the crop.
+    mask_images: bool,
     /// The expert its `env_args` record (`None` when they do not say).
     expert: Option<super::ExpertRecord>,
 }
@@ -455,11 +457,12 @@ impl DemoFile {
             why: "the group that holds the demos".into(),
         })?;
         let demos = demo_names(&data, &p)?;
-        let mut f = DemoFile { file, path: p, demos, crop: Default::default(), expert: None };
+        let mut f = DemoFile { file, path: p, demos, crop: Default::default(), mask_images: false, expert: None };
         // Our files say how their clouds were cropped and which expert drove; others (robomimic)
         // keep the defaults.
         if let Ok(env) = f.env_args() {
             f.crop = env.crop;
+            f.mask_images = env.mask_images;
             f.expert = env.expert;
         }
         Ok(f)
@@ -591,6 +594,7 @@ impl DemoFile {
             ep.point_cloud = pc;
             ep.crop = self.crop;
         }
+        ep.mask_images = self.mask_images;
         ep.expert = self.expert;
         ep.eef_pos = self.read::<f32>(&obs, &obs_key, &keys.eef_pos, &[Some(t), Some(3)], "[T, 3]")?.0;
         ep.eef_quat = self.read::<f32>(&obs, &obs_key, &keys.eef_quat, &[Some(t), Some(4)], "[T, 4]")?.0;
@@ -785,6 +789,7 @@ mod tests {
             part_shift: 0,
             detour: 0,
             crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
+            mask_images: true,
             expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true, push: false }),
         }
     }
@@ -792,8 +797,9 @@ mod tests {
     fn episode(t: usize, tag: u8) -> Episode {
         let e = env();
         let mut ep = Episode::new(&e.camera_names, 4, 5);
-        // Read back, an episode carries its file's crop.
+        // Read back, an episode carries its file's crop and image masking.
         ep.crop = e.crop;
+        ep.mask_images = e.mask_images;
         ep.expert = e.expert;
         for k in 0..t {
             let step = Step {

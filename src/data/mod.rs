@@ -122,6 +122,10 @@ pub struct EnvArgs {
     /// The crop of the stored clouds (`fpv collect --crop`; files without it used the kitchen's).
     #[serde(default)]
     pub crop: PointCrop,
+    /// `fpv collect --mask-images`: every image pixel outside the crop (or hitting nothing) was
+    /// stored black (`sim::pointcloud::PointCloudConfig::mask_images`). Absent when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub mask_images: bool,
     /// How the scripted expert drove (`fpv collect --expert-*`); `None` in files older than it.
     #[serde(default)]
     pub expert: Option<ExpertRecord>,
@@ -324,6 +328,8 @@ pub struct Episode {
     pub stored_points: usize,
     /// The crop its clouds were built with (from the file's `env_args`).
     pub crop: PointCrop,
+    /// Whether its images were masked to that crop (from the file's `env_args`).
+    pub mask_images: bool,
     /// The expert that recorded it (from the file's `env_args`; `None` when they do not say).
     pub expert: Option<ExpertRecord>,
     /// Arm joints per step in `joint_pos`.

@@ -52,6 +52,8 @@ pub struct EvalArgs {
     pub num_points: usize,
     /// The crop of those clouds: the training demos' (`LoadedRun::data_crop`).
     pub crop: PointCrop,
+    /// Whether the images are masked to that crop: the training demos' (`LoadedRun::data_mask_images`).
+    pub mask_images: bool,
     /// Where GIFs go (None: no GIFs): the first episode of each task and its first failure, one
     /// frame per control step.
     pub gif_dir: Option<PathBuf>,
@@ -132,11 +134,11 @@ pub fn crop_box(crop: PointCrop) -> Option<Aabb> {
 }
 
 /// The renderer and cloud builder every evaluation observes with: square views of `render_size`
-/// pixels and clouds of `num_points` points inside `crop` (`fpv fit --first-frames` uses it too,
-/// so its comparison is the eval's own pipeline).
-pub fn observer(env: &Env, render_size: usize, num_points: usize, crop: PointCrop) -> Result<Observer> {
+/// pixels and clouds of `num_points` points inside `crop`, the images masked to it when
+/// `mask_images` (`fpv fit --first-frames` uses it too, so its comparison is the eval's own pipeline).
+pub fn observer(env: &Env, render_size: usize, num_points: usize, crop: PointCrop, mask_images: bool) -> Result<Observer> {
     let cams = CameraConfig::square(render_size);
-    let pc = PointCloudConfig { num_points, crop: crop_box(crop), ..PointCloudConfig::default() };
+    let pc = PointCloudConfig { num_points, crop: crop_box(crop), mask_images, ..PointCloudConfig::default() };
     Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")
 }
 
@@ -152,7 +154,7 @@ fn rollout(
 ) -> Result<EpisodeResult> {
     let seed = args.seed + episode as u64;
     let mut env = Env::new_with_appearance(spec.name, seed, args.split, 0, args.appearance).with_context(|| format!("{} seed {seed}", spec.name))?;
-    let mut observer = observer(&env, args.render_size, args.num_points, args.crop)?;
+    let mut observer = observer(&env, args.render_size, args.num_points, args.crop, args.mask_images)?;
     let mut agent = Agent::new(model, norm, &text.encode(env.instruction())?, args.device)?;
     let noise_seed = seed ^ 0xE7A1;
     let mut rng = rand::rngs::StdRng::seed_from_u64(noise_seed);

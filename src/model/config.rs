@@ -213,6 +213,15 @@ pub struct FpvNetConfig {
     /// from saved configs) trains as the paper; sampling never uses the head.
     #[serde(skip_serializing_if = "is_zero")]
     pub aux_goal: f32,
+    /// The stored camera views the image encoder reads, as indices into the data's camera order
+    /// (the kitchen's: 0 left agent view, 1 right agent view, 2 eye in hand), strictly
+    /// increasing; each has its own FiLM-ResNet. Absent (the default, then absent from saved
+    /// configs): all `model.cameras` views, as the paper. `[2]` keeps only the wrist camera, so
+    /// the images no longer show the fixtures behind the counter (the agent views do: the eval
+    /// split's held-out fixture orders are where Drawer policies fail, EXPERIMENTS.md session 27)
+    /// and the encoder costs a third. Observations still carry every view.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image_views: Option<Vec<usize>>,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -255,11 +264,17 @@ impl Default for FpvNetConfig {
             lang_dropout: 0.0,
             lang_guidance: 1.0,
             aux_goal: 0.0,
+            image_views: None,
         }
     }
 }
 
 impl FpvNetConfig {
+    /// The stored views the image encoder reads (`image_views`, or all `m.cameras`).
+    pub fn views(&self, m: &ModelConfig) -> Vec<usize> {
+        self.image_views.clone().unwrap_or_else(|| (0..m.cameras).collect())
+    }
+
     /// Checks that the sizes build FPV-Net with the shared interface `m`: a message naming the
     /// field and the value otherwise.
     pub fn check(&self, m: &ModelConfig) -> Result<(), String> {
@@ -292,6 +307,14 @@ impl FpvNetConfig {
         }
         if self.aux_goal > 0.0 && !matches!(self.variant, Variant::CondOnPc | Variant::CondOnRgb) {
             return Err(format!("fpvnet.aux_goal reads the condition vector: it needs variant \"cond_on_pc\" or \"cond_on_rgb\", found {:?}", self.variant));
+        }
+        if let Some(v) = &self.image_views {
+            if v.is_empty() || v.windows(2).any(|w| w[0] >= w[1]) || v.iter().any(|&i| i >= m.cameras) {
+                return Err(format!(
+                    "fpvnet.image_views must be strictly increasing view indices below model.cameras ({}), at least one; found {v:?}",
+                    m.cameras
+                ));
+            }
         }
         if self.point_lang_film && self.variant == Variant::RgbOnly {
             return Err("fpvnet.point_lang_film needs point tokens: found variant = \"rgb_only\"".into());

@@ -132,7 +132,7 @@ impl FpvNet {
             .then(|| CondHead::new(&b.pp("cond_head"), f.cond_vector, d, f.heads, f.mlp_ratio, f.cond_layers))
             .transpose()?;
         let n_point = f.num_groups;
-        let n_image = m.cameras * ImageEncoder::tokens_per_view(m, f);
+        let n_image = f.views(m).len() * ImageEncoder::tokens_per_view(m, f);
         let context_len = 2 + match f.variant {
             Variant::PcOnly | Variant::CondOnRgb => n_point,
             Variant::RgbOnly | Variant::CondOnPc => n_image,

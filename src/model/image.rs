@@ -160,6 +160,10 @@ pub struct ImageEncoder {
     pos: crate::nn::Param,
     tokens: ImageTokens,
     lang_proj: Linear,
+    /// The stored views read (`FpvNetConfig::views`), one net each.
+    views: Vec<usize>,
+    /// Views in the input (`model.cameras`).
+    cameras: usize,
     /// Token width.
     pub dim: usize,
 }
@@ -174,15 +178,16 @@ impl ImageEncoder {
         }
     }
 
-    /// The encoder for the views, image size and text width of `m` and FPV-Net's ResNet width and
-    /// token kind `f`, at token width `dim`.
+    /// The encoder for the image size and text width of `m` and FPV-Net's views, ResNet width and
+    /// token kind `f`, at token width `dim`. A view's weights are named by its stored index.
     pub fn new(b: &Builder, m: &ModelConfig, f: &FpvNetConfig, dim: usize) -> Result<ImageEncoder> {
         let mut nets = Vec::new();
         let mut global_proj = Vec::new();
         let mut local_proj = Vec::new();
         // FiLM is conditioned on the projected language token, shared by all views.
         let lang_proj = Linear::new(&b.pp("lang_proj"), m.text_dim, dim, true)?;
-        for v in 0..m.cameras {
+        let views = f.views(m);
+        for &v in &views {
             let vb = b.pp(format!("views.{v}"));
             let net = FilmResNet18::new(&vb.pp("resnet"), f.resnet_width, dim)?;
             global_proj.push(Linear::new(&vb.pp("global_proj"), net.widths[3], dim, true)?);
@@ -193,26 +198,27 @@ impl ImageEncoder {
             });
             nets.push(net);
         }
-        let total = m.cameras * Self::tokens_per_view(m, f);
+        let total = views.len() * Self::tokens_per_view(m, f);
         let pos = b.weight("pos_embed", &[1, total, dim], crate::nn::Init::Normal(0.02))?;
-        Ok(ImageEncoder { nets, global_proj, local_proj, pos, tokens: f.image_tokens, lang_proj, dim })
+        Ok(ImageEncoder { nets, global_proj, local_proj, pos, tokens: f.image_tokens, lang_proj, views, cameras: m.cameras, dim })
     }
 
-    /// `images [B, V, 3, S, S]` (normalised), `lang [B, text_dim]` -> tokens `[B, V T, D]`.
+    /// `images [B, V, 3, S, S]` (all `model.cameras` views, normalised), `lang [B, text_dim]` ->
+    /// tokens `[B, V' T, D]` of the `V'` views read.
     pub fn forward(&self, images: &Tensor, lang: &Tensor, train: bool) -> Result<Tensor> {
         let s = images.shape().to_vec();
-        if s.len() != 5 || s[1] != self.nets.len() || s[2] != 3 {
+        if s.len() != 5 || s[1] != self.cameras || s[2] != 3 {
             return Err(crate::Error::shape(
                 "image_encoder",
-                format!("expected images [B, {}, 3, S, S], found {s:?}", self.nets.len()),
+                format!("expected images [B, {}, 3, S, S], found {s:?}", self.cameras),
             ));
         }
         let lang_tok = self.lang_proj.forward(lang)?;
         let mut per_view = Vec::new();
-        for (v, net) in self.nets.iter().enumerate() {
+        for (i, (net, &v)) in self.nets.iter().zip(&self.views).enumerate() {
             let img = layout::reshape(&layout::slice(images, 1, v, v + 1)?, &[s[0], s[2], s[3], s[4]])?;
             let f = net.forward(&img, &lang_tok, train)?;
-            per_view.push(view_tokens(&f, &self.global_proj[v], self.local_proj[v].as_ref(), self.tokens)?);
+            per_view.push(view_tokens(&f, &self.global_proj[i], self.local_proj[i].as_ref(), self.tokens)?);
         }
         let refs: Vec<&Tensor> = per_view.iter().collect();
         ew::add(&layout::concat(&refs, 1)?, &self.pos.value())

@@ -83,6 +83,10 @@ pub struct PointCloudConfig {
     /// Voxel pre-filter before FPS: keep about `presample * num_points` candidates (0: FPS over
     /// every cropped point; see the module doc).
     pub presample: usize,
+    /// Black out every image pixel the cloud drops (nothing hit, or outside `crop`), so the
+    /// images show only what the cloud holds: with the counter-front crop the agent views no
+    /// longer show the fixtures behind the counter ([`mask_outside`]). Off by default.
+    pub mask_images: bool,
 }
 
 /// The default [`PointCloudConfig::presample`]: FPS over about 3x as many candidates as it keeps.
@@ -90,7 +94,7 @@ pub const PRESAMPLE: usize = 3;
 
 impl Default for PointCloudConfig {
     fn default() -> Self {
-        PointCloudConfig { num_points: 4096, crop: None, base_body: "robot0_base".into(), presample: PRESAMPLE }
+        PointCloudConfig { num_points: 4096, crop: None, base_body: "robot0_base".into(), presample: PRESAMPLE, mask_images: false }
     }
 }
 
@@ -102,6 +106,27 @@ pub type Point = [f32; POINT_DIM];
 /// Pixels at or beyond the far plane (nothing hit), non-finite or non-positive depths are dropped,
 /// as are points outside `crop`.
 pub fn back_project(view: &CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>, out: &mut Vec<Point>) {
+    for_each_kept_pixel(view, frame_from_world, crop, |i, p| {
+        let rgb = &view.rgb[i * 3..i * 3 + 3];
+        out.push([p[0], p[1], p[2], rgb[0] as f32 / 255.0, rgb[1] as f32 / 255.0, rgb[2] as f32 / 255.0]);
+    });
+}
+
+/// Blacks out (rgb 0) every pixel of `view` that [`back_project`] drops: nothing hit, or a point
+/// outside `crop`; so the image shows what the cloud holds (`PointCloudConfig::mask_images`).
+pub fn mask_outside(view: &mut CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>) {
+    let mut keep = vec![false; view.width * view.height];
+    for_each_kept_pixel(view, frame_from_world, crop, |i, _| keep[i] = true);
+    for (px, k) in view.rgb.chunks_exact_mut(3).zip(&keep) {
+        if !k {
+            px.fill(0);
+        }
+    }
+}
+
+/// Calls `f(pixel index, point in the frame)` for each pixel of `view`, in row-major order, whose
+/// depth hit something (finite, positive, before the far plane) and whose point lies inside `crop`.
+fn for_each_kept_pixel(view: &CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>, mut f: impl FnMut(usize, [f32; 3])) {
     let (w, h) = (view.width, view.height);
     let k = view.intrinsics;
     // One transform per view: camera -> world -> frame.
@@ -128,13 +153,9 @@ pub fn back_project(view: &CameraImage, frame_from_world: &Pose, crop: Option<&A
                 r[3] * c[0] + r[4] * c[1] + r[5] * c[2] + p0[1],
                 r[6] * c[0] + r[7] * c[1] + r[8] * c[2] + p0[2],
             ];
-            if let Some(b) = crop {
-                if !b.contains(p) {
-                    continue;
-                }
+            if crop.is_none_or(|b| b.contains(p)) {
+                f(i, p);
             }
-            let rgb = &view.rgb[i * 3..i * 3 + 3];
-            out.push([p[0], p[1], p[2], rgb[0] as f32 / 255.0, rgb[1] as f32 / 255.0, rgb[2] as f32 / 255.0]);
         }
     }
 }
@@ -363,9 +384,15 @@ impl Observer {
 
     /// Renders all cameras and builds the point cloud at the current state of `data`.
     pub fn observe<M: ModelType>(&mut self, data: &mut MjData<M>) -> Result<Observation, CameraError> {
-        let views = self.cameras.render(data)?;
+        let mut views = self.cameras.render(data)?;
         let base = Pose { pos: data.xpos()[self.base_id], rot: data.xmat()[self.base_id] };
         let point_cloud = point_cloud(&views, &base, &self.config);
+        if self.config.mask_images {
+            let inv = base.inverse();
+            for v in &mut views {
+                mask_outside(v, &inv, self.config.crop.as_ref());
+            }
+        }
         Ok(Observation { views, point_cloud })
     }
 }
@@ -464,6 +491,36 @@ mod tests {
     }
 
     #[test]
+    fn mask_outside_blacks_out_exactly_the_pixels_the_cloud_drops() {
+        // Camera at z = 2 looking down; depth 1.5 (world z 0.5, inside the crop), 0.5 (z 1.5,
+        // outside), 10 (the far plane: nothing hit), NaN and 0 (invalid).
+        let (w, h) = (8, 6);
+        let pose = Pose { pos: [0.0, 0.0, 2.0], rot: Pose::IDENTITY.rot };
+        let depth: Vec<f32> = (0..w * h).map(|i| [1.5, 0.5, 10.0, 1.5, f32::NAN, 0.0][i % 6]).collect();
+        let crop = Aabb { min: [-9.0, -9.0, 0.0], max: [9.0, 9.0, 1.0] };
+        let mut v = view(depth.clone(), w, h, 90.0, pose);
+        v.rgb = (0..w * h * 3).map(|i| 1 + (i % 250) as u8).collect();
+        let before = v.rgb.clone();
+        let mut pts = Vec::new();
+        back_project(&v, &Pose::IDENTITY, Some(&crop), &mut pts);
+        mask_outside(&mut v, &Pose::IDENTITY, Some(&crop));
+        for i in 0..w * h {
+            let (now, was) = (&v.rgb[i * 3..i * 3 + 3], &before[i * 3..i * 3 + 3]);
+            if depth[i] == 1.5 {
+                assert_eq!(now, was, "pixel {i} (inside the crop) changed");
+            } else {
+                assert_eq!(now, [0, 0, 0], "pixel {i} (depth {}) is not black", depth[i]);
+            }
+        }
+        assert_eq!(pts.len(), v.rgb.chunks_exact(3).filter(|p| p != &[0, 0, 0]).count());
+        // Without a crop only the pixels that hit nothing (or have no valid depth) go black.
+        let mut u = view(depth.clone(), w, h, 90.0, pose);
+        mask_outside(&mut u, &Pose::IDENTITY, None);
+        let black = u.rgb.chunks_exact(3).filter(|p| p == &[0, 0, 0]).count();
+        assert_eq!(black, depth.iter().filter(|d| !(**d > 0.0 && **d < 10.0 * (1.0 - 1e-4))).count());
+    }
+
+    #[test]
     fn fast_fps_equals_naive() {
         let mut seed = crate::testutil::Rng::from_state(12345);
         for (m, n) in [(1usize, 1usize), (10, 4), (500, 64), (3000, 700), (2000, 2000)] {
@@ -507,6 +564,27 @@ mod tests {
         assert!((zmin + 0.4).abs() < 0.01, "lowest point at base z {zmin}");
         let red = o.point_cloud.chunks(6).filter(|p| p[3] > 0.5 && p[4] < 0.2 && p[5] < 0.2).count();
         assert!(red > 0, "no red cube point among {} points", zs.len());
+        // Masked to a crop that drops the floor: the same views, black where the cloud drops a
+        // pixel, and the same cloud.
+        let crop = Aabb { min: [-9.0, -9.0, -0.39], max: [9.0, 9.0, 9.0] };
+        let plain = Observer::new(&model, &CameraConfig::square(64), &PointCloudConfig { crop: Some(crop), ..cfg.clone() }).unwrap().observe(&mut data).unwrap();
+        let masked = Observer::new(&model, &CameraConfig::square(64), &PointCloudConfig { crop: Some(crop), mask_images: true, ..cfg.clone() })
+            .unwrap()
+            .observe(&mut data)
+            .unwrap();
+        assert_eq!(plain.point_cloud, masked.point_cloud);
+        let (mut changed, mut kept) = (0, 0);
+        for (a, b) in plain.views.iter().zip(&masked.views) {
+            for (pa, pb) in a.rgb.chunks_exact(3).zip(b.rgb.chunks_exact(3)) {
+                if pa != pb {
+                    assert_eq!(pb, [0, 0, 0]);
+                    changed += 1;
+                } else if pb != [0, 0, 0] {
+                    kept += 1;
+                }
+            }
+        }
+        assert!(changed > 0 && kept > 0, "{changed} pixels masked, {kept} kept");
         let bad = PointCloudConfig { base_body: "nobody".into(), ..Default::default() };
         assert!(Observer::new(&model, &CameraConfig::square(32), &bad).unwrap_err().to_string().contains("nobody"));
     }

@@ -91,6 +91,9 @@ struct RunMeta {
     /// The crop of the training demos' clouds (`None` for runs before it: the kitchen's).
     #[serde(default)]
     data_crop: Option<crate::data::PointCrop>,
+    /// Whether the training demos' images were masked to that crop (absent: not).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    data_mask_images: bool,
     /// The expert that recorded the training demos (`None`: older runs, or data that does not say).
     #[serde(default)]
     data_expert: Option<crate::data::ExpertRecord>,
@@ -356,6 +359,8 @@ pub struct LoadedRun {
     pub data_image_size: Option<usize>,
     /// The crop of its training demos' clouds (the kitchen's for runs older than this field).
     pub data_crop: crate::data::PointCrop,
+    /// Whether its training demos' images were masked to that crop (`fpv eval` masks the same).
+    pub data_mask_images: bool,
     /// The expert that recorded its training demos (the first demo's; `None` when unknown).
     pub data_expert: Option<crate::data::ExpertRecord>,
     /// Optimiser steps it was trained for.
@@ -392,6 +397,7 @@ pub fn open_run(dir: &Path, device: Device, ema: bool) -> Result<LoadedRun> {
         data_points: rm.data_points,
         data_image_size: rm.data_image_size,
         data_crop: rm.data_crop.unwrap_or_default(),
+        data_mask_images: rm.data_mask_images,
         data_expert: rm.data_expert,
         step: meta.step,
     })
@@ -456,7 +462,7 @@ fn train_here(mut args: TrainArgs, text: &crate::text::TextEncoder) -> Result<Tr
         );
     }
     // What the checkpoints record about the data (the episodes themselves move into the dataset).
-    let (data_points, data_image_size, data_crop, data_expert) = (first.file_points(), first.height, first.crop, first.expert);
+    let (data_points, data_image_size, data_crop, data_mask_images, data_expert) = (first.file_points(), first.height, first.crop, first.mask_images, first.expert);
     let samples = samples_per_epoch(args.episodes.iter().map(|e| e.len()), cfg.train.start_steps, cfg.train.start_repeat);
     let per_epoch = batches_per_epoch(samples, cfg.train.batch_size);
     if per_epoch == 0 {
@@ -606,6 +612,7 @@ fn train_here(mut args: TrainArgs, text: &crate::text::TextEncoder) -> Result<Tr
         data_points: Some(data_points),
         data_image_size: Some(data_image_size),
         data_crop: Some(data_crop),
+        data_mask_images,
         data_expert,
         init: init_record.clone(),
     };

@@ -47,6 +47,11 @@ pub struct CollectArgs {
     /// xmin,ymin,zmin,xmax,ymax,zmax (metres), or `none`.
     #[arg(long, default_value = "kitchen", value_parser = parse_crop)]
     pub crop: Crop,
+    /// Store every image pixel that the cloud drops (nothing hit, or outside --crop) black, so the
+    /// images show only what the cloud holds: with `--crop counter` the agent views no longer show
+    /// the fixtures behind the counter. Recorded in the file; `fpv eval` masks the same way.
+    #[arg(long)]
+    pub mask_images: bool,
     /// Continue `<out>.partial` left by an interrupted run instead of starting over.
     #[arg(long)]
     pub resume: bool,
@@ -160,16 +165,18 @@ impl PolicyDriver {
         let device = crate::learn::resolve_device(None)?;
         let r = fpvnet::train::open_run(run, device, true).with_context(|| format!("--policy: loading the run in {}", run.display()))?;
         let crop = fpvnet::eval::rollout::crop_record(args.crop.0);
-        if r.data_points.is_some_and(|p| p != args.points) || r.data_image_size.is_some_and(|s| s != args.image_size) || r.data_crop != crop {
+        if r.data_points.is_some_and(|p| p != args.points) || r.data_image_size.is_some_and(|s| s != args.image_size) || r.data_crop != crop || r.data_mask_images != args.mask_images {
             bail!(
-                "--policy {}: its demos had {:?} points, image size {:?} and crop {:?}; collect with the same (--points, --image-size, --crop), found {}, {} and {:?}",
+                "--policy {}: its demos had {:?} points, image size {:?}, crop {:?} and mask_images {}; collect with the same (--points, --image-size, --crop, --mask-images), found {}, {}, {:?} and {}",
                 run.display(),
                 r.data_points,
                 r.data_image_size,
                 r.data_crop,
+                r.data_mask_images,
                 args.points,
                 args.image_size,
-                crop
+                crop,
+                args.mask_images
             );
         }
         let chunk = r.model.actions_per_call();
@@ -424,7 +431,7 @@ fn max_attempts(args: &CollectArgs) -> Result<usize> {
 
 fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&PolicyDriver>) -> Result<()> {
     let cams = CameraConfig::square(args.image_size);
-    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, ..Default::default() };
+    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, mask_images: args.mask_images, ..Default::default() };
     let style = args.expert_style()?;
     let env_args = EnvArgs {
         task: task.to_string(),
@@ -439,6 +446,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         part_shift: args.part_shift,
         detour: style.detour,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
+        mask_images: args.mask_images,
         expert: Some(style.record()),
     };
     // `--resume` with nothing to resume: a file that an earlier run finished with these settings

@@ -107,7 +107,7 @@ fn check_first_frames(paths: &[PathBuf]) -> Result<()> {
             let ep = file.read_demo(i)?;
             let seed = ep.seed.with_context(|| format!("{} demo {i} stores no seed", f.display()))?;
             let mut env = fpvnet::sim::Env::new(&env_args.task, seed, env_args.split.parse()?)?;
-            let mut observer = fpvnet::eval::rollout::observer(&env, ep.height, ep.num_points, ep.crop)?;
+            let mut observer = fpvnet::eval::rollout::observer(&env, ep.height, ep.num_points, ep.crop, ep.mask_images)?;
             let o = observer.observe(env.data_mut())?;
             let p = env.proprio();
             let d_eef = max_diff(p.eef_pos.iter().map(|&x| x as f32), ep.eef_pos[..3].iter().copied());
@@ -193,6 +193,7 @@ struct TrainingEval {
     render_size: usize,
     num_points: usize,
     crop: fpvnet::data::PointCrop,
+    mask_images: bool,
 }
 
 impl TrainingEval {
@@ -226,6 +227,7 @@ impl TrainingEval {
             render_size: first.height,
             num_points: first.file_points(),
             crop: first.crop,
+            mask_images: first.mask_images,
         })
     }
 
@@ -241,6 +243,7 @@ impl TrainingEval {
             render_size: self.render_size,
             num_points: self.num_points,
             crop: self.crop,
+            mask_images: self.mask_images,
             gif_dir: None,
             device,
             execute: self.execute,
@@ -635,8 +638,8 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
             if other.text_encoder != trained_text {
                 bail!("{}", what("text encoder"));
             }
-            if (other.data_points, other.data_image_size, &other.data_crop) != (run.data_points, run.data_image_size, &crop) {
-                bail!("{}", what("demos' cloud size, image size or crop"));
+            if (other.data_points, other.data_image_size, &other.data_crop, other.data_mask_images) != (run.data_points, run.data_image_size, &crop, run.data_mask_images) {
+                bail!("{}", what("demos' cloud size, image size, crop or image masking"));
             }
             members.push(other.model);
         }
@@ -702,6 +705,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         render_size,
         num_points: points,
         crop,
+        mask_images: run.data_mask_images,
         gif_dir: (!a.no_gif).then(|| out.clone()),
         device,
         execute: a.execute,

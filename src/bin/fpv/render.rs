@@ -37,6 +37,9 @@ pub struct RenderArgs {
     /// xmin,ymin,zmin,xmax,ymax,zmax (metres), or `none`.
     #[arg(long, default_value = "kitchen", value_parser = parse_crop)]
     pub crop: Crop,
+    /// Black out the image pixels outside the crop, as `fpv collect --mask-images` stores them.
+    #[arg(long)]
+    pub mask_images: bool,
     /// Expert steps to run before rendering (0: the initial state).
     #[arg(long, default_value_t = 0)]
     pub steps: usize,
@@ -45,7 +48,7 @@ pub struct RenderArgs {
 /// Runs `fpv render`.
 pub fn run(args: &RenderArgs) -> Result<()> {
     let mut env = crate::collect::make_env(&args.task, args.seed, &args.split, 0)?;
-    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, ..Default::default() };
+    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, mask_images: args.mask_images, ..Default::default() };
     let mut observer = Observer::new(env.model(), &CameraConfig::square(args.image_size), &pc)
         .context("opening the headless renderer")?;
     let mut expert = crate::collect::make_expert(&env)?;

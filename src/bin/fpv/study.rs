@@ -257,6 +257,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         num_points: plan.points,
         // A study collects its demos with collect's default crop.
         crop: fpvnet::data::PointCrop::Kitchen,
+        mask_images: false,
         gif_dir: gifs.then(|| dir.join("gifs")),
         device,
         execute: plan.execute,
