@@ -397,6 +397,40 @@ fn collect_detour_executes_sideways_and_records_the_expert() {
     assert!(err.contains("--detour") && err.contains("--policy"), "{err}");
 }
 
+/// `fpv collect --miss-grasp 1`: every demo first closes the hand short of the handle and pulls
+/// back, then the expert comes down again and grasps; the labels of the missed stretch are the
+/// expert's (the gripper open: go back), and the file records the setting.
+#[test]
+fn collect_miss_grasp_closes_short_then_recovers() {
+    let out = root().join("miss.hdf5");
+    let _ = std::fs::remove_file(&out);
+    let mut c = collect_cmd(&out, 2);
+    c.args(["--miss-grasp", "1"]);
+    run_ok(c);
+    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    assert_eq!(f.env_args().unwrap().miss_grasp, 1.0);
+    assert_eq!(fpvnet::data::hdf5::DemoFile::open(demos()).unwrap().env_args().unwrap().miss_grasp, 0.0);
+    for i in 0..2 {
+        let d = f.read_demo(i).unwrap();
+        // The fingers (gripper_qpos[0], 0.05 open at the start) shut on nothing (below 3 mm),
+        // open again, and close on the handle (stopped by the bar, above 3 mm) later.
+        let q: Vec<f32> = d.gripper_qpos.chunks(2).map(|g| g[0]).collect();
+        let shut = q.iter().position(|&x| x < 0.003).unwrap_or_else(|| panic!("demo {i}: the hand never closed on nothing: {q:?}"));
+        let reopened = shut + q[shut..].iter().position(|&x| x > 0.02).unwrap_or_else(|| panic!("demo {i}: never opened again: {q:?}"));
+        assert!(q[reopened..].iter().any(|&x| (0.003..0.02).contains(&x)), "demo {i}: no grasp on the handle after the miss: {q:?}");
+        // While it was shut on nothing the labels say open (the expert's answer), until the grasp.
+        let labels: Vec<f32> = d.actions.chunks(7).map(|a| a[6]).collect();
+        assert!(labels[shut..reopened].iter().all(|&g| g < 0.0), "demo {i}: labels {:?}", &labels[shut..reopened]);
+        assert!(labels[reopened..].iter().any(|&g| g > 0.0), "demo {i}: the expert's own grasp is not labelled");
+    }
+    let mut bad = collect_cmd(&root().join("miss-bad.hdf5"), 1);
+    bad.args(["--miss-grasp", "1.5"]);
+    let o = bad.output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--miss-grasp") && err.contains("1.5"), "{err}");
+}
+
 /// `fpv collect --policy RUN` (DAgger): the run's policy drives, the episode is kept whether or
 /// not it succeeds, and its file records the labelling expert. The barely trained policy of the
 /// reference run does not retrace the expert's demo of the same kitchen.

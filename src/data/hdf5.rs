@@ -788,6 +788,7 @@ mod tests {
             noise_seed: 0,
             part_shift: 0,
             detour: 0,
+            miss_grasp: 0.0,
             crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
             mask_images: true,
             expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true, push: false }),

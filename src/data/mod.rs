@@ -119,6 +119,10 @@ pub struct EnvArgs {
     /// states are labelled with the expert's command. Absent when 0.
     #[serde(default, skip_serializing_if = "is_zero_usize")]
     pub detour: usize,
+    /// `fpv collect --miss-grasp P`: that fraction of attempts closed the hand short of the
+    /// handle and pulled back before the expert recovered. Absent when 0.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub miss_grasp: f64,
     /// The crop of the stored clouds (`fpv collect --crop`; files without it used the kitchen's).
     #[serde(default)]
     pub crop: PointCrop,
@@ -133,6 +137,10 @@ pub struct EnvArgs {
 
 fn is_zero_usize(x: &usize) -> bool {
     *x == 0
+}
+
+fn is_zero_f64(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// The scripted expert's style of a demo file (`fpv collect --expert-gain`, `--expert-max-action`,

@@ -240,6 +240,31 @@ impl Expert {
         self
     }
 
+    /// The hand's distance to the current stage's position target when that stage is the move
+    /// onto a grasp: its gripper is not closed and the next stage closes it (`None` otherwise).
+    /// `fpv collect --miss-grasp` closes the hand early there, on purpose.
+    pub fn grasp_distance(&self, env: &Env) -> Option<f64> {
+        let (st, next) = (self.stages.get(self.idx)?, self.stages.get(self.idx + 1)?);
+        if st.grip >= CLOSE || next.grip < CLOSE || !matches!(st.until, Until::Reached(_)) {
+            return None;
+        }
+        let tp = if st.freeze { self.frozen.map_or_else(|| (st.target)(env).0, |f| f.0) } else { (st.target)(env).0 };
+        Some(math::norm(math::sub(tp, env.eef_pose().0)))
+    }
+
+    /// Goes back from the move onto a grasp ([`Expert::grasp_distance`]) to the stage before it
+    /// (the point above the handle), so that a hand that missed the grasp comes down onto it again
+    /// rather than straight across; returns whether it went back.
+    pub fn restart_grasp(&mut self, env: &Env) -> bool {
+        if self.idx == 0 || self.grasp_distance(env).is_none() {
+            return false;
+        }
+        self.idx -= 1;
+        self.steps_in_stage = 0;
+        self.frozen = None;
+        true
+    }
+
     /// Index of the current stage and the number of stages (for traces).
     pub fn progress(&self) -> (usize, usize) {
         (self.idx, self.stages.len())

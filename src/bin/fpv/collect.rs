@@ -89,6 +89,15 @@ pub struct CollectArgs {
     /// (the policy drives there).
     #[arg(long, default_value_t = 0, value_name = "K", conflicts_with = "policy")]
     pub detour: usize,
+    /// Demos with a missed grasp and its recovery: in this fraction of attempts (drawn per
+    /// attempt) the hand, coming down onto a handle, closes 1.2-4 cm short of it and pulls back
+    /// 5-12 steps with nothing in its fingers, before the expert takes over again; the demo
+    /// records what the expert commands from each of those states (go back, open, grasp), so a
+    /// policy sees how to recover from the miss its own failures end in (Drawer policies that
+    /// pull back empty: EXPERIMENTS.md session 28). Tasks without a grasp ignore it. 0 (the
+    /// default): none. Not with --policy.
+    #[arg(long, default_value_t = 0.0, value_name = "P", conflicts_with = "policy")]
+    pub miss_grasp: f64,
     /// The expert's tracking gain: the fraction of the remaining error to each target that one
     /// step asks for (lower: slower, smoother, longer demos).
     #[arg(long, default_value_t = fpvnet::sim::expert::DEFAULT_GAIN)]
@@ -212,6 +221,23 @@ pub struct ExpertStyle {
     pub approach: Approach,
     /// `--detour`: the longest initial detour, in steps.
     pub detour: usize,
+    /// `--miss-grasp`: the fraction of attempts that miss their grasp first.
+    pub miss_grasp: f64,
+}
+
+/// A missed grasp (`--miss-grasp`): the hand closes when it comes within `at` metres of the
+/// handle, waits `CLOSE_STEPS` steps, then pulls back for `pull` steps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Miss {
+    /// Distance to the grasp target at which the hand closes.
+    pub at: f64,
+    /// Steps it pulls back, closed.
+    pub pull: usize,
+}
+
+impl Miss {
+    /// Steps the closed hand waits before pulling (the expert's own grasp waits 8).
+    pub const CLOSE_STEPS: usize = 5;
 }
 
 impl ExpertStyle {
@@ -247,6 +273,18 @@ impl ExpertStyle {
         let (y, z): (f64, f64) = (rand::Rng::random_range(&mut rng, 0.5..=1.0), rand::Rng::random_range(&mut rng, 0.0..=1.0));
         (k, [sx, -y, -z].map(|x| (x * self.max_action) as f32))
     }
+
+    /// The missed grasp of the attempt of scene seed `seed` (`--miss-grasp`), if it has one;
+    /// drawn from the noise seed, like the detour.
+    pub fn miss(&self, seed: u64) -> Option<Miss> {
+        if self.miss_grasp <= 0.0 {
+            return None;
+        }
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(self.noise_rng_seed(seed) ^ 0x0015_5ED6);
+        let hit = rand::Rng::random_bool(&mut rng, self.miss_grasp);
+        let m = Miss { at: rand::Rng::random_range(&mut rng, 0.012..=0.04), pull: rand::Rng::random_range(&mut rng, 5..=12) };
+        hit.then_some(m)
+    }
 }
 
 impl CollectArgs {
@@ -262,10 +300,11 @@ impl CollectArgs {
     /// The expert settings these arguments ask for, checked.
     pub fn expert_style(&self) -> Result<ExpertStyle> {
         let ok = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
-        if !ok(self.noise, 0.0, 1.0) || !ok(self.expert_gain, 0.01, 1.0) || !ok(self.expert_max_action, 0.01, 1.0) {
+        if !ok(self.noise, 0.0, 1.0) || !ok(self.expert_gain, 0.01, 1.0) || !ok(self.expert_max_action, 0.01, 1.0) || !ok(self.miss_grasp, 0.0, 1.0) {
             bail!(
-                "expected --noise in [0, 1], --expert-gain and --expert-max-action in [0.01, 1]; found {}, {}, {}",
+                "expected --noise and --miss-grasp in [0, 1], --expert-gain and --expert-max-action in [0.01, 1]; found {}, {}, {}, {}",
                 self.noise,
+                self.miss_grasp,
                 self.expert_gain,
                 self.expert_max_action
             );
@@ -273,6 +312,7 @@ impl CollectArgs {
         Ok(ExpertStyle { noise: self.noise, gain: self.expert_gain, max_action: self.expert_max_action, record_clean: self.record == "clean", noise_seed: self.noise_seed,
             approach: Approach::parse(&self.expert_approach).context("--expert-approach")?,
             detour: self.detour,
+            miss_grasp: self.miss_grasp,
         })
     }
 }
@@ -327,6 +367,16 @@ impl ExpertPolicy {
     /// The next action, clean and as executed (see [`Expert::actions`]).
     pub fn actions(&mut self, env: &Env) -> fpvnet::sim::ExpertAction {
         self.0.actions(env)
+    }
+
+    /// How far the hand is from the grasp the expert is moving onto ([`Expert::grasp_distance`]).
+    pub fn grasp_distance(&self, env: &Env) -> Option<f64> {
+        self.0.grasp_distance(env)
+    }
+
+    /// Back to the stage before that grasp ([`Expert::restart_grasp`]).
+    pub fn restart_grasp(&mut self, env: &Env) -> bool {
+        self.0.restart_grasp(env)
     }
 
     /// The expert's next `steps` clean actions from this state, looked ahead ([`Expert::plan`]).
@@ -445,6 +495,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         noise_seed: args.noise_seed,
         part_shift: args.part_shift,
         detour: style.detour,
+        miss_grasp: style.miss_grasp,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
         mask_images: args.mask_images,
         expert: Some(style.record()),
@@ -644,6 +695,13 @@ pub fn run_episode(
     // --detour: the first `detour_steps` executed position commands go sideways (the expert's
     // own noise on top); the demo still records the expert's clean command.
     let (detour_steps, detour) = style.detour(seed);
+    // --miss-grasp: once the hand comes within `miss.at` of a grasp, the executed commands close
+    // it there and pull back (the steps of that stretch so far), while the demo records the expert.
+    let miss = style.miss(seed).filter(|_| driver.is_none());
+    let mut missing: Option<usize> = None;
+    // Whether the expert's own grasp closed the hand after the missed one (a "miss" that caught
+    // the handle and opened the drawer by itself is not the demo it means to be: not kept).
+    let mut regrasped = false;
     loop {
         let obs = observer.observe(env.data_mut()).with_context(|| format!("{task} seed {seed}: rendering"))?;
         // A cloud of zeros means that no depth pixel fell inside the crop box: refuse rather
@@ -660,10 +718,34 @@ pub fn run_episode(
             Some(d) if takeover_at.is_none() => expert.plan(&mut env, d.label_chunk).with_context(|| format!("{task} seed {seed}: the expert's look-ahead"))?,
             _ => Vec::new(),
         };
+        if let (Some(m), None) = (miss, missing) {
+            if expert.grasp_distance(&env).is_some_and(|d| d < m.at) && expert.restart_grasp(&env) {
+                missing = Some(0);
+            }
+        }
         let a = expert.actions(&env);
+        let miss_step = match (miss, missing) {
+            (Some(m), Some(k)) if k < Miss::CLOSE_STEPS + m.pull => Some(k),
+            _ => None,
+        };
+        regrasped |= missing.is_some() && miss_step.is_none() && a.clean[6] > 0.0;
         let (executed, action) = match agent.as_mut().filter(|_| policy_acts) {
             // Taken over from a policy: the noise-free shadow acts (the drift is the perturbation).
             None if takeover_at.is_some() => (a.clean, a.clean),
+            None if miss_step.is_some() => {
+                // Close where the hand is (the expert's noise only), then pull towards the robot
+                // (-y) and a little up at the cap; the label stays the expert's.
+                let k = miss_step.unwrap_or(0);
+                let mut ex = a.executed;
+                for i in 0..3 {
+                    let pull = [0.0, -style.max_action, 0.3 * style.max_action][i];
+                    ex[i] = ((if k < Miss::CLOSE_STEPS { 0.0 } else { pull }) + (a.executed[i] - a.clean[i]) as f64).clamp(-1.0, 1.0) as f32;
+                }
+                ex[3..6].copy_from_slice(&a.executed[3..6]);
+                ex[6] = 1.0;
+                missing = Some(k + 1);
+                (ex, a.clean)
+            }
             None if env.t() < detour_steps => {
                 let mut ex = a.executed;
                 for i in 0..3 {
@@ -700,7 +782,7 @@ pub fn run_episode(
             // policy's state (not when the policy finished before the takeover).
             let keep = match takeover_at {
                 Some(_) => r.success && len > 0,
-                None => r.success || driver.is_some(),
+                None => (r.success && (missing.is_none() || regrasped)) || driver.is_some(),
             };
             return Ok((keep.then_some(ep), len));
         }
