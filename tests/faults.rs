@@ -54,6 +54,17 @@ fn collect_cmd(out: &Path, demos: usize) -> Command {
     c
 }
 
+/// Collects `demos` reference-style demos with the extra flags `extra` into a fresh file `name`
+/// under the test root, and opens it.
+fn collect_fresh(name: &str, demos: usize, extra: &[&str]) -> fpvnet::data::hdf5::DemoFile {
+    let out = root().join(name);
+    let _ = std::fs::remove_file(&out);
+    let mut c = collect_cmd(&out, demos);
+    c.args(extra);
+    run_ok(c);
+    fpvnet::data::hdf5::DemoFile::open(&out).unwrap()
+}
+
 /// The reference demo file (2 demos, collected once, never interrupted).
 fn demos() -> &'static Path {
     static DATA: OnceLock<PathBuf> = OnceLock::new();
@@ -345,12 +356,7 @@ fn eval_drive_expert_uses_the_demos_expert() {
 /// so (evaluation's shadow expert then judges in that style); an unknown approach is refused.
 #[test]
 fn collect_records_the_push_approach() {
-    let out = root().join("push.hdf5");
-    let _ = std::fs::remove_file(&out);
-    let mut c = collect_cmd(&out, 1);
-    c.args(["--expert-approach", "push", "--expert-gain", "0.3", "--expert-max-action", "0.4"]);
-    run_ok(c);
-    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    let f = collect_fresh("push.hdf5", 1, &["--expert-approach", "push", "--expert-gain", "0.3", "--expert-max-action", "0.4"]);
     assert_eq!(f.env_args().unwrap().expert, Some(fpvnet::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: false, push: true }));
     let ep = f.read_demo(0).unwrap();
     assert!(ep.actions.chunks(7).all(|a| a[6] == 1.0), "the pushing expert keeps the hand closed");
@@ -368,12 +374,7 @@ fn collect_records_the_push_approach() {
 /// not wherever a detour was drawn (each attempt draws 0..=15 steps: both at 0 has p = 1/256).
 #[test]
 fn collect_detour_executes_sideways_and_records_the_expert() {
-    let out = root().join("detour.hdf5");
-    let _ = std::fs::remove_file(&out);
-    let mut c = collect_cmd(&out, 2);
-    c.args(["--detour", "15"]);
-    run_ok(c);
-    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    let f = collect_fresh("detour.hdf5", 2, &["--detour", "15"]);
     assert_eq!(f.env_args().unwrap().detour, 15);
     let reference = fpvnet::data::hdf5::DemoFile::open(demos()).unwrap();
     assert_eq!(reference.env_args().unwrap().detour, 0);
@@ -402,12 +403,7 @@ fn collect_detour_executes_sideways_and_records_the_expert() {
 /// expert's (the gripper open: go back), and the file records the setting.
 #[test]
 fn collect_miss_grasp_closes_short_then_recovers() {
-    let out = root().join("miss.hdf5");
-    let _ = std::fs::remove_file(&out);
-    let mut c = collect_cmd(&out, 2);
-    c.args(["--miss-grasp", "1"]);
-    run_ok(c);
-    let f = fpvnet::data::hdf5::DemoFile::open(&out).unwrap();
+    let f = collect_fresh("miss.hdf5", 2, &["--miss-grasp", "1"]);
     assert_eq!(f.env_args().unwrap().miss_grasp, 1.0);
     assert_eq!(fpvnet::data::hdf5::DemoFile::open(demos()).unwrap().env_args().unwrap().miss_grasp, 0.0);
     for i in 0..2 {

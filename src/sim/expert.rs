@@ -47,6 +47,17 @@ struct Stage {
     freeze: bool,
 }
 
+impl Stage {
+    /// The stage's target now: the `frozen` one for a freezing stage once it was evaluated,
+    /// else its target function at `env`.
+    fn target_now(&self, frozen: Option<([f64; 3], f64)>, env: &Env) -> ([f64; 3], f64) {
+        match frozen {
+            Some(f) if self.freeze => f,
+            _ => (self.target)(env),
+        }
+    }
+}
+
 /// One step of the expert: the action it means and the action it executes (see [`Expert::actions`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ExpertAction {
@@ -248,8 +259,7 @@ impl Expert {
         if st.grip >= CLOSE || next.grip < CLOSE || !matches!(st.until, Until::Reached(_)) {
             return None;
         }
-        let tp = if st.freeze { self.frozen.map_or_else(|| (st.target)(env).0, |f| f.0) } else { (st.target)(env).0 };
-        Some(math::norm(math::sub(tp, env.eef_pose().0)))
+        Some(math::norm(math::sub(st.target_now(self.frozen, env).0, env.eef_pose().0)))
     }
 
     /// Goes back from the move onto a grasp ([`Expert::grasp_distance`]) to the stage before it
@@ -344,7 +354,7 @@ impl Expert {
             if st.freeze && self.frozen.is_none() {
                 self.frozen = Some((st.target)(env));
             }
-            let (tp, yaw) = if st.freeze { self.frozen.unwrap_or_else(|| (st.target)(env)) } else { (st.target)(env) };
+            let (tp, yaw) = st.target_now(self.frozen, env);
             let done = match &st.until {
                 Until::Reached(tol) => math::norm(math::sub(tp, p)) < *tol && math::norm(rotation_error(&r, yaw)) < REACHED_ROT,
                 Until::Steps(n) => self.steps_in_stage >= *n,
@@ -385,7 +395,7 @@ impl Expert {
             }
         };
         self.steps_in_stage += 1;
-        let (tp, yaw) = if st.freeze { self.frozen.unwrap_or_else(|| (st.target)(env)) } else { (st.target)(env) };
+        let (tp, yaw) = st.target_now(self.frozen, env);
         let gain = self.gain;
         let dp = math::scale(math::sub(tp, p), gain / MAX_DPOS);
         let dr = math::scale(rotation_error(&r, yaw), gain / MAX_DROT);

@@ -85,7 +85,7 @@ pub struct PointCloudConfig {
     pub presample: usize,
     /// Black out every image pixel the cloud drops (nothing hit, or outside `crop`), so the
     /// images show only what the cloud holds: with the counter-front crop the agent views no
-    /// longer show the fixtures behind the counter ([`mask_outside`]). Off by default.
+    /// longer show the fixtures behind the counter ([`back_project_masking`]). Off by default.
     pub mask_images: bool,
 }
 
@@ -106,27 +106,37 @@ pub type Point = [f32; POINT_DIM];
 /// Pixels at or beyond the far plane (nothing hit), non-finite or non-positive depths are dropped,
 /// as are points outside `crop`.
 pub fn back_project(view: &CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>, out: &mut Vec<Point>) {
-    for_each_kept_pixel(view, frame_from_world, crop, |i, p| {
-        let rgb = &view.rgb[i * 3..i * 3 + 3];
-        out.push([p[0], p[1], p[2], rgb[0] as f32 / 255.0, rgb[1] as f32 / 255.0, rgb[2] as f32 / 255.0]);
+    for_each_pixel(view, frame_from_world, crop, |i, p| {
+        if let Some(p) = p {
+            out.push(colour_point(p, &view.rgb, i));
+        }
     });
 }
 
-/// Blacks out (rgb 0) every pixel of `view` that [`back_project`] drops: nothing hit, or a point
-/// outside `crop`; so the image shows what the cloud holds (`PointCloudConfig::mask_images`).
-pub fn mask_outside(view: &mut CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>) {
-    let mut keep = vec![false; view.width * view.height];
-    for_each_kept_pixel(view, frame_from_world, crop, |i, _| keep[i] = true);
-    for (px, k) in view.rgb.chunks_exact_mut(3).zip(&keep) {
-        if !k {
-            px.fill(0);
-        }
-    }
+/// [`back_project`], and in the same pass blacks out (rgb 0) every pixel of `view` that it drops
+/// (nothing hit, or a point outside `crop`), so the image shows what the cloud holds
+/// (`PointCloudConfig::mask_images`). The points are those of [`back_project`]: a kept pixel keeps
+/// its colour.
+pub fn back_project_masking(view: &mut CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>, out: &mut Vec<Point>) {
+    // The colours move out while the loop reads the depth and the camera, and come back masked.
+    let mut rgb = std::mem::take(&mut view.rgb);
+    for_each_pixel(view, frame_from_world, crop, |i, p| match p {
+        Some(p) => out.push(colour_point(p, &rgb, i)),
+        None => rgb[i * 3..i * 3 + 3].fill(0),
+    });
+    view.rgb = rgb;
 }
 
-/// Calls `f(pixel index, point in the frame)` for each pixel of `view`, in row-major order, whose
-/// depth hit something (finite, positive, before the far plane) and whose point lies inside `crop`.
-fn for_each_kept_pixel(view: &CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>, mut f: impl FnMut(usize, [f32; 3])) {
+/// The point `p` with the colour of pixel `i` of `rgb`, in [0, 1].
+fn colour_point(p: [f32; 3], rgb: &[u8], i: usize) -> Point {
+    let c = &rgb[i * 3..i * 3 + 3];
+    [p[0], p[1], p[2], c[0] as f32 / 255.0, c[1] as f32 / 255.0, c[2] as f32 / 255.0]
+}
+
+/// Calls `f(pixel index, point)` for every pixel of `view` in row-major order: the point in the
+/// frame when the depth hit something (finite, positive, before the far plane) inside `crop`,
+/// `None` when the cloud drops the pixel.
+fn for_each_pixel(view: &CameraImage, frame_from_world: &Pose, crop: Option<&Aabb>, mut f: impl FnMut(usize, Option<[f32; 3]>)) {
     let (w, h) = (view.width, view.height);
     let k = view.intrinsics;
     // One transform per view: camera -> world -> frame.
@@ -144,6 +154,7 @@ fn for_each_kept_pixel(view: &CameraImage, frame_from_world: &Pose, crop: Option
             let i = v * w + u;
             let d = view.depth[i];
             if !(d > 0.0 && d < far) {
+                f(i, None);
                 continue;
             }
             let xn = ((u as f32 + 0.5) - k.cx) * ifx;
@@ -153,9 +164,7 @@ fn for_each_kept_pixel(view: &CameraImage, frame_from_world: &Pose, crop: Option
                 r[3] * c[0] + r[4] * c[1] + r[5] * c[2] + p0[1],
                 r[6] * c[0] + r[7] * c[1] + r[8] * c[2] + p0[2],
             ];
-            if crop.is_none_or(|b| b.contains(p)) {
-                f(i, p);
-            }
+            f(i, crop.is_none_or(|b| b.contains(p)).then_some(p));
         }
     }
 }
@@ -386,13 +395,18 @@ impl Observer {
     pub fn observe<M: ModelType>(&mut self, data: &mut MjData<M>) -> Result<Observation, CameraError> {
         let mut views = self.cameras.render(data)?;
         let base = Pose { pos: data.xpos()[self.base_id], rot: data.xmat()[self.base_id] };
-        let point_cloud = point_cloud(&views, &base, &self.config);
-        if self.config.mask_images {
+        let c = &self.config;
+        let point_cloud = if c.mask_images {
+            // One pass per view builds the cloud and masks the image.
             let inv = base.inverse();
+            let mut fused = Vec::with_capacity(views.iter().map(|v| v.width * v.height).sum());
             for v in &mut views {
-                mask_outside(v, &inv, self.config.crop.as_ref());
+                back_project_masking(v, &inv, c.crop.as_ref(), &mut fused);
             }
-        }
+            downsample_presampled(&fused, c.num_points, c.presample)
+        } else {
+            point_cloud(&views, &base, c)
+        };
         Ok(Observation { views, point_cloud })
     }
 }
@@ -491,7 +505,7 @@ mod tests {
     }
 
     #[test]
-    fn mask_outside_blacks_out_exactly_the_pixels_the_cloud_drops() {
+    fn back_project_masking_blacks_out_exactly_the_pixels_the_cloud_drops() {
         // Camera at z = 2 looking down; depth 1.5 (world z 0.5, inside the crop), 0.5 (z 1.5,
         // outside), 10 (the far plane: nothing hit), NaN and 0 (invalid).
         let (w, h) = (8, 6);
@@ -503,7 +517,9 @@ mod tests {
         let before = v.rgb.clone();
         let mut pts = Vec::new();
         back_project(&v, &Pose::IDENTITY, Some(&crop), &mut pts);
-        mask_outside(&mut v, &Pose::IDENTITY, Some(&crop));
+        let mut masked_pts = Vec::new();
+        back_project_masking(&mut v, &Pose::IDENTITY, Some(&crop), &mut masked_pts);
+        assert_eq!(masked_pts, pts, "the masking pass keeps back_project's points");
         for i in 0..w * h {
             let (now, was) = (&v.rgb[i * 3..i * 3 + 3], &before[i * 3..i * 3 + 3]);
             if depth[i] == 1.5 {
@@ -515,7 +531,7 @@ mod tests {
         assert_eq!(pts.len(), v.rgb.chunks_exact(3).filter(|p| p != &[0, 0, 0]).count());
         // Without a crop only the pixels that hit nothing (or have no valid depth) go black.
         let mut u = view(depth.clone(), w, h, 90.0, pose);
-        mask_outside(&mut u, &Pose::IDENTITY, None);
+        back_project_masking(&mut u, &Pose::IDENTITY, None, &mut Vec::new());
         let black = u.rgb.chunks_exact(3).filter(|p| p == &[0, 0, 0]).count();
         assert_eq!(black, depth.iter().filter(|d| !(**d > 0.0 && **d < 10.0 * (1.0 - 1e-4))).count());
     }

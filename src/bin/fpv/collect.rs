@@ -659,6 +659,16 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
     Ok(())
 }
 
+/// The expert's step `a` with its position command replaced by `cmd` and the expert's own noise
+/// kept on top (`a.executed - a.clean`), clamped to the controller's range.
+fn with_expert_noise(cmd: [f32; 3], a: &fpvnet::sim::ExpertAction) -> [f32; 7] {
+    let mut ex = a.executed;
+    for i in 0..3 {
+        ex[i] = (cmd[i] + a.executed[i] - a.clean[i]).clamp(-1.0, 1.0);
+    }
+    ex
+}
+
 /// One expert episode with full observations and its length; `None` when the expert failed (not
 /// kept), in the scene `args` names (`--split`, `--part-shift`). The expert executes its noisy
 /// action; the demo stores the clean one when `style.record_clean`.
@@ -729,32 +739,27 @@ pub fn run_episode(
             _ => None,
         };
         regrasped |= missing.is_some() && miss_step.is_none() && a.clean[6] > 0.0;
-        let (executed, action) = match agent.as_mut().filter(|_| policy_acts) {
+        // The position command that drives instead of the expert's (its noise on top; the label
+        // stays the expert's): the missed grasp closes where the hand is, then pulls towards the
+        // robot (-y) and a little up at the cap; else the initial detour.
+        let cap = style.max_action as f32;
+        let forced = match miss_step {
+            Some(k) => Some(if k < Miss::CLOSE_STEPS { [0.0; 3] } else { [0.0, -cap, 0.3 * cap] }),
+            None => (env.t() < detour_steps).then_some(detour),
+        };
+        let (executed, action) = match (agent.as_mut().filter(|_| policy_acts), forced) {
             // Taken over from a policy: the noise-free shadow acts (the drift is the perturbation).
-            None if takeover_at.is_some() => (a.clean, a.clean),
-            None if miss_step.is_some() => {
-                // Close where the hand is (the expert's noise only), then pull towards the robot
-                // (-y) and a little up at the cap; the label stays the expert's.
-                let k = miss_step.unwrap_or(0);
-                let mut ex = a.executed;
-                for i in 0..3 {
-                    let pull = [0.0, -style.max_action, 0.3 * style.max_action][i];
-                    ex[i] = ((if k < Miss::CLOSE_STEPS { 0.0 } else { pull }) + (a.executed[i] - a.clean[i]) as f64).clamp(-1.0, 1.0) as f32;
-                }
-                ex[3..6].copy_from_slice(&a.executed[3..6]);
-                ex[6] = 1.0;
-                missing = Some(k + 1);
-                (ex, a.clean)
-            }
-            None if env.t() < detour_steps => {
-                let mut ex = a.executed;
-                for i in 0..3 {
-                    ex[i] = (detour[i] + a.executed[i] - a.clean[i]).clamp(-1.0, 1.0);
+            (None, _) if takeover_at.is_some() => (a.clean, a.clean),
+            (None, Some(cmd)) => {
+                let mut ex = with_expert_noise(cmd, &a);
+                if let Some(k) = miss_step {
+                    ex[6] = 1.0;
+                    missing = Some(k + 1);
                 }
                 (ex, a.clean)
             }
-            None => (a.executed, if style.record_clean { a.clean } else { a.executed }),
-            Some((d, agent)) => {
+            (None, None) => (a.executed, if style.record_clean { a.clean } else { a.executed }),
+            (Some((d, agent)), _) => {
                 if queue.is_empty() {
                     queue.extend(agent.act(fpvnet::eval::rollout::raw_observation(&obs, &env), &mut rng)?.into_iter().take(d.execute));
                 }
