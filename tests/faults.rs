@@ -427,6 +427,35 @@ fn collect_miss_grasp_closes_short_then_recovers() {
     assert!(err.contains("--miss-grasp") && err.contains("1.5"), "{err}");
 }
 
+/// `fpv collect --hand-points K`: the file records K, the last K points of every cloud lie within
+/// `HAND_RADIUS` of the hand (the stored eef position, moved into the cloud's base frame) at the
+/// steps where anything is that near, the others still cover the scene, and K >= --points is
+/// refused naming both.
+#[test]
+fn collect_hand_points_samples_near_the_hand() {
+    let f = collect_fresh("hand.hdf5", 1, &["--hand-points", "16"]);
+    assert_eq!(f.env_args().unwrap().hand_points, 16);
+    let d = f.read_demo(0).unwrap();
+    assert_eq!((d.hand_points, d.num_points), (16, 64));
+    let base = fpvnet::data::ROBOT_BASE_POS;
+    let r = fpvnet::sim::pointcloud::HAND_RADIUS + 1e-4;
+    let mut near = 0;
+    for t in 0..d.len() {
+        let cloud = &d.point_cloud[t * 64 * 6..(t + 1) * 64 * 6];
+        let hand: Vec<f32> = (0..3).map(|k| d.eef_pos[t * 3 + k] - base[k] as f32).collect();
+        let dist = |p: &[f32]| (0..3).map(|k| (p[k] - hand[k]).powi(2)).sum::<f32>().sqrt();
+        near += cloud[48 * 6..].chunks(6).all(|p| dist(p) <= r) as usize;
+        assert!(cloud[..48 * 6].chunks(6).any(|p| dist(p) > 0.3), "step {t}: the crop's points all lie near the hand");
+    }
+    assert!(near * 10 >= d.len() * 9, "the tail lay near the hand at only {near} of {} steps", d.len());
+    let mut bad = collect_cmd(&root().join("hand-bad.hdf5"), 1);
+    bad.args(["--hand-points", "64"]);
+    let o = bad.output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--hand-points 64") && err.contains("--points 64"), "{err}");
+}
+
 /// `fpv collect --policy RUN` (DAgger): the run's policy drives, the episode is kept whether or
 /// not it succeeds, and its file records the labelling expert. The barely trained policy of the
 /// reference run does not retrace the expert's demo of the same kitchen.

@@ -524,6 +524,12 @@ impl Dataset {
                     if first.mask_images { "were" } else { "were not" }
                 )));
             }
+            if e.hand_points != first.hand_points {
+                return Err(DataError::Invalid(format!(
+                    "episode {i}'s clouds hold {} points sampled near the hand, episode 0's {}; expected one kind for all training demos (collect them all with one --hand-points)",
+                    e.hand_points, first.hand_points
+                )));
+            }
             if e.crop != first.crop {
                 return Err(DataError::Invalid(format!(
                     "episode {i}'s clouds were cropped to {:?}, episode 0's to {:?}; expected one crop for all training demos (collect them with one --crop)",
@@ -1098,6 +1104,10 @@ mod tests {
         masked.mask_images = true;
         let e = Dataset::new(vec![eps[0].clone(), masked], norm.clone(), emb.clone(), 4, 2, 1).err().unwrap().to_string();
         assert!(e.contains("episode 1's images were masked") && e.contains("--mask-images"), "{e}");
+        let mut hand = eps[0].clone();
+        hand.hand_points = 2;
+        let e = Dataset::new(vec![eps[0].clone(), hand], norm.clone(), emb.clone(), 4, 2, 1).err().unwrap().to_string();
+        assert!(e.contains("episode 1's clouds hold 2 points sampled near the hand, episode 0's 0") && e.contains("--hand-points"), "{e}");
         let mut other = eps[0].clone();
         other.crop = crate::data::PointCrop::None;
         let e = Dataset::new(vec![eps[0].clone(), other], norm, emb, 4, 2, 1).err().unwrap().to_string();

@@ -439,6 +439,8 @@ pub struct DemoFile {
     crop: super::PointCrop,
     /// Whether its `env_args` say the images were masked to the crop.
     mask_images: bool,
+    /// How many points per cloud its `env_args` say were sampled near the hand.
+    hand_points: usize,
     /// The expert its `env_args` record (`None` when they do not say).
     expert: Option<super::ExpertRecord>,
 }
@@ -457,12 +459,13 @@ impl DemoFile {
             why: "the group that holds the demos".into(),
         })?;
         let demos = demo_names(&data, &p)?;
-        let mut f = DemoFile { file, path: p, demos, crop: Default::default(), mask_images: false, expert: None };
+        let mut f = DemoFile { file, path: p, demos, crop: Default::default(), mask_images: false, hand_points: 0, expert: None };
         // Our files say how their clouds were cropped and which expert drove; others (robomimic)
         // keep the defaults.
         if let Ok(env) = f.env_args() {
             f.crop = env.crop;
             f.mask_images = env.mask_images;
+            f.hand_points = env.hand_points;
             f.expert = env.expert;
         }
         Ok(f)
@@ -595,6 +598,7 @@ impl DemoFile {
             ep.crop = self.crop;
         }
         ep.mask_images = self.mask_images;
+        ep.hand_points = self.hand_points;
         ep.expert = self.expert;
         ep.eef_pos = self.read::<f32>(&obs, &obs_key, &keys.eef_pos, &[Some(t), Some(3)], "[T, 3]")?.0;
         ep.eef_quat = self.read::<f32>(&obs, &obs_key, &keys.eef_quat, &[Some(t), Some(4)], "[T, 4]")?.0;
@@ -791,6 +795,7 @@ mod tests {
             miss_grasp: 0.0,
             crop: crate::data::PointCrop::Box([-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]),
             mask_images: true,
+            hand_points: 3,
             expert: Some(crate::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: true, push: false }),
         }
     }
@@ -801,6 +806,7 @@ mod tests {
         // Read back, an episode carries its file's crop and image masking.
         ep.crop = e.crop;
         ep.mask_images = e.mask_images;
+        ep.hand_points = e.hand_points;
         ep.expert = e.expert;
         for k in 0..t {
             let step = Step {

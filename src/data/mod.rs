@@ -130,6 +130,10 @@ pub struct EnvArgs {
     /// stored black (`sim::pointcloud::PointCloudConfig::mask_images`). Absent when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub mask_images: bool,
+    /// `fpv collect --hand-points K`: the last K points of every cloud were sampled near the hand
+    /// (`sim::pointcloud::PointCloudConfig::hand_points`). Absent when 0.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub hand_points: usize,
     /// How the scripted expert drove (`fpv collect --expert-*`); `None` in files older than it.
     #[serde(default)]
     pub expert: Option<ExpertRecord>,
@@ -338,6 +342,8 @@ pub struct Episode {
     pub crop: PointCrop,
     /// Whether its images were masked to that crop (from the file's `env_args`).
     pub mask_images: bool,
+    /// How many of its points per cloud were sampled near the hand (from the file's `env_args`).
+    pub hand_points: usize,
     /// The expert that recorded it (from the file's `env_args`; `None` when they do not say).
     pub expert: Option<ExpertRecord>,
     /// Arm joints per step in `joint_pos`.

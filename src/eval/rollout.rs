@@ -54,6 +54,9 @@ pub struct EvalArgs {
     pub crop: PointCrop,
     /// Whether the images are masked to that crop: the training demos' (`LoadedRun::data_mask_images`).
     pub mask_images: bool,
+    /// How many of those points are sampled near the hand: the training demos'
+    /// (`LoadedRun::data_hand_points`; `sim::pointcloud::PointCloudConfig::hand_points`).
+    pub hand_points: usize,
     /// Where GIFs go (None: no GIFs): the first episode of each task and its first failure, one
     /// frame per control step.
     pub gif_dir: Option<PathBuf>,
@@ -134,11 +137,12 @@ pub fn crop_box(crop: PointCrop) -> Option<Aabb> {
 }
 
 /// The renderer and cloud builder every evaluation observes with: square views of `render_size`
-/// pixels and clouds of `num_points` points inside `crop`, the images masked to it when
-/// `mask_images` (`fpv fit --first-frames` uses it too, so its comparison is the eval's own pipeline).
-pub fn observer(env: &Env, render_size: usize, num_points: usize, crop: PointCrop, mask_images: bool) -> Result<Observer> {
+/// pixels and clouds of `num_points` points inside `crop` (the last `hand_points` of them near the
+/// hand), the images masked to it when `mask_images` (`fpv fit --first-frames` uses it too, so its
+/// comparison is the eval's own pipeline).
+pub fn observer(env: &Env, render_size: usize, num_points: usize, crop: PointCrop, mask_images: bool, hand_points: usize) -> Result<Observer> {
     let cams = CameraConfig::square(render_size);
-    let pc = PointCloudConfig { num_points, crop: crop_box(crop), mask_images, ..PointCloudConfig::default() };
+    let pc = PointCloudConfig { num_points, crop: crop_box(crop), mask_images, hand_points, ..PointCloudConfig::default() };
     Observer::new(env.model(), &cams, &pc).context("opening the headless renderer")
 }
 
@@ -154,7 +158,7 @@ fn rollout(
 ) -> Result<EpisodeResult> {
     let seed = args.seed + episode as u64;
     let mut env = Env::new_with_appearance(spec.name, seed, args.split, 0, args.appearance).with_context(|| format!("{} seed {seed}", spec.name))?;
-    let mut observer = observer(&env, args.render_size, args.num_points, args.crop, args.mask_images)?;
+    let mut observer = observer(&env, args.render_size, args.num_points, args.crop, args.mask_images, args.hand_points)?;
     let mut agent = Agent::new(model, norm, &text.encode(env.instruction())?, args.device)?;
     let noise_seed = seed ^ 0xE7A1;
     let mut rng = rand::rngs::StdRng::seed_from_u64(noise_seed);

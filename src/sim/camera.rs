@@ -318,6 +318,7 @@ pub const TEST_SCENE: &str = r#"
       <body name="hand" pos="0.3 0 0.4">
         <joint name="lift" type="slide" axis="0 0 1" range="-0.2 0.2"/>
         <geom type="box" size="0.03 0.03 0.03" rgba="0.1 0.1 0.9 1"/>
+        <site name="robot0_eef" group="5"/>
         <camera name="eye_in_hand" pos="0 0 -0.04" xyaxes="0 -1 0 1 0 0" fovy="75"/>
       </body>
     </body>

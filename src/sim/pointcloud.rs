@@ -87,14 +87,26 @@ pub struct PointCloudConfig {
     /// images show only what the cloud holds: with the counter-front crop the agent views no
     /// longer show the fixtures behind the counter ([`back_project_masking`]). Off by default.
     pub mask_images: bool,
+    /// Of the `num_points`, this many are sampled among the cropped points within
+    /// [`HAND_RADIUS`] of the hand (site `robot0_eef`) and stored after the others, so the
+    /// geometry a grasp depends on is dense; the first `num_points - hand_points` cover the whole
+    /// crop as before ([`sample_cloud`]). 0 (the default): every point covers the crop.
+    pub hand_points: usize,
 }
+
+/// The radius around the hand that [`PointCloudConfig::hand_points`] samples in, metres: the
+/// fingers and what is within a hand's reach of them (a drawer handle bar is 18 mm thick).
+pub const HAND_RADIUS: f32 = 0.12;
+
+/// The site whose position [`PointCloudConfig::hand_points`] samples around.
+pub const HAND_SITE: &str = "robot0_eef";
 
 /// The default [`PointCloudConfig::presample`]: FPS over about 3x as many candidates as it keeps.
 pub const PRESAMPLE: usize = 3;
 
 impl Default for PointCloudConfig {
     fn default() -> Self {
-        PointCloudConfig { num_points: 4096, crop: None, base_body: "robot0_base".into(), presample: PRESAMPLE, mask_images: false }
+        PointCloudConfig { num_points: 4096, crop: None, base_body: "robot0_base".into(), presample: PRESAMPLE, mask_images: false, hand_points: 0 }
     }
 }
 
@@ -354,9 +366,29 @@ pub fn downsample_presampled(points: &[Point], n: usize, factor: usize) -> Vec<f
 }
 
 /// The stored observation: fuse, crop, pre-filter, FPS to `config.num_points`; flat `[N * 6]`.
-pub fn point_cloud(views: &[CameraImage], base: &Pose, config: &PointCloudConfig) -> Vec<f32> {
-    let fused = fuse(views, base, config.crop.as_ref());
-    downsample_presampled(&fused, config.num_points, config.presample)
+/// `hand` is the hand's position in the base frame, needed when `config.hand_points > 0`.
+pub fn point_cloud(views: &[CameraImage], base: &Pose, config: &PointCloudConfig, hand: Option<[f32; 3]>) -> Vec<f32> {
+    sample_cloud(&fuse(views, base, config.crop.as_ref()), config, hand)
+}
+
+/// The stored cloud from the fused, cropped points: `num_points - hand_points` by
+/// [`downsample_presampled`] over all of them, then (with `hand_points > 0` and the hand's base-frame
+/// position `hand`) `hand_points` by the same sampling over those within [`HAND_RADIUS`] of the
+/// hand. With no point that near (the hand out of every view) the hand part samples the whole
+/// cloud instead, so a step never stores made-up points. Flat `[num_points * 6]`.
+pub fn sample_cloud(fused: &[Point], config: &PointCloudConfig, hand: Option<[f32; 3]>) -> Vec<f32> {
+    let k = match hand {
+        Some(_) => config.hand_points.min(config.num_points),
+        None => 0,
+    };
+    let mut out = downsample_presampled(fused, config.num_points - k, config.presample);
+    if let (Some(h), true) = (hand, k > 0) {
+        let r2 = HAND_RADIUS * HAND_RADIUS;
+        let near: Vec<Point> = fused.iter().filter(|p| (0..3).map(|j| (p[j] - h[j]).powi(2)).sum::<f32>() <= r2).copied().collect();
+        let src = if near.is_empty() { fused } else { &near[..] };
+        out.extend(downsample_presampled(src, k, config.presample));
+    }
+    out
 }
 
 /// Cameras plus point-cloud settings: one call per control step gives every stored observation
@@ -368,6 +400,8 @@ pub struct Observer {
     /// Point cloud settings.
     pub config: PointCloudConfig,
     base_id: usize,
+    /// The [`HAND_SITE`] when `config.hand_points > 0`.
+    hand_site: Option<usize>,
 }
 
 /// What [`Observer::observe`] returns for one step.
@@ -388,7 +422,19 @@ impl Observer {
         if config.num_points == 0 {
             return Err(CameraError::Render("point cloud size must be > 0".into()));
         }
-        Ok(Observer { cameras: Cameras::new(model, cameras)?, config: config.clone(), base_id })
+        if config.hand_points >= config.num_points {
+            return Err(CameraError::Render(format!(
+                "hand points must be fewer than the cloud's {} points (the rest cover the crop), found {}",
+                config.num_points, config.hand_points
+            )));
+        }
+        let hand_site = match config.hand_points {
+            0 => None,
+            _ => Some(model.name_to_id(MjtObjBase::mjOBJ_SITE, HAND_SITE).ok_or_else(|| {
+                CameraError::Render(format!("the model has no site `{HAND_SITE}` to sample hand points around"))
+            })?),
+        };
+        Ok(Observer { cameras: Cameras::new(model, cameras)?, config: config.clone(), base_id, hand_site })
     }
 
     /// Renders all cameras and builds the point cloud at the current state of `data`.
@@ -396,25 +442,26 @@ impl Observer {
         let mut views = self.cameras.render(data)?;
         let base = Pose { pos: data.xpos()[self.base_id], rot: data.xmat()[self.base_id] };
         let c = &self.config;
-        let point_cloud = if c.mask_images {
+        let hand = self.hand_site.map(|s| base.inverse().apply(data.site_xpos()[s]).map(|x| x as f32));
+        let fused = if c.mask_images {
             // One pass per view builds the cloud and masks the image.
             let inv = base.inverse();
             let mut fused = Vec::with_capacity(views.iter().map(|v| v.width * v.height).sum());
             for v in &mut views {
                 back_project_masking(v, &inv, c.crop.as_ref(), &mut fused);
             }
-            downsample_presampled(&fused, c.num_points, c.presample)
+            fused
         } else {
-            point_cloud(&views, &base, c)
+            fuse(&views, &base, c.crop.as_ref())
         };
-        Ok(Observation { views, point_cloud })
+        Ok(Observation { views, point_cloud: sample_cloud(&fused, c, hand) })
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::camera::Intrinsics;
+    use crate::sim::camera::{body_pose, Intrinsics};
 
     fn view(depth: Vec<f32>, w: usize, h: usize, fovy: f64, pose: Pose) -> CameraImage {
         CameraImage {
@@ -603,6 +650,40 @@ mod tests {
         assert!(changed > 0 && kept > 0, "{changed} pixels masked, {kept} kept");
         let bad = PointCloudConfig { base_body: "nobody".into(), ..Default::default() };
         assert!(Observer::new(&model, &CameraConfig::square(32), &bad).unwrap_err().to_string().contains("nobody"));
+    }
+
+    /// `hand_points`: the cloud's tail is sampled within `HAND_RADIUS` of the hand, its head is
+    /// the crop's own sampling at the smaller count, and a hand with nothing near falls back to
+    /// the whole cloud.
+    #[test]
+    fn hand_points_sample_around_the_hand() {
+        let model = MjModel::from_xml_string(crate::sim::camera::TEST_SCENE).unwrap();
+        let mut data = MjData::new(&model);
+        data.forward();
+        let cfg = PointCloudConfig { num_points: 512, hand_points: 128, ..Default::default() };
+        let o = Observer::new(&model, &CameraConfig::square(64), &cfg).unwrap().observe(&mut data).unwrap();
+        assert_eq!(o.point_cloud.len(), 512 * 6);
+        // The hand body sits at (0.3, 0, 0.4) in the base frame (its site at the body origin).
+        let hand = [0.3f32, 0.0, 0.4];
+        let d = |p: &[f32]| (0..3).map(|j| (p[j] - hand[j]).powi(2)).sum::<f32>().sqrt();
+        let tail: Vec<f32> = o.point_cloud[384 * 6..].chunks(6).map(d).collect();
+        assert!(tail.iter().all(|&x| x <= HAND_RADIUS + 1e-5), "a hand point {:?} m from the hand", tail.iter().cloned().fold(0.0, f32::max));
+        // The hand box is 6 cm wide: its own surface, not one repeated point.
+        let distinct = o.point_cloud[384 * 6..].chunks(6).map(|p| [p[0].to_bits(), p[1].to_bits(), p[2].to_bits()]).collect::<std::collections::HashSet<_>>();
+        assert!(distinct.len() > 32, "{} distinct hand points", distinct.len());
+        let head: Vec<f32> = o.point_cloud[..384 * 6].chunks(6).map(d).collect();
+        assert!(head.iter().filter(|&&x| x > HAND_RADIUS).count() > 300, "the crop part should cover the scene");
+        let base = body_pose(&data, "robot0_base").unwrap();
+        let fused = fuse(&o.views, &base, None);
+        assert_eq!(&o.point_cloud[..384 * 6], &downsample_presampled(&fused, 384, PRESAMPLE)[..]);
+        // No point near a far-away hand: the tail samples the whole cloud.
+        let far = sample_cloud(&fused, &cfg, Some([50.0, 0.0, 0.0]));
+        assert_eq!(&far[384 * 6..], &downsample_presampled(&fused, 128, PRESAMPLE)[..]);
+        // Without a hand position the option is off.
+        assert_eq!(sample_cloud(&fused, &cfg, None), downsample_presampled(&fused, 512, PRESAMPLE));
+        let bad = PointCloudConfig { num_points: 64, hand_points: 64, ..Default::default() };
+        let e = Observer::new(&model, &CameraConfig::square(32), &bad).unwrap_err().to_string();
+        assert!(e.contains("fewer than the cloud's 64 points") && e.contains("found 64"), "{e}");
     }
 
     #[test]

@@ -94,12 +94,19 @@ struct RunMeta {
     /// Whether the training demos' images were masked to that crop (absent: not).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     data_mask_images: bool,
+    /// How many points per cloud of the training demos were sampled near the hand (absent: 0).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    data_hand_points: usize,
     /// The expert that recorded the training demos (`None`: older runs, or data that does not say).
     #[serde(default)]
     data_expert: Option<crate::data::ExpertRecord>,
     /// The run this one was fine-tuned from (`--init`), and that run's step.
     #[serde(default)]
     init: Option<(String, u64)>,
+}
+
+fn is_zero(x: &usize) -> bool {
+    *x == 0
 }
 
 /// The summary `train` returns.
@@ -361,6 +368,9 @@ pub struct LoadedRun {
     pub data_crop: crate::data::PointCrop,
     /// Whether its training demos' images were masked to that crop (`fpv eval` masks the same).
     pub data_mask_images: bool,
+    /// How many points per cloud of its training demos were sampled near the hand (`fpv eval`
+    /// samples the same).
+    pub data_hand_points: usize,
     /// The expert that recorded its training demos (the first demo's; `None` when unknown).
     pub data_expert: Option<crate::data::ExpertRecord>,
     /// Optimiser steps it was trained for.
@@ -398,6 +408,7 @@ pub fn open_run(dir: &Path, device: Device, ema: bool) -> Result<LoadedRun> {
         data_image_size: rm.data_image_size,
         data_crop: rm.data_crop.unwrap_or_default(),
         data_mask_images: rm.data_mask_images,
+        data_hand_points: rm.data_hand_points,
         data_expert: rm.data_expert,
         step: meta.step,
     })
@@ -462,7 +473,8 @@ fn train_here(mut args: TrainArgs, text: &crate::text::TextEncoder) -> Result<Tr
         );
     }
     // What the checkpoints record about the data (the episodes themselves move into the dataset).
-    let (data_points, data_image_size, data_crop, data_mask_images, data_expert) = (first.file_points(), first.height, first.crop, first.mask_images, first.expert);
+    let (data_points, data_image_size, data_crop, data_mask_images, data_hand_points, data_expert) =
+        (first.file_points(), first.height, first.crop, first.mask_images, first.hand_points, first.expert);
     let samples = samples_per_epoch(args.episodes.iter().map(|e| e.len()), cfg.train.start_steps, cfg.train.start_repeat);
     let per_epoch = batches_per_epoch(samples, cfg.train.batch_size);
     if per_epoch == 0 {
@@ -613,6 +625,7 @@ fn train_here(mut args: TrainArgs, text: &crate::text::TextEncoder) -> Result<Tr
         data_image_size: Some(data_image_size),
         data_crop: Some(data_crop),
         data_mask_images,
+        data_hand_points,
         data_expert,
         init: init_record.clone(),
     };

@@ -52,6 +52,11 @@ pub struct CollectArgs {
     /// the fixtures behind the counter. Recorded in the file; `fpv eval` masks the same way.
     #[arg(long)]
     pub mask_images: bool,
+    /// Of the --points, sample this many among the cropped points within 12 cm of the hand and
+    /// store them last, so the geometry a grasp depends on is dense (the others cover the crop as
+    /// before). Recorded in the file; `fpv eval` samples the same way. 0: off.
+    #[arg(long, default_value_t = 0)]
+    pub hand_points: usize,
     /// Continue `<out>.partial` left by an interrupted run instead of starting over.
     #[arg(long)]
     pub resume: bool,
@@ -174,18 +179,23 @@ impl PolicyDriver {
         let device = crate::learn::resolve_device(None)?;
         let r = fpvnet::train::open_run(run, device, true).with_context(|| format!("--policy: loading the run in {}", run.display()))?;
         let crop = fpvnet::eval::rollout::crop_record(args.crop.0);
-        if r.data_points.is_some_and(|p| p != args.points) || r.data_image_size.is_some_and(|s| s != args.image_size) || r.data_crop != crop || r.data_mask_images != args.mask_images {
+        if r.data_points.is_some_and(|p| p != args.points) || r.data_image_size.is_some_and(|s| s != args.image_size) || r.data_crop != crop
+            || r.data_mask_images != args.mask_images
+            || r.data_hand_points != args.hand_points
+        {
             bail!(
-                "--policy {}: its demos had {:?} points, image size {:?}, crop {:?} and mask_images {}; collect with the same (--points, --image-size, --crop, --mask-images), found {}, {}, {:?} and {}",
+                "--policy {}: its demos had {:?} points, image size {:?}, crop {:?}, mask_images {} and {} hand points; collect with the same (--points, --image-size, --crop, --mask-images, --hand-points), found {}, {}, {:?}, {} and {}",
                 run.display(),
                 r.data_points,
                 r.data_image_size,
                 r.data_crop,
                 r.data_mask_images,
+                r.data_hand_points,
                 args.points,
                 args.image_size,
                 crop,
-                args.mask_images
+                args.mask_images,
+                args.hand_points
             );
         }
         let chunk = r.model.actions_per_call();
@@ -481,7 +491,10 @@ fn max_attempts(args: &CollectArgs) -> Result<usize> {
 
 fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&PolicyDriver>) -> Result<()> {
     let cams = CameraConfig::square(args.image_size);
-    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, mask_images: args.mask_images, ..Default::default() };
+    if args.hand_points >= args.points {
+        bail!("--hand-points {}: expected fewer than --points {} (the rest cover the crop)", args.hand_points, args.points);
+    }
+    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, mask_images: args.mask_images, hand_points: args.hand_points, ..Default::default() };
     let style = args.expert_style()?;
     let env_args = EnvArgs {
         task: task.to_string(),
@@ -498,6 +511,7 @@ fn collect_task(task: &str, out: &Path, args: &CollectArgs, driver: Option<&Poli
         miss_grasp: style.miss_grasp,
         crop: fpvnet::eval::rollout::crop_record(args.crop.0),
         mask_images: args.mask_images,
+        hand_points: args.hand_points,
         expert: Some(style.record()),
     };
     // `--resume` with nothing to resume: a file that an earlier run finished with these settings

@@ -107,7 +107,7 @@ fn check_first_frames(paths: &[PathBuf]) -> Result<()> {
             let ep = file.read_demo(i)?;
             let seed = ep.seed.with_context(|| format!("{} demo {i} stores no seed", f.display()))?;
             let mut env = fpvnet::sim::Env::new(&env_args.task, seed, env_args.split.parse()?)?;
-            let mut observer = fpvnet::eval::rollout::observer(&env, ep.height, ep.num_points, ep.crop, ep.mask_images)?;
+            let mut observer = fpvnet::eval::rollout::observer(&env, ep.height, ep.num_points, ep.crop, ep.mask_images, ep.hand_points)?;
             let o = observer.observe(env.data_mut())?;
             let p = env.proprio();
             let d_eef = max_diff(p.eef_pos.iter().map(|&x| x as f32), ep.eef_pos[..3].iter().copied());
@@ -194,6 +194,7 @@ struct TrainingEval {
     num_points: usize,
     crop: fpvnet::data::PointCrop,
     mask_images: bool,
+    hand_points: usize,
 }
 
 impl TrainingEval {
@@ -228,6 +229,7 @@ impl TrainingEval {
             num_points: first.file_points(),
             crop: first.crop,
             mask_images: first.mask_images,
+            hand_points: first.hand_points,
         })
     }
 
@@ -244,6 +246,7 @@ impl TrainingEval {
             num_points: self.num_points,
             crop: self.crop,
             mask_images: self.mask_images,
+            hand_points: self.hand_points,
             gif_dir: None,
             device,
             execute: self.execute,
@@ -440,6 +443,16 @@ pub fn load_episodes(paths: &[PathBuf], config: &Config) -> Result<Vec<Episode>>
                 *d = Vec::new();
             }
             (ep.states, ep.state_dim) = (Vec::new(), 0);
+            if needs_points && ep.hand_points > 0 && m.num_points != ep.num_points {
+                bail!(
+                    "{}: its clouds hold {} points, the last {} sampled near the hand (fpv collect --hand-points), and config {:?} has model.num_points = {}; expected the same count (sampling such clouds down would mix the hand's points into the rest)",
+                    f.display(),
+                    ep.num_points,
+                    ep.hand_points,
+                    config.name,
+                    m.num_points
+                );
+            }
             if needs_points {
                 fpvnet::data::dataset::sample_points(&mut ep, m.num_points);
             }
@@ -638,8 +651,10 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
             if other.text_encoder != trained_text {
                 bail!("{}", what("text encoder"));
             }
-            if (other.data_points, other.data_image_size, &other.data_crop, other.data_mask_images) != (run.data_points, run.data_image_size, &crop, run.data_mask_images) {
-                bail!("{}", what("demos' cloud size, image size, crop or image masking"));
+            if (other.data_points, other.data_image_size, &other.data_crop, other.data_mask_images, other.data_hand_points)
+                != (run.data_points, run.data_image_size, &crop, run.data_mask_images, run.data_hand_points)
+            {
+                bail!("{}", what("demos' cloud size, image size, crop, image masking or hand points"));
             }
             members.push(other.model);
         }
@@ -706,6 +721,7 @@ pub fn run_eval(a: &EvalCmd) -> Result<()> {
         num_points: points,
         crop,
         mask_images: run.data_mask_images,
+        hand_points: run.data_hand_points,
         gif_dir: (!a.no_gif).then(|| out.clone()),
         device,
         execute: a.execute,

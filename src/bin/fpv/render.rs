@@ -40,6 +40,9 @@ pub struct RenderArgs {
     /// Black out the image pixels outside the crop, as `fpv collect --mask-images` stores them.
     #[arg(long)]
     pub mask_images: bool,
+    /// Of the --points, this many sampled near the hand, as `fpv collect --hand-points` stores them.
+    #[arg(long, default_value_t = 0)]
+    pub hand_points: usize,
     /// Expert steps to run before rendering (0: the initial state).
     #[arg(long, default_value_t = 0)]
     pub steps: usize,
@@ -48,7 +51,7 @@ pub struct RenderArgs {
 /// Runs `fpv render`.
 pub fn run(args: &RenderArgs) -> Result<()> {
     let mut env = crate::collect::make_env(&args.task, args.seed, &args.split, 0)?;
-    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, mask_images: args.mask_images, ..Default::default() };
+    let pc = PointCloudConfig { num_points: args.points, crop: args.crop.0, mask_images: args.mask_images, hand_points: args.hand_points, ..Default::default() };
     let mut observer = Observer::new(env.model(), &CameraConfig::square(args.image_size), &pc)
         .context("opening the headless renderer")?;
     let mut expert = crate::collect::make_expert(&env)?;

@@ -258,6 +258,7 @@ fn run_cell(plan: &ResolvedPlan, out: &Path, cell: &Cell, device: Device, text: 
         // A study collects its demos with collect's default crop.
         crop: fpvnet::data::PointCrop::Kitchen,
         mask_images: false,
+        hand_points: 0,
         gif_dir: gifs.then(|| dir.join("gifs")),
         device,
         execute: plan.execute,
