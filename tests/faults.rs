@@ -65,6 +65,15 @@ fn collect_fresh(name: &str, demos: usize, extra: &[&str]) -> fpvnet::data::hdf5
     fpvnet::data::hdf5::DemoFile::open(&out).unwrap()
 }
 
+/// Runs a one-demo collect with the extra flags `extra`, which must be refused; returns its stderr.
+fn collect_refused(name: &str, extra: &[&str]) -> String {
+    let mut bad = collect_cmd(&root().join(name), 1);
+    bad.args(extra);
+    let o = bad.output().unwrap();
+    assert!(!o.status.success(), "collect {extra:?} was not refused");
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
 /// The reference demo file (2 demos, collected once, never interrupted).
 fn demos() -> &'static Path {
     static DATA: OnceLock<PathBuf> = OnceLock::new();
@@ -360,11 +369,7 @@ fn collect_records_the_push_approach() {
     assert_eq!(f.env_args().unwrap().expert, Some(fpvnet::data::ExpertRecord { gain: 0.3, max_action: 0.4, funnel: false, push: true }));
     let ep = f.read_demo(0).unwrap();
     assert!(ep.actions.chunks(7).all(|a| a[6] == 1.0), "the pushing expert keeps the hand closed");
-    let mut bad = collect_cmd(&root().join("spiral.hdf5"), 1);
-    bad.args(["--expert-approach", "spiral"]);
-    let o = bad.output().unwrap();
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = collect_refused("spiral.hdf5", &["--expert-approach", "spiral"]);
     assert!(err.contains("spiral") && err.contains("push"), "{err}");
 }
 
@@ -419,11 +424,7 @@ fn collect_miss_grasp_closes_short_then_recovers() {
         assert!(labels[shut..reopened].iter().all(|&g| g < 0.0), "demo {i}: labels {:?}", &labels[shut..reopened]);
         assert!(labels[reopened..].iter().any(|&g| g > 0.0), "demo {i}: the expert's own grasp is not labelled");
     }
-    let mut bad = collect_cmd(&root().join("miss-bad.hdf5"), 1);
-    bad.args(["--miss-grasp", "1.5"]);
-    let o = bad.output().unwrap();
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = collect_refused("miss-bad.hdf5", &["--miss-grasp", "1.5"]);
     assert!(err.contains("--miss-grasp") && err.contains("1.5"), "{err}");
 }
 
@@ -448,11 +449,7 @@ fn collect_hand_points_samples_near_the_hand() {
         assert!(cloud[..48 * 6].chunks(6).any(|p| dist(p) > 0.3), "step {t}: the crop's points all lie near the hand");
     }
     assert!(near * 10 >= d.len() * 9, "the tail lay near the hand at only {near} of {} steps", d.len());
-    let mut bad = collect_cmd(&root().join("hand-bad.hdf5"), 1);
-    bad.args(["--hand-points", "64"]);
-    let o = bad.output().unwrap();
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = collect_refused("hand-bad.hdf5", &["--hand-points", "64"]);
     assert!(err.contains("--hand-points 64") && err.contains("--points 64"), "{err}");
 }
 

@@ -365,12 +365,6 @@ pub fn downsample_presampled(points: &[Point], n: usize, factor: usize) -> Vec<f
     out
 }
 
-/// The stored observation: fuse, crop, pre-filter, FPS to `config.num_points`; flat `[N * 6]`.
-/// `hand` is the hand's position in the base frame, needed when `config.hand_points > 0`.
-pub fn point_cloud(views: &[CameraImage], base: &Pose, config: &PointCloudConfig, hand: Option<[f32; 3]>) -> Vec<f32> {
-    sample_cloud(&fuse(views, base, config.crop.as_ref()), config, hand)
-}
-
 /// The stored cloud from the fused, cropped points: `num_points - hand_points` by
 /// [`downsample_presampled`] over all of them, then (with `hand_points > 0` and the hand's base-frame
 /// position `hand`) `hand_points` by the same sampling over those within [`HAND_RADIUS`] of the
@@ -442,10 +436,10 @@ impl Observer {
         let mut views = self.cameras.render(data)?;
         let base = Pose { pos: data.xpos()[self.base_id], rot: data.xmat()[self.base_id] };
         let c = &self.config;
-        let hand = self.hand_site.map(|s| base.inverse().apply(data.site_xpos()[s]).map(|x| x as f32));
+        let inv = base.inverse();
+        let hand = self.hand_site.map(|s| inv.apply(data.site_xpos()[s]).map(|x| x as f32));
         let fused = if c.mask_images {
             // One pass per view builds the cloud and masks the image.
-            let inv = base.inverse();
             let mut fused = Vec::with_capacity(views.iter().map(|v| v.width * v.height).sum());
             for v in &mut views {
                 back_project_masking(v, &inv, c.crop.as_ref(), &mut fused);
