@@ -371,12 +371,10 @@ pub fn downsample_presampled(points: &[Point], n: usize, factor: usize) -> Vec<f
 /// hand. With no point that near (the hand out of every view) the hand part samples the whole
 /// cloud instead, so a step never stores made-up points. Flat `[num_points * 6]`.
 pub fn sample_cloud(fused: &[Point], config: &PointCloudConfig, hand: Option<[f32; 3]>) -> Vec<f32> {
-    let k = match hand {
-        Some(_) => config.hand_points.min(config.num_points),
-        None => 0,
-    };
+    let hand = hand.filter(|_| config.hand_points > 0);
+    let k = if hand.is_some() { config.hand_points.min(config.num_points) } else { 0 };
     let mut out = downsample_presampled(fused, config.num_points - k, config.presample);
-    if let (Some(h), true) = (hand, k > 0) {
+    if let Some(h) = hand {
         let r2 = HAND_RADIUS * HAND_RADIUS;
         let near: Vec<Point> = fused.iter().filter(|p| (0..3).map(|j| (p[j] - h[j]).powi(2)).sum::<f32>() <= r2).copied().collect();
         let src = if near.is_empty() { fused } else { &near[..] };
@@ -438,16 +436,15 @@ impl Observer {
         let c = &self.config;
         let inv = base.inverse();
         let hand = self.hand_site.map(|s| inv.apply(data.site_xpos()[s]).map(|x| x as f32));
-        let fused = if c.mask_images {
-            // One pass per view builds the cloud and masks the image.
-            let mut fused = Vec::with_capacity(views.iter().map(|v| v.width * v.height).sum());
-            for v in &mut views {
+        // As `fuse`, with the masked pass (one per view builds the cloud and masks the image).
+        let mut fused = Vec::with_capacity(views.iter().map(|v| v.width * v.height).sum());
+        for v in &mut views {
+            if c.mask_images {
                 back_project_masking(v, &inv, c.crop.as_ref(), &mut fused);
+            } else {
+                back_project(v, &inv, c.crop.as_ref(), &mut fused);
             }
-            fused
-        } else {
-            fuse(&views, &base, c.crop.as_ref())
-        };
+        }
         Ok(Observation { views, point_cloud: sample_cloud(&fused, c, hand) })
     }
 }
